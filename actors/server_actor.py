@@ -1,0 +1,47 @@
+"""The server actor: runs the pure round loop with its clients as Ray actors."""
+from __future__ import annotations
+
+from typing import Any
+
+import ray
+
+from fedrsu.config import config_from_dict
+from fedrsu.experiment import Experiment
+
+from actors.placement import Placement
+from actors.ray_executor import RayExecutor
+
+
+@ray.remote
+class ServerActor:
+    def __init__(self, cfg_dict: dict[str, Any], client_cpus: float, torch_threads: int, placement: Placement | None = None):
+        cfg = config_from_dict(cfg_dict)
+        self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, client_cpus, torch_threads, placement))
+
+    def info(self) -> dict[str, Any]:
+        ex = self.exp.executor
+        return {"clients": ex.info, "startup_s": self.exp.startup_s, "population": list(self.exp.plan.population)}
+
+    def done(self) -> bool:
+        return self.exp.done
+
+    def step(self) -> dict[str, Any]:
+        return self.exp.step()
+
+    def last_record(self):
+        return self.exp.last_record
+
+    def weight_puts(self) -> int:
+        return self.exp.executor.puts
+
+    def checkpoint(self) -> dict[str, Any]:
+        return self.exp.checkpoint()
+
+    def restore(self, ckpt: dict[str, Any]) -> None:
+        self.exp.restore(ckpt)
+
+    def global_params(self):
+        return self.exp.state.params
+
+    def close(self) -> None:
+        self.exp.close()

@@ -1,0 +1,1 @@
+"""Read MLflow runs by their tags and compare them the way the paper's tables do."""

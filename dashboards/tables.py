@@ -1,0 +1,44 @@
+"""Comparison tables from MLflow runs (one row per trial of a sweep)."""
+from __future__ import annotations
+
+from mlflow.tracking import MlflowClient
+
+COLUMNS = (
+    ("seen/epe3d", "seen epe3d"), ("seen/accs", "seen accs"), ("seen/accr", "seen accr"),
+    ("unseen/epe3d", "unseen epe3d"), ("unseen/accs", "unseen accs"), ("unseen/accr", "unseen accr"),
+)
+
+
+def child_runs(tracking_uri: str, parent_run_id: str):
+    client = MlflowClient(tracking_uri)
+    parent = client.get_run(parent_run_id)
+    runs, token = [], None
+    while True:
+        page = client.search_runs([parent.info.experiment_id], f"tags.mlflow.parentRunId = '{parent_run_id}'",
+                                  max_results=1000, page_token=token)
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def format_table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.ljust(w) if i < 3 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))  # noqa: E731
+    return "\n".join([line(header), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+def comparison_table(tracking_uri: str, parent_run_id: str) -> str:
+    """Final seen/unseen epe3d (m), accs and accr (%) per trial, best seen epe3d first."""
+    rows = []
+    for run in child_runs(tracking_uri, parent_run_id):
+        t, m = run.data.tags, run.data.metrics
+        cells = [t.get("algorithm", "?"), t.get("backbone", "?"), t.get("participation", "?")]
+        for key, _ in COLUMNS:
+            v = m.get(key)
+            cells.append("-" if v is None else (f"{v:.4f}" if key.endswith("epe3d") else f"{100 * v:.2f}"))
+        cells.append(run.info.status)
+        rows.append((m.get("seen/epe3d", float("inf")), cells))
+    rows.sort(key=lambda r: r[0])
+    header = ["algorithm", "backbone", "participation", *(label for _, label in COLUMNS), "status"]
+    return format_table(header, [c for _, c in rows])

@@ -1,0 +1,220 @@
+"""An FL algorithm is a value built from small hooks over one round loop and one local loop.
+
+``Algorithm`` declares only what differs from FedAvg (McMahan et al., AISTATS 2017):
+client phases with their hooks, how weights are distributed, how updates are aggregated,
+the server optimizer (the averaged update is a pseudo-gradient; SGD(lr=1) is FedAvg) and
+server hooks. Algorithms register a builder under a name with documented hyperparameters.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from fedrsu import params as P
+from fedrsu.configtools import ConfigError
+
+if TYPE_CHECKING:
+    from fedrsu.execution import ClientUpdate
+
+
+# --------------------------------------------------------------------------- client side
+@dataclass
+class ClientContext:
+    """What a client hook sees: the round's starting weights and this client's state."""
+
+    client_id: str
+    round: int
+    model: torch.nn.Module  # the module trained in the current phase
+    global_params: P.Params  # the round's starting weights as received
+    broadcast: Mapping[str, P.Params]  # server-side extras (e.g. SCAFFOLD's c)
+    state: dict[str, Any]  # this client's persistent algorithm state (checkpointed)
+    lr: float = 0.0
+    steps: int = 0  # optimizer steps taken so far this round
+    num_samples: int = 0
+    extras: dict[str, P.Params] = field(default_factory=dict)  # uploaded next to the weights
+    exclude_keys: set[str] = field(default_factory=set)  # weights that never leave the client
+
+
+class ClientHook:
+    """Client hook points; override what you need. Hooks are immutable values."""
+
+    name = "hook"
+
+    def on_round_start(self, ctx: ClientContext) -> None: ...
+
+    def extra_loss(self, ctx: ClientContext, model: torch.nn.Module) -> torch.Tensor | None:
+        return None
+
+    def on_before_optimizer_step(self, ctx: ClientContext, model: torch.nn.Module) -> None: ...
+
+    def on_after_optimizer_step(self, ctx: ClientContext, model: torch.nn.Module) -> None: ...
+
+    def on_round_end(self, ctx: ClientContext) -> None: ...
+
+    def personalize(self, ctx: ClientContext) -> None:
+        """Adjust ``ctx.model`` into this client's personalised model before evaluation."""
+
+
+@dataclass(frozen=True)
+class ClientPhase:
+    """One pass of the local loop: which model, how long, which parameters train."""
+
+    model: str = "global"  # "global": the round's weights; "personal": the persistent personal model
+    epochs: float | None = None  # None: train.local_epochs
+    trainable: str = "all"  # "all" | "head" | "body" (the backbone's declared head)
+    hooks: tuple[ClientHook, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.model not in ("global", "personal"):
+            raise ValueError(f"ClientPhase.model must be 'global' or 'personal', got {self.model!r}")
+        if self.trainable not in ("all", "head", "body"):
+            raise ValueError(f"ClientPhase.trainable must be all/head/body, got {self.trainable!r}")
+
+
+# --------------------------------------------------------------------------- server side
+@dataclass(frozen=True)
+class Distribution:
+    """What goes down: weights shared by all (one ``ray.put``) and/or per-client weights."""
+
+    shared: P.Params | None
+    per_client: Mapping[str, P.Params] = field(default_factory=dict)
+    extras: Mapping[str, P.Params] = field(default_factory=dict)  # shared, small
+
+    def params_for(self, client_id: str) -> P.Params:
+        return self.per_client.get(client_id, self.shared)  # type: ignore[return-value]
+
+
+@dataclass
+class ServerContext:
+    round: int
+    old_params: P.Params
+    new_params: P.Params  # hooks may replace entries
+    updates: list["ClientUpdate"]
+    state: dict[str, Any]  # server hook state (checkpointed)
+    broadcast: dict[str, P.Params]  # extras sent with the next round's weights
+    population: int  # number of training clients
+
+
+class ServerHook:
+    name = "server_hook"
+
+    def after_aggregate(self, ctx: ServerContext) -> None: ...
+
+
+@dataclass(frozen=True)
+class ServerOptSpec:
+    """Server optimizer on the pseudo-gradient ``w - avg``: sgd(lr=1) reproduces FedAvg."""
+
+    name: str = "sgd"  # sgd | adam | adagrad | yogi
+    lr: float = 1.0
+    momentum: float = 0.0
+    betas: tuple[float, float] = (0.9, 0.99)
+    tau: float = 1e-3  # adaptivity (eps) of FedAdam / FedAdagrad / FedYogi
+
+    @property
+    def is_plain_average(self) -> bool:
+        return self.name == "sgd" and self.lr == 1.0 and self.momentum == 0.0
+
+
+Aggregator = Callable[[list["ClientUpdate"], P.Params], P.Params]
+Distributor = Callable[[P.Params, list[str], dict[str, Any], Mapping[str, P.Params]], Distribution]
+
+
+def sample_weighted_mean(updates: list["ClientUpdate"], global_params: P.Params) -> P.Params:
+    """FedAvg aggregation (paper Eq. (6)): mean of uploaded weights weighted by sample count."""
+    with_params = [u for u in updates if u.params is not None]
+    return P.weighted_average([u.params for u in with_params], [float(u.num_samples) for u in with_params])
+
+
+def broadcast(global_params: P.Params, client_ids: list[str], server_state: dict[str, Any], extras: Mapping[str, P.Params]) -> Distribution:
+    return Distribution(shared=global_params, extras=dict(extras))
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    name: str
+    phases: tuple[ClientPhase, ...] = (ClientPhase(),)
+    upload: str = "global"  # "global": send the trained global-phase weights; "none": nothing (Local)
+    distribute: Distributor = broadcast
+    aggregate: Aggregator = sample_weighted_mean
+    server_opt: ServerOptSpec = ServerOptSpec()
+    server_hooks: tuple[ServerHook, ...] = ()
+    pooled_data: bool = False  # Central: one client holding every training client's data
+    eval_model: str = "global"  # model behind per-client (pFL) metrics: "global" | "personal"
+    hparams: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def client_hooks(self) -> tuple[ClientHook, ...]:
+        return tuple(h for ph in self.phases for h in ph.hooks)
+
+    @property
+    def personalizes(self) -> bool:
+        """True when per-client metrics need a model other than the global one."""
+        return self.eval_model != "global" or any(type(h).personalize is not ClientHook.personalize for h in self.client_hooks)
+
+
+# --------------------------------------------------------------------------- registry
+@dataclass(frozen=True)
+class HParam:
+    name: str
+    default: Any
+    doc: str
+
+
+@dataclass(frozen=True)
+class AlgorithmEntry:
+    name: str
+    builder: Callable[..., Algorithm]
+    hparams: tuple[HParam, ...]
+    paper: str
+    kind: str  # "gfl" | "pfl" | "baseline"
+
+
+_REGISTRY: dict[str, AlgorithmEntry] = {}
+
+
+def register_algorithm(name: str, *, paper: str, kind: str, hparams: tuple[HParam, ...] = ()) -> Callable:
+    def deco(builder: Callable[..., Algorithm]) -> Callable[..., Algorithm]:
+        if name in _REGISTRY:
+            raise ValueError(f"algorithm '{name}' is registered twice")
+        _REGISTRY[name] = AlgorithmEntry(name, builder, hparams, paper, kind)
+        return builder
+
+    return deco
+
+
+def algorithm_names() -> list[str]:
+    import fedrsu.algorithms  # noqa: F401  (registers)
+
+    return sorted(_REGISTRY)
+
+
+def algorithm_entry(name: str) -> AlgorithmEntry:
+    import fedrsu.algorithms  # noqa: F401
+
+    if name not in _REGISTRY:
+        raise ConfigError("fl.algorithm", f"unknown algorithm '{name}'; registered: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
+
+
+def build_algorithm(name: str, hparams: Mapping[str, Any] | None = None) -> Algorithm:
+    """Build a registered algorithm; unknown hyperparameters raise ConfigError naming the key."""
+    entry = algorithm_entry(name)
+    given = dict(hparams or {})
+    known = {h.name: h for h in entry.hparams}
+    for k, v in given.items():
+        if k not in known:
+            raise ConfigError(f"fl.hparams.{k}", f"algorithm '{name}' has no hyperparameter '{k}'; it has: {', '.join(known) or 'none'}")
+        default = known[k].default
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ConfigError(f"fl.hparams.{k}", f"expected a finite number, got {v!r}")
+    values = {h.name: given.get(h.name, h.default) for h in entry.hparams}
+    try:
+        algo = entry.builder(**values)
+    except ValueError as exc:
+        raise ConfigError("fl.hparams", f"algorithm '{name}': {exc}") from exc
+    return algo

@@ -1,0 +1,58 @@
+"""Backbone registry: name -> builder with named presets (``tiny`` for tests, ``paper``)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from torch import nn
+
+from fedrsu.configtools import ConfigError
+
+
+@dataclass(frozen=True)
+class BackboneSpec:
+    name: str
+    builder: Callable[..., nn.Module]
+    presets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    paper: str = ""
+
+
+_REGISTRY: dict[str, BackboneSpec] = {}
+
+
+def register_backbone(name: str, presets: dict[str, dict[str, Any]], paper: str = "") -> Callable:
+    """Class/function decorator registering a backbone builder and its presets."""
+
+    def deco(builder: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
+        if name in _REGISTRY:
+            raise ValueError(f"backbone '{name}' is registered twice")
+        _REGISTRY[name] = BackboneSpec(name, builder, dict(presets), paper)
+        return builder
+
+    return deco
+
+
+def backbone_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def backbone_spec(name: str) -> BackboneSpec:
+    if name not in _REGISTRY:
+        raise ConfigError("model.backbone", f"unknown backbone '{name}'; registered: {', '.join(backbone_names())}")
+    return _REGISTRY[name]
+
+
+def build_backbone(name: str, preset: str = "tiny", **options: Any) -> nn.Module:
+    """Instantiate backbone ``name`` with preset ``preset`` and keyword overrides."""
+    spec = backbone_spec(name)
+    if preset not in spec.presets:
+        raise ConfigError("model.preset", f"backbone '{name}' has no preset '{preset}'; presets: {', '.join(spec.presets)}")
+    kwargs = {**spec.presets[preset], **options}
+    try:
+        return spec.builder(**kwargs)
+    except TypeError as exc:
+        raise ConfigError("model.options", f"backbone '{name}': {exc}") from exc
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

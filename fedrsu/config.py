@@ -1,0 +1,220 @@
+"""Experiment configuration: frozen dataclasses loaded from YAML.
+
+Defaults follow the paper (Sec. V-A: Adam 4e-4, beta_ch 0.75, beta_reg 0.25, 1 local
+epoch) at a size that runs on a laptop; grid files in ``sweeps/`` override them.
+Every unknown key or invalid value raises :class:`ConfigError` naming the dotted key.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+import yaml
+
+from fedrsu.configtools import ConfigError, deep_merge, from_dict, set_dotted, to_dict
+from fedrsu.data.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_ids
+
+__all__ = [
+    "ConfigError", "DataConfig", "ModelConfig", "LossConfig", "TrainConfig", "FLConfig",
+    "RuntimeConfig", "EvalConfig", "ExperimentConfig", "load_config", "config_from_dict",
+    "parse_override", "apply_overrides",
+]
+
+
+def _positive(key: str, value: float | int | None, allow_zero: bool = False) -> None:
+    if value is None:
+        return
+    if value < 0 or (value == 0 and not allow_zero):
+        raise ConfigError(key, f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which clients exist and where their shards come from."""
+
+    source: Literal["synthetic", "shards"] = "synthetic"
+    shard_dir: str | None = None  # root of converted shards (source=shards)
+    synthetic_size: str = "smoke"  # size preset of the synthetic RSU-SF generator
+    clients: tuple[str, ...] = SEEN_RSU_CLIENTS  # training clients (seen)
+    unseen_clients: tuple[str, ...] = UNSEEN_RSU_CLIENTS  # held out, evaluation only
+    vehicle_clients: int = 0  # V: how many vehicle clients join training (paper Table 8)
+    num_points: int = 512  # points sampled per cloud for training and evaluation
+    cache_dir: str | None = None  # synthetic shard cache; default ~/.cache/fedrsu
+    seed: int = 0  # data seed (scenes), independent of the experiment seed
+
+    def __post_init__(self) -> None:
+        if self.source == "shards" and not self.shard_dir:
+            raise ConfigError("data.shard_dir", "required when data.source is 'shards'")
+        if not self.clients:
+            raise ConfigError("data.clients", "at least one training client is required")
+        check_client_ids(self.clients, "data.clients")
+        check_client_ids(self.unseen_clients, "data.unseen_clients")
+        overlap = set(self.clients) & set(self.unseen_clients)
+        if overlap:
+            raise ConfigError("data.unseen_clients", f"clients {sorted(overlap)} are also training clients")
+        if not 0 <= self.vehicle_clients <= 4:
+            raise ConfigError("data.vehicle_clients", f"must be in 0..4, got {self.vehicle_clients}")
+        _positive("data.num_points", self.num_points)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    backbone: str = "flownet3d"
+    preset: str = "tiny"
+    options: dict[str, Any] = field(default_factory=dict)  # builder keyword overrides
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Self-supervised loss, paper Eq. (1)-(3)."""
+
+    chamfer: str = "paper"  # see fedrsu.losses.CHAMFER_VARIANTS
+    smoothness: str = "knn"  # see fedrsu.losses.SMOOTHNESS_VARIANTS
+    beta_ch: float = 0.75
+    beta_reg: float = 0.25
+    smooth_k: int = 8
+    smooth_radius: float | None = None
+    iteration_weights: tuple[float, ...] | None = None  # per unrolled prediction
+    multimodal_clients: int = 0  # M: camera clients that weight Chamfer by static probability
+
+    def __post_init__(self) -> None:
+        _positive("loss.beta_ch", self.beta_ch, allow_zero=True)
+        _positive("loss.beta_reg", self.beta_reg, allow_zero=True)
+        _positive("loss.smooth_k", self.smooth_k)
+        _positive("loss.multimodal_clients", self.multimodal_clients, allow_zero=True)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Client-side optimisation (paper Sec. V-A)."""
+
+    optimizer: Literal["adam", "sgd"] = "adam"
+    lr: float = 4e-4
+    weight_decay: float = 0.0
+    momentum: float = 0.0  # sgd only
+    batch_size: int = 4
+    local_epochs: float = 1.0
+    max_local_steps: int | None = None  # cap on optimizer steps per round
+    grad_clip: float | None = None
+
+    def __post_init__(self) -> None:
+        _positive("train.lr", self.lr)
+        _positive("train.weight_decay", self.weight_decay, allow_zero=True)
+        _positive("train.batch_size", self.batch_size)
+        _positive("train.local_epochs", self.local_epochs)
+        _positive("train.max_local_steps", self.max_local_steps)
+        _positive("train.grad_clip", self.grad_clip)
+
+
+@dataclass(frozen=True)
+class FLConfig:
+    algorithm: str = "fedavg"
+    rounds: int = 3
+    participation: float = 1.0  # fraction of training clients sampled per round
+    hparams: dict[str, Any] = field(default_factory=dict)  # algorithm hyperparameters
+    eval_every: int = 1
+
+    def __post_init__(self) -> None:
+        _positive("fl.rounds", self.rounds)
+        _positive("fl.eval_every", self.eval_every)
+        if not 0 < self.participation <= 1:
+            raise ConfigError("fl.participation", f"must be in (0, 1], got {self.participation}")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Resources of one trial; ``None`` means derived from the cluster."""
+
+    client_cpus: float | None = None
+    server_cpus: float = 0.05
+    torch_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        _positive("runtime.client_cpus", self.client_cpus)
+        _positive("runtime.server_cpus", self.server_cpus, allow_zero=True)
+        _positive("runtime.torch_threads", self.torch_threads)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    max_pairs: int | None = None  # cap test pairs per client
+    batch_size: int = 4
+
+    def __post_init__(self) -> None:
+        _positive("eval.max_pairs", self.max_pairs)
+        _positive("eval.batch_size", self.batch_size)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "fedrsu"
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    fl: FLConfig = field(default_factory=FLConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "ExperimentConfig":
+        """Return a copy with dotted-key overrides applied (and validated)."""
+        data = self.to_dict()
+        for k, v in overrides.items():
+            set_dotted(data, k, v)
+        return config_from_dict(data)
+
+
+def config_from_dict(data: Mapping[str, Any] | None) -> ExperimentConfig:
+    return from_dict(ExperimentConfig, data or {})
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"fl.rounds=5"`` -> ``("fl.rounds", 5)``; the value is parsed as YAML."""
+    if "=" not in text:
+        raise ConfigError(text, "override must look like key=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(text, "override has an empty key")
+    return key, yaml.safe_load(raw)
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    out = deep_merge(data, {})
+    for text in overrides:
+        key, value = parse_override(text)
+        set_dotted(out, key, value)
+    return out
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("", f"cannot read config file {path}: {exc}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError("", f"{path}: invalid YAML: {exc}") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError("", f"{path}: top level must be a mapping")
+    return data
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
+    """Load an experiment config from YAML, apply ``key=value`` overrides, validate."""
+    data = apply_overrides(load_yaml(path), overrides)
+    try:
+        return config_from_dict(data)
+    except ConfigError as exc:
+        err = ConfigError("", f"{exc} (in {path})")
+        err.key = exc.key
+        raise err from exc

@@ -1,0 +1,95 @@
+"""Where a client's pairs come from: converted shards, or the synthetic generator.
+
+A client opens its own data where it runs (paper Sec. III: raw points never leave the
+RSU). For synthetic RSU-SF it generates its shard from (client, seed, size) into a local
+cache the first time and reads it back through the validating shard reader after that.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from fedrsu.config import DataConfig
+from fedrsu.data import synthetic
+from fedrsu.data.pairs import ScenePair
+from fedrsu.data.shards import ShardError, read_shard, shard_path, write_shard
+
+GENERATOR_VERSION = "v1"
+EVAL_SPLITS = ("test", "val")
+
+
+@dataclass
+class ClientData:
+    client_id: str
+    train: list[ScenePair]
+    test: list[ScenePair]
+
+    @property
+    def num_train(self) -> int:
+        return len(self.train)
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("FEDRSU_CACHE", Path.home() / ".cache" / "fedrsu")).expanduser().resolve()
+
+
+def synthetic_root(cfg: DataConfig) -> Path:
+    base = Path(cfg.cache_dir).expanduser().resolve() if cfg.cache_dir else default_cache_dir()
+    return base / "synthetic" / GENERATOR_VERSION / cfg.synthetic_size / f"seed{cfg.seed}"
+
+
+def ensure_synthetic_shards(cfg: DataConfig, client_id: str) -> dict[str, Path]:
+    """Generate (once) and return the shard paths of ``client_id``'s synthetic splits."""
+    if cfg.synthetic_size not in synthetic.SIZES:
+        from fedrsu.configtools import ConfigError
+
+        raise ConfigError("data.synthetic_size", f"unknown size '{cfg.synthetic_size}'; known: {sorted(synthetic.SIZES)}")
+    root = synthetic_root(cfg)
+    paths = {}
+    for split, n in synthetic.splits_for(client_id, cfg.synthetic_size).items():
+        path = shard_path(root, client_id, split)
+        if not path.exists():
+            pairs = synthetic.synthesize_pairs(client_id, split, n, seed=cfg.seed, size=cfg.synthetic_size)
+            write_shard(path, pairs, client=client_id, split=split,
+                        meta={"generator": f"fedrsu.synthetic/{GENERATOR_VERSION}", "seed": cfg.seed, "size": cfg.synthetic_size})
+        paths[split] = path
+    return paths
+
+
+def client_shard_paths(cfg: DataConfig, client_id: str) -> dict[str, Path]:
+    if cfg.source == "synthetic":
+        return ensure_synthetic_shards(cfg, client_id)
+    root = Path(cfg.shard_dir).expanduser().resolve()
+    paths = {}
+    train = shard_path(root, client_id, "train")
+    if not train.exists():
+        raise ShardError(train, f"training shard of client '{client_id}' not found (data.shard_dir={cfg.shard_dir})")
+    paths["train"] = train
+    for split in EVAL_SPLITS:
+        p = shard_path(root, client_id, split)
+        if p.exists():
+            paths["test"] = p
+            break
+    return paths
+
+
+def load_client_data(cfg: DataConfig, client_id: str, need_train: bool = True) -> ClientData:
+    """Read (and validate) one client's training and evaluation pairs."""
+    paths = client_shard_paths(cfg, client_id)
+    train = read_shard(paths["train"]).pairs if need_train else []
+    test = read_shard(paths["test"]).pairs if "test" in paths else []
+    for pair in test:
+        if pair.flow is None:
+            raise ShardError(paths["test"], "evaluation split has no ground-truth flow", column="flow")
+    return ClientData(client_id=client_id, train=train, test=test)
+
+
+def load_pooled_data(cfg: DataConfig, client_ids: tuple[str, ...] | list[str], pooled_id: str = "central") -> ClientData:
+    """All listed clients' training pairs in one dataset (central learning baseline)."""
+    train: list[ScenePair] = []
+    for cid in client_ids:
+        for pair in load_client_data(cfg, cid).train:
+            pair.meta["client"] = cid
+            train.append(pair)
+    return ClientData(client_id=pooled_id, train=train, test=[])

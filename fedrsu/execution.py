@@ -1,0 +1,98 @@
+"""How client work is executed: the ClientExecutor protocol and the in-process executor.
+
+The round loop talks only to this protocol, so the same loop runs clients in this process
+(tests, debugging) or as Ray actors (``actors.ray_executor.RayExecutor``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol
+
+from fedrsu import params as P
+from fedrsu.algorithm import Distribution
+from fedrsu.metrics import MetricSums
+
+
+@dataclass
+class ClientUpdate:
+    """What a client uploads after local training: weights and numbers, never points."""
+
+    client_id: str
+    params: P.Params | None
+    num_samples: int  # size of the local training set (FedAvg weight N_k)
+    steps: int  # optimizer steps taken (FedNova's tau_k)
+    loss: float
+    chamfer: float = 0.0
+    smoothness: float = 0.0
+    extras: dict[str, P.Params] = field(default_factory=dict)
+    train_time_s: float = 0.0
+
+    @property
+    def nbytes(self) -> int:
+        return P.nbytes(self.params) + sum(P.nbytes(v) for v in self.extras.values())
+
+
+@dataclass
+class ClientFailure:
+    client_id: str
+    reason: str
+
+
+@dataclass
+class EvalResult:
+    client_id: str
+    sums: MetricSums
+
+
+class ClientExecutor(Protocol):
+    def client_ids(self) -> list[str]: ...
+
+    def fit(
+        self, round_idx: int, client_ids: list[str], distribution: Distribution, max_steps: Mapping[str, int | None]
+    ) -> dict[str, ClientUpdate | ClientFailure]: ...
+
+    def evaluate(self, client_ids: list[str], params: P.Params | None, personal: bool) -> dict[str, EvalResult | ClientFailure]: ...
+
+    def personal_params(self, client_ids: list[str]) -> dict[str, P.Params]: ...
+
+    def get_client_states(self) -> dict[str, dict[str, Any]]: ...
+
+    def set_client_states(self, states: Mapping[str, dict[str, Any]]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class InProcessExecutor:
+    """Runs every client sequentially in this process (deterministic, easy to debug)."""
+
+    def __init__(self, clients: Mapping[str, Any]):
+        self._clients = dict(clients)
+
+    @classmethod
+    def from_specs(cls, specs, config, make_client: Callable) -> "InProcessExecutor":
+        return cls({s.client_id: make_client(s, config) for s in specs})
+
+    def client_ids(self) -> list[str]:
+        return list(self._clients)
+
+    def fit(self, round_idx, client_ids, distribution, max_steps):
+        out: dict[str, ClientUpdate | ClientFailure] = {}
+        for cid in client_ids:
+            out[cid] = self._clients[cid].fit(round_idx, distribution.params_for(cid), dict(distribution.extras), max_steps.get(cid))
+        return out
+
+    def evaluate(self, client_ids, params, personal):
+        return {cid: self._clients[cid].evaluate(params, personal) for cid in client_ids}
+
+    def personal_params(self, client_ids):
+        return {cid: self._clients[cid].personal_params() for cid in client_ids}
+
+    def get_client_states(self):
+        return {cid: c.get_state() for cid, c in self._clients.items()}
+
+    def set_client_states(self, states):
+        for cid, st in states.items():
+            self._clients[cid].set_state(st)
+
+    def close(self) -> None:
+        self._clients.clear()

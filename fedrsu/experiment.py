@@ -1,0 +1,86 @@
+"""One FL run: the server side of the system, independent of where clients execute.
+
+``Experiment`` owns the global weights, the server optimizer and hook state, runs the
+round loop and the evaluation protocol, and checkpoints all of it (plus every client's
+personal state). The Ray server actor wraps one; tests run one in-process.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Callable, Iterator
+
+from fedrsu.algorithm import Algorithm, build_algorithm
+from fedrsu.client import RSUClient, build_model, initial_params
+from fedrsu.config import ExperimentConfig
+from fedrsu.evaluate import evaluate_models
+from fedrsu.execution import ClientExecutor, InProcessExecutor
+from fedrsu.params import trainable_keys
+from fedrsu.plan import ClientPlan, plan_clients
+from fedrsu.round import RoundRecord, ServerState, run_round
+from fedrsu.server_opt import ServerOptimizer
+
+ExecutorFactory = Callable[[ClientPlan, ExperimentConfig], ClientExecutor]
+
+
+def in_process_executor(plan: ClientPlan, cfg: ExperimentConfig) -> InProcessExecutor:
+    algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
+    return InProcessExecutor({s.client_id: RSUClient(s, cfg, algorithm) for s in plan.specs})
+
+
+class Experiment:
+    def __init__(self, cfg: ExperimentConfig, executor_factory: ExecutorFactory = in_process_executor):
+        self.cfg = cfg
+        self.algorithm: Algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
+        self.plan = plan_clients(cfg, self.algorithm)
+        params = initial_params(cfg)
+        trainable = set(trainable_keys(build_model(cfg)))
+        self.state = ServerState(params=params, optimizer=ServerOptimizer(self.algorithm.server_opt, params, trainable))
+        t0 = time.perf_counter()
+        self.executor = executor_factory(self.plan, cfg)
+        self.startup_s = time.perf_counter() - t0
+        self.history: list[dict[str, Any]] = []
+        self.last_record: RoundRecord | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.state.round >= self.cfg.fl.rounds
+
+    def step(self) -> dict[str, Any]:
+        """Run the next round (and evaluation when due); return its flat metrics."""
+        record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
+                           seed=self.cfg.seed, participation=self.cfg.fl.participation)
+        self.last_record = record
+        metrics: dict[str, Any] = {"round": record.round, **record.metrics()}
+        if self.state.round % self.cfg.fl.eval_every == 0 or self.done:
+            t0 = time.perf_counter()
+            metrics.update(evaluate_models(self.executor, self.algorithm, self.plan, self.state.params))
+            metrics["time/eval_s"] = time.perf_counter() - t0
+        self.history.append(metrics)
+        return metrics
+
+    def rounds(self) -> Iterator[dict[str, Any]]:
+        while not self.done:
+            yield self.step()
+
+    def run(self) -> list[dict[str, Any]]:
+        for _ in self.rounds():
+            pass
+        return self.history
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint(self) -> dict[str, Any]:
+        s = self.state
+        return {
+            "round": s.round, "params": s.params, "optimizer": s.optimizer.state_dict(), "hook_state": s.hook_state,
+            "broadcast": s.broadcast, "clients": self.executor.get_client_states(), "history": self.history,
+        }
+
+    def restore(self, ckpt: dict[str, Any]) -> None:
+        s = self.state
+        s.round, s.params, s.hook_state, s.broadcast = ckpt["round"], ckpt["params"], ckpt["hook_state"], ckpt["broadcast"]
+        s.optimizer.load_state_dict(ckpt["optimizer"])
+        self.executor.set_client_states(ckpt["clients"])
+        self.history = list(ckpt.get("history", []))
+
+    def close(self) -> None:
+        self.executor.close()

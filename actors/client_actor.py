@@ -28,6 +28,9 @@ class RSUClientActor:
                 "num_test": len(self.client.test_pairs), "node_id": ray.get_runtime_context().get_node_id(),
                 "pid": os.getpid()}
 
+    def planned_steps(self) -> int:
+        return self.client.planned_steps()
+
     def fit(self, round_idx: int, params, extras, max_steps: int | None):
         # ``params`` arrives resolved from the round's single ObjectRef (a read-only view)
         return self.client.fit(round_idx, params, extras, max_steps, should_stop=_cancelled)

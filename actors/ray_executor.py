@@ -34,6 +34,9 @@ class RayExecutor:
     def client_ids(self) -> list[str]:
         return list(self.actors)
 
+    def planned_steps(self, client_ids: list[str]) -> dict[str, int]:
+        return dict(zip(client_ids, ray.get([self.actors[cid].planned_steps.remote() for cid in client_ids])))
+
     def _weights_ref(self, params: Any) -> ray.ObjectRef | None:
         """Put ``params`` once; the same object (e.g. evaluated, then broadcast) reuses its ref."""
         if params is None:

@@ -1,7 +1,9 @@
-"""The pure RSU client: holds its shard(s), its model and its personal state.
+"""FL clients: the generic ``FLClient`` (phases, hooks, personal state) and ``RSUClient``.
 
-A Ray actor (``actors.client_actor``) wraps exactly this class; the in-process executor
-uses it directly. Only weights and numbers leave it (``ClientUpdate``, ``EvalResult``).
+``FLClient`` runs an algorithm's client phases through the one local loop on any
+``LocalTask``; ``RSUClient`` adds what an RSU holds: its shard(s) and its test split.
+A Ray actor (``actors.client_actor``) wraps exactly ``RSUClient``; the in-process executor
+uses it directly. Only weights and numbers leave a client (``ClientUpdate``, ``EvalResult``).
 """
 from __future__ import annotations
 
@@ -13,15 +15,15 @@ import numpy as np
 import torch
 
 from fedrsu import params as P
-from fedrsu.algorithm import Algorithm, ClientContext, build_algorithm
+from fedrsu.algorithm import Algorithm, ClientContext, ClientPhase, build_algorithm
 from fedrsu.backbones import build_backbone
-from fedrsu.config import ExperimentConfig
+from fedrsu.config import ExperimentConfig, TrainConfig
 from fedrsu.data.batching import collate, sample_pair
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.sources import load_client_data
 from fedrsu.data.synthetic import stable_seed
 from fedrsu.execution import ClientUpdate, EvalResult
-from fedrsu.local import train_local
+from fedrsu.local import LocalTask, SceneFlowTask, planned_steps, train_local
 from fedrsu.metrics import MetricSums, pair_metrics
 from fedrsu.plan import ClientSpec
 
@@ -36,30 +38,25 @@ def initial_params(cfg: ExperimentConfig) -> P.Params:
     return P.get_params(build_model(cfg))
 
 
-def _seed_everything(*parts: object) -> np.random.Generator:
+def _phase_rng(*parts: object) -> np.random.Generator:
+    """One stream per (run seed, client, round, phase): Ditto's personal phase draws the
+    same batches as Local's only phase, so ditto(lambda=0)'s personal model is Local's."""
     seed = stable_seed(*parts)
     torch.manual_seed(seed % (2**63))
     return np.random.default_rng(seed)
 
 
-class RSUClient:
-    def __init__(self, spec: ClientSpec, cfg: ExperimentConfig, algorithm: Algorithm | None = None):
-        self.spec = spec
-        self.cfg = cfg
-        self.algorithm = algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
-        if cfg.runtime.torch_threads:
-            torch.set_num_threads(cfg.runtime.torch_threads)
-        self.train_pairs: list[ScenePair] = []
-        for source in spec.train_sources:
-            data = load_client_data(cfg.data, source)
-            for pair in data.train:
-                if source not in spec.multimodal_sources:
-                    pair.static_prob = pair.static_valid = None
-                self.train_pairs.append(pair)
-        self.test_pairs: list[ScenePair] = load_client_data(cfg.data, spec.eval_source, need_train=False).test if spec.eval_source else []
-        if cfg.eval.max_pairs is not None:
-            self.test_pairs = self.test_pairs[: cfg.eval.max_pairs]
-        self.model = build_model(cfg)
+class FLClient:
+    """One client of an FL algorithm: a model, a local task and persistent personal state."""
+
+    def __init__(self, client_id: str, model: torch.nn.Module, task: LocalTask | None, algorithm: Algorithm,
+                 train_cfg: TrainConfig, seed: int = 0):
+        self.client_id = client_id
+        self.model = model
+        self.task = task
+        self.algorithm = algorithm
+        self.train_cfg = train_cfg
+        self.seed = seed
         self._personal_module: torch.nn.Module | None = None
         self.state: dict[str, Any] = {}
         self.last_global: P.Params | None = None
@@ -67,7 +64,17 @@ class RSUClient:
     # ------------------------------------------------------------------ training
     @property
     def num_train(self) -> int:
-        return len(self.train_pairs)
+        return 0 if self.task is None else self.task.num_samples
+
+    def _epochs(self, phase: ClientPhase) -> float:
+        return phase.epochs or self.train_cfg.local_epochs
+
+    def planned_steps(self) -> int:
+        """Mini-batches of one full round of local work (all phases): the straggler clock's input."""
+        if not self.num_train:
+            return 0
+        bpe = self.task.batches_per_epoch(self.train_cfg.batch_size)
+        return sum(planned_steps(bpe, self._epochs(ph), self.train_cfg) for ph in self.algorithm.phases)
 
     def _personal(self) -> torch.nn.Module:
         if self._personal_module is None:
@@ -75,6 +82,11 @@ class RSUClient:
             if "personal" in self.state:
                 P.set_params(self._personal_module, self.state["personal"])
         return self._personal_module
+
+    def _context(self, round_idx: int, module: torch.nn.Module, params: P.Params | None,
+                 extras: Mapping[str, P.Params]) -> ClientContext:
+        return ClientContext(self.client_id, round_idx, module, params or self.last_global or {}, extras, self.state,
+                             num_samples=self.num_train)
 
     def fit(
         self,
@@ -84,34 +96,35 @@ class RSUClient:
         max_steps: int | None = None,
         should_stop: Callable[[], bool] | None = None,
     ) -> ClientUpdate:
-        """One round of local work: load the round's weights, run every phase, upload."""
+        """One round of local work: load the round's weights, run every phase, upload.
+
+        ``max_steps`` caps the mini-batches of the whole round (a straggler's partial work).
+        """
         t0 = time.perf_counter()
-        rng = _seed_everything("fit", self.cfg.seed, self.spec.client_id, round_idx)
         if params is not None:
             P.set_params(self.model, params)
             self.last_global = params
             if "personal" not in self.state and any(ph.model == "personal" for ph in self.algorithm.phases):
                 self.state["personal"] = {k: np.array(v) for k, v in params.items()}
-        ctx = ClientContext(self.spec.client_id, round_idx, self.model, params or {}, extras, self.state,
-                            num_samples=self.num_train)
-        totals = {"steps": 0, "loss": [], "chamfer": [], "smoothness": []}
+                self._personal_module = None
+        ctx = self._context(round_idx, self.model, params, extras)
+        done, losses, parts = 0, [], {}
         for phase in self.algorithm.phases:
             module = self.model if phase.model == "global" else self._personal()
             ctx.model = module
+            budget = None if max_steps is None else max_steps - done
+            if budget is not None and budget <= 0:
+                break
             for hook in phase.hooks:
                 hook.on_round_start(ctx)
-            budget = None if max_steps is None else max(0, max_steps - totals["steps"])
-            if budget == 0:
-                break
-            res = train_local(
-                module, self.train_pairs, ctx=ctx, hooks=phase.hooks, train_cfg=self.cfg.train, loss_cfg=self.cfg.loss,
-                n_points=self.cfg.data.num_points, rng=rng, epochs=phase.epochs or self.cfg.train.local_epochs,
-                trainable=phase.trainable, max_steps=budget, should_stop=should_stop,
-            )
-            totals["steps"] += res.steps
-            totals["loss"].append(res.loss)
-            totals["chamfer"].append(res.chamfer)
-            totals["smoothness"].append(res.smoothness)
+            rng = _phase_rng("fit", self.seed, self.client_id, round_idx, phase.model, phase.trainable)
+            res = train_local(module, self.task, ctx=ctx, hooks=phase.hooks, train_cfg=self.train_cfg, rng=rng,
+                              epochs=self._epochs(phase), trainable=phase.trainable, inner_steps=phase.inner_steps,
+                              max_steps=budget, should_stop=should_stop)
+            done += res.steps
+            losses.append(res.loss)
+            for k, v in res.parts.items():
+                parts.setdefault(k, []).append(v)
             if phase.model == "personal":
                 self.state["personal"] = P.get_params(module)
         for phase in self.algorithm.phases:
@@ -120,54 +133,34 @@ class RSUClient:
                 hook.on_round_end(ctx)
         upload = None
         if self.algorithm.upload == "global":
-            upload = {k: v for k, v in P.get_params(self.model).items() if k not in ctx.exclude_keys}
+            source = ctx.upload if ctx.upload is not None else P.get_params(self.model)
+            upload = {k: v for k, v in source.items() if k not in ctx.exclude_keys}
+        mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
         return ClientUpdate(
-            client_id=self.spec.client_id, params=upload, num_samples=self.num_train, steps=totals["steps"],
-            loss=float(np.mean(totals["loss"])) if totals["loss"] else float("nan"),
-            chamfer=float(np.mean(totals["chamfer"])) if totals["chamfer"] else float("nan"),
-            smoothness=float(np.mean(totals["smoothness"])) if totals["smoothness"] else float("nan"),
+            client_id=self.client_id, params=upload, num_samples=self.num_train, steps=ctx.steps,
+            loss=mean(losses), chamfer=mean(parts.get("chamfer", [])), smoothness=mean(parts.get("smoothness", [])),
             extras=dict(ctx.extras), train_time_s=time.perf_counter() - t0,
         )
 
-    # ------------------------------------------------------------------ evaluation
-    def _eval_module(self, params: P.Params | None, personal: bool) -> torch.nn.Module:
+    # ------------------------------------------------------------------ evaluation model
+    def eval_module(self, params: P.Params | None, personal: bool) -> torch.nn.Module:
+        """The model to evaluate: ``params`` (global), or this client's personalised model."""
         module = copy.deepcopy(self.model)
         if personal and self.algorithm.eval_model == "personal" and "personal" in self.state:
             P.set_params(module, self.state["personal"])
         elif params is not None:
             P.set_params(module, params)
-        if personal:
-            ctx = ClientContext(self.spec.client_id, -1, module, params or self.last_global or {}, {}, self.state,
-                                num_samples=self.num_train)
-            for hook in self.algorithm.client_hooks:
-                hook.personalize(ctx)
-            module = ctx.model
-        return module
-
-    @torch.no_grad()
-    def evaluate(self, params: P.Params | None, personal: bool = False) -> EvalResult:
-        """Metrics of the global (or personalised) model on this client's test split.
-
-        Test points are sampled once per pair from a seed of (data seed, client, pair),
-        so every round, algorithm and backbone is scored on the same points.
-        """
-        sums = MetricSums()
-        if not self.test_pairs:
-            return EvalResult(self.spec.client_id, sums)
-        module = self._eval_module(params, personal)
-        module.eval()
-        n = self.cfg.data.num_points
-        bs = self.cfg.eval.batch_size
-        for start in range(0, len(self.test_pairs), bs):
-            samples = []
-            for i in range(start, min(start + bs, len(self.test_pairs))):
-                rng = np.random.default_rng(stable_seed("eval", self.cfg.data.seed, self.spec.eval_source, i))
-                samples.append(sample_pair(self.test_pairs[i], n, rng))
-            batch = collate(samples)
-            pred = module(batch.pc1, batch.pc2)[-1].numpy()
-            for b in range(batch.size):
-                sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
-        return EvalResult(self.spec.client_id, sums)
+        if not personal:
+            return module
+        ctx = self._context(-1, module, params, {})
+        for hook in self.algorithm.client_hooks:
+            hook.personalize(ctx)
+        ft = self.algorithm.finetune
+        if ft is not None and self.num_train:
+            rng = _phase_rng("finetune", self.seed, self.client_id)
+            train_local(ctx.model, self.task, ctx=ctx, hooks=ft.hooks, train_cfg=self.train_cfg, rng=rng,
+                        epochs=self._epochs(ft), trainable=ft.trainable, inner_steps=ft.inner_steps)
+        return ctx.model
 
     def personal_params(self) -> P.Params | None:
         return self.state.get("personal")
@@ -180,3 +173,53 @@ class RSUClient:
         self.state = copy.deepcopy(dict(st["state"]))
         self.last_global = st.get("last_global")
         self._personal_module = None
+
+
+class RSUClient(FLClient):
+    """An RSU: its shard(s) as a scene-flow task, its test split, a backbone."""
+
+    def __init__(self, spec: ClientSpec, cfg: ExperimentConfig, algorithm: Algorithm | None = None):
+        if cfg.runtime.torch_threads:
+            torch.set_num_threads(cfg.runtime.torch_threads)
+        self.spec = spec
+        self.cfg = cfg
+        train_pairs: list[ScenePair] = []
+        for source in spec.train_sources:
+            data = load_client_data(cfg.data, source)
+            for pair in data.train:
+                if source not in spec.multimodal_sources:
+                    pair.static_prob = pair.static_valid = None
+                train_pairs.append(pair)
+        self.train_pairs = train_pairs
+        self.test_pairs: list[ScenePair] = load_client_data(cfg.data, spec.eval_source, need_train=False).test if spec.eval_source else []
+        if cfg.eval.max_pairs is not None:
+            self.test_pairs = self.test_pairs[: cfg.eval.max_pairs]
+        task = SceneFlowTask(train_pairs, cfg.data.num_points, cfg.loss) if train_pairs else None
+        super().__init__(spec.client_id, build_model(cfg), task, algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams),
+                         cfg.train, cfg.seed)
+
+    @torch.no_grad()
+    def evaluate(self, params: P.Params | None, personal: bool = False) -> EvalResult:
+        """Metrics of the global (or personalised) model on this client's test split.
+
+        Test points are sampled once per pair from a seed of (data seed, client, pair),
+        so every round, algorithm and backbone is scored on the same points.
+        """
+        sums = MetricSums()
+        if not self.test_pairs:
+            return EvalResult(self.client_id, sums)
+        with torch.enable_grad():  # fine-tuning (FedAvg+FT) trains before evaluation
+            module = self.eval_module(params, personal)
+        module.eval()
+        n = self.cfg.data.num_points
+        bs = self.cfg.eval.batch_size
+        for start in range(0, len(self.test_pairs), bs):
+            samples = []
+            for i in range(start, min(start + bs, len(self.test_pairs))):
+                rng = np.random.default_rng(stable_seed("eval", self.cfg.data.seed, self.spec.eval_source, i))
+                samples.append(sample_pair(self.test_pairs[i], n, rng))
+            batch = collate(samples)
+            pred = module(batch.pc1, batch.pc2)[-1].numpy()
+            for b in range(batch.size):
+                sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
+        return EvalResult(self.client_id, sums)

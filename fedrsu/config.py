@@ -14,6 +14,7 @@ import yaml
 
 from fedrsu.configtools import ConfigError, deep_merge, from_dict, set_dotted, to_dict
 from fedrsu.data.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_ids
+from fedrsu.stragglers import StragglerConfig
 
 __all__ = [
     "ConfigError", "DataConfig", "ModelConfig", "LossConfig", "TrainConfig", "FLConfig",
@@ -114,6 +115,7 @@ class FLConfig:
     participation: float = 1.0  # fraction of training clients sampled per round
     hparams: dict[str, Any] = field(default_factory=dict)  # algorithm hyperparameters
     eval_every: int = 1
+    stragglers: StragglerConfig = field(default_factory=StragglerConfig)  # simulated clock + policy
 
     def __post_init__(self) -> None:
         _positive("fl.rounds", self.rounds)

@@ -20,7 +20,7 @@ class ClientUpdate:
     client_id: str
     params: P.Params | None
     num_samples: int  # size of the local training set (FedAvg weight N_k)
-    steps: int  # optimizer steps taken (FedNova's tau_k)
+    steps: int  # optimizer steps taken this round, all phases (FedNova's tau_k)
     loss: float
     chamfer: float = 0.0
     smoothness: float = 0.0
@@ -46,6 +46,10 @@ class EvalResult:
 
 class ClientExecutor(Protocol):
     def client_ids(self) -> list[str]: ...
+
+    def planned_steps(self, client_ids: list[str]) -> dict[str, int]:
+        """Mini-batches of one full round of local work per client (the straggler clock's input)."""
+        ...
 
     def fit(
         self, round_idx: int, client_ids: list[str], distribution: Distribution, max_steps: Mapping[str, int | None]
@@ -74,6 +78,9 @@ class InProcessExecutor:
 
     def client_ids(self) -> list[str]:
         return list(self._clients)
+
+    def planned_steps(self, client_ids):
+        return {cid: self._clients[cid].planned_steps() for cid in client_ids}
 
     def fit(self, round_idx, client_ids, distribution, max_steps):
         out: dict[str, ClientUpdate | ClientFailure] = {}

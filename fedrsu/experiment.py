@@ -6,6 +6,7 @@ personal state). The Ray server actor wraps one; tests run one in-process.
 """
 from __future__ import annotations
 
+import copy
 import time
 from typing import Any, Callable, Iterator
 
@@ -48,7 +49,8 @@ class Experiment:
     def step(self) -> dict[str, Any]:
         """Run the next round (and evaluation when due); return its flat metrics."""
         record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
-                           seed=self.cfg.seed, participation=self.cfg.fl.participation)
+                           seed=self.cfg.seed, participation=self.cfg.fl.participation,
+                           stragglers=self.cfg.fl.stragglers)
         self.last_record = record
         metrics: dict[str, Any] = {"round": record.round, **record.metrics()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:
@@ -69,15 +71,20 @@ class Experiment:
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> dict[str, Any]:
+        """Everything a run needs to continue: server weights, optimizer and hook state, every
+        client's personal state. A deep copy, so the running experiment never mutates it."""
         s = self.state
-        return {
+        return copy.deepcopy({
             "round": s.round, "params": s.params, "optimizer": s.optimizer.state_dict(), "hook_state": s.hook_state,
-            "broadcast": s.broadcast, "clients": self.executor.get_client_states(), "history": self.history,
-        }
+            "broadcast": s.broadcast, "sim_clock_s": s.sim_clock_s, "clients": self.executor.get_client_states(),
+            "history": self.history,
+        })
 
     def restore(self, ckpt: dict[str, Any]) -> None:
         s = self.state
+        ckpt = copy.deepcopy(ckpt)
         s.round, s.params, s.hook_state, s.broadcast = ckpt["round"], ckpt["params"], ckpt["hook_state"], ckpt["broadcast"]
+        s.sim_clock_s = ckpt.get("sim_clock_s", 0.0)
         s.optimizer.load_state_dict(ckpt["optimizer"])
         self.executor.set_client_states(ckpt["clients"])
         self.history = list(ckpt.get("history", []))

@@ -1,13 +1,16 @@
 """THE local-training loop: every algorithm's client work runs through ``train_local``.
 
 Algorithms change its behaviour only through client hooks (extra loss terms, gradient
-corrections, post-step updates) and the phase settings (which parameters train, how long).
+corrections, post-step updates) and the phase settings (which parameters train, how long,
+how many optimizer steps per mini-batch). What is trained on is a ``LocalTask``: the
+self-supervised scene-flow objective (paper Eq. (1)-(3)) for RSU clients, or any other
+differentiable objective (e.g. the quadratic problems of :mod:`fedrsu.quadratic`).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Callable
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
 import torch
@@ -27,13 +30,47 @@ class Cancelled(Exception):
     """The caller asked the loop to stop (e.g. a Ray deadline cancelled the task)."""
 
 
+class LocalTask(Protocol):
+    """What a client trains on: batches of one epoch and the loss of a model on a batch."""
+
+    num_samples: int
+
+    def batches_per_epoch(self, batch_size: int) -> int: ...
+
+    def epoch(self, batch_size: int, rng: np.random.Generator) -> Iterator[Any]: ...
+
+    def loss(self, model: torch.nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]: ...
+
+
+@dataclass
+class SceneFlowTask:
+    """Self-supervised scene flow on a client's training pairs (paper Sec. III-B)."""
+
+    pairs: list[ScenePair]
+    n_points: int
+    loss_cfg: LossConfig
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.pairs)
+
+    def batches_per_epoch(self, batch_size: int) -> int:
+        return math.ceil(len(self.pairs) / batch_size)
+
+    def epoch(self, batch_size: int, rng: np.random.Generator) -> Iterator[Any]:
+        return iterate_batches(self.pairs, batch_size, self.n_points, rng)
+
+    def loss(self, model: torch.nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+        flows = model(batch.pc1, batch.pc2)
+        return self_supervised_loss(batch.pc1, batch.pc2, flows, self.loss_cfg, batch.static_prob)
+
+
 @dataclass
 class LocalResult:
-    steps: int
+    steps: int  # mini-batches processed (each with ``inner_steps`` optimizer steps)
     samples: int  # samples seen (with repetition over epochs)
     loss: float  # mean training loss over steps
-    chamfer: float
-    smoothness: float
+    parts: dict[str, float] = field(default_factory=dict)  # mean of each loss part
 
 
 def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.optim.Optimizer:
@@ -57,68 +94,73 @@ def select_trainable(model: torch.nn.Module, which: str) -> list[torch.nn.Parame
     return chosen
 
 
+def planned_steps(batches_per_epoch: int, epochs: float, train_cfg: TrainConfig, max_steps: int | None = None) -> int:
+    """Mini-batches one phase runs: ``epochs`` passes (fractional allowed), capped."""
+    limit = max(1, int(round(epochs * batches_per_epoch)))
+    caps = [c for c in (max_steps, train_cfg.max_local_steps) if c is not None]
+    return min(limit, *caps) if caps else limit
+
+
 def train_local(
     model: torch.nn.Module,
-    pairs: list[ScenePair],
+    task: LocalTask,
     *,
     ctx: ClientContext,
     hooks: tuple[ClientHook, ...],
     train_cfg: TrainConfig,
-    loss_cfg: LossConfig,
-    n_points: int,
     rng: np.random.Generator,
     epochs: float,
     trainable: str = "all",
+    inner_steps: int = 1,
     max_steps: int | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> LocalResult:
-    """Run ``epochs`` passes (fractional allowed) of self-supervised training on ``pairs``."""
-    if not pairs:
-        raise LocalTrainingError(f"client '{ctx.client_id}' has no training pairs")
+    """Run ``epochs`` passes of ``task`` on ``model``, calling ``hooks`` at every hook point."""
+    if task.num_samples == 0:
+        raise LocalTrainingError(f"client '{ctx.client_id}' has no training samples")
     params = select_trainable(model, trainable)
     opt = make_optimizer(params, train_cfg)
-    ctx.lr = train_cfg.lr
-    batches_per_epoch = math.ceil(len(pairs) / train_cfg.batch_size)
-    limit = max(1, int(round(epochs * batches_per_epoch)))
-    caps = [c for c in (max_steps, train_cfg.max_local_steps) if c is not None]
-    if caps:
-        limit = min(limit, *caps)
+    ctx.lr, ctx.optimizer, ctx.momentum = train_cfg.lr, train_cfg.optimizer, train_cfg.momentum
+    limit = planned_steps(task.batches_per_epoch(train_cfg.batch_size), epochs, train_cfg, max_steps)
     model.train()
-    losses, chs, regs = [], [], []
+    losses: list[float] = []
+    parts_acc: dict[str, list[float]] = {}
     samples = 0
     try:
         while len(losses) < limit:
-            for batch in iterate_batches(pairs, train_cfg.batch_size, n_points, rng):
+            for batch in task.epoch(train_cfg.batch_size, rng):
                 if should_stop is not None and should_stop():
                     raise Cancelled(f"client '{ctx.client_id}' stopped after {len(losses)} steps")
-                flows = model(batch.pc1, batch.pc2)
-                loss, parts = self_supervised_loss(batch.pc1, batch.pc2, flows, loss_cfg, batch.static_prob)
+                for _ in range(inner_steps):
+                    loss, parts = task.loss(model, batch)
+                    for hook in hooks:
+                        extra = hook.extra_loss(ctx, model)
+                        if extra is not None:
+                            loss = loss + extra
+                    if not torch.isfinite(loss):
+                        raise LocalTrainingError(
+                            f"client '{ctx.client_id}' round {ctx.round}: non-finite loss {float(loss)} at step {len(losses)}"
+                        )
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    for hook in hooks:
+                        hook.on_before_optimizer_step(ctx, model)
+                    if train_cfg.grad_clip:
+                        torch.nn.utils.clip_grad_norm_(params, train_cfg.grad_clip)
+                    opt.step()
+                    for hook in hooks:
+                        hook.on_after_optimizer_step(ctx, model)
+                    ctx.steps += 1
                 for hook in hooks:
-                    extra = hook.extra_loss(ctx, model)
-                    if extra is not None:
-                        loss = loss + extra
-                if not torch.isfinite(loss):
-                    raise LocalTrainingError(
-                        f"client '{ctx.client_id}' round {ctx.round}: non-finite loss {float(loss)} at step {len(losses)}"
-                    )
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                for hook in hooks:
-                    hook.on_before_optimizer_step(ctx, model)
-                if train_cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(params, train_cfg.grad_clip)
-                opt.step()
-                for hook in hooks:
-                    hook.on_after_optimizer_step(ctx, model)
+                    hook.on_batch_end(ctx, model)
                 losses.append(float(loss.detach()))
-                chs.append(parts["chamfer"])
-                regs.append(parts["smoothness"])
-                samples += batch.size
-                ctx.steps += 1
+                for k, v in parts.items():
+                    parts_acc.setdefault(k, []).append(float(v))
+                samples += getattr(batch, "size", 1)
                 if len(losses) >= limit:
                     break
     finally:
         for p in model.parameters():
             p.requires_grad_(True)
     return LocalResult(steps=len(losses), samples=samples, loss=float(np.mean(losses)),
-                       chamfer=float(np.mean(chs)), smoothness=float(np.mean(regs)))
+                       parts={k: float(np.mean(v)) for k, v in parts_acc.items()})

@@ -1,5 +1,6 @@
-"""THE round loop (paper Sec. III-C): sample -> distribute -> client work -> aggregate ->
-server step -> server hooks. Every algorithm and both executors go through ``run_round``."""
+"""THE round loop (paper Sec. III-C): sample -> straggler plan -> distribute -> client work
+-> aggregate -> server step -> server hooks. Every algorithm and both executors go through
+``run_round``; stragglers are simulated on a seeded clock (:mod:`fedrsu.stragglers`)."""
 from __future__ import annotations
 
 import time
@@ -11,12 +12,13 @@ import numpy as np
 from fedrsu import params as P
 from fedrsu.algorithm import Algorithm, ServerContext
 from fedrsu.execution import ClientExecutor, ClientFailure, ClientUpdate
-from fedrsu.participation import sample_clients
+from fedrsu.participation import clients_per_round, sample_clients
 from fedrsu.server_opt import ServerOptimizer
+from fedrsu.stragglers import StragglerConfig, plan_round
 
 
 class AllClientsFailed(RuntimeError):
-    """No sampled client returned an update in a round; the run stops, checkpoints stay."""
+    """Every client asked to train failed in a round; the run stops, checkpoints stay."""
 
 
 @dataclass
@@ -26,14 +28,18 @@ class ServerState:
     round: int = 0  # next round to run
     hook_state: dict[str, Any] = field(default_factory=dict)
     broadcast: dict[str, P.Params] = field(default_factory=dict)
+    sim_clock_s: float = 0.0  # simulated time since the run started
+    planned_steps: dict[str, int] = field(default_factory=dict)  # cache: full local work per client
 
 
 @dataclass
 class RoundRecord:
+    """What happened in one round: who was sampled, who trained, who arrived, who was dropped and why."""
+
     round: int
     sampled: list[str]
     arrived: list[str]
-    dropped: dict[str, str]  # client -> reason
+    dropped: dict[str, str]  # client -> reason (unavailable, late, over-selected, failed)
     loss: float
     chamfer: float
     smoothness: float
@@ -41,14 +47,23 @@ class RoundRecord:
     bytes_up: int
     client_steps: dict[str, int]
     duration_s: float
+    partial: dict[str, int] = field(default_factory=dict)  # client -> mini-batch budget (partial work)
+    arrival_s: dict[str, float] = field(default_factory=dict)  # simulated finishing time per trained client
+    sim_duration_s: float = 0.0
+    sim_clock_s: float = 0.0  # simulated time at the end of this round
 
     def metrics(self) -> dict[str, float]:
         return {
             "train/loss": self.loss, "train/chamfer": self.chamfer, "train/smoothness": self.smoothness,
             "participation/sampled": len(self.sampled), "participation/arrived": len(self.arrived),
-            "participation/dropped": len(self.dropped), "comm/bytes_down": self.bytes_down,
-            "comm/bytes_up": self.bytes_up, "time/round_s": self.duration_s,
+            "participation/dropped": len(self.dropped), "participation/partial": len(self.partial),
+            "comm/bytes_down": self.bytes_down, "comm/bytes_up": self.bytes_up, "time/round_s": self.duration_s,
+            "time/sim_round_s": self.sim_duration_s, "time/sim_clock_s": self.sim_clock_s,
         }
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
 
 
 def run_round(
@@ -59,30 +74,47 @@ def run_round(
     *,
     seed: int,
     participation: float,
+    stragglers: StragglerConfig | None = None,
 ) -> RoundRecord:
     t0 = time.perf_counter()
     r = state.round
-    sampled = sample_clients(seed, r, population, participation)
+    strag = stragglers or StragglerConfig()
+    sampled = sample_clients(seed, r, population, participation, strag.sampling_factor)
+    missing = [c for c in sampled if c not in state.planned_steps]
+    if missing:
+        state.planned_steps.update(executor.planned_steps(missing))
     dist = algorithm.distribute(state.params, sampled, state.hook_state, state.broadcast)
-    results = executor.fit(r, sampled, dist, {})
-    updates = [results[c] for c in sampled if isinstance(results.get(c), ClientUpdate)]
-    dropped = {c: (results[c].reason if isinstance(results.get(c), ClientFailure) else "no result") for c in sampled
-               if not isinstance(results.get(c), ClientUpdate)}
-    if not updates:
-        raise AllClientsFailed(f"round {r}: every sampled client failed: {dropped}")
+    down = {c: P.nbytes(dist.params_for(c)) + sum(P.nbytes(v) for v in dist.extras.values()) for c in sampled}
+    plan = plan_round(strag, seed, r, sampled, state.planned_steps, down, down,
+                      keep=clients_per_round(len(population), participation))
+    training = [c for c in sampled if c in plan.train]
+    results = executor.fit(r, training, dist, plan.partial) if training else {}
+    updates = [results[c] for c in training if isinstance(results.get(c), ClientUpdate)]
+    dropped = dict(plan.dropped)
+    for c in training:
+        if not isinstance(results.get(c), ClientUpdate):
+            dropped[c] = results[c].reason if isinstance(results.get(c), ClientFailure) else "no result"
+    if training and not updates:
+        raise AllClientsFailed(f"round {r}: every client asked to train failed: {dropped}")
     new_params = state.params
     if any(u.params is not None for u in updates):
-        new_params = state.optimizer.step(state.params, algorithm.aggregate(updates, state.params))
-    sctx = ServerContext(r, state.params, new_params, updates, state.hook_state, dict(state.broadcast), len(population))
-    for hook in algorithm.server_hooks:
-        hook.after_aggregate(sctx)
-    bytes_down = sum(P.nbytes(dist.params_for(c)) + sum(P.nbytes(v) for v in dist.extras.values()) for c in sampled)
+        aggregated = algorithm.aggregate(updates, state.params, frozenset(state.optimizer.keys))
+        new_params = state.optimizer.step(state.params, aggregated)
+    sctx = ServerContext(r, state.params, new_params, updates, state.hook_state, dict(state.broadcast), len(population),
+                         frozenset(state.optimizer.keys), {c: dist.params_for(c) for c in training})
+    if updates:
+        for hook in algorithm.server_hooks:
+            hook.after_aggregate(sctx)
     state.params, state.broadcast = sctx.new_params, sctx.broadcast
     state.round = r + 1
+    state.sim_clock_s += plan.duration_s
+    arrived = [u.client_id for u in updates]
     return RoundRecord(
-        round=r, sampled=list(sampled), arrived=[u.client_id for u in updates], dropped=dropped,
-        loss=float(np.mean([u.loss for u in updates])), chamfer=float(np.mean([u.chamfer for u in updates])),
-        smoothness=float(np.mean([u.smoothness for u in updates])), bytes_down=bytes_down,
+        round=r, sampled=list(sampled), arrived=arrived, dropped=dropped,
+        loss=_mean([u.loss for u in updates]), chamfer=_mean([u.chamfer for u in updates]),
+        smoothness=_mean([u.smoothness for u in updates]), bytes_down=sum(down[c] for c in training),
         bytes_up=sum(u.nbytes for u in updates), client_steps={u.client_id: u.steps for u in updates},
-        duration_s=time.perf_counter() - t0,
+        duration_s=time.perf_counter() - t0, partial=plan.partial,
+        arrival_s={c: t for c, t in plan.arrival_s.items() if c in arrived},
+        sim_duration_s=plan.duration_s, sim_clock_s=state.sim_clock_s,
     )

@@ -1,9 +1,14 @@
 """Server optimizer: the averaged client update is a pseudo-gradient for a torch optimizer.
 
 Reddi et al., "Adaptive Federated Optimization", ICLR 2021: with g = w - avg(w_k), SGD
-with lr 1 is FedAvg, SGD with momentum is FedAvgM (Hsu et al. 2019), Adam/Adagrad/Yogi
-are FedAdam/FedAdagrad/FedYogi. Only trainable parameters are optimized; buffers
-(BatchNorm running statistics) take the averaged value directly.
+with lr 1 is FedAvg, SGD with momentum is FedAvgM (Hsu et al. 2019: v = beta v + g,
+w = w - lr v, exactly torch SGD's heavy ball), Adam is FedAdam, and Adagrad/Yogi are
+FedAdagrad/FedYogi. Only trainable parameters are optimized; buffers (BatchNorm running
+statistics) take the averaged value directly.
+
+FedAdam uses ``torch.optim.Adam`` (with bias correction, eps = tau); Reddi et al.'s
+Algorithm 2 has no bias correction (see docs/ALGORITHMS.md). FedAdagrad and FedYogi follow
+Algorithm 2: a first moment with beta1, v initialised to tau^2, no bias correction.
 """
 from __future__ import annotations
 
@@ -16,40 +21,46 @@ from fedrsu import params as P
 from fedrsu.algorithm import ServerOptSpec
 
 
-class Yogi(torch.optim.Optimizer):
-    """Yogi (Zaheer et al., NeurIPS 2018): v <- v - (1 - b2) g^2 sign(v - g^2)."""
+class AdaptiveFedOpt(torch.optim.Optimizer):
+    """FedAdagrad / FedYogi of Reddi et al. (ICLR 2021), Algorithm 2, on the pseudo-gradient.
 
-    def __init__(self, params, lr: float, betas: tuple[float, float], eps: float):
-        super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
+    m = b1 m + (1 - b1) g;  v = v + g^2 (adagrad)  or  v = v - (1 - b2) g^2 sign(v - g^2) (yogi,
+    Zaheer et al., NeurIPS 2018);  w = w - lr m / (sqrt(v) + tau);  v starts at tau^2.
+    """
+
+    def __init__(self, params, rule: str, lr: float, betas: tuple[float, float], tau: float):
+        if rule not in ("adagrad", "yogi"):
+            raise ValueError(f"unknown adaptive rule '{rule}'")
+        super().__init__(params, dict(lr=lr, betas=betas, tau=tau, rule=rule))
 
     @torch.no_grad()
     def step(self, closure=None):
         for group in self.param_groups:
             b1, b2 = group["betas"]
+            tau = group["tau"]
             for p in group["params"]:
                 if p.grad is None:
                     continue
                 st = self.state[p]
                 if not st:
                     st["m"] = torch.zeros_like(p)
-                    st["v"] = torch.zeros_like(p)
+                    st["v"] = torch.full_like(p, tau * tau)
                 g = p.grad
                 st["m"].mul_(b1).add_(g, alpha=1 - b1)
                 g2 = g * g
-                st["v"].sub_((1 - b2) * g2 * torch.sign(st["v"] - g2))
-                p.sub_(group["lr"] * st["m"] / (st["v"].sqrt() + group["eps"]))
+                if group["rule"] == "adagrad":
+                    st["v"].add_(g2)
+                else:
+                    st["v"].sub_((1 - b2) * g2 * torch.sign(st["v"] - g2))
+                p.sub_(group["lr"] * st["m"] / (st["v"].sqrt() + tau))
 
 
-def _make(spec: ServerOptSpec, tensors: list[torch.Tensor]) -> torch.optim.Optimizer:
+def make_server_optimizer(spec: ServerOptSpec, tensors: list[torch.Tensor]) -> torch.optim.Optimizer:
     if spec.name == "sgd":
         return torch.optim.SGD(tensors, lr=spec.lr, momentum=spec.momentum)
     if spec.name == "adam":
         return torch.optim.Adam(tensors, lr=spec.lr, betas=spec.betas, eps=spec.tau)
-    if spec.name == "adagrad":
-        return torch.optim.Adagrad(tensors, lr=spec.lr, eps=spec.tau, initial_accumulator_value=0.0)
-    if spec.name == "yogi":
-        return Yogi(tensors, lr=spec.lr, betas=spec.betas, eps=spec.tau)
-    raise ValueError(f"unknown server optimizer '{spec.name}'")
+    return AdaptiveFedOpt(tensors, spec.name, lr=spec.lr, betas=spec.betas, tau=spec.tau)
 
 
 class ServerOptimizer:
@@ -57,10 +68,13 @@ class ServerOptimizer:
         self.spec = spec
         self.keys = [k for k in params if k in trainable and P.is_float(params[k])]
         self._tensors = {k: torch.zeros(params[k].shape, dtype=torch.float32) for k in self.keys}
-        self._opt = None if spec.is_plain_average else _make(spec, list(self._tensors.values()))
+        self._opt = None if spec.is_plain_average else make_server_optimizer(spec, list(self._tensors.values()))
 
     def step(self, params: P.Params, aggregated: P.Params) -> P.Params:
-        """New global weights from the old ones and the aggregate of the uploads."""
+        """New global weights from the old ones and the aggregate of the uploads.
+
+        Keys missing from ``aggregated`` (a personal head nobody uploads) keep their value.
+        """
         new = {k: np.array(v) for k, v in params.items()}
         for k, v in aggregated.items():
             if k not in self._tensors:

@@ -1,0 +1,12 @@
+"""FedPer: Arivazhagan et al., "Federated Learning with Personalization Layers",
+arXiv:1912.00818, 2019. Base layers are federated (FedAvg), the personalization layers
+(the backbone's declared ``head_prefixes``, buffers included) never leave the client:
+each round the client trains all layers from the received base and its own head, and
+uploads the base only. Personalised evaluation uses the client's own head."""
+from fedrsu.algorithm import Algorithm, ClientPhase, register_algorithm
+from fedrsu.algorithms._common import PersonalHead
+
+
+@register_algorithm("fedper", paper="Arivazhagan et al., arXiv:1912.00818", kind="pfl")
+def fedper() -> Algorithm:
+    return Algorithm(name="fedper", phases=(ClientPhase(hooks=(PersonalHead(),)),))

@@ -20,7 +20,8 @@ from fedrsu.configtools import to_dict
 
 from actors.resources import derive_resources
 from actors.tracking import default_tracking_uri, prepare_experiment, start_parent_run
-from actors.trial import SWEEP_KEY, fedrsu_trial, num_client_actors
+from actors.launch import node_cpus, num_client_actors
+from actors.trial import SWEEP_KEY, fedrsu_trial
 
 DEFAULT_OBJECT_STORE = 512 * 1024**2
 
@@ -46,10 +47,6 @@ def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: 
     ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
              object_store_memory=object_store_memory or DEFAULT_OBJECT_STORE)
     return True
-
-
-def node_cpus() -> list[float]:
-    return [float(n["Resources"].get("CPU", 0.0)) for n in ray.nodes() if n.get("Alive")]
 
 
 def plan_resources(grid: GridSpec, cpus: list[float]) -> list[dict[str, Any]]:

@@ -12,13 +12,10 @@ from typing import Any
 import ray
 from ray import tune
 
-from fedrsu.algorithm import build_algorithm
 from fedrsu.grid import trial_config
-from fedrsu.plan import plan_clients
 
-from actors.placement import current_placement
+from actors.launch import num_client_actors, start_server
 from actors.resources import derive_resources
-from actors.server_actor import ServerActor
 from actors.tracking import TrialRun, numeric_metrics
 
 SWEEP_KEY = "fedrsu_sweep"
@@ -33,10 +30,6 @@ def trial_tags(cfg, grid: str, trial_name: str) -> dict[str, str]:
     }
 
 
-def num_client_actors(cfg) -> int:
-    return len(plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)).specs)
-
-
 def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     sweep = tune_config[SWEEP_KEY]
     axes = {k: tune_config[k] for k in sweep["axes"]}
@@ -46,11 +39,8 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     run = TrialRun(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_name,
                    tags=trial_tags(cfg, sweep["grid"], trial_name), params=cfg.to_dict())
     run.log_dict(cfg.to_dict(), "config.yaml")
-    placement = current_placement(res)
-    opts = {"num_cpus": res.server_cpus}
-    if placement is not None:
-        opts["scheduling_strategy"] = placement.strategy(placement.server_bundle)
-    server = ServerActor.options(**opts).remote(cfg.to_dict(), res.client_cpus, res.torch_threads, placement)
+    handle = start_server(cfg, res)
+    server = handle.actor
     status = "FAILED"
     try:
         info = ray.get(server.info.remote())
@@ -62,7 +52,4 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
         status = "FINISHED"
     finally:
         run.finish(status)
-        try:
-            ray.get(server.close.remote(), timeout=30)
-        finally:
-            ray.kill(server)
+        handle.stop()

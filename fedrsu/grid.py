@@ -90,6 +90,17 @@ def trial_config(base: Mapping[str, Any], axes: Mapping[str, Any]) -> Experiment
     return config_from_dict(data)
 
 
+def check_names(cfg: ExperimentConfig) -> None:
+    """Registry lookups a config implies: algorithm and its hyperparameters, backbone and preset."""
+    from fedrsu.algorithm import build_algorithm
+    from fedrsu.backbones import backbone_spec
+
+    build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
+    spec = backbone_spec(cfg.model.backbone)
+    if cfg.model.preset not in spec.presets:
+        raise ConfigError("model.preset", f"backbone '{spec.name}' has no preset '{cfg.model.preset}'; presets: {', '.join(spec.presets)}")
+
+
 def _short(v: Any) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v).replace("/", "-")
 
@@ -101,6 +112,7 @@ def expand(spec: GridSpec) -> list[Trial]:
         axes = dict(zip(keys, values))
         try:
             cfg = trial_config(spec.base, axes)
+            check_names(cfg)
         except ConfigError as exc:
             where = ", ".join(f"{k}={v!r}" for k, v in axes.items())
             err = ConfigError("", f"grid '{spec.name}' trial {i} ({where}): {exc}")

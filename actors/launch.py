@@ -1,0 +1,65 @@
+"""Start a run's server actor inside a placement group that reserves all its actors.
+
+Inside a Tune trial the trial's own group is used; anywhere else (tests, scripts, benches)
+a group is created here. Either way the group must be placed before anything starts, so
+resources that cannot fit fail fast with :class:`ResourceError` instead of pending.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import ray
+from ray.util.placement_group import PlacementGroup, placement_group, remove_placement_group
+
+from fedrsu.algorithm import build_algorithm
+from fedrsu.config import ExperimentConfig
+from fedrsu.plan import plan_clients
+
+from actors.placement import Placement, current_placement
+from actors.resources import ResourceError, TrialResources, derive_resources
+from actors.server_actor import ServerActor
+
+
+def node_cpus() -> list[float]:
+    return [float(n["Resources"].get("CPU", 0.0)) for n in ray.nodes() if n.get("Alive")]
+
+
+def num_client_actors(cfg: ExperimentConfig) -> int:
+    return len(plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)).specs)
+
+
+def trial_resources(cfg: ExperimentConfig, cpus: list[float] | None = None) -> TrialResources:
+    return derive_resources(cfg, num_client_actors(cfg), cpus if cpus is not None else node_cpus())
+
+
+@dataclass
+class ServerHandle:
+    actor: ray.actor.ActorHandle
+    resources: TrialResources
+    placement: Placement
+    own_group: PlacementGroup | None  # created here (removed by ``stop``)
+
+    def stop(self) -> None:
+        try:
+            ray.get(self.actor.close.remote(), timeout=60)
+        except Exception:  # noqa: BLE001 - the actor may already be dead; we are tearing down
+            pass
+        ray.kill(self.actor)
+        if self.own_group is not None:
+            remove_placement_group(self.own_group)
+
+
+def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0) -> ServerHandle:
+    res = res or trial_resources(cfg)
+    placement = current_placement(res)
+    own = None
+    if placement is None:
+        own = placement_group(res.bundles[1:], strategy="PACK")
+        ready, _ = ray.wait([own.ready()], timeout=ready_timeout_s)
+        if not ready:
+            remove_placement_group(own)
+            raise ResourceError(f"placement group {res.bundles[1:]} could not be placed within {ready_timeout_s:g} s")
+        placement = Placement(own, 0, tuple(range(1, res.num_clients + 1)))
+    actor = ServerActor.options(num_cpus=res.server_cpus, scheduling_strategy=placement.strategy(placement.server_bundle)).remote(
+        cfg.to_dict(), res.client_cpus, res.torch_threads, placement)
+    return ServerHandle(actor, res, placement, own)

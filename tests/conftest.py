@@ -1,0 +1,47 @@
+"""Shared fixtures: an isolated synthetic-data cache, tiny configs, one small local Ray."""
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import pytest
+
+from fedrsu.config import ExperimentConfig, config_from_dict
+from fedrsu.configtools import deep_merge
+
+TINY_CLIENTS = ["dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "ips300/PC1"]
+TINY_UNSEEN = ["campus/rsu1"]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def synthetic_cache(tmp_path_factory) -> str:
+    """Every test (and every Ray worker started from it) generates shards into a temp cache."""
+    path = str(tmp_path_factory.mktemp("fedrsu_cache"))
+    os.environ["FEDRSU_CACHE"] = path
+    return path
+
+
+def tiny_config_dict(**sections: Any) -> dict[str, Any]:
+    base = {
+        "data": {"clients": TINY_CLIENTS, "unseen_clients": TINY_UNSEEN, "num_points": 256, "synthetic_size": "smoke"},
+        "model": {"backbone": "flownet3d", "preset": "tiny"},
+        "train": {"batch_size": 2},
+        "fl": {"rounds": 2},
+        "runtime": {"torch_threads": 1},
+    }
+    return deep_merge(base, sections)
+
+
+def tiny_config(**sections: Any) -> ExperimentConfig:
+    return config_from_dict(tiny_config_dict(**sections))
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """One small local Ray for the whole session (2 CPUs, capped object store)."""
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=200 * 1024**2,
+                 log_to_driver=False)
+    yield ray
+    ray.shutdown()

@@ -2,13 +2,16 @@
 
 - Seen clients: the global model on the union of the training clients' test splits.
 - Unseen clients: the global model on the union of the held-out clients' test splits.
-- Personalised: each client's own model on its own test split; mean and std over clients
-  (the improved ratio against Local is computed across runs, see
-  :func:`fedrsu.metrics.personalized_summary`).
+- Personalised: each client's own model on its own test split; mean and std over clients,
+  logged per client as ``client/<id>/<metric>``; the improved ratio (share of clients better
+  than their Local model, paper Table 4 "Imp.") compares two runs' logged metrics:
+  :func:`improved_ratio`.
 Local learning has no global model: seen metrics use each client's own model; unseen
 metrics average, over the clients' models, each model's union metrics on unseen clients.
 """
 from __future__ import annotations
+
+from typing import Mapping
 
 import numpy as np
 
@@ -55,3 +58,28 @@ def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: Client
     out.update(_prefixed("pfl", personalized_summary(client_means)))
     return out
 
+
+
+def client_metrics(flat: Mapping[str, float]) -> dict[str, dict[str, float]]:
+    """``{"client/<id>/<metric>": v}`` (one round's logged metrics) -> ``{id: {metric: v}}``."""
+    out: dict[str, dict[str, float]] = {}
+    for key, value in flat.items():
+        if key.startswith("client/") and key.count("/") >= 2:
+            cid, metric = key[len("client/"):].rsplit("/", 1)
+            out.setdefault(cid, {})[metric] = float(value)
+    return out
+
+
+def improved_ratio(run: Mapping[str, float], local: Mapping[str, float]) -> dict[str, float]:
+    """pFL summary of ``run`` with the improved ratio against the ``local`` run (paper Table 4).
+
+    Both are one round's flat metrics (e.g. the last logged round of each MLflow run);
+    only clients present in both count. Returns ``<metric>_mean/_std/_improved_ratio``.
+    """
+    mine, base = client_metrics(run), client_metrics(local)
+    common = sorted(set(mine) & set(base))
+    if not common:
+        raise ValueError("the two runs share no client metrics ('client/<id>/<metric>' keys)")
+    out = personalized_summary({c: mine[c] for c in common}, {c: base[c] for c in common})
+    out["clients"] = float(len(common))
+    return out

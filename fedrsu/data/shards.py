@@ -117,13 +117,7 @@ def write_shard(
         values = [getattr(p, spec.name) for p in pairs]
         if spec.required or any(v is not None for v in values):
             columns[spec.name] = _list_array(spec.kind, values)
-    metadata = {
-        b"fedrsu.schema_version": str(SCHEMA_VERSION).encode(),
-        b"fedrsu.client": client.encode(),
-        b"fedrsu.split": split.encode(),
-        b"fedrsu.meta": json.dumps(meta or {}, sort_keys=True).encode(),
-    }
-    table = pa.table(columns).replace_schema_metadata(metadata)
+    table = pa.table(columns).replace_schema_metadata(_metadata(client, split, meta))
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".parquet", dir=path.parent)
     os.close(fd)
     try:
@@ -133,6 +127,15 @@ def write_shard(
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def _metadata(client: str, split: str, meta: dict[str, Any] | None) -> dict[bytes, bytes]:
+    return {
+        b"fedrsu.schema_version": str(SCHEMA_VERSION).encode(),
+        b"fedrsu.client": client.encode(),
+        b"fedrsu.split": split.encode(),
+        b"fedrsu.meta": json.dumps(meta or {}, sort_keys=True).encode(),
+    }
 
 
 def _check_metadata(path: Path, schema: pa.Schema) -> tuple[str, str, dict[str, Any]]:
@@ -234,3 +237,43 @@ def read_shard(path: str | Path) -> Shard:
             kwargs[name] = None if nulls[row] else flat[offsets[row]: offsets[row + 1]]
         pairs.append(ScenePair(pair_id=str(pair_ids[row]), **kwargs))
     return Shard(path=path, client=client, split=split, pairs=pairs, meta=meta)
+
+
+def merge_shards(parts: Iterable[str | Path], path: str | Path, *, client: str, split: str,
+                 meta: dict[str, Any] | None = None) -> Path:
+    """Concatenate shard files (validated, in order) into one shard at ``path``, atomically.
+
+    Parts are streamed row group by row group; a column missing from a part is filled with nulls.
+    """
+    parts = [Path(p) for p in parts]
+    for p in parts:
+        read_shard_schema(p)
+    names = ["pair_id"] + [c.name for c in COLUMNS if any(c.name in pq.read_schema(p).names for p in parts)]
+    fields = [pa.field("pair_id", pa.string())] + [pa.field(n, _ARROW_TYPES[COLUMN_BY_NAME[n].kind]) for n in names[1:]]
+    schema = pa.schema(fields).with_metadata(_metadata(client, split, meta))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".parquet", dir=path.parent)
+    os.close(fd)
+    try:
+        with pq.ParquetWriter(tmp, schema, compression="zstd") as writer:
+            for p in parts:
+                table = pq.read_table(p)
+                cols = [table.column(n) if n in table.column_names else pa.nulls(table.num_rows, f.type)
+                        for n, f in zip(names, fields)]
+                writer.write_table(pa.Table.from_arrays(cols, schema=schema), row_group_size=64)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_shard_schema(path: str | Path) -> tuple[str, str, dict[str, Any]]:
+    """Check that ``path`` is a fedrsu shard of this schema version; return (client, split, meta)."""
+    path = Path(path)
+    try:
+        schema = pq.read_schema(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise ShardError(path, f"not a readable Parquet file ({exc})") from exc
+    return _check_metadata(path, schema)

@@ -12,10 +12,13 @@ from pathlib import Path
 
 from fedrsu.config import DataConfig
 from fedrsu.data import synthetic
+from fedrsu.data.generate import GENERATOR_VERSION, Job, generate_many, jobs_for, run_job
 from fedrsu.data.pairs import ScenePair
-from fedrsu.data.shards import ShardError, read_shard, shard_path, write_shard
+from fedrsu.data.shards import ShardError, read_shard, shard_path
 
-GENERATOR_VERSION = "v1"
+__all__ = ["GENERATOR_VERSION", "ClientData", "client_shard_paths", "ensure_synthetic_dataset", "ensure_synthetic_shards",
+           "load_client_data", "load_pooled_data", "synthetic_root"]
+
 EVAL_SPLITS = ("test", "val")
 
 
@@ -39,22 +42,33 @@ def synthetic_root(cfg: DataConfig) -> Path:
     return base / "synthetic" / GENERATOR_VERSION / cfg.synthetic_size / f"seed{cfg.seed}"
 
 
-def ensure_synthetic_shards(cfg: DataConfig, client_id: str) -> dict[str, Path]:
-    """Generate (once) and return the shard paths of ``client_id``'s synthetic splits."""
+def _check_size(cfg: DataConfig) -> None:
     if cfg.synthetic_size not in synthetic.SIZES:
         from fedrsu.configtools import ConfigError
 
         raise ConfigError("data.synthetic_size", f"unknown size '{cfg.synthetic_size}'; known: {sorted(synthetic.SIZES)}")
-    root = synthetic_root(cfg)
+
+
+def ensure_synthetic_shards(cfg: DataConfig, client_id: str) -> dict[str, Path]:
+    """Generate (once, in this process) and return the shard paths of ``client_id``'s synthetic splits.
+
+    This is how a client actor gets its data: born where the client runs, cached on that node.
+    """
+    _check_size(cfg)
     paths = {}
-    for split, n in synthetic.splits_for(client_id, cfg.synthetic_size).items():
-        path = shard_path(root, client_id, split)
-        if not path.exists():
-            pairs = synthetic.synthesize_pairs(client_id, split, n, seed=cfg.seed, size=cfg.synthetic_size)
-            write_shard(path, pairs, client=client_id, split=split,
-                        meta={"generator": f"fedrsu.synthetic/{GENERATOR_VERSION}", "seed": cfg.seed, "size": cfg.synthetic_size})
-        paths[split] = path
+    for job in jobs_for([client_id], cfg.synthetic_size, cfg.seed, synthetic_root(cfg)):
+        if not job.path.exists():
+            run_job(job)
+        paths[job.split] = job.path
     return paths
+
+
+def ensure_synthetic_dataset(cfg: DataConfig, client_ids: list[str] | tuple[str, ...], workers: int | None = None) -> list[Job]:
+    """Generate every missing synthetic shard of ``client_ids`` in parallel (a driver-side warm-up)."""
+    _check_size(cfg)
+    jobs = jobs_for(client_ids, cfg.synthetic_size, cfg.seed, synthetic_root(cfg))
+    generate_many(jobs, workers)
+    return jobs
 
 
 def client_shard_paths(cfg: DataConfig, client_id: str) -> dict[str, Path]:

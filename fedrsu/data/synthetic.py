@@ -1,25 +1,45 @@
-"""A first synthetic RSU-SF source: rigid moving boxes in a static scene.
+"""The synthetic RSU-SF: the 21 clients of the paper's Table 1, simulated end to end.
 
-Each client gets its own point density, traffic speed and traffic density (derived from
-its RSU-SF profile), so clients are heterogeneous the way the paper's Fig. 5 shows.
-Frames are 0.1 s apart (10 Hz, paper Sec. IV-A); ground is removed; ground-truth flow is
-the rigid motion of each box applied to its points and zero for static points.
+Per client: its scenario's static world (``world.py``) and sensor pole, traffic tracked as 3D
+boxes over 10 Hz frames (``traffic.py``), LiDAR sweeps by ray casting with the client's
+Table 1 profile (``lidar.py``), and on image clients two rendered camera frames per pair with
+DIS optical flow turned into the paper's static probability (``camera.py``,
+``optical_flow.py``). Pairs are consecutive frames of short sequences (one traffic draw per
+sequence, ``PAIRS_PER_SEQUENCE`` pairs each), so like RSU-SF a frame is pc2 of one pair and pc1
+of the next.
 
-Interface kept stable for the faithful generator: ``synthesize_pairs(client_id, split,
-n_pairs, seed=..., size=...) -> list[ScenePair]`` and :data:`SIZES`.
+Ground truth follows RSU-SF's label generation (paper Sec. IV-A; reference
+``data_prepare/data_utils.py``): every pc1 point inside a tracked box enlarged by 20 % moves
+with that box's rigid motion between the frames, every other point is static (zero flow for
+an RSU; for a vehicle client the ego motion, since points live in the moving sensor frame);
+``tracked1``/``tracked2`` mark the points inside boxes of frame 1/2. Training splits carry no
+labels (self-supervised); evaluation splits carry flow, tracked masks and per-point classes.
+Everything is deterministic per (data seed, client, split, pair index).
 """
 from __future__ import annotations
 
-import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from fedrsu.data import lidar
+from fedrsu.data.camera import PinholeCamera, camera_for, render
 from fedrsu.data.catalog import client_info
+from fedrsu.data.geometry import Box, apply, inverse, points_in_boxes
+from fedrsu.data.optical_flow import DEFAULT_ALPHA, dis_flow, point_static_probability
 from fedrsu.data.pairs import ScenePair
+from fedrsu.data.profiles import SensorProfile, sensor_profile
+from fedrsu.data.scene import ActorMeshes, build_frame_scene
+from fedrsu.data.seeding import rng_for, stable_seed
+from fedrsu.data.traffic import DT, Region, Track, ego_footprint, ego_trajectory, simulate_traffic
+from fedrsu.data.world import CAR, World, build_world, site_index, world_key
 
-DT = 0.1  # seconds between frames (10 Hz)
+__all__ = ["CLASS_NAMES", "DT", "SIZES", "SizePreset", "box_flow", "splits_for", "stable_seed", "synthesize_pairs"]
+
 CLASS_NAMES = ("static", "car", "cyclist", "pedestrian")
+BOX_MARGIN = 0.2  # boxes are enlarged by 20 % before collecting their points (reference margin=0.2)
+PAIRS_PER_SEQUENCE = 10
+ACTOR_RADIUS = 80.0  # m around the sensor within which traffic is simulated
 
 
 @dataclass(frozen=True)
@@ -27,154 +47,190 @@ class SizePreset:
     train_pairs: int
     test_pairs: int
     max_points: int  # upper bound of stored points per frame
+    camera_scale: float = 0.25  # optical flow resolution relative to Table 1's 1920x1280
+    paper_counts: bool = False  # use each client's RSU-SF sample counts instead of the two numbers above
+    azimuth_decimation: int = 1  # fire every n-th azimuth (smoke only: fewer rays, same beams and FOV)
 
 
 SIZES: dict[str, SizePreset] = {
-    "smoke": SizePreset(train_pairs=6, test_pairs=3, max_points=2048),
+    "smoke": SizePreset(train_pairs=6, test_pairs=3, max_points=2048, camera_scale=0.125, azimuth_decimation=2),
     "small": SizePreset(train_pairs=24, test_pairs=8, max_points=4096),
     "default": SizePreset(train_pairs=200, test_pairs=40, max_points=8192),
+    "paper": SizePreset(train_pairs=0, test_pairs=0, max_points=16384, camera_scale=1.0, paper_counts=True),
 }
 
 
-def stable_seed(*parts: object) -> int:
-    """A seed derived from arbitrary parts, identical across processes and runs."""
-    digest = hashlib.sha256("/".join(map(str, parts)).encode()).digest()
-    return int.from_bytes(digest[:8], "little")
-
-
-@dataclass(frozen=True)
-class _Traffic:
-    density: float  # fraction of max_points the sensor returns
-    actors: int
-    speed: float  # m/s scale of cars
-    ego_speed: float  # vehicle clients move
-
-
-def _traffic(client_id: str) -> _Traffic:
-    info = client_info(client_id)
-    rng = np.random.default_rng(stable_seed("traffic", client_id))
-    if info.scenario == "busy_intersection":
-        return _Traffic(density=rng.uniform(0.6, 1.0), actors=int(rng.integers(10, 16)), speed=rng.uniform(6, 10), ego_speed=0.0)
-    if info.scenario == "campus_roadside":
-        return _Traffic(density=rng.uniform(0.3, 0.5), actors=int(rng.integers(3, 7)), speed=rng.uniform(2, 4), ego_speed=0.0)
-    ego = rng.uniform(4, 8) if info.vehicle else 0.0
-    return _Traffic(density=rng.uniform(0.4, 0.8), actors=int(rng.integers(6, 11)), speed=rng.uniform(5, 9), ego_speed=ego)
-
-
-_CLASS_SIZES = {1: (4.5, 1.9, 1.6), 2: (1.8, 0.6, 1.7), 3: (0.6, 0.6, 1.75)}
-_CLASS_SPEED = {1: 1.0, 2: 0.5, 3: 0.15}
-
-
-def _box_surface(rng: np.random.Generator, n: int, size: tuple[float, float, float]) -> np.ndarray:
-    """``n`` points on the side and top faces of an axis-aligned box centred at 0."""
-    l, w, h = size
-    face = rng.integers(0, 5, n)
-    u, v = rng.uniform(-0.5, 0.5, n), rng.uniform(0, 1, n)
-    pts = np.empty((n, 3))
-    for f, (ax, sign) in enumerate([(0, 1), (0, -1), (1, 1), (1, -1), (2, 1)]):
-        m = face == f
-        if ax == 0:
-            pts[m] = np.stack([np.full(m.sum(), sign * l / 2), u[m] * w, v[m] * h], 1)
-        elif ax == 1:
-            pts[m] = np.stack([u[m] * l, np.full(m.sum(), sign * w / 2), v[m] * h], 1)
-        else:
-            pts[m] = np.stack([u[m] * l, rng.uniform(-0.5, 0.5, m.sum()) * w, np.full(m.sum(), h)], 1)
-    return pts
-
-
-def _yaw(theta: float) -> np.ndarray:
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def _frame_pair(rng: np.random.Generator, client_id: str, max_points: int, pair_id: str) -> ScenePair:
-    traffic = _traffic(client_id)
-    n_total = max(64, int(max_points * traffic.density * rng.uniform(0.85, 1.0)))
-    n_static = int(n_total * 0.55)
-    # static structure: buildings and poles on a 60 m scene, ground removed
-    buildings = [(rng.uniform(-30, 30, 2), rng.uniform(4, 15, 3)) for _ in range(6)]
-    static1 = []
-    per_building = n_static // len(buildings)
-    for centre, (l, w, h) in buildings:
-        pts = _box_surface(rng, per_building, (l, w, h))
-        static1.append(pts + np.array([centre[0], centre[1], 0.0]))
-    static_pts = np.concatenate(static1)
-    # moving actors
-    n_dyn = n_total - len(static_pts)
-    classes = rng.choice([1, 2, 3], size=traffic.actors, p=[0.6, 0.2, 0.2])
-    per_actor = max(8, n_dyn // max(1, traffic.actors))
-    pcs1, pcs2, flows, labels = [static_pts], [], [np.zeros_like(static_pts)], [np.zeros(len(static_pts), np.int8)]
-    actor_pts2 = []
-    for cls in classes:
-        size = _CLASS_SIZES[int(cls)]
-        local = _box_surface(rng, per_actor, size)
-        pos = np.array([*rng.uniform(-25, 25, 2), 0.0])
-        heading = rng.uniform(-np.pi, np.pi)
-        speed = traffic.speed * _CLASS_SPEED[int(cls)] * rng.uniform(0.0, 1.3)
-        yaw_rate = rng.normal(0, 0.3)
-        r1 = _yaw(heading)
-        r2 = _yaw(heading + yaw_rate * DT)
-        pos2 = pos + r1 @ np.array([speed * DT, 0.0, 0.0])
-        p1 = local @ r1.T + pos
-        p1_moved = local @ r2.T + pos2  # the same surface points one frame later
-        pcs1.append(p1)
-        flows.append(p1_moved - p1)
-        labels.append(np.full(len(p1), cls, np.int8))
-        # frame 2 samples the moved surface independently (no point correspondence)
-        actor_pts2.append(_box_surface(rng, per_actor, size) @ r2.T + pos2)
-    pc1 = np.concatenate(pcs1)
-    flow = np.concatenate(flows)
-    lab = np.concatenate(labels)
-    static2 = np.concatenate([_box_surface(rng, per_building, (l, w, h)) + np.array([c[0], c[1], 0.0]) for c, (l, w, h) in buildings])
-    pc2 = np.concatenate([static2, *actor_pts2])
-    if traffic.ego_speed > 0:  # vehicle client: the sensor moves forward, the world moves back
-        ego = np.array([traffic.ego_speed * DT, 0.0, 0.0])
-        pc2 = pc2 - ego
-        flow = flow - ego
-    noise = 0.02
-    pc1 = pc1 + rng.normal(0, noise, pc1.shape)
-    pc2 = pc2 + rng.normal(0, noise, pc2.shape)
-    tracked1 = lab > 0
-    tracked2 = np.zeros(len(pc2), bool)
-    tracked2[len(static2):] = True
-    return ScenePair(
-        pair_id=pair_id,
-        pc1=pc1.astype(np.float32),
-        pc2=pc2.astype(np.float32),
-        flow=flow.astype(np.float32),
-        tracked1=tracked1,
-        tracked2=tracked2,
-        labels1=lab,
-    )
-
-
-def _ideal_static_probability(pair: ScenePair, alpha: float = 0.5, pixels_per_metre: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
-    """Static probability from the ideal image motion of each point (stand-in for optical flow)."""
-    motion_px = np.linalg.norm(pair.flow[:, :2], axis=1) * pixels_per_metre
-    valid = np.abs(np.arctan2(pair.pc1[:, 1], pair.pc1[:, 0])) < np.deg2rad(50)  # 100 deg camera FOV
-    return np.exp(-alpha * motion_px).astype(np.float32), valid
-
-
-def synthesize_pairs(client_id: str, split: str, n_pairs: int, *, seed: int = 0, size: str = "smoke") -> list[ScenePair]:
-    """Deterministic pairs for one client and split."""
-    preset = SIZES[size]
-    info = client_info(client_id)
-    out = []
-    for i in range(n_pairs):
-        rng = np.random.default_rng(stable_seed("pair", seed, client_id, split, i))
-        pair = _frame_pair(rng, client_id, preset.max_points, pair_id=f"{split}-{i:06d}")
-        if info.camera:
-            pair.static_prob, pair.static_valid = _ideal_static_probability(pair)
-        if split == "train":  # training splits carry no labels (self-supervised)
-            pair.flow = pair.tracked1 = pair.tracked2 = pair.labels1 = None
-        out.append(pair)
-    return out
+def size_preset(size: str) -> SizePreset:
+    try:
+        return SIZES[size]
+    except KeyError:
+        raise KeyError(f"unknown synthetic size '{size}'; known: {', '.join(SIZES)}") from None
 
 
 def splits_for(client_id: str, size: str) -> dict[str, int]:
     """How many pairs each split of this client has (no test split without GT)."""
-    preset = SIZES[size]
-    splits = {"train": preset.train_pairs}
+    preset = size_preset(size)
+    profile = sensor_profile(client_id)
+    train, test = (profile.paper_train_pairs, profile.paper_test_pairs) if preset.paper_counts else (preset.train_pairs, preset.test_pairs)
+    splits = {"train": train}
     if client_info(client_id).has_gt:
-        splits["test"] = preset.test_pairs
+        splits["test"] = test
     return splits
+
+
+@dataclass
+class LabelledBox:
+    box1: Box
+    box2: Box
+    cls: int
+
+    def motion(self) -> np.ndarray:
+        """World-frame rigid motion taking the frame-1 box onto the frame-2 box."""
+        return self.box2.pose() @ inverse(self.box1.pose())
+
+
+@dataclass
+class BoxLabels:
+    flow: np.ndarray  # (n1, 3) float32 ground-truth flow of pc1
+    tracked1: np.ndarray  # (n1,) pc1 point inside a tracked box
+    tracked2: np.ndarray  # (n2,) pc2 point inside a tracked box
+    labels1: np.ndarray  # (n1,) int8 class id of pc1 (0 = static background)
+    owner1: np.ndarray  # (n1,) index of the box holding each pc1 point, -1 for none
+
+
+def box_flow(pc1: np.ndarray, pc2: np.ndarray, world_from_1: np.ndarray, world_from_2: np.ndarray,
+             boxes: list[LabelledBox], margin: float = BOX_MARGIN) -> BoxLabels:
+    """Ground truth of one pair from tracked boxes.
+
+    ``pc1``/``pc2`` are in their own sensor frames; ``world_from_*`` place those frames in the
+    world. A pc1 point in box b (enlarged by ``margin``) moves by b's rigid motion, any other
+    point stays put in the world; the flow is the point's new position in frame 2's coordinates
+    minus its old one (so the ego motion shows up for a moving sensor).
+    """
+    w1 = apply(world_from_1, pc1.astype(np.float64))
+    owner = points_in_boxes(w1, [b.box1 for b in boxes], margin)
+    w2 = w1.copy()
+    labels = np.zeros(len(pc1), np.int8)
+    for i in np.unique(owner[owner >= 0]):
+        inside = owner == i
+        w2[inside] = apply(boxes[i].motion(), w1[inside])
+        labels[inside] = boxes[i].cls
+    flow = apply(inverse(world_from_2), w2) - pc1
+    w_pc2 = apply(world_from_2, pc2.astype(np.float64))
+    tracked2 = points_in_boxes(w_pc2, [b.box2 for b in boxes], margin) >= 0
+    return BoxLabels(flow.astype(np.float32), owner >= 0, tracked2, labels, owner)
+
+
+_RAYS: dict[tuple, tuple[np.ndarray, np.ndarray | None]] = {}
+
+
+@dataclass
+class _Frame:
+    points: np.ndarray  # stored frame, float32
+    world_from_stored: np.ndarray
+    raw_points: int  # returns after ground removal, before the max_points bound
+    image: np.ndarray | None = None
+    depth: np.ndarray | None = None
+
+
+class _Sequence:
+    """One traffic draw at one client, rendered frame by frame."""
+
+    def __init__(self, client_id: str, split: str, index: int, n_frames: int, seed: int, preset: SizePreset, threads: int):
+        self.client_id, self.seed, self.preset, self.threads = client_id, seed, preset, threads
+        self.key = (seed, client_id, split, index)
+        self.profile: SensorProfile = sensor_profile(client_id)
+        if preset.azimuth_decimation > 1:
+            lidar_spec = replace(self.profile.lidar, azimuth_step_deg=self.profile.lidar.azimuth_step_deg * preset.azimuth_decimation)
+            self.profile = replace(self.profile, lidar=lidar_spec)
+        self.world: World = build_world(world_key(client_id), seed)
+        rng = rng_for("sequence", *self.key)
+        spec = self.profile.lidar
+        half_fov = np.pi if spec.hfov_deg >= 360 else np.deg2rad(spec.hfov_deg / 2 + 25)
+        radius = min(spec.range_m, ACTOR_RADIUS) + 5.0
+        if client_info(client_id).vehicle:
+            xy, yaw, _ = ego_trajectory(rng, self.world, n_frames)
+            self.poses = [lidar.world_from_stored(x, y, a) for (x, y), a in zip(xy, yaw)]
+            region = Region(float(xy[0, 0]), float(xy[0, 1]), float(yaw[0]), radius, half_fov)
+            reserved = [ego_footprint(xy, yaw)]
+        else:
+            site = self.world.sites[site_index(client_id)]
+            self.poses = [lidar.world_from_stored(site.x, site.y, site.yaw)] * n_frames
+            region = Region(site.x, site.y, site.yaw, radius, half_fov)
+            reserved = []
+        self.tracks: list[Track] = simulate_traffic(rng, self.world, client_id, region, n_frames, reserved)
+        self.meshes = ActorMeshes.of(self.tracks)
+        self.camera: PinholeCamera | None = camera_for(self.profile).scaled(preset.camera_scale) if self.profile.camera else None
+
+    def _frame_rays(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """LiDAR and camera rays of frame ``k``; a static RSU's rays are computed once per process."""
+        moving = client_info(self.client_id).vehicle
+        key = (self.client_id, self.seed, self.preset.camera_scale, k if moving else -1)
+        if key not in _RAYS:
+            pose = self.poses[k]
+            sweep = lidar.sweep_rays(self.profile.lidar, pose @ lidar.stored_from_sensor(self.profile.mount))
+            image = self.camera.rays(pose).reshape(-1, 6) if self.camera is not None else None
+            if len(_RAYS) >= 4:
+                _RAYS.clear()
+            _RAYS[key] = (sweep, image)
+        return _RAYS[key]
+
+    def frame(self, k: int) -> _Frame:
+        scene = build_frame_scene(self.world, self.tracks, self.meshes, k, self.threads)
+        rng = rng_for("frame", *self.key, k)
+        sweep, image_rays = self._frame_rays(k)
+        pts = lidar.scan(scene, sweep, self.profile.lidar, rng, self.threads)
+        pts = pts[lidar.remove_ground(pts)]  # world z == stored-frame z (ground plane z = 0)
+        raw = len(pts)
+        pts = pts[lidar.bound(raw, self.preset.max_points, rng)]
+        frame = _Frame(apply(inverse(self.poses[k]), pts.astype(np.float64)).astype(np.float32), self.poses[k], raw)
+        if self.camera is not None:
+            frame.image, frame.depth = render(scene, self.camera, image_rays, rng, self.threads)
+        return frame
+
+    def boxes(self, k1: int, k2: int) -> list[LabelledBox]:
+        moving = [LabelledBox(t.box(k1), t.box(k2), t.cls) for t in self.tracks]
+        parked = [LabelledBox(b, b, CAR) for b in self.world.parked]
+        return moving + parked
+
+    def pair(self, f1: _Frame, f2: _Frame, k: int, pair_id: str) -> ScenePair:
+        if len(f1.points) == 0 or len(f2.points) == 0:
+            raise RuntimeError(f"synthetic client '{self.client_id}' produced an empty frame (sequence {self.key}, frame {k})")
+        boxes = self.boxes(k, k + 1)
+        gt = box_flow(f1.points, f2.points, f1.world_from_stored, f2.world_from_stored, boxes)
+        pair = ScenePair(pair_id=pair_id, pc1=f1.points, pc2=f2.points, flow=gt.flow, tracked1=gt.tracked1,
+                         tracked2=gt.tracked2, labels1=gt.labels1,
+                         meta={"client": self.client_id, "sequence": self.key[3], "frame": k, "raw_points": f1.raw_points})
+        visible = np.unique(gt.owner1[gt.owner1 >= 0])
+        pair.meta["objects"] = [int(sum(boxes[i].cls == c for i in visible)) for c in range(1, len(CLASS_NAMES))]
+        if self.camera is not None:
+            flow_px = dis_flow(f1.image, f2.image)
+            pair.static_prob, pair.static_valid = point_static_probability(
+                self.camera, f1.points, flow_px, f1.depth, self.profile.camera.width, DEFAULT_ALPHA)
+        return pair
+
+
+def synthesize_pairs(client_id: str, split: str, n_pairs: int, *, seed: int = 0, size: str = "smoke",
+                     threads: int = 1) -> list[ScenePair]:
+    """Deterministic pairs ``{split}-000000 ...`` of one client and split.
+
+    Training pairs carry no labels; evaluation pairs carry flow, tracked masks and classes;
+    image clients carry ``static_prob``/``static_valid`` on every split. ``threads`` is the
+    ray-casting thread count (1 inside parallel workers; results do not depend on it).
+    """
+    preset = size_preset(size)
+    client_info(client_id)
+    out: list[ScenePair] = []
+    for start in range(0, n_pairs, PAIRS_PER_SEQUENCE):
+        count = min(PAIRS_PER_SEQUENCE, n_pairs - start)
+        seq = _Sequence(client_id, split, start // PAIRS_PER_SEQUENCE, count + 1, seed, preset, threads)
+        prev = seq.frame(0)
+        for k in range(count):
+            nxt = seq.frame(k + 1)
+            out.append(seq.pair(prev, nxt, k, f"{split}-{start + k:06d}"))
+            prev = nxt
+    if split == "train":  # self-supervised: no labels on training splits
+        for pair in out:
+            pair.flow = pair.tracked1 = pair.tracked2 = pair.labels1 = None
+            pair.meta.pop("objects", None)
+    return out

@@ -1,0 +1,119 @@
+"""``python -m fedrsu.data {convert,synth,stats}``: RSU-SF shards and their statistics.
+
+* ``convert --src ROOT --dst DIR``: released RSU-SF tree -> shards (resumable, with a report).
+* ``synth --profile default [--out DIR]``: the synthetic RSU-SF in parallel (default: into the
+  cache that ``data.source: synthetic`` reads), then its statistics.
+* ``stats --shards DIR [--out DIR]``: the Fig. 5 statistics of any shard root.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from fedrsu.data.catalog import ALL_CLIENT_IDS, client_info
+from fedrsu.data.optical_flow import DEFAULT_ALPHA
+from fedrsu.data.synthetic import SIZES
+
+
+def _clients(text: str | None) -> list[str]:
+    if not text:
+        return list(ALL_CLIENT_IDS)
+    ids = [c.strip() for c in text.split(",") if c.strip()]
+    for cid in ids:
+        client_info(cid)
+    return ids
+
+
+def _print_stats(root: Path, out: Path) -> None:
+    from fedrsu.data.statistics import write_statistics
+
+    paths = write_statistics(root, out)
+    print(paths["table"].read_text())
+    print("statistics: " + ", ".join(str(p) for p in paths.values()))
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    from fedrsu.data.convert import convert, format_report
+
+    report = convert(args.src, args.dst, dataset=args.dataset, camera=args.camera, alpha=args.alpha,
+                     progress=not args.quiet)
+    print(format_report(report))
+    if not report.splits or all(r.status == "empty" for r in report.splits):
+        print(f"error: no RSU-SF samples converted from '{args.src}'", file=sys.stderr)
+        return 1
+    return 2 if args.strict and report.all_skipped() else 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from fedrsu.data.generate import generate_many, jobs_for
+    from fedrsu.data.progress import Progress
+
+    out = Path(args.out) if args.out else _cache_root(args.profile, args.seed)
+    jobs = jobs_for(_clients(args.clients), args.profile, args.seed, out)
+    todo = [j for j in jobs if args.force or not j.path.exists()]
+    start = time.perf_counter()
+    with Progress(sum(j.n_pairs for j in todo), f"synth {args.profile} -> {out}", unit="pairs") as bar:
+        results = generate_many(todo, args.workers, skip_existing=False, on_done=lambda r: bar.advance(r.job.n_pairs))
+    wall = time.perf_counter() - start
+    pairs = sum(r.job.n_pairs for r in results)
+    print(f"{len(results)} shards, {pairs} pairs in {wall:.1f} s ({pairs / max(wall, 1e-9):.1f} pairs/s); "
+          f"{len(jobs) - len(todo)} shards already there")
+    if not args.no_stats:
+        _print_stats(out, out / "stats")
+    return 0
+
+
+def _cache_root(size: str, seed: int) -> Path:
+    from fedrsu.config import DataConfig
+    from fedrsu.data.sources import synthetic_root
+
+    return synthetic_root(DataConfig(synthetic_size=size, seed=seed))
+
+
+def cmd_stats(args: argparse.Namespace) -> int:
+    root = Path(args.shards)
+    _print_stats(root, Path(args.out) if args.out else root / "stats")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m fedrsu.data", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("convert", help="convert a released RSU-SF tree into shards")
+    c.add_argument("--src", required=True, help="RSU-SF root (Dair-V2X/, LUMPI/, IPS300+/, Campus/, ...)")
+    c.add_argument("--dst", required=True, help="shard root to write (data.shard_dir)")
+    c.add_argument("--dataset", default=None, help="SRC is this one dataset's root (dair_v2x, lumpi, ips300, campus, vehicle)")
+    c.add_argument("--camera", choices=("prefer", "ignore"), default="prefer", help="use train_cam instead of train")
+    c.add_argument("--alpha", type=float, default=DEFAULT_ALPHA, help="static probability exp(-alpha*|optical flow|)")
+    c.add_argument("--strict", action="store_true", help="exit with status 2 when any file was skipped")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_convert)
+    s = sub.add_parser("synth", help="generate the synthetic RSU-SF")
+    s.add_argument("--profile", choices=sorted(SIZES), default="default", help="size preset")
+    s.add_argument("--out", default=None, help="shard root (default: the synthetic cache of this size and seed)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--clients", default=None, help="comma-separated client ids (default: all 21)")
+    s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    s.add_argument("--force", action="store_true", help="regenerate existing shards")
+    s.add_argument("--no-stats", action="store_true", help="skip the statistics")
+    s.set_defaults(func=cmd_synth)
+    t = sub.add_parser("stats", help="statistics of a shard root (table + Fig. 5 plots)")
+    t.add_argument("--shards", required=True)
+    t.add_argument("--out", default=None, help="output directory (default: SHARDS/stats)")
+    t.set_defaults(func=cmd_stats)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

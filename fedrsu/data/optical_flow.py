@@ -1,0 +1,54 @@
+"""Camera optical flow and the paper's per-point static probability.
+
+FedRSU (Sec. III-B, multi-modal loss) projects every LiDAR point of frame t-1 into the image,
+reads the optical flow f_opt from frame t-1 to t at that pixel and sets
+``s = exp(-alpha * ||f_opt||)``: static points (no image motion) get s near 1. The paper uses
+RAFT; here the flow is OpenCV's DIS (dense inverse search), which runs on the CPU in tens of
+milliseconds and needs no weights. ``alpha`` defaults to the reference implementation's 2.0
+per pixel of the full-resolution image; flow computed on a down-scaled image is rescaled to
+full-resolution pixels first. A point's probability is valid only when it projects inside the
+image, in front of the camera and is not occluded there (its depth agrees with the rendered
+depth).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from fedrsu.data.camera import PinholeCamera
+
+DEFAULT_ALPHA = 2.0
+DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+               "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+def dis_flow(image1: np.ndarray, image2: np.ndarray, preset: str = "medium") -> np.ndarray:
+    """Dense optical flow (H, W, 2) in pixels from ``image1`` to ``image2`` (uint8 grey images)."""
+    if preset not in DIS_PRESETS:
+        raise ValueError(f"unknown DIS preset '{preset}'; known: {sorted(DIS_PRESETS)}")
+    if image1.shape != image2.shape or image1.dtype != np.uint8:
+        raise ValueError(f"need two uint8 images of one shape, got {image1.shape} {image1.dtype} and {image2.shape}")
+    return cv2.DISOpticalFlow_create(DIS_PRESETS[preset]).calc(image1, image2, None)
+
+
+def static_probability(flow_px: np.ndarray, alpha: float = DEFAULT_ALPHA) -> np.ndarray:
+    """s = exp(-alpha * ||f_opt||) per row of (n, 2) pixel flows (paper Sec. III-B)."""
+    return np.exp(-alpha * np.linalg.norm(flow_px, axis=-1)).astype(np.float32)
+
+
+def point_static_probability(camera: PinholeCamera, points: np.ndarray, flow: np.ndarray, depth: np.ndarray,
+                             full_width: int, alpha: float = DEFAULT_ALPHA) -> tuple[np.ndarray, np.ndarray]:
+    """(s, valid) for stored-frame ``points`` of frame 1, from ``flow``/``depth`` at ``camera``'s resolution.
+
+    ``full_width`` is the camera's native width: flow is rescaled to full-resolution pixels.
+    """
+    pix, z, inside = camera.pixels(points)
+    col, row = pix[:, 0], pix[:, 1]
+    valid = inside.copy()
+    seen = depth[row[inside], col[inside]]
+    valid[inside] = np.abs(seen - z[inside]) <= np.maximum(0.5, 0.05 * z[inside])
+    f = np.zeros((len(points), 2), np.float32)
+    f[valid] = flow[row[valid], col[valid]] * (full_width / camera.width)
+    s = static_probability(f, alpha)
+    s[~valid] = 1.0
+    return s, valid

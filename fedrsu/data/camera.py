@@ -27,8 +27,8 @@ from fedrsu.data.world import BUILDING, GROUND, POLE, VEGETATION, VEHICLE
 CAM_FROM_SENSOR_ROT = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 _MATERIALS = {GROUND: (0.35, 0.12), BUILDING: (0.62, 0.15), POLE: (0.5, 0.05), VEGETATION: (0.3, 0.08), VEHICLE: (0.55, 0.05)}
-_ALBEDO = np.array([_MATERIALS[m][0] for m in sorted(_MATERIALS)])  # grey level per material id
-_TEXEL_M = np.array([_MATERIALS[m][1] for m in sorted(_MATERIALS)])  # texture cell size in metres
+_ALBEDO = np.array([_MATERIALS[m][0] for m in sorted(_MATERIALS)], np.float32)  # grey level per material id
+_TEXEL_M = np.array([_MATERIALS[m][1] for m in sorted(_MATERIALS)], np.float32)  # texture cell size in metres
 _LIGHT = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9])
 TEXTURE_SIZE = 256
 

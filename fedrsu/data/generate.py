@@ -39,7 +39,7 @@ class Job:
         profile = sensor_profile(self.client_id)
         spec = profile.lidar
         rays = spec.channels * spec.hfov_deg / spec.azimuth_step_deg
-        if profile.camera is not None:
+        if profile.camera is not None and self.split == "train":
             scale = size_preset(self.size).camera_scale
             rays += 1.5 * profile.camera.width * profile.camera.height * scale * scale + 3e5 * scale * scale
         frames = self.n_pairs * (1 + 1 / PAIRS_PER_SEQUENCE)

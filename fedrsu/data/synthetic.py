@@ -13,7 +13,8 @@ Ground truth follows RSU-SF's label generation (paper Sec. IV-A; reference
 with that box's rigid motion between the frames, every other point is static (zero flow for
 an RSU; for a vehicle client the ego motion, since points live in the moving sensor frame);
 ``tracked1``/``tracked2`` mark the points inside boxes of frame 1/2. Training splits carry no
-labels (self-supervised); evaluation splits carry flow, tracked masks and per-point classes.
+labels (self-supervised) and, on image clients, the static probability; evaluation splits carry
+flow, tracked masks and per-point classes.
 Everything is deterministic per (data seed, client, split, pair index).
 """
 from __future__ import annotations
@@ -107,15 +108,18 @@ def box_flow(pc1: np.ndarray, pc2: np.ndarray, world_from_1: np.ndarray, world_f
     point stays put in the world; the flow is the point's new position in frame 2's coordinates
     minus its old one (so the ego motion shows up for a moving sensor).
     """
-    w1 = apply(world_from_1, pc1.astype(np.float64))
-    owner = points_in_boxes(w1, [b.box1 for b in boxes], margin)
-    w2 = w1.copy()
+    p1 = pc1.astype(np.float64)
+    owner = points_in_boxes(apply(world_from_1, p1), [b.box1 for b in boxes], margin)
     labels = np.zeros(len(pc1), np.int8)
+    flow = np.zeros_like(p1)  # a static sensor's static points: exactly zero
+    to_frame2 = inverse(world_from_2)
+    if not np.array_equal(world_from_1, world_from_2):  # moving sensor: static points carry the ego motion
+        flow = apply(to_frame2 @ world_from_1, p1) - p1
     for i in np.unique(owner[owner >= 0]):
         inside = owner == i
-        w2[inside] = apply(boxes[i].motion(), w1[inside])
+        if boxes[i].box1 != boxes[i].box2:  # a box that did not move keeps its points in place
+            flow[inside] = apply(to_frame2 @ boxes[i].motion() @ world_from_1, p1[inside]) - p1[inside]
         labels[inside] = boxes[i].cls
-    flow = apply(inverse(world_from_2), w2) - pc1
     w_pc2 = apply(world_from_2, pc2.astype(np.float64))
     tracked2 = points_in_boxes(w_pc2, [b.box2 for b in boxes], margin) >= 0
     return BoxLabels(flow.astype(np.float32), owner >= 0, tracked2, labels, owner)
@@ -160,7 +164,9 @@ class _Sequence:
             reserved = []
         self.tracks: list[Track] = simulate_traffic(rng, self.world, client_id, region, n_frames, reserved)
         self.meshes = ActorMeshes.of(self.tracks)
-        self.camera: PinholeCamera | None = camera_for(self.profile).scaled(preset.camera_scale) if self.profile.camera else None
+        # RSU-SF has camera data on training splits only (train_cam); evaluation needs none
+        with_camera = self.profile.camera is not None and split == "train"
+        self.camera: PinholeCamera | None = camera_for(self.profile).scaled(preset.camera_scale) if with_camera else None
 
     def _frame_rays(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         """LiDAR and camera rays of frame ``k``; a static RSU's rays are computed once per process."""
@@ -215,7 +221,8 @@ def synthesize_pairs(client_id: str, split: str, n_pairs: int, *, seed: int = 0,
     """Deterministic pairs ``{split}-000000 ...`` of one client and split.
 
     Training pairs carry no labels; evaluation pairs carry flow, tracked masks and classes;
-    image clients carry ``static_prob``/``static_valid`` on every split. ``threads`` is the
+    image clients' training pairs carry ``static_prob``/``static_valid`` (RSU-SF's camera data
+    exists for training only, as ``train_cam``). ``threads`` is the
     ray-casting thread count (1 inside parallel workers; results do not depend on it).
     """
     preset = size_preset(size)

@@ -16,7 +16,7 @@ import numpy as np
 
 from fedrsu.data.geometry import Box, rot_z, se3
 from fedrsu.data.seeding import rng_for
-from fedrsu.data.world import CAR, CYCLIST, PEDESTRIAN, Path, World
+from fedrsu.data.world import CAR, CYCLIST, PEDESTRIAN, World
 
 DT = 0.1  # s between frames (10 Hz, paper Sec. IV-A)
 
@@ -60,10 +60,6 @@ class Track:
 
     def pose(self, k: int) -> np.ndarray:
         return se3(rot_z(self.yaws[k]), self.centres[k])
-
-    @property
-    def moving(self) -> bool:
-        return bool(np.any(np.abs(np.diff(self.centres, axis=0)) > 1e-9) or np.any(np.diff(self.yaws) != 0))
 
 
 @dataclass(frozen=True)
@@ -128,9 +124,11 @@ class _Occupancy:
     """Accepted footprints over all frames; rejects candidates that would overlap any of them."""
 
     def __init__(self, n_frames: int, obstacles: np.ndarray):
-        self.frames = n_frames
         self.static = obstacles.reshape(-1, 3)
         self.moving = np.zeros((n_frames, 0, 3))
+
+    def reserve(self, circles: np.ndarray) -> None:
+        self.moving = np.concatenate([self.moving, circles], axis=1)
 
     def accept(self, circles: np.ndarray) -> bool:
         c = circles  # (F, 3, 3)
@@ -142,7 +140,7 @@ class _Occupancy:
             d = np.linalg.norm(c[:, :, None, :2] - self.moving[:, None, :, :2], axis=-1)
             if np.any(d < c[:, :, None, 2] + self.moving[:, None, :, 2]):
                 return False
-        self.moving = np.concatenate([self.moving, c], axis=1)
+        self.reserve(c)
         return True
 
 
@@ -155,8 +153,8 @@ def _positions(rng: np.random.Generator, length: float, per_100m: float, min_gap
     return s[s < length]
 
 
-def _candidates(rng: np.random.Generator, world: World, mix: TrafficMix, density: float, speed: float,
-                n_frames: int) -> list[tuple[int, np.ndarray, float, float, float]]:
+def _candidates(rng: np.random.Generator, world: World, mix: TrafficMix, density: float,
+                speed: float) -> list[tuple[int, np.ndarray, float, float, float]]:
     """(class, start xy, heading, speed, yaw rate) of every actor that could appear."""
     out = []
     has_bike_paths = any(p.kind == "bike" for p in world.paths)
@@ -203,8 +201,8 @@ def simulate_traffic(rng: np.random.Generator, world: World, client_id: str, reg
     density, speed = client_traffic_factors(client_id)
     occupancy = _Occupancy(n_frames, world.obstacles)
     for circles in reserved or []:
-        occupancy.moving = np.concatenate([occupancy.moving, circles], axis=1)
-    cands = _candidates(rng, world, mix, density, speed, n_frames)
+        occupancy.reserve(circles)
+    cands = _candidates(rng, world, mix, density, speed)
     order = sorted(range(len(cands)), key=lambda i: cands[i][0])  # cars claim space first
     tracks: list[Track] = []
     for i in order:

@@ -1,48 +1,112 @@
-"""The RSU client actor: one per client, holding its shard and model for the whole run."""
+"""The RSU client actor: one per client, holding its shard, model and personal state for the whole run.
+
+Fault handling lives here and in :mod:`actors.ray_executor`:
+
+- a ``fit`` that raises or is cancelled rolls the client's state back to where the round
+  started, so a failed client costs the round its update only;
+- a restarted actor (Ray re-runs ``__init__`` after the process died) refuses work until the
+  executor has handed it the client state of the last checkpoint (:class:`NotRestored`);
+- ``runtime.inject`` makes faults real for drills: a per-mini-batch delay (a slow RSU, which
+  a round deadline cancels cooperatively) and a process crash in given rounds.
+"""
 from __future__ import annotations
 
 import os
-from typing import Any
+import signal
+import time
+from typing import Any, Callable
 
 import ray
 import torch
 
 from fedrsu.client import RSUClient
 from fedrsu.config import config_from_dict
+from fedrsu.experiment import rng_state, set_rng_state
 from fedrsu.plan import ClientSpec
 
+CANCEL_POLL_S = 0.05
 
-def _cancelled() -> bool:
-    ctx = ray.get_runtime_context()
-    return bool(getattr(ctx, "is_canceled", lambda: False)())
+
+class NotRestored(RuntimeError):
+    """The actor was restarted after a failure and has not received its checkpointed state yet."""
+
+
+def cancelled() -> bool:
+    """True when Ray cancelled the task this actor is running (``ray.cancel``)."""
+    return bool(ray.get_runtime_context().is_canceled())
+
+
+def batch_gate(delay_s: float, crash: bool) -> Callable[[], bool]:
+    """The local loop's ``should_stop``, called before every mini-batch: injects the configured
+    delay (sleeping in short slices so a cancel is seen at once), crashes the process when told,
+    and reports Ray's cancel flag."""
+
+    def gate() -> bool:
+        if crash:
+            os.kill(os.getpid(), signal.SIGKILL)
+        end = time.monotonic() + delay_s
+        while time.monotonic() < end:
+            if cancelled():
+                return True
+            time.sleep(min(CANCEL_POLL_S, max(0.0, end - time.monotonic())))
+        return cancelled()
+
+    return gate
 
 
 @ray.remote
 class RSUClientActor:
     def __init__(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int):
         torch.set_num_threads(torch_threads)
-        self.client = RSUClient(spec, config_from_dict(cfg_dict))
+        cfg = config_from_dict(cfg_dict)
+        self.client = RSUClient(spec, cfg)
+        cid = spec.client_id
+        self.delay_s = cfg.runtime.inject.delay_s.get(cid, 0.0)
+        self.crash_rounds = set(cfg.runtime.inject.crash.get(cid, ()))
+        self.restarts = int(ray.get_runtime_context().was_current_actor_reconstructed)
+        self.restored = not self.restarts  # a fresh actor's state is the run's initial state
+
+    def _require_restored(self) -> None:
+        if not self.restored:
+            raise NotRestored(f"client '{self.client.spec.client_id}' was restarted and waits for its checkpointed state")
 
     def ready(self) -> dict[str, Any]:
+        ctx = ray.get_runtime_context()
         return {"client_id": self.client.spec.client_id, "num_train": self.client.num_train,
-                "num_test": len(self.client.test_pairs), "node_id": ray.get_runtime_context().get_node_id(),
-                "pid": os.getpid()}
+                "num_test": len(self.client.test_pairs), "node_id": ctx.get_node_id(), "pid": os.getpid(),
+                "restarted": bool(self.restarts), "torch_threads": torch.get_num_threads()}
 
     def planned_steps(self) -> int:
         return self.client.planned_steps()
 
     def fit(self, round_idx: int, params, extras, max_steps: int | None):
-        # ``params`` arrives resolved from the round's single ObjectRef (a read-only view)
-        return self.client.fit(round_idx, params, extras, max_steps, should_stop=_cancelled)
+        """One round of local work. ``params`` arrives resolved from the round's single
+        ObjectRef (a read-only view); on any failure the round-start state comes back."""
+        self._require_restored()
+        before = self.client.get_state()
+        gate = batch_gate(self.delay_s, round_idx in self.crash_rounds)
+        try:
+            return self.client.fit(round_idx, params, extras, max_steps, should_stop=gate)
+        except BaseException:
+            self.client.set_state(before)
+            raise
 
     def evaluate(self, params, personal: bool):
+        self._require_restored()
         return self.client.evaluate(params, personal)
 
     def personal_params(self):
+        self._require_restored()
         return self.client.personal_params()
 
     def get_state(self):
-        return self.client.get_state()
+        self._require_restored()
+        return {**self.client.get_state(), "rng": rng_state()}
 
     def set_state(self, state) -> None:
-        self.client.set_state(state)
+        """Load a checkpointed client state (``None``: keep the initial state) and accept work again."""
+        if state is not None:
+            self.client.set_state(state)
+            if "rng" in state:
+                set_rng_state(state["rng"])
+        self.restored = True

@@ -49,17 +49,29 @@ class ServerHandle:
             remove_placement_group(self.own_group)
 
 
-def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0) -> ServerHandle:
+def create_placement(res: TrialResources, ready_timeout_s: float = 60.0) -> Placement:
+    """A placement group for the server and client bundles of ``res`` (outside Tune), placed or
+    a :class:`ResourceError` within ``ready_timeout_s``; remove it with ``remove_placement_group``."""
+    group = placement_group(res.bundles[1:], strategy=res.strategy)
+    ready, _ = ray.wait([group.ready()], timeout=ready_timeout_s)
+    if not ready:
+        remove_placement_group(group)
+        raise ResourceError(f"placement group {res.bundles[1:]} could not be placed within {ready_timeout_s:g} s")
+    return Placement(group, 0, tuple(range(1, res.num_clients + 1)))
+
+
+def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0,
+                 name: str | None = None) -> ServerHandle:
+    """The run's server actor (named ``name`` if given) in the caller's placement group, or in
+    one created here; its constructor starts the client actors."""
     res = res or trial_resources(cfg)
     placement = current_placement(res)
     own = None
     if placement is None:
-        own = placement_group(res.bundles[1:], strategy="PACK")
-        ready, _ = ray.wait([own.ready()], timeout=ready_timeout_s)
-        if not ready:
-            remove_placement_group(own)
-            raise ResourceError(f"placement group {res.bundles[1:]} could not be placed within {ready_timeout_s:g} s")
-        placement = Placement(own, 0, tuple(range(1, res.num_clients + 1)))
-    actor = ServerActor.options(num_cpus=res.server_cpus, scheduling_strategy=placement.strategy(placement.server_bundle)).remote(
-        cfg.to_dict(), res.client_cpus, res.torch_threads, placement)
+        placement = create_placement(res, ready_timeout_s)
+        own = placement.group
+    opts = {"num_cpus": res.server_cpus, "scheduling_strategy": placement.strategy(placement.server_bundle)}
+    if name is not None:
+        opts["name"] = name
+    actor = ServerActor.options(**opts).remote(cfg.to_dict(), res.client_cpus, res.torch_threads, placement)
     return ServerHandle(actor, res, placement, own)

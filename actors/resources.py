@@ -25,6 +25,7 @@ class TrialResources:
     client_cpus: float
     num_clients: int
     torch_threads: int
+    strategy: str = "PACK"  # placement-group strategy (runtime.placement)
 
     @property
     def bundles(self) -> list[dict[str, float]]:
@@ -36,15 +37,32 @@ class TrialResources:
         return self.server_cpus + self.client_cpus * self.num_clients
 
 
+def client_slots(server: float, client: float, node_cpus: list[float]) -> int:
+    """How many client bundles of ``client`` CPUs the nodes hold next to one server bundle
+    (placed on whichever node leaves the most slots): exact for equal client bundles."""
+    eps = 1e-9
+    best = -1
+    for i, cap in enumerate(node_cpus):
+        if cap + eps < server:
+            continue
+        rest = [c - server if j == i else c for j, c in enumerate(node_cpus)]
+        best = max(best, sum(math.floor(max(r, 0.0) / client + eps) for r in rest))
+    return best
+
+
 def derive_resources(cfg: ExperimentConfig, num_clients: int, node_cpus: list[float]) -> TrialResources:
-    """Bundle sizes of one trial on a cluster whose nodes have ``node_cpus`` CPUs."""
+    """Bundle sizes of one trial on a cluster whose nodes have ``node_cpus`` CPUs.
+
+    Raises before anything starts when the bundles can never be placed: a client larger than
+    every node, more CPUs than the cluster has, or bundles that do not pack into the nodes.
+    """
     if not node_cpus or max(node_cpus) <= 0:
         raise ResourceError("the Ray cluster reports no CPUs")
     largest, total = max(node_cpus), sum(node_cpus)
     server = cfg.runtime.server_cpus
     if cfg.runtime.client_cpus is None:
-        share = (min(total, largest * len(node_cpus)) - server) / num_clients
-        client = max(MIN_CLIENT_CPUS, min(1.0, math.floor(share * 100) / 100))
+        client = next((c / 100 for c in range(100, round(MIN_CLIENT_CPUS * 100) - 1, -1)
+                       if client_slots(server, c / 100, node_cpus) >= num_clients), MIN_CLIENT_CPUS)
     else:
         client = cfg.runtime.client_cpus
         if client > largest:
@@ -55,5 +73,12 @@ def derive_resources(cfg: ExperimentConfig, num_clients: int, node_cpus: list[fl
             f"a trial needs {needed:g} CPUs ({num_clients} client actors x {client:g} + server {server:g}) "
             f"but the cluster has {total:g}; lower runtime.client_cpus or the number of clients"
         )
+    slots = client_slots(server, client, node_cpus)
+    if slots < num_clients:
+        raise ResourceError(
+            f"{num_clients} client bundles of {client:g} CPU and a server bundle of {server:g} CPU do not fit into "
+            f"nodes with {node_cpus} CPUs (room for {max(slots, 0)} clients); lower runtime.client_cpus"
+        )
     threads = cfg.runtime.torch_threads or max(1, int(client))
-    return TrialResources(server_cpus=server, client_cpus=client, num_clients=num_clients, torch_threads=threads)
+    return TrialResources(server_cpus=server, client_cpus=client, num_clients=num_clients, torch_threads=threads,
+                          strategy=cfg.runtime.placement.upper())

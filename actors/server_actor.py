@@ -1,6 +1,7 @@
 """The server actor: runs the pure round loop with its clients as Ray actors."""
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import ray
@@ -10,23 +11,36 @@ from fedrsu.experiment import Experiment
 
 from actors.placement import Placement
 from actors.ray_executor import RayExecutor
+from actors.round_log import record_dict, summary_line
+
+log = logging.getLogger("fedrsu.server")
 
 
 @ray.remote
 class ServerActor:
     def __init__(self, cfg_dict: dict[str, Any], client_cpus: float, torch_threads: int, placement: Placement | None = None):
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         cfg = config_from_dict(cfg_dict)
         self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, client_cpus, torch_threads, placement))
 
     def info(self) -> dict[str, Any]:
         ex = self.exp.executor
-        return {"clients": ex.info, "startup_s": self.exp.startup_s, "population": list(self.exp.plan.population)}
+        return {"clients": ex.refresh_info(), "startup_s": self.exp.startup_s, "population": list(self.exp.plan.population),
+                "restores": list(ex.restores), "round": self.exp.state.round}
 
     def done(self) -> bool:
         return self.exp.done
 
     def step(self) -> dict[str, Any]:
-        return self.exp.step()
+        return self.step_record()[0]
+
+    def step_record(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Run the next round; its metrics and its participation record (logged here too)."""
+        before = len(self.exp.executor.restores)
+        metrics = self.exp.step()
+        record = self.exp.last_record
+        log.info(summary_line(record))
+        return metrics, record_dict(record, self.exp.executor.restores[before:])
 
     def last_record(self):
         return self.exp.last_record

@@ -125,17 +125,50 @@ class FLConfig:
 
 
 @dataclass(frozen=True)
+class FaultInjection:
+    """``runtime.inject``: real faults for drills and tests of the Ray runtime (off by default).
+
+    Keys are client ids (``central`` for Central's pooled client).
+    """
+
+    delay_s: dict[str, float] = field(default_factory=dict)  # extra wall-clock seconds per mini-batch
+    crash: dict[str, tuple[int, ...]] = field(default_factory=dict)  # rounds in which the client's actor process dies
+
+    def __post_init__(self) -> None:
+        for name in ("delay_s", "crash"):
+            ids = [c for c in getattr(self, name) if c != "central"]
+            check_client_ids(ids, f"runtime.inject.{name}")
+        for cid, s in self.delay_s.items():
+            _positive(f"runtime.inject.delay_s.{cid}", s, allow_zero=True)
+        for cid, rounds in self.crash.items():
+            for i, r in enumerate(rounds):
+                _positive(f"runtime.inject.crash.{cid}[{i}]", r, allow_zero=True)
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
-    """Resources of one trial; ``None`` means derived from the cluster."""
+    """Resources and fault handling of one trial; ``None`` means derived from the cluster.
+
+    ``round_timeout_s`` is a real wall-clock deadline on a round's client work (late work is
+    cancelled and dropped), separate from the simulated clock of ``fl.stragglers``.
+    """
 
     client_cpus: float | None = None
     server_cpus: float = 0.05
     torch_threads: int | None = None
+    placement: Literal["pack", "spread"] = "pack"  # placement-group strategy of a trial's actors
+    round_timeout_s: float | None = None
+    max_restarts: int = 3  # restarts of a dead client actor (it is restored from the last checkpoint)
+    checkpoint_every: int = 1  # rounds between a trial's round checkpoints
+    inject: FaultInjection = field(default_factory=FaultInjection)
 
     def __post_init__(self) -> None:
         _positive("runtime.client_cpus", self.client_cpus)
         _positive("runtime.server_cpus", self.server_cpus, allow_zero=True)
         _positive("runtime.torch_threads", self.torch_threads)
+        _positive("runtime.round_timeout_s", self.round_timeout_s)
+        _positive("runtime.max_restarts", self.max_restarts, allow_zero=True)
+        _positive("runtime.checkpoint_every", self.checkpoint_every)
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,12 @@ personal state). The Ray server actor wraps one; tests run one in-process.
 from __future__ import annotations
 
 import copy
+import random
 import time
 from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
 
 from fedrsu.algorithm import Algorithm, build_algorithm
 from fedrsu.client import RSUClient, build_model, initial_params
@@ -21,6 +25,32 @@ from fedrsu.round import RoundRecord, ServerState, run_round
 from fedrsu.server_opt import ServerOptimizer
 
 ExecutorFactory = Callable[[ClientPlan, ExperimentConfig], ClientExecutor]
+CHECKPOINT_FORMAT = 2
+RESUMABLE_CHANGES = ("name", "runtime", "fl.rounds", "eval.")  # may differ between a checkpoint and the run restoring it
+
+
+class CheckpointError(ValueError):
+    """A checkpoint does not belong to this experiment (other config, other format)."""
+
+
+def rng_state() -> dict[str, Any]:
+    """This process's global RNG states (torch, numpy, python)."""
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_state(st: dict[str, Any]) -> None:
+    torch.set_rng_state(st["torch"])
+    np.random.set_state(st["numpy"])
+    random.setstate(st["python"])
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Dotted keys whose values differ between two config dicts, ignoring resumable ones."""
+    from fedrsu.configtools import flatten
+
+    fa, fb = flatten(a), flatten(b)
+    keys = sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+    return [k for k in keys if not any(k == r or k.startswith(r if r.endswith(".") else r + ".") for r in RESUMABLE_CHANGES)]
 
 
 def in_process_executor(plan: ClientPlan, cfg: ExperimentConfig) -> InProcessExecutor:
@@ -72,15 +102,24 @@ class Experiment:
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> dict[str, Any]:
         """Everything a run needs to continue: server weights, optimizer and hook state, every
-        client's personal state. A deep copy, so the running experiment never mutates it."""
+        client's personal state, the RNG states, the metric history and the config it belongs
+        to. A deep copy, so the running experiment never mutates it."""
         s = self.state
         return copy.deepcopy({
+            "format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(),
             "round": s.round, "params": s.params, "optimizer": s.optimizer.state_dict(), "hook_state": s.hook_state,
             "broadcast": s.broadcast, "sim_clock_s": s.sim_clock_s, "clients": self.executor.get_client_states(),
-            "history": self.history,
+            "history": self.history, "rng": rng_state(),
         })
 
     def restore(self, ckpt: dict[str, Any]) -> None:
+        """Continue from ``ckpt``; raises :class:`CheckpointError` if it is another experiment's."""
+        if ckpt.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"checkpoint format {ckpt.get('format')} is not {CHECKPOINT_FORMAT}")
+        if "config" in ckpt:
+            diff = config_differences(ckpt["config"], self.cfg.to_dict())
+            if diff:
+                raise CheckpointError(f"checkpoint of round {ckpt['round']} belongs to another config; differing keys: {', '.join(diff[:10])}")
         s = self.state
         ckpt = copy.deepcopy(ckpt)
         s.round, s.params, s.hook_state, s.broadcast = ckpt["round"], ckpt["params"], ckpt["hook_state"], ckpt["broadcast"]
@@ -88,6 +127,8 @@ class Experiment:
         s.optimizer.load_state_dict(ckpt["optimizer"])
         self.executor.set_client_states(ckpt["clients"])
         self.history = list(ckpt.get("history", []))
+        if "rng" in ckpt:
+            set_rng_state(ckpt["rng"])
 
     def close(self) -> None:
         self.executor.close()

@@ -51,9 +51,13 @@ class RoundRecord:
     arrival_s: dict[str, float] = field(default_factory=dict)  # simulated finishing time per trained client
     sim_duration_s: float = 0.0
     sim_clock_s: float = 0.0  # simulated time at the end of this round
+    client_bytes_down: dict[str, int] = field(default_factory=dict)  # per trained client: weights + extras sent
+    client_bytes_up: dict[str, int] = field(default_factory=dict)  # per arrived client: its upload
 
     def metrics(self) -> dict[str, float]:
-        return {
+        per_client = {f"comm/client/{c}/bytes_{way}": float(n) for way, d in
+                      (("down", self.client_bytes_down), ("up", self.client_bytes_up)) for c, n in d.items()}
+        return {**per_client,
             "train/loss": self.loss, "train/chamfer": self.chamfer, "train/smoothness": self.smoothness,
             "participation/sampled": len(self.sampled), "participation/arrived": len(self.arrived),
             "participation/dropped": len(self.dropped), "participation/partial": len(self.partial),
@@ -117,4 +121,5 @@ def run_round(
         duration_s=time.perf_counter() - t0, partial=plan.partial,
         arrival_s={c: t for c, t in plan.arrival_s.items() if c in arrived},
         sim_duration_s=plan.duration_s, sim_clock_s=state.sim_clock_s,
+        client_bytes_down={c: down[c] for c in training}, client_bytes_up={u.client_id: u.nbytes for u in updates},
     )

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal, Mapping, get_args, get_type_hints
 
 import yaml
 
@@ -68,22 +68,47 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Self-supervised loss, paper Eq. (1)-(3)."""
+    """Self-supervised loss, paper Eq. (1)-(3); the variants are documented in :mod:`fedrsu.losses`.
 
-    chamfer: str = "paper"  # see fedrsu.losses.CHAMFER_VARIANTS
-    smoothness: str = "knn"  # see fedrsu.losses.SMOOTHNESS_VARIANTS
+    ``chamfer``/``smoothness`` "paper"/"knn" are the paper's equations; "reference" is the
+    FedRSU code's ``unsup_l1_seq`` (FlowStep3D's loss: L2 Chamfer both ways, L1 kNN +
+    ball-query smoothness with the ``ref_*`` settings); "pointpwc" is PointPWC-Net's.
+    """
+
+    chamfer: Literal["paper", "bidirectional", "reference", "pointpwc"] = "paper"
+    smoothness: Literal["knn", "reference", "pointpwc"] = "knn"
     beta_ch: float = 0.75
     beta_reg: float = 0.25
-    smooth_k: int = 8
-    smooth_radius: float | None = None
-    iteration_weights: tuple[float, ...] | None = None  # per unrolled prediction
+    beta_lap: float = 0.0  # PointPWC-Net's Laplacian (curvature) term; 0.3 in PointPWC-Net
+    smooth_k: int = 8  # Eq. (2) neighbours
+    smooth_radius: float | None = None  # Eq. (2): neighbours farther than this count as the point itself
+    static_weighting: Literal["static", "dynamic"] = "static"  # Chamfer weight s_a (paper) or 1 - s_a (reference code)
+    ref_knn_k: int = 48
+    ref_knn_radius: float = 0.5
+    ref_knn_weight: float = 3.0
+    ref_ball_k: int = 64
+    ref_ball_radius: float = 1.5
+    ref_ball_weight: float = 1.0
+    lap_k: int = 10
+    lap_interp_k: int = 5
+    iteration_weights: tuple[float, ...] | None = None  # per unrolled prediction; None: see losses.default_iteration_weights
     multimodal_clients: int = 0  # M: camera clients that weight Chamfer by static probability
 
     def __post_init__(self) -> None:
-        _positive("loss.beta_ch", self.beta_ch, allow_zero=True)
-        _positive("loss.beta_reg", self.beta_reg, allow_zero=True)
-        _positive("loss.smooth_k", self.smooth_k)
-        _positive("loss.multimodal_clients", self.multimodal_clients, allow_zero=True)
+        for name in ("chamfer", "smoothness", "static_weighting"):
+            allowed = get_args(get_type_hints(LossConfig)[name])
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"loss.{name}", f"must be one of {list(allowed)}, got {getattr(self, name)!r}")
+        for name in ("beta_ch", "beta_reg", "beta_lap", "ref_knn_weight", "ref_ball_weight", "multimodal_clients"):
+            _positive(f"loss.{name}", getattr(self, name), allow_zero=True)
+        for name in ("smooth_k", "smooth_radius", "ref_knn_k", "ref_knn_radius", "ref_ball_k", "ref_ball_radius",
+                     "lap_k", "lap_interp_k"):
+            _positive(f"loss.{name}", getattr(self, name))
+        if self.iteration_weights is not None:
+            if not self.iteration_weights:
+                raise ConfigError("loss.iteration_weights", "must be null or a non-empty list")
+            for i, w in enumerate(self.iteration_weights):
+                _positive(f"loss.iteration_weights[{i}]", w, allow_zero=True)
 
 
 @dataclass(frozen=True)

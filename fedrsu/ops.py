@@ -1,9 +1,25 @@
-"""Neighbour search and grouping on point clouds, CPU-first.
+"""Neighbour search, sampling, grouping and interpolation on batched point clouds.
 
-Neighbour *indices* come from open3d's nearest-neighbour search (no gradient); distances
-and features are then gathered in torch, so gradients are exact (min/top-k back-propagate
-only through the selected neighbour). Callers pass clouds already centred (the batching
-code centres every pair on its pc1 centroid), which keeps float32 distance maths precise.
+Indices come from open3d's KD-tree search (``open3d.core.nns``) on CPU tensors, or from
+a dense torch search on CUDA tensors, always without gradient. Distances and features
+are then gathered in torch, so gradients are exact: a min / top-k back-propagates only
+through the selected neighbour, exactly as through a dense distance matrix.
+
+The semantics follow the CUDA ops of the reference code (PointNet++ as used by
+FlowNet3D, Liu et al. CVPR 2019, FlowStep3D, Kittenplon et al. CVPR 2021, and FedRSU):
+
+- ``knn``: the k nearest reference points, nearest first.
+- ``ball_query``: the *first* k reference points in index order with squared distance
+  strictly below r^2, padded with the first hit, index 0 when there is none.
+- Sampling: one farthest-point ordering (deterministic, starting at index 0) or one
+  random ordering per cloud; deeper levels are its prefixes. Farthest-point sampling of
+  an FPS-ordered set returns that set's prefix, so this equals the nested FPS calls of
+  the published networks.
+- ``three_nn_interpolate``: inverse-distance weights 1/d over the 3 nearest, d clamped
+  at 1e-10 and the weights normalised.
+
+Float32 distance maths loses precision at LiDAR coordinates (~2e-4 m^2 at 40 m for the
+|a|^2+|b|^2-2ab trick); :func:`centre_clouds` moves a pair to its pc1 centroid first.
 """
 from __future__ import annotations
 
@@ -11,21 +27,53 @@ import numpy as np
 import open3d.core as o3c
 import torch
 
+SAMPLING_METHODS = ("fps", "random")
+_DENSE_CHUNK = 1 << 24  # query x reference entries per chunk of the dense search
+
 
 def _as_numpy(x: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(x.detach().to(torch.float32).cpu().numpy())
+
+
+def _check_clouds(name: str, query: torch.Tensor, ref: torch.Tensor) -> None:
+    if query.dim() != 3 or ref.dim() != 3 or query.shape[-1] != 3 or ref.shape[-1] != 3:
+        raise ValueError(f"{name}: expected (B, M, 3) and (B, N, 3) clouds, got {tuple(query.shape)} and {tuple(ref.shape)}")
+    if query.shape[0] != ref.shape[0]:
+        raise ValueError(f"{name}: batch sizes differ ({query.shape[0]} vs {ref.shape[0]})")
+
+
+def _dense_sq_dist(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Exact squared distances (B, M, N) computed from coordinate differences."""
+    return ((query.unsqueeze(2) - ref.unsqueeze(1)) ** 2).sum(-1)
+
+
+def _row_chunks(query: torch.Tensor, n_ref: int) -> list[slice]:
+    step = max(1, _DENSE_CHUNK // max(1, n_ref * query.shape[0]))
+    return [slice(s, s + step) for s in range(0, query.shape[1], step)]
+
+
+@torch.no_grad()
+def knn_dense(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+    """Brute-force :func:`knn` in torch (any device); the reference for tests and the GPU path."""
+    _check_clouds("knn", query, ref)
+    q, r = query.float(), ref.float()
+    parts = [_dense_sq_dist(q[:, s], r).topk(k, dim=-1, largest=False, sorted=True).indices for s in _row_chunks(q, r.shape[1])]
+    return torch.cat(parts, 1)
 
 
 @torch.no_grad()
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     """Indices (B, M, k) of the ``k`` nearest ``ref`` points of each ``query`` point, nearest first.
 
-    query: (B, M, 3); ref: (B, N, 3). ``k`` must be <= N.
+    query: (B, M, 3); ref: (B, N, 3); ``k`` must be <= N.
     """
+    _check_clouds("knn", query, ref)
     B, M, _ = query.shape
     N = ref.shape[1]
-    if k > N:
-        raise ValueError(f"knn: k={k} exceeds the {N} reference points")
+    if not 1 <= k <= N:
+        raise ValueError(f"knn: k={k} must be in 1..{N} (the number of reference points)")
+    if query.is_cuda:
+        return knn_dense(query, ref, k)
     out = np.empty((B, M, k), dtype=np.int64)
     for b in range(B):
         nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(_as_numpy(ref[b])))
@@ -35,12 +83,83 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def _first_k_per_row(rows: np.ndarray, cols: np.ndarray, n_rows: int, n_cols: int, k: int) -> np.ndarray:
+    """(n_rows, k) table of the ``k`` smallest ``cols`` of each row, padded with the row's first, 0 if empty."""
+    key = np.sort(rows.astype(np.int64) * n_cols + cols)
+    rows, cols = key // n_cols, key % n_cols
+    counts = np.bincount(rows, minlength=n_rows)
+    starts = np.cumsum(counts) - counts
+    pos = np.arange(len(key)) - starts[rows]
+    sel = pos < k
+    out = np.full((n_rows, k), -1, dtype=np.int64)
+    out[rows[sel], pos[sel]] = cols[sel]
+    first = np.where(counts > 0, out[:, 0], 0)
+    return np.where(out < 0, first[:, None], out)
+
+
+@torch.no_grad()
+def ball_query_dense(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """Brute-force :func:`ball_query` in torch (any device); the reference for tests and the GPU path."""
+    _check_clouds("ball_query", query, ref)
+    q, r = query.float(), ref.float()
+    N = r.shape[1]
+    ar = torch.arange(N, device=q.device)
+    parts = []
+    for s in _row_chunks(q, N):
+        cand = torch.where(_dense_sq_dist(q[:, s], r) < radius * radius, ar, N)
+        kk = min(k, N)
+        first_k = cand.topk(kk, dim=-1, largest=False, sorted=True).values
+        if kk < k:
+            first_k = torch.cat([first_k, first_k.new_full((*first_k.shape[:2], k - kk), N)], -1)
+        head = torch.where(first_k[..., :1] < N, first_k[..., :1], torch.zeros_like(first_k[..., :1]))
+        parts.append(torch.where(first_k < N, first_k, head))
+    return torch.cat(parts, 1)
+
+
+@torch.no_grad()
+def ball_query(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """Indices (B, M, k): the first ``k`` ``ref`` points (in index order) with d^2 < radius^2.
+
+    Slots beyond the hits repeat the first hit; a query without hits gets index 0 (the
+    PointNet++ CUDA kernel's behaviour). Candidates come from an open3d radius search and
+    are re-checked with the exact float32 difference formula, so the output equals
+    :func:`ball_query_dense`.
+    """
+    _check_clouds("ball_query", query, ref)
+    if radius <= 0 or k < 1:
+        raise ValueError(f"ball_query: radius must be > 0 and k >= 1, got radius={radius}, k={k}")
+    if query.is_cuda:
+        return ball_query_dense(query, ref, radius, k)
+    B, M, _ = query.shape
+    N = ref.shape[1]
+    r2 = np.float32(radius) * np.float32(radius)
+    out = np.empty((B, M, k), dtype=np.int64)
+    for b in range(B):
+        q, r = _as_numpy(query[b]), _as_numpy(ref[b])
+        nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(r))
+        search_r = float(radius) * (1 + 1e-5) + 1e-6
+        nns.fixed_radius_index(search_r)
+        idx, _, splits = nns.fixed_radius_search(o3c.Tensor(q), search_r, False)
+        cols = idx.numpy().astype(np.int64)
+        rows = np.repeat(np.arange(M), np.diff(splits.numpy()))
+        diff = q[rows] - r[cols]
+        keep = ((diff * diff).sum(1, dtype=np.float32)) < r2
+        out[b] = _first_k_per_row(rows[keep], cols[keep], M, N, k)
+    return torch.from_numpy(out)
+
+
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Gather rows of ``x`` (B, N, C) by ``idx`` (B, ...) -> (B, ..., C). Differentiable in ``x``."""
+    """Rows of ``x`` (B, N, C) at ``idx`` (B, ...) -> (B, ..., C). Differentiable in ``x``."""
     B, N, C = x.shape
     flat = idx.reshape(B, -1)
     out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, C))
     return out.reshape(*idx.shape, C)
+
+
+def group(xyz: torch.Tensor, centres: torch.Tensor, idx: torch.Tensor, feat: torch.Tensor | None = None) -> torch.Tensor:
+    """Grouped neighbourhoods (B, M, k, 3 [+C]): ``[xyz_j - centre_i, feat_j]`` for j in ``idx`` (B, M, k)."""
+    rel = gather(xyz, idx) - centres.unsqueeze(2)
+    return rel if feat is None else torch.cat([rel, gather(feat, idx)], -1)
 
 
 def nearest_distance(src: torch.Tensor, dst: torch.Tensor, squared: bool = True) -> torch.Tensor:
@@ -51,16 +170,105 @@ def nearest_distance(src: torch.Tensor, dst: torch.Tensor, squared: bool = True)
     return d2 if squared else torch.sqrt(d2 + 1e-12)
 
 
-def random_order(batch: int, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """One random ordering per cloud (B, N); nested sampling levels are its prefixes."""
-    return torch.stack([torch.randperm(n, generator=generator) for _ in range(batch)])
+def three_nn_weights(dst_xyz: torch.Tensor, src_xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Neighbours (B, D, 3) of ``dst_xyz`` in ``src_xyz`` and their normalised inverse-distance weights."""
+    k = min(3, src_xyz.shape[1])
+    idx = knn(dst_xyz, src_xyz, k)
+    d = torch.sqrt(((dst_xyz.unsqueeze(2) - gather(src_xyz, idx)) ** 2).sum(-1) + 1e-20).clamp_min(1e-10)
+    w = 1.0 / d
+    return idx, w / w.sum(-1, keepdim=True)
+
+
+def interpolate(src_feat: torch.Tensor, idx: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted sum (B, D, C) of ``src_feat`` (B, S, C) rows at ``idx`` (B, D, k) with ``weights`` (B, D, k)."""
+    return (gather(src_feat, idx) * weights.unsqueeze(-1)).sum(2)
 
 
 def three_nn_interpolate(dst_xyz: torch.Tensor, src_xyz: torch.Tensor, src_feat: torch.Tensor) -> torch.Tensor:
     """Inverse-distance interpolation of ``src_feat`` (B, S, C) at ``dst_xyz`` (B, D, 3) from 3 neighbours."""
-    k = min(3, src_xyz.shape[1])
-    idx = knn(dst_xyz, src_xyz, k)
-    d = torch.sqrt(((dst_xyz.unsqueeze(2) - gather(src_xyz, idx)) ** 2).sum(-1) + 1e-12).clamp_min(1e-10)
-    w = 1.0 / d
-    w = w / w.sum(-1, keepdim=True)
-    return (gather(src_feat, idx) * w.unsqueeze(-1)).sum(2)
+    return interpolate(src_feat, *three_nn_weights(dst_xyz, src_xyz))
+
+
+def _fps_numpy(xyz: np.ndarray, m: int) -> np.ndarray:
+    """FPS of every cloud at once on coordinate planes (3, B, N) with preallocated buffers."""
+    B, N, _ = xyz.shape
+    planes = np.ascontiguousarray(xyz.transpose(2, 0, 1))
+    out = np.zeros((B, m), dtype=np.int64)
+    dist = np.full((B, N), np.inf, dtype=np.float32)
+    d, t = np.empty((B, N), dtype=np.float32), np.empty((B, N), dtype=np.float32)
+    rows, far = np.arange(B), np.zeros(B, dtype=np.int64)
+    for i in range(1, m):
+        centre = planes[:, rows, far]  # (3, B)
+        np.subtract(planes[0], centre[0][:, None], out=d)
+        np.multiply(d, d, out=d)
+        for c in (1, 2):
+            np.subtract(planes[c], centre[c][:, None], out=t)
+            np.multiply(t, t, out=t)
+            d += t
+        np.minimum(dist, d, out=dist)
+        far = dist.argmax(1)
+        out[:, i] = far
+    return out
+
+
+@torch.no_grad()
+def farthest_point_order_torch(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """:func:`farthest_point_order` in torch ops (any device; the CUDA path)."""
+    B, N, _ = xyz.shape
+    x = xyz.detach().float()
+    out = torch.zeros(B, m, dtype=torch.long, device=x.device)
+    dist = torch.full((B, N), float("inf"), device=x.device)
+    flat, offset = x.reshape(B * N, 3), torch.arange(B, device=x.device) * N
+    far = torch.zeros(B, dtype=torch.long, device=x.device)
+    for i in range(1, m):
+        centre = flat.index_select(0, far + offset).unsqueeze(1)
+        torch.minimum(dist, ((x - centre) ** 2).sum(-1), out=dist)
+        far = dist.argmax(-1)
+        out[:, i] = far
+    return out
+
+
+@torch.no_grad()
+def farthest_point_order(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """Indices (B, m) of farthest-point sampling, starting at index 0 like the CUDA kernel.
+
+    Every prefix of the result is itself the FPS of that size, so nested levels are slices.
+    """
+    B, N, _ = xyz.shape
+    if not 1 <= m <= N:
+        raise ValueError(f"farthest_point_order: m={m} must be in 1..{N}")
+    if xyz.is_cuda:
+        return farthest_point_order_torch(xyz, m)
+    return torch.from_numpy(_fps_numpy(_as_numpy(xyz), m))
+
+
+def random_order(batch: int, n: int, generator: torch.Generator | None = None, m: int | None = None) -> torch.Tensor:
+    """One random ordering per cloud (B, m or n); nested sampling levels are its prefixes."""
+    m = n if m is None else m
+    return torch.stack([torch.randperm(n, generator=generator)[:m] for _ in range(batch)])
+
+
+_EVAL_SEED = 0x5F3D  # fixed generator for random sampling outside training: reproducible evaluation
+
+
+def sample_order(xyz: torch.Tensor, m: int, method: str = "fps", training: bool = True) -> torch.Tensor:
+    """Indices (B, m) of one sampling order per cloud: ``"fps"`` or ``"random"``.
+
+    ``"random"`` draws from torch's global RNG while training (seeded by the caller) and
+    from a fixed generator otherwise, so evaluation is reproducible.
+    """
+    if method == "fps":
+        return farthest_point_order(xyz, m)
+    if method == "random":
+        gen = None if training else torch.Generator().manual_seed(_EVAL_SEED)
+        return random_order(xyz.shape[0], xyz.shape[1], gen, m).to(xyz.device)
+    raise ValueError(f"unknown sampling method '{method}'; known: {', '.join(SAMPLING_METHODS)}")
+
+
+def centre_clouds(pc1: torch.Tensor, pc2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Shift each pair to the centroid of its pc1 (computed in float64): (pc1, pc2, centre (B, 1, 3)).
+
+    Flow is translation invariant, so it is unchanged; add ``centre`` back to recover positions.
+    """
+    centre = pc1.double().mean(1, keepdim=True)
+    return (pc1.double() - centre).to(pc1.dtype), (pc2.double() - centre).to(pc2.dtype), centre.to(pc1.dtype)

@@ -54,7 +54,7 @@ def test_local_never_uploads_and_keeps_personal_models():
     assert all(np.array_equal(init[k], v) for k, v in exp.state.params.items())  # no global model change
     personal = exp.executor.personal_params(list(exp.plan.population))
     assert len(personal) == 3 and all(p is not None for p in personal.values())
-    assert not np.allclose(personal[TINY_CLIENTS[0]]["head.3.weight"], personal[TINY_CLIENTS[1]]["head.3.weight"])
+    assert not np.allclose(personal[TINY_CLIENTS[0]]["head.1.weight"], personal[TINY_CLIENTS[1]]["head.1.weight"])
 
 
 def test_central_pools_all_training_data_in_one_client():

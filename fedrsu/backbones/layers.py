@@ -1,88 +1,193 @@
-"""PointNet++-style building blocks shared by the backbones (channel-last point features)."""
+"""PointNet++-style building blocks shared by the backbones (Qi et al., NeurIPS 2017).
+
+Point features are channel-last, (B, N, C); neighbourhoods are (B, M, k, C). A 1x1
+convolution of the published networks is a :class:`Dense` layer (a ``Linear`` over the
+channel axis, then optional BatchNorm over every point / neighbour, then activation), so
+parameter counts and the function computed match the Conv1d/Conv2d originals.
+
+:class:`NeighbourhoodMLP` evaluates the first layer of a grouped MLP per *point* and
+gathers the result: for input ``[xyz_j - c_i, f_j, g_i]`` the first linear map equals
+``W_s [xyz_j, f_j] + (b + W_g g_i - W_x c_i)``. This is exact (the layer is linear and
+BatchNorm sees the same values) and costs N instead of M*k rows.
+"""
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from fedrsu import ops
 
+LEAKY_SLOPE = 0.1  # PointPWC-Net's LeakyReLU rate
 
-class SharedMLP(nn.Module):
-    """Per-point(-per-neighbour) 1x1 convolutions with BatchNorm and ReLU."""
 
-    def __init__(self, in_ch: int, widths: list[int] | tuple[int, ...], dims: int = 2, last_act: bool = True):
+def _activate(x: torch.Tensor, act: str | None) -> torch.Tensor:
+    if act == "relu":
+        return F.relu(x, inplace=True)
+    if act == "leaky":
+        return F.leaky_relu(x, LEAKY_SLOPE, inplace=True)
+    if act is None:
+        return x
+    raise ValueError(f"unknown activation '{act}'")
+
+
+def norm_act(y: torch.Tensor, norm: nn.Module | None, act: str | None) -> torch.Tensor:
+    """BatchNorm over every row of channel-last ``y`` (..., C), then the activation."""
+    if norm is None:
+        return _activate(y, act)
+    shape = y.shape
+    return _activate(norm(y.reshape(-1, shape[-1])), act).view(shape)
+
+
+class Dense(nn.Module):
+    """A 1x1 convolution on channel-last features: Linear, optional BatchNorm, activation."""
+
+    def __init__(self, in_ch: int, out_ch: int, bias: bool = False, norm: bool = True, act: str | None = "relu"):
         super().__init__()
-        conv, bn = (nn.Conv2d, nn.BatchNorm2d) if dims == 2 else (nn.Conv1d, nn.BatchNorm1d)
-        layers: list[nn.Module] = []
-        for i, w in enumerate(widths):
-            layers.append(conv(in_ch, w, 1, bias=False))
-            layers.append(bn(w))
-            if last_act or i < len(widths) - 1:
-                layers.append(nn.ReLU(inplace=True))
-            in_ch = w
-        self.net = nn.Sequential(*layers)
-        self.out_ch = in_ch
+        self.linear = nn.Linear(in_ch, out_ch, bias=bias)
+        self.norm = nn.BatchNorm1d(out_ch) if norm else None
+        self.act = act
+        self.in_ch, self.out_ch = in_ch, out_ch
+
+    def post(self, y: torch.Tensor) -> torch.Tensor:
+        """Normalisation and activation of an already-computed linear output ``y`` (..., C)."""
+        return norm_act(y, self.norm, self.act)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        return self.post(self.linear(x))
 
 
-def group_and_pool(mlp: SharedMLP, centres: torch.Tensor, xyz: torch.Tensor, feat: torch.Tensor | None, idx: torch.Tensor) -> torch.Tensor:
-    """Group neighbours ``idx`` (B, M, k) of ``centres`` -> MLP on [dxyz, feat] -> max over k -> (B, M, C)."""
-    rel = ops.gather(xyz, idx) - centres.unsqueeze(2)
-    grouped = rel if feat is None else torch.cat([rel, ops.gather(feat, idx)], -1)
-    out = mlp(grouped.permute(0, 3, 1, 2))  # (B, C, M, k)
-    return out.max(-1).values.transpose(1, 2)
+class MLP(nn.Sequential):
+    """A stack of :class:`Dense` layers; ``last_act=False`` leaves the last one linear (+norm)."""
+
+    def __init__(self, in_ch: int, widths: Sequence[int], bias: bool = False, norm: bool = True, act: str | None = "relu",
+                 last_act: bool = True):
+        layers = []
+        for i, w in enumerate(widths):
+            layers.append(Dense(in_ch, w, bias=bias, norm=norm, act=act if (last_act or i < len(widths) - 1) else None))
+            in_ch = w
+        super().__init__(*layers)
+        self.out_ch = in_ch
+
+
+class NeighbourhoodMLP(nn.Module):
+    """Shared MLP over neighbourhoods ``[xyz_j - c_i, f_j (nbr_ch), g_i (ctr_ch)]``, pooled over j.
+
+    ``pool="max"`` returns (B, M, C) (PointNet++ set abstraction / FlowNet3D flow
+    embedding); ``pool=None`` returns the per-neighbour features (B, M, k, C). With no
+    widths the grouped input itself is pooled (FlowNet3D's set up-conv with ``mlp=[]``).
+    """
+
+    def __init__(self, nbr_ch: int, widths: Sequence[int], ctr_ch: int = 0, bias: bool = False, norm: bool = True,
+                 act: str | None = "relu", last_act: bool = True, pool: str | None = "max"):
+        super().__init__()
+        self.nbr_ch, self.ctr_ch, self.pool = nbr_ch, ctr_ch, pool
+        self.mlp = MLP(3 + nbr_ch + ctr_ch, widths, bias=bias, norm=norm, act=act, last_act=last_act)
+        self.out_ch = self.mlp.out_ch
+
+    def forward(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor, idx: torch.Tensor,
+                centre_feat: torch.Tensor | None = None) -> torch.Tensor:
+        layers = list(self.mlp)
+        if not layers:
+            grouped = ops.group(xyz, centres, idx, feat)
+            if centre_feat is not None:
+                grouped = torch.cat([grouped, centre_feat.unsqueeze(2).expand(-1, -1, idx.shape[-1], -1)], -1)
+        else:
+            first = layers.pop(0)
+            w = first.linear.weight
+            w_x, w_f, w_c = w.split([3, self.nbr_ch, self.ctr_ch], 1)
+            src = xyz if feat is None else torch.cat([xyz, feat], -1)
+            per_point = F.linear(src, w[:, : 3 + self.nbr_ch])
+            offset = -F.linear(centres, w_x)  # negated on the small tensor: the backward needs no negation
+            if centre_feat is not None:
+                offset = offset + F.linear(centre_feat, w_c)
+            if first.linear.bias is not None:
+                offset = offset + first.linear.bias
+            grouped = first.post(ops.gather(per_point, idx) + offset.unsqueeze(2))
+        for layer in layers:
+            grouped = layer(grouped)
+        if self.pool == "max":
+            return grouped.max(2).values
+        return grouped
+
+
+def level_sizes(n: int, spec: Sequence[int | float]) -> list[int]:
+    """Points per sampling level: ints are published counts, floats fractions of ``n``; nested, >= 1."""
+    sizes, prev = [], n
+    for s in spec:
+        m = int(s) if isinstance(s, int) else int(round(n * float(s)))
+        prev = max(1, min(prev, m))
+        sizes.append(prev)
+    return sizes
 
 
 class SetAbstraction(nn.Module):
-    """Sample ``npoint`` centres (a prefix of the input order), group ``k`` neighbours, MLP, max-pool."""
+    """PointNet++ set abstraction on given centres: group ``k`` neighbours, shared MLP, max-pool.
 
-    def __init__(self, fraction: float, k: int, in_ch: int, widths: list[int]):
+    ``radius=None`` groups by kNN (FlowStep3D); a radius uses the ball query (FlowNet3D).
+    Centres are usually a prefix of one sampling order (see :func:`fedrsu.ops.sample_order`).
+    """
+
+    def __init__(self, k: int, in_ch: int, widths: Sequence[int], radius: float | None = None, norm: bool = True,
+                 act: str | None = "relu"):
         super().__init__()
-        self.fraction, self.k = fraction, k
-        self.mlp = SharedMLP(in_ch + 3, widths)
+        self.k, self.radius = k, radius
+        self.mlp = NeighbourhoodMLP(in_ch, widths, norm=norm, act=act)
         self.out_ch = self.mlp.out_ch
 
-    def forward(self, xyz: torch.Tensor, feat: torch.Tensor | None, n_full: int) -> tuple[torch.Tensor, torch.Tensor]:
-        m = max(1, min(xyz.shape[1], int(round(n_full * self.fraction))))
-        centres = xyz[:, :m]
-        idx = ops.knn(centres, xyz, min(self.k, xyz.shape[1]))
-        return centres, group_and_pool(self.mlp, centres, xyz, feat, idx)
+    def neighbours(self, centres: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        k = min(self.k, xyz.shape[1])
+        if self.radius is None:
+            return ops.knn(centres, xyz, k)
+        return ops.ball_query(centres, xyz, self.radius, self.k)
+
+    def forward(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor, idx: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """Features (B, M, C) at ``centres`` (B, M, 3) pooled from ``xyz``/``feat`` (B, N, *)."""
+        if idx is None:
+            idx = self.neighbours(centres, xyz)
+        return self.mlp(xyz, feat, centres, idx)
 
 
 class FlowEmbedding(nn.Module):
-    """FlowNet3D flow embedding: kNN of pc1 points in pc2, MLP on [dxyz, f2, f1], max-pool."""
+    """FlowNet3D flow embedding: kNN of each pc1 point in pc2, MLP on ``[p2_j - p1_i, f2_j, f1_i]``, max.
 
-    def __init__(self, k: int, ch: int, widths: list[int]):
+    With ``radius`` set, neighbours farther than it are replaced by the nearest one
+    (FlowStep3D's local correlation, ``loc_flow_rad``).
+    """
+
+    def __init__(self, k: int, ch: int, widths: Sequence[int], radius: float | None = None):
         super().__init__()
-        self.k = k
-        self.mlp = SharedMLP(3 + 2 * ch, widths)
+        self.k, self.radius = k, radius
+        self.mlp = NeighbourhoodMLP(ch, widths, ctr_ch=ch)
         self.out_ch = self.mlp.out_ch
 
-    def forward(self, xyz1, feat1, xyz2, feat2) -> torch.Tensor:
+    def forward(self, xyz1: torch.Tensor, feat1: torch.Tensor, xyz2: torch.Tensor, feat2: torch.Tensor) -> torch.Tensor:
         idx = ops.knn(xyz1, xyz2, min(self.k, xyz2.shape[1]))
-        rel = ops.gather(xyz2, idx) - xyz1.unsqueeze(2)
-        f1 = feat1.unsqueeze(2).expand(-1, -1, idx.shape[-1], -1)
-        grouped = torch.cat([rel, ops.gather(feat2, idx), f1], -1)
-        return self.mlp(grouped.permute(0, 3, 1, 2)).max(-1).values.transpose(1, 2)
+        if self.radius is not None:
+            d = (ops.gather(xyz2, idx) - xyz1.unsqueeze(2)).norm(dim=-1)
+            idx = torch.where(d > self.radius, idx[..., :1], idx)
+        return self.mlp(xyz2, feat2, xyz1, idx, centre_feat=feat1)
 
 
-class SetUpConv(nn.Module):
-    """FlowNet3D set up-conv: group coarse features around fine points, MLP, max, concat skip, MLP."""
+class FeaturePropagation(nn.Module):
+    """PointNet++ feature propagation: 3-NN inverse-distance interpolation, concat skip, MLP."""
 
-    def __init__(self, k: int, coarse_ch: int, skip_ch: int, widths1: list[int], widths2: list[int]):
+    def __init__(self, in_ch: int, skip_ch: int, widths: Sequence[int], bias: bool = True):
         super().__init__()
-        self.k = k
-        self.mlp1 = SharedMLP(coarse_ch + 3, widths1) if widths1 else None
-        mid = self.mlp1.out_ch if self.mlp1 else coarse_ch + 3
-        self.mlp2 = SharedMLP(mid + skip_ch, widths2, dims=1)
-        self.out_ch = self.mlp2.out_ch
+        self.mlp = MLP(in_ch + skip_ch, widths, bias=bias)
+        self.out_ch = self.mlp.out_ch
 
-    def forward(self, fine_xyz, fine_feat, coarse_xyz, coarse_feat) -> torch.Tensor:
-        idx = ops.knn(fine_xyz, coarse_xyz, min(self.k, coarse_xyz.shape[1]))
-        rel = ops.gather(coarse_xyz, idx) - fine_xyz.unsqueeze(2)
-        grouped = torch.cat([rel, ops.gather(coarse_feat, idx)], -1).permute(0, 3, 1, 2)
-        pooled = (self.mlp1(grouped) if self.mlp1 else grouped).max(-1).values  # (B, C, M)
-        x = torch.cat([pooled, fine_feat.transpose(1, 2)], 1)
-        return self.mlp2(x).transpose(1, 2)
+    def forward(self, fine_xyz: torch.Tensor, coarse_xyz: torch.Tensor, coarse_feat: torch.Tensor,
+                skip: torch.Tensor | None = None) -> torch.Tensor:
+        x = ops.three_nn_interpolate(fine_xyz, coarse_xyz, coarse_feat)
+        if skip is not None:
+            x = torch.cat([x, skip], -1)
+        return self.mlp(x)
+
+
+def scaled(widths: Sequence[int], width: float, minimum: int = 4) -> list[int]:
+    """Channel widths multiplied by ``width`` (tiny presets), at least ``minimum``."""
+    return [max(minimum, int(round(w * width))) for w in widths]

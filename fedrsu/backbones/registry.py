@@ -15,18 +15,20 @@ class BackboneSpec:
     builder: Callable[..., nn.Module]
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)
     paper: str = ""
+    published_parameters: int | None = None  # the original implementation's count (its ``paper`` preset)
 
 
 _REGISTRY: dict[str, BackboneSpec] = {}
 
 
-def register_backbone(name: str, presets: dict[str, dict[str, Any]], paper: str = "") -> Callable:
+def register_backbone(name: str, presets: dict[str, dict[str, Any]], paper: str = "",
+                      published_parameters: int | None = None) -> Callable:
     """Class/function decorator registering a backbone builder and its presets."""
 
     def deco(builder: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
         if name in _REGISTRY:
             raise ValueError(f"backbone '{name}' is registered twice")
-        _REGISTRY[name] = BackboneSpec(name, builder, dict(presets), paper)
+        _REGISTRY[name] = BackboneSpec(name, builder, dict(presets), paper, published_parameters)
         return builder
 
     return deco
@@ -50,8 +52,8 @@ def build_backbone(name: str, preset: str = "tiny", **options: Any) -> nn.Module
     kwargs = {**spec.presets[preset], **options}
     try:
         return spec.builder(**kwargs)
-    except TypeError as exc:
-        raise ConfigError("model.options", f"backbone '{name}': {exc}") from exc
+    except (TypeError, ValueError) as exc:
+        raise ConfigError("model.options", f"backbone '{name}' (preset '{preset}'): {exc}") from exc
 
 
 def count_parameters(model: nn.Module) -> int:

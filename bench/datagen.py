@@ -17,17 +17,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fedrsu.data import lidar  # noqa: E402
-from fedrsu.data.camera import render  # noqa: E402
+from fedrsu.data import lidar, visibility  # noqa: E402
+from fedrsu.data.camera import camera_for, render, shade  # noqa: E402
 from fedrsu.data.catalog import ALL_CLIENT_IDS  # noqa: E402
 from fedrsu.data.generate import generate_many, jobs_for  # noqa: E402
 from fedrsu.data.optical_flow import dis_flow  # noqa: E402
-from fedrsu.data.scene import build_frame_scene  # noqa: E402
-from fedrsu.data.synthetic import SIZES, _Sequence, box_flow, synthesize_pairs  # noqa: E402
+from fedrsu.data.scene import ActorMeshes, build_frame_scene  # noqa: E402
+from fedrsu.data.synthetic import SIZES, _Sequence, box_flow, splits_for, synthesize_pairs  # noqa: E402
 
 
 def best_of(fn, repeat: int = 5) -> float:
@@ -40,47 +41,68 @@ def best_of(fn, repeat: int = 5) -> float:
 
 
 def components() -> dict[str, float]:
-    seq = _Sequence("dair_v2x/yizhuang02", "test", 0, 3, 0, SIZES["default"], 1)
-    scene = build_frame_scene(seq.world, seq.tracks, seq.meshes, 0)
-    sweep, image_rays = seq._frame_rays(0)
+    seq = _Sequence("dair_v2x/yizhuang02", "train", 0, 3, 0, SIZES["default"], 1)
+    static = build_frame_scene(seq.world, [], ActorMeshes.of([]), 0)
+    scene = build_frame_scene(seq.world, seq.tracks, seq.meshes, 1)
+    pose = seq.poses[0]
+    world_from_sensor = pose @ lidar.stored_from_sensor(seq.profile.mount)
+    spec = seq.profile.lidar
+    sweep = lidar.sweep_rays(spec, world_from_sensor)
+    base = lidar.object_distances(static, sweep)
     rng = np.random.default_rng(0)
-    t_lidar = best_of(lambda: lidar.scan(scene, sweep, seq.profile.lidar, rng))
+    t_lidar = best_of(lambda: lidar.scan(scene, sweep, spec, rng))
+    t_lidar_inc = best_of(lambda: lidar.scan(scene, sweep, spec, rng, distances=lidar.object_distances(
+        scene, sweep, base=base, candidates=visibility.lidar_candidates(spec, world_from_sensor, seq.tracks, 1))))
+    image_rays = seq.camera.rays(pose).reshape(-1, 6)
+    image_base = shade(static, image_rays, seq.camera.height)
     t_render = best_of(lambda: render(scene, seq.camera, image_rays, rng))
+    t_render_inc = best_of(lambda: render(scene, seq.camera, image_rays, rng, base=image_base,
+                                          pixels=visibility.camera_candidates(seq.camera, pose, seq.tracks, 1)))
     f1, f2 = seq.frame(0), seq.frame(1)
     t_dis = best_of(lambda: dis_flow(f1.image, f2.image))
-    t_gt = best_of(lambda: box_flow(f1.points, f2.points, f1.world_from_stored, f2.world_from_stored, seq.boxes(0, 1)))
-    full = seq.camera.scaled(4.0)  # Table 1 resolution, 1920 x 1280
-    img = render(scene, full, full.rays(seq.poses[0]).reshape(-1, 6), rng)[0]
+    boxes = seq.boxes(0, 1)
+    t_gt = best_of(lambda: box_flow(f1.points, f2.points, f1.world_from_stored, f2.world_from_stored, boxes))
+    full = camera_for(seq.profile)  # Table 1 resolution, 1920 x 1280
+    img = render(scene, full, full.rays(pose).reshape(-1, 6), rng)[0]
     shifted = np.roll(img, 3, axis=1)
     t_dis_full = best_of(lambda: dis_flow(img, shifted), repeat=3)
     t_dis_full_fast = best_of(lambda: dis_flow(img, shifted, "fast"), repeat=3)
-    rows = [("DAIR-V2X LiDAR sweep (ray cast + noise)", t_lidar, f"{len(sweep) / t_lidar / 1e6:.1f} M rays/s"),
-            (f"camera render {seq.camera.width}x{seq.camera.height}", t_render, f"{len(image_rays) / t_render / 1e6:.1f} M px/s"),
-            (f"DIS medium {seq.camera.width}x{seq.camera.height}", t_dis, ""),
+    w, h = seq.camera.width, seq.camera.height
+    rows = [("DAIR-V2X LiDAR sweep, full cast", t_lidar, f"{len(sweep) / t_lidar / 1e6:.1f} M rays/s"),
+            ("DAIR-V2X LiDAR sweep, re-cast near actors", t_lidar_inc, f"{t_lidar / t_lidar_inc:.1f}x faster, same points"),
+            (f"camera render {w}x{h}, full", t_render, f"{len(image_rays) / t_render / 1e6:.1f} M px/s"),
+            (f"camera render {w}x{h}, re-cast near actors", t_render_inc, f"{t_render / t_render_inc:.1f}x faster, same image"),
+            (f"DIS medium {w}x{h}", t_dis, ""),
             ("DIS medium 1920x1280", t_dis_full, ""),
             ("DIS fast 1920x1280", t_dis_full_fast, ""),
-            ("ground truth from boxes", t_gt, f"{len(f1.points)} points")]
+            ("ground truth from boxes", t_gt, f"{len(f1.points)} points, {len(boxes)} boxes")]
     print(f"{'component (one frame / pair, 1 thread)':44s} {'ms':>8s}")
     for name, t, extra in rows:
         print(f"{name:44s} {t * 1e3:8.1f}  {extra}")
-    return {"lidar_mrays_per_s": len(sweep) / t_lidar / 1e6, "render_ms": t_render * 1e3, "dis_ms": t_dis * 1e3,
+    return {"lidar_mrays_per_s": len(sweep) / t_lidar / 1e6, "lidar_recast_speedup": t_lidar / t_lidar_inc,
+            "render_recast_speedup": t_render / t_render_inc, "dis_ms": t_dis * 1e3,
             "dis_ms_1920x1280": t_dis_full * 1e3, "gt_ms": t_gt * 1e3}
 
 
-def per_client(n: int = 10) -> dict[str, float]:
-    print(f"\n{'client (default size, 1 process)':28s} {'ms/pair':>8s}")
-    out = {}
+def per_client(n: int = 10) -> float:
+    """CPU seconds per pair by client and split; returns the CPU seconds the default set needs."""
+    print(f"\n{'client (default size, 1 process)':28s} {'train CPU-ms/pair':>18s} {'test CPU-ms/pair':>17s}")
+    total = 0.0
     for cid in ALL_CLIENT_IDS:
-        t = time.perf_counter()
-        synthesize_pairs(cid, "test", n, size="default")  # labels computed for every client
-        out[cid] = (time.perf_counter() - t) / n
-        print(f"{cid:28s} {out[cid] * 1e3:8.0f}")
-    return out
+        row = []
+        for split, count in splits_for(cid, "default").items():
+            t = time.process_time()
+            synthesize_pairs(cid, split, n, size="default")
+            row.append((time.process_time() - t) / n)
+            total += row[-1] * count
+        print(f"{cid:28s} {row[0] * 1e3:18.0f} {row[1] * 1e3 if len(row) > 1 else float('nan'):17.0f}")
+    return total
 
 
 def timed_generation(jobs, workers: int) -> tuple[float, int]:
+    """Wall time in fresh worker processes (cold caches, as a real run), and the pairs made."""
     t = time.perf_counter()
-    results = generate_many(jobs, workers, skip_existing=False)
+    results = generate_many(jobs, workers, skip_existing=False, in_process=False)
     return time.perf_counter() - t, sum(r.job.n_pairs for r in results)
 
 
@@ -89,10 +111,11 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     cores = os.cpu_count() or 1
+    cv2.setNumThreads(1)  # as in the generation workers: one thread per process
     print(f"machine: {cores} cores, load average {os.getloadavg()[0]:.1f} at start\n")
     figures: dict[str, float] = {"bench": "datagen"}
     figures.update(components())
-    costs = per_client()
+    cpu_s = per_client()
     with tempfile.TemporaryDirectory() as tmp:
         subset = ["dair_v2x/yizhuang02", "lumpi/client0", "ips300/PC1", "campus/rsu1", "vehicle/yizhuang06", "lumpi/client3"]
         one, n_one = timed_generation(jobs_for(subset, "small", 0, Path(tmp) / "w1"), 1)
@@ -110,9 +133,8 @@ def main() -> None:
                   f"total {train_s + test_s:.1f} s, {size / 2**20:.0f} MiB of shards (goal: 21 x 200 in < 180 s)")
             figures.update(default_train_pairs=n_train, default_train_s=train_s, default_all_s=train_s + test_s,
                            pairs_per_s=(n_train + n_test) / (train_s + test_s))
-    est = sum(costs[c] * (200 + (40 if c.split("/")[0] in ("dair_v2x", "ips300", "campus") else 0)) for c in ALL_CLIENT_IDS)
-    figures["default_estimate_s_from_1_process"] = est / cores
-    print(f"estimate from the per-client table: {est:.0f} CPU-s for the default set = {est / cores:.0f} s on {cores} cores")
+    figures["default_cpu_s"] = cpu_s
+    print(f"from the per-client table: {cpu_s:.0f} CPU-s for the default set = {cpu_s / cores:.0f} s on {cores} idle cores")
     print(f"load average {os.getloadavg()[0]:.1f} at the end (other processes share these cores)")
     print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in figures.items()}))
 

@@ -114,41 +114,63 @@ def _sample(tex: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     flat = tex.reshape(-1)
     a0, b0 = np.floor(a), np.floor(b)
     fa, fb = (a - a0).astype(np.float32), (b - b0).astype(np.float32)
-    i0, j0 = a0.astype(np.int64) & (n - 1), b0.astype(np.int64) & (n - 1)
+    i0, j0 = a0.astype(np.int32) & (n - 1), b0.astype(np.int32) & (n - 1)
     i1, j1 = (i0 + 1) & (n - 1), (j0 + 1) & (n - 1)
-    top = flat[i0 * n + j0] * (1 - fb) + flat[i0 * n + j1] * fb
-    bottom = flat[i1 * n + j0] * (1 - fb) + flat[i1 * n + j1] * fb
-    return top * (1 - fa) + bottom * fa
+    r0, r1 = i0 * n, i1 * n
+    top = flat[r0 + j0] + (flat[r0 + j1] - flat[r0 + j0]) * fb
+    bottom = flat[r1 + j0] + (flat[r1 + j1] - flat[r1 + j0]) * fb
+    return top + (bottom - top) * fa
 
 
-def render(scene: FrameScene, camera: PinholeCamera, rays: np.ndarray, rng: np.random.Generator,
-           threads: int = 1, noise: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """A grey-level image (H, W) uint8 and its depth map (H, W) float32 (inf where sky).
-
-    ``rays`` are ``camera.rays(world_from_stored).reshape(-1, 6)`` (reusable for a fixed camera).
-    """
+def shade(scene: FrameScene, rays: np.ndarray, height: int, threads: int = 1,
+          pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free grey values and depths of ``rays`` (all pixels, or the flat indices ``pixels``)."""
+    rows = np.arange(len(rays)) // (len(rays) // height)
+    if pixels is not None:
+        rays, rows = rays[pixels], rows[pixels]
     hits = scene.cast(rays, threads, normals=True)
     value = np.empty(len(rays), np.float32)
     sky = hits.obj < 0
-    rows = np.arange(len(rays)) // camera.width
-    value[sky] = 0.85 - 0.2 * rows[sky] / camera.height  # sky gradient
+    value[sky] = 0.85 - 0.2 * rows[sky] / height  # sky gradient
     idx = np.nonzero(~sky)[0]
     obj, mat, normal = hits.obj[idx], hits.material[idx], hits.normal[idx]
     local = rays[idx, :3] + hits.t[idx, None] * rays[idx, 3:]  # world point; actors: into their box frame
     n_local = normal.copy()
     actor = np.nonzero(obj > 0)[0]
-    if len(actor):
-        rot = scene.object_rotation[obj[actor]]
-        local[actor] = np.einsum("nji,nj->ni", rot, local[actor] - scene.object_translation[obj[actor]])
-        n_local[actor] = np.einsum("nji,nj->ni", rot, normal[actor])
+    if len(actor):  # yaw-only boxes: rotate (x, y) by -yaw about the box centre
+        o = obj[actor]
+        c, s = np.cos(scene.object_yaw[o]), np.sin(scene.object_yaw[o])
+        d = local[actor] - scene.object_translation[o]
+        local[actor] = np.stack([c * d[:, 0] + s * d[:, 1], c * d[:, 1] - s * d[:, 0], d[:, 2]], 1)
+        nx, ny = normal[actor, 0], normal[actor, 1]
+        n_local[actor, 0], n_local[actor, 1] = c * nx + s * ny, c * ny - s * nx
     axis = np.argmax(np.abs(n_local), axis=1)  # tri-planar mapping: drop the normal's dominant axis
     first = np.where(axis == 0, local[:, 1], local[:, 0])
     second = np.where(axis == 2, local[:, 1], local[:, 2])
     texel = _TEXEL_M[mat]
     tex = _sample(texture(), first / texel, second / texel)
     albedo = np.where(obj > 0, scene.object_albedo[obj], _ALBEDO[mat])
-    shade = 0.45 + 0.55 * np.abs(normal[:, 0] * _LIGHT[0] + normal[:, 1] * _LIGHT[1] + normal[:, 2] * _LIGHT[2])
-    value[idx] = albedo * shade * (0.5 + tex)
+    lambert = 0.45 + 0.55 * np.abs(normal[:, 0] * _LIGHT[0] + normal[:, 1] * _LIGHT[1] + normal[:, 2] * _LIGHT[2])
+    value[idx] = albedo * lambert * (0.5 + tex)
+    return value, hits.t
+
+
+def render(scene: FrameScene, camera: PinholeCamera, rays: np.ndarray, rng: np.random.Generator,
+           threads: int = 1, noise: float = 1.0, base: tuple[np.ndarray, np.ndarray] | None = None,
+           pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A grey-level image (H, W) uint8 and its depth map (H, W) float32 (inf where sky).
+
+    ``rays`` are ``camera.rays(world_from_stored).reshape(-1, 6)`` (reusable for a fixed camera).
+    With ``base`` (:func:`shade` of the static world alone) only ``pixels`` (every pixel an actor
+    can cover, :mod:`fedrsu.data.visibility`) are cast and shaded again. Sensor noise of
+    ``noise`` grey levels is added.
+    """
+    if base is None:
+        value, depth = shade(scene, rays, camera.height, threads)
+    else:
+        value, depth = base[0].copy(), base[1].copy()
+        if len(pixels):
+            value[pixels], depth[pixels] = shade(scene, rays, camera.height, threads, pixels)
     value += rng.normal(0.0, noise / 255.0, len(value)).astype(np.float32)
     image = np.clip(value * 255.0, 0, 255).astype(np.uint8).reshape(camera.height, camera.width)
-    return image, hits.t.reshape(camera.height, camera.width)
+    return image, depth.reshape(camera.height, camera.width)

@@ -51,14 +51,40 @@ def sweep_rays(spec: LidarSpec, world_from_sensor: np.ndarray) -> np.ndarray:
     return rays
 
 
-def scan(scene: FrameScene, rays: np.ndarray, spec: LidarSpec, rng: np.random.Generator, threads: int = 1) -> np.ndarray:
+def object_distances(scene: FrameScene, rays: np.ndarray, threads: int = 1, base: np.ndarray | None = None,
+                     candidates: np.ndarray | None = None) -> np.ndarray:
+    """(n,) distance to each ray's first non-ground hit, inf where the ground or nothing comes first.
+
+    With ``base`` (the same rays' distances in the static world alone) only the ``candidates``
+    (every ray that can reach an actor, :mod:`fedrsu.data.visibility`) are cast again.
+    """
+    if base is None:
+        idx, t, _ = scene.cast_objects(rays, threads)
+        out = np.full(len(rays), np.inf, np.float32)
+        out[idx] = t
+        return out
+    out = base.copy()
+    if not len(candidates):
+        return out
+    out[candidates] = np.inf
+    idx, t, _ = scene.cast_objects(rays[candidates], threads)
+    out[candidates[idx]] = t
+    return out
+
+
+def scan(scene: FrameScene, rays: np.ndarray, spec: LidarSpec, rng: np.random.Generator, threads: int = 1,
+         distances: np.ndarray | None = None) -> np.ndarray:
     """World-frame returns (n, 3) of one sweep, ground returns excluded.
 
     Returns from the ground plane never clear :data:`GROUND_THRESHOLD` (their height error is
     the range noise times the beam's sine, a few cm), so they are dropped before noise is drawn;
     low returns from objects (wheels, feet) are removed by the threshold in :func:`remove_ground`.
+    ``distances`` may hold :func:`object_distances` of ``rays`` already.
     """
-    idx, t, _ = scene.cast_objects(rays, threads)
+    if distances is None:
+        distances = object_distances(scene, rays, threads)
+    idx = np.nonzero(np.isfinite(distances))[0]
+    t = distances[idx]
     keep = (t <= spec.range_m) & (rng.random(len(idx)) >= spec.dropout)
     idx = idx[keep]
     t = t[keep] + rng.normal(0.0, spec.range_accuracy_m, len(idx)).astype(np.float32)

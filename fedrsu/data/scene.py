@@ -58,7 +58,7 @@ class FrameScene:
     raycaster: o3d.t.geometry.RaycastingScene
     tri_object: np.ndarray  # (T,) 0 = static world, i + 1 = track i
     tri_material: np.ndarray  # (T,) world material id (actors: VEHICLE)
-    object_rotation: np.ndarray  # (O, 3, 3) world-from-object rotation (identity for the world)
+    object_yaw: np.ndarray  # (O,) world-from-object yaw (0 for the world)
     object_translation: np.ndarray  # (O, 3)
     object_albedo: np.ndarray  # (O,) grey level of each actor (the world uses material albedo)
 
@@ -108,7 +108,7 @@ def build_frame_scene(world: World, tracks: list[Track], meshes: ActorMeshes, k:
     scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
     tri_object = np.concatenate([np.zeros(len(wt), np.int32), meshes.tri_owner + 1])
     tri_material = np.concatenate([world.materials, np.full(len(meshes.triangles), VEHICLE, np.int8)])
-    object_rotation = np.concatenate([np.eye(3)[None], rot])
-    object_translation = np.concatenate([np.zeros((1, 3)), trans])
+    object_yaw = np.array([0.0] + [t.yaws[k] for t in tracks], np.float32)
+    object_translation = np.concatenate([np.zeros((1, 3)), trans]).astype(np.float32)
     albedo = np.concatenate([[0.0], [t.albedo for t in tracks]])
-    return FrameScene(scene, tri_object, tri_material, object_rotation, object_translation, albedo)
+    return FrameScene(scene, tri_object, tri_material, object_yaw, object_translation, albedo)

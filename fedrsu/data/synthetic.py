@@ -20,17 +20,18 @@ Everything is deterministic per (data seed, client, split, pair index).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any, Callable
 
 import numpy as np
 
-from fedrsu.data import lidar
-from fedrsu.data.camera import PinholeCamera, camera_for, render
+from fedrsu.data import lidar, visibility
+from fedrsu.data.camera import PinholeCamera, camera_for, render, shade
 from fedrsu.data.catalog import client_info
 from fedrsu.data.geometry import Box, apply, inverse, points_in_boxes
 from fedrsu.data.optical_flow import DEFAULT_ALPHA, dis_flow, point_static_probability
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.profiles import SensorProfile, sensor_profile
-from fedrsu.data.scene import ActorMeshes, build_frame_scene
+from fedrsu.data.scene import ActorMeshes, FrameScene, build_frame_scene
 from fedrsu.data.seeding import rng_for, stable_seed
 from fedrsu.data.traffic import DT, Region, Track, ego_footprint, ego_trajectory, simulate_traffic
 from fedrsu.data.world import CAR, World, build_world, site_index, world_key
@@ -125,7 +126,23 @@ def box_flow(pc1: np.ndarray, pc2: np.ndarray, world_from_1: np.ndarray, world_f
     return BoxLabels(flow.astype(np.float32), owner >= 0, tracked2, labels, owner)
 
 
-_RAYS: dict[tuple, tuple[np.ndarray, np.ndarray | None]] = {}
+@dataclass
+class _FixedView:
+    """A fixed sensor's rays and what they see of the static world alone (computed once per process)."""
+
+    rays: np.ndarray
+    static: Any  # LiDAR: object distances (n,); camera: noise-free (values, depths)
+
+
+_VIEWS: dict[tuple, _FixedView] = {}
+
+
+def _fixed_view(key: tuple, make: Callable[[], _FixedView]) -> _FixedView:
+    if key not in _VIEWS:
+        if len(_VIEWS) >= 8:
+            _VIEWS.clear()
+        _VIEWS[key] = make()
+    return _VIEWS[key]
 
 
 @dataclass
@@ -143,6 +160,8 @@ class _Sequence:
     def __init__(self, client_id: str, split: str, index: int, n_frames: int, seed: int, preset: SizePreset, threads: int):
         self.client_id, self.seed, self.preset, self.threads = client_id, seed, preset, threads
         self.key = (seed, client_id, split, index)
+        self.moving = client_info(client_id).vehicle
+        self.labelled = split != "train"  # self-supervised training splits carry no labels
         self.profile: SensorProfile = sensor_profile(client_id)
         if preset.azimuth_decimation > 1:
             lidar_spec = replace(self.profile.lidar, azimuth_step_deg=self.profile.lidar.azimuth_step_deg * preset.azimuth_decimation)
@@ -152,7 +171,7 @@ class _Sequence:
         spec = self.profile.lidar
         half_fov = np.pi if spec.hfov_deg >= 360 else np.deg2rad(spec.hfov_deg / 2 + 25)
         radius = min(spec.range_m, ACTOR_RADIUS) + 5.0
-        if client_info(client_id).vehicle:
+        if self.moving:
             xy, yaw, _ = ego_trajectory(rng, self.world, n_frames)
             self.poses = [lidar.world_from_stored(x, y, a) for (x, y), a in zip(xy, yaw)]
             region = Region(float(xy[0, 0]), float(xy[0, 1]), float(yaw[0]), radius, half_fov)
@@ -168,30 +187,49 @@ class _Sequence:
         with_camera = self.profile.camera is not None and split == "train"
         self.camera: PinholeCamera | None = camera_for(self.profile).scaled(preset.camera_scale) if with_camera else None
 
-    def _frame_rays(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """LiDAR and camera rays of frame ``k``; a static RSU's rays are computed once per process."""
-        moving = client_info(self.client_id).vehicle
-        key = (self.client_id, self.seed, self.preset.camera_scale, k if moving else -1)
-        if key not in _RAYS:
-            pose = self.poses[k]
-            sweep = lidar.sweep_rays(self.profile.lidar, pose @ lidar.stored_from_sensor(self.profile.mount))
-            image = self.camera.rays(pose).reshape(-1, 6) if self.camera is not None else None
-            if len(_RAYS) >= 4:
-                _RAYS.clear()
-            _RAYS[key] = (sweep, image)
-        return _RAYS[key]
+    def _static_scene(self) -> FrameScene:
+        return build_frame_scene(self.world, [], ActorMeshes.of([]), 0, self.threads)
+
+    def _lidar(self, scene: FrameScene, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rays of frame ``k`` and their object distances; a fixed RSU re-casts only rays near actors."""
+        spec = self.profile.lidar
+        world_from_sensor = self.poses[k] @ lidar.stored_from_sensor(self.profile.mount)
+        if self.moving:
+            rays = lidar.sweep_rays(spec, world_from_sensor)
+            return rays, lidar.object_distances(scene, rays, self.threads)
+
+        def make() -> _FixedView:
+            rays = lidar.sweep_rays(spec, world_from_sensor)
+            return _FixedView(rays, lidar.object_distances(self._static_scene(), rays, self.threads))
+
+        view = _fixed_view(("lidar", self.client_id, self.seed, spec), make)
+        candidates = visibility.lidar_candidates(spec, world_from_sensor, self.tracks, k)
+        return view.rays, lidar.object_distances(scene, view.rays, self.threads, view.static, candidates)
+
+    def _image(self, scene: FrameScene, k: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        camera, pose = self.camera, self.poses[k]
+        if self.moving:
+            return render(scene, camera, camera.rays(pose).reshape(-1, 6), rng, self.threads)
+
+        def make() -> _FixedView:
+            rays = camera.rays(pose).reshape(-1, 6)
+            return _FixedView(rays, shade(self._static_scene(), rays, camera.height, self.threads))
+
+        view = _fixed_view(("camera", self.client_id, self.seed, camera.width), make)
+        pixels = visibility.camera_candidates(camera, pose, self.tracks, k)
+        return render(scene, camera, view.rays, rng, self.threads, base=view.static, pixels=pixels)
 
     def frame(self, k: int) -> _Frame:
         scene = build_frame_scene(self.world, self.tracks, self.meshes, k, self.threads)
         rng = rng_for("frame", *self.key, k)
-        sweep, image_rays = self._frame_rays(k)
-        pts = lidar.scan(scene, sweep, self.profile.lidar, rng, self.threads)
+        sweep, distances = self._lidar(scene, k)
+        pts = lidar.scan(scene, sweep, self.profile.lidar, rng, self.threads, distances)
         pts = pts[lidar.remove_ground(pts)]  # world z == stored-frame z (ground plane z = 0)
         raw = len(pts)
         pts = pts[lidar.bound(raw, self.preset.max_points, rng)]
         frame = _Frame(apply(inverse(self.poses[k]), pts.astype(np.float64)).astype(np.float32), self.poses[k], raw)
         if self.camera is not None:
-            frame.image, frame.depth = render(scene, self.camera, image_rays, rng, self.threads)
+            frame.image, frame.depth = self._image(scene, k, rng)
         return frame
 
     def boxes(self, k1: int, k2: int) -> list[LabelledBox]:
@@ -202,13 +240,14 @@ class _Sequence:
     def pair(self, f1: _Frame, f2: _Frame, k: int, pair_id: str) -> ScenePair:
         if len(f1.points) == 0 or len(f2.points) == 0:
             raise RuntimeError(f"synthetic client '{self.client_id}' produced an empty frame (sequence {self.key}, frame {k})")
-        boxes = self.boxes(k, k + 1)
-        gt = box_flow(f1.points, f2.points, f1.world_from_stored, f2.world_from_stored, boxes)
-        pair = ScenePair(pair_id=pair_id, pc1=f1.points, pc2=f2.points, flow=gt.flow, tracked1=gt.tracked1,
-                         tracked2=gt.tracked2, labels1=gt.labels1,
+        pair = ScenePair(pair_id=pair_id, pc1=f1.points, pc2=f2.points,
                          meta={"client": self.client_id, "sequence": self.key[3], "frame": k, "raw_points": f1.raw_points})
-        visible = np.unique(gt.owner1[gt.owner1 >= 0])
-        pair.meta["objects"] = [int(sum(boxes[i].cls == c for i in visible)) for c in range(1, len(CLASS_NAMES))]
+        if self.labelled:
+            boxes = self.boxes(k, k + 1)
+            gt = box_flow(f1.points, f2.points, f1.world_from_stored, f2.world_from_stored, boxes)
+            pair.flow, pair.tracked1, pair.tracked2, pair.labels1 = gt.flow, gt.tracked1, gt.tracked2, gt.labels1
+            visible = np.unique(gt.owner1[gt.owner1 >= 0])
+            pair.meta["objects"] = [int(sum(boxes[i].cls == c for i in visible)) for c in range(1, len(CLASS_NAMES))]
         if self.camera is not None:
             flow_px = dis_flow(f1.image, f2.image)
             pair.static_prob, pair.static_valid = point_static_probability(
@@ -236,8 +275,4 @@ def synthesize_pairs(client_id: str, split: str, n_pairs: int, *, seed: int = 0,
             nxt = seq.frame(k + 1)
             out.append(seq.pair(prev, nxt, k, f"{split}-{start + k:06d}"))
             prev = nxt
-    if split == "train":  # self-supervised: no labels on training splits
-        for pair in out:
-            pair.flow = pair.tracked1 = pair.tracked2 = pair.labels1 = None
-            pair.meta.pop("objects", None)
     return out

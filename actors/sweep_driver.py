@@ -1,29 +1,41 @@
-"""The sweep driver: expand a grid, start/connect Ray, set up MLflow, run a Tune grid.
+"""The sweep driver: expand a grid, start/connect Ray, set up MLflow, run (or resume) a Tune grid.
 
 Runs on the machine that launched ``python -m fedrsu.sweep`` (or, under ``ray job
 submit``, on the head node). It validates every trial and its resources before the first
 actor starts, so configuration and capacity errors never become hangs.
+
+Each trial is one point of the expanded grid (exclusions applied), passed to Tune as an
+index plus its axis values, so the trainable sees ``config["fl.algorithm"]`` etc. and the
+trial's name says what it runs. Every trial reserves its server and client actors in its
+placement group; Tune starts a trial only once its whole group is placed, so concurrent
+trials never wait on each other's actors. A sweep writes ``fedrsu_sweep.json`` into its
+Tune experiment directory (grid, overrides, trial fingerprint, MLflow ids) so that
+``--resume`` continues the same Tune experiment and the same MLflow parent run.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import ray
 from ray import tune
 
-from fedrsu.grid import GridSpec, load_grid
-from fedrsu.configtools import to_dict
+from fedrsu.config import ConfigError
+from fedrsu.grid import GridSpec, fingerprint, load_grid, trial_config
 
-from actors.resources import derive_resources
-from actors.tracking import default_tracking_uri, prepare_experiment, start_parent_run
 from actors.launch import node_cpus, num_client_actors
+from actors.progress import SweepProgress
+from actors.resources import ResourceError, TrialResources, derive_resources
+from actors.tracking import default_tracking_uri, prepare_experiment, reopen_parent_run, start_parent_run
 from actors.trial import SWEEP_KEY, fedrsu_trial
 
 DEFAULT_OBJECT_STORE = 512 * 1024**2
+INDEX_KEY = "fedrsu_trial_index"
+STATE_FILE = "fedrsu_sweep.json"
 
 
 @dataclass
@@ -35,6 +47,38 @@ class SweepResult:
     num_trials: int
     errors: list[str]
     wall_s: float
+    path: str = ""  # the Tune experiment directory (what --resume continues)
+    interrupted: bool = False
+    finished: int = 0
+
+
+@dataclass
+class SweepState:
+    """What ``--resume`` needs to continue a sweep exactly: saved next to Tune's own state."""
+
+    grid_path: str
+    grid_name: str
+    preset: str | None
+    overrides: list[str]
+    fingerprint: str
+    trial_names: list[str]
+    tracking_uri: str
+    experiment_id: str
+    parent_run_id: str
+    node_cpus: list[float]
+    created: float = field(default_factory=time.time)
+
+    def save(self, exp_dir: Path) -> None:
+        exp_dir.mkdir(parents=True, exist_ok=True)
+        (exp_dir / STATE_FILE).write_text(json.dumps(asdict(self), indent=1))
+
+    @classmethod
+    def load(cls, exp_dir: Path) -> "SweepState":
+        path = Path(exp_dir) / STATE_FILE
+        try:
+            return cls(**json.loads(path.read_text()))
+        except (OSError, ValueError, TypeError) as exc:
+            raise ConfigError("--resume", f"{exp_dir} is not a fedrsu sweep directory (cannot read {path}: {exc})") from exc
 
 
 def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: int | None) -> bool:
@@ -49,79 +93,194 @@ def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: 
     return True
 
 
+def trial_plan(grid: GridSpec, cpus: list[float]) -> list[TrialResources]:
+    """Each trial's resources on this cluster (raises before anything starts if impossible)."""
+    return [derive_resources(t.config, num_client_actors(t.config), cpus) for t in grid.trials()]
+
+
 def plan_resources(grid: GridSpec, cpus: list[float]) -> list[dict[str, Any]]:
-    """Each trial's bundle list on this cluster (raises before anything starts if impossible)."""
     out = []
-    for t in grid.trials():
-        res = derive_resources(t.config, num_client_actors(t.config), cpus)
+    for t, res in zip(grid.trials(), trial_plan(grid, cpus)):
         out.append({"trial": t.name, "actors": res.num_clients + 1, "client_cpus": res.client_cpus,
-                    "server_cpus": res.server_cpus, "total_cpus": res.total_cpus, "bundles": res.bundles})
+                    "server_cpus": res.server_cpus, "total_cpus": res.total_cpus, "bundles": res.bundles,
+                    "concurrent": copies_that_fit(res.bundles[1:], cpus)})
     return out
+
+
+def copies_that_fit(bundles: list[dict[str, float]], cpus: list[float]) -> int:
+    """How many trials with these bundles the nodes hold at once (first fit, largest bundle first)."""
+    free = sorted(cpus, reverse=True)
+    order = sorted((b.get("CPU", 0.0) for b in bundles), reverse=True)
+    copies = 0
+    while copies < 10_000:
+        trial_free = list(free)
+        for need in order:
+            slot = next((i for i, f in enumerate(trial_free) if f + 1e-9 >= need), None)
+            if slot is None:
+                return copies
+            trial_free[slot] -= need
+        free, copies = trial_free, copies + 1
+    return copies
+
+
+def find_sweep(storage: Path, grid_name: str) -> Path:
+    """The most recently started sweep of ``grid_name`` under ``storage``."""
+    found = []
+    for state_file in storage.glob(f"*/{STATE_FILE}"):
+        try:
+            state = SweepState.load(state_file.parent)
+        except ConfigError:
+            continue
+        if state.grid_name == grid_name:
+            found.append((state.created, state_file.parent))
+    if not found:
+        raise ConfigError("--resume", f"no sweep of grid '{grid_name}' to resume under {storage} "
+                                      "(give its directory: --resume STORAGE/NAME, or --storage)")
+    return max(found)[1]
+
+
+def _point_sampler(points: list[dict[str, Any]], key: str):
+    return tune.sample_from(lambda config: points[config[INDEX_KEY]][key])
+
+
+def _trainable():
+    def resources(tune_cfg: dict[str, Any]) -> tune.PlacementGroupFactory:
+        sweep = tune_cfg[SWEEP_KEY]
+        cfg = trial_config(sweep["base"], {k: tune_cfg[k] for k in sweep["axes"]})
+        res = derive_resources(cfg, num_client_actors(cfg), sweep["node_cpus"])
+        return tune.PlacementGroupFactory(res.bundles, strategy=res.strategy)
+
+    return tune.with_resources(fedrsu_trial, resources)
+
+
+def _run_config(name: str, storage_path: str, callbacks: list, max_failures: int, verbose: int) -> tune.RunConfig:
+    return tune.RunConfig(name=name, storage_path=storage_path, verbose=verbose, callbacks=callbacks,
+                          failure_config=tune.FailureConfig(max_failures=max_failures),
+                          checkpoint_config=tune.CheckpointConfig(num_to_keep=2))
+
+
+def _new_tuner(grid: GridSpec, sweep: dict[str, Any], name: str, storage_path: str, max_concurrent: int | None,
+               max_failures: int, callbacks: list, verbose: int) -> tune.Tuner:
+    trials = grid.trials()
+    points = [t.axes for t in trials]
+    labels = [t.name for t in trials]
+    space: dict[str, Any] = {INDEX_KEY: tune.grid_search(list(range(len(trials)))), SWEEP_KEY: sweep}
+    for key in grid.axes:
+        space[key] = _point_sampler(points, key)
+    prefix = grid.name
+    return tune.Tuner(
+        _trainable(),
+        param_space=space,
+        tune_config=tune.TuneConfig(
+            max_concurrent_trials=max_concurrent,
+            trial_name_creator=lambda t: f"{prefix}-{t.config[INDEX_KEY]:03d}-{labels[t.config[INDEX_KEY]]}",
+            trial_dirname_creator=lambda t: f"{t.config[INDEX_KEY]:03d}_{t.trial_id}",
+        ),
+        run_config=_run_config(name, storage_path, callbacks, max_failures, verbose),
+    )
 
 
 def run_sweep(
     grid_path: str | Path,
     *,
-    overrides: list[str] | tuple[str, ...] = (),
+    overrides: list[str] | tuple[str, ...] | None = None,
+    preset: str | None = None,
     address: str | None = None,
     tracking_uri: str | None = None,
     storage: str | Path | None = None,
     project_dir: str | Path | None = None,
     max_concurrent: int | None = None,
+    max_failures: int = 1,
     num_cpus: int | None = None,
     object_store_memory: int | None = None,
-    verbose: int = 1,
+    resume: bool | str | Path = False,
+    progress_interval_s: float = 10.0,
+    verbose: int = 0,
 ) -> SweepResult:
+    """Run the grid (or, with ``resume``, continue its latest sweep or the sweep directory given).
+
+    A resumed sweep reuses the stored overrides and preset unless new ones are given; the
+    grid must still expand to the same trials (same fingerprint), else nothing runs.
+    """
     t0 = time.perf_counter()
-    grid = load_grid(grid_path, overrides)
     project = Path(project_dir or os.getcwd()).resolve()
-    tracking_uri = tracking_uri or default_tracking_uri(project)
-    storage_path = str(Path(storage).resolve()) if storage else str(project / "ray_results")
+    storage_path = Path(storage).resolve() if storage else project / "ray_results"
+    state: SweepState | None = None
+    if resume:
+        exp_dir = find_sweep(storage_path, load_grid(grid_path, overrides or (), preset).name) if resume is True else Path(resume).resolve()
+        state = SweepState.load(exp_dir)
+        grid = load_grid(grid_path, state.overrides if overrides is None else overrides, preset or state.preset)
+        if fingerprint(grid.trials()) != state.fingerprint:
+            raise ConfigError("--resume", f"grid {grid_path} (with overrides {list(grid.overrides)}) no longer expands to the "
+                                          f"trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
+        if tracking_uri and tracking_uri != state.tracking_uri:
+            raise ConfigError("--tracking-uri", f"the sweep in {exp_dir} tracks to {state.tracking_uri}, not {tracking_uri}")
+        tracking_uri = state.tracking_uri
+        storage_path, name = exp_dir.parent, exp_dir.name
+    else:
+        grid = load_grid(grid_path, overrides or (), preset)
+        tracking_uri = tracking_uri or default_tracking_uri(project)
+        name = f"{grid.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    trials = grid.trials()
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
     started = connect_ray(address, num_cpus, object_store_memory)
     try:
-        cpus = node_cpus()
-        plan_resources(grid, cpus)
-        exp_id = prepare_experiment(tracking_uri, grid.experiment, artifact_root=project / "mlartifacts")
-        trials = grid.trials()
-        parent = start_parent_run(tracking_uri, exp_id, f"sweep-{grid.name}-{time.strftime('%Y%m%d-%H%M%S')}",
-                                  tags={"grid": grid.name, **grid.tags, "num_trials": str(len(trials))},
-                                  params={"grid": grid.path, "overrides": list(overrides), "axes": grid.axes})
+        cpus = state.node_cpus if state else node_cpus()
+        trial_plan(grid, cpus)
+        if state is None:
+            exp_id = prepare_experiment(tracking_uri, grid.experiment, artifact_root=project / "mlartifacts")
+            parent = start_parent_run(
+                tracking_uri, exp_id, f"sweep-{name}",
+                tags={"grid": grid.name, **grid.tags, "num_trials": str(len(trials)),
+                      "preset": grid.preset.name if grid.preset else "none", "tune_path": str(storage_path / name)},
+                params={"grid": grid.path, "overrides": list(grid.overrides), "axes": grid.axes,
+                        "exclude": list(grid.exclude), "preset": grid.preset.name if grid.preset else "none"})
+            state = SweepState(grid_path=str(Path(grid_path).resolve()), grid_name=grid.name,
+                               preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
+                               fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
+                               tracking_uri=tracking_uri, experiment_id=exp_id, parent_run_id=parent, node_cpus=cpus)
+            state.save(storage_path / name)
+        else:
+            reopen_parent_run(tracking_uri, state.parent_run_id)
+        progress = SweepProgress(grid.name, [t.name for t in trials], [t.config.fl.rounds for t in trials], INDEX_KEY,
+                                 interval_s=progress_interval_s)
         sweep = {"axes": list(grid.axes), "base": grid.base, "grid": grid.name, "tracking_uri": tracking_uri,
-                 "experiment_id": exp_id, "parent_run_id": parent, "node_cpus": cpus}
-
-        def resources(tune_cfg: dict[str, Any]) -> tune.PlacementGroupFactory:
-            from fedrsu.grid import trial_config
-
-            cfg = trial_config(tune_cfg[SWEEP_KEY]["base"], {k: tune_cfg[k] for k in tune_cfg[SWEEP_KEY]["axes"]})
-            res = derive_resources(cfg, num_client_actors(cfg), tune_cfg[SWEEP_KEY]["node_cpus"])
-            return tune.PlacementGroupFactory(res.bundles, strategy="PACK")
-
-        param_space = {k: tune.grid_search(v) for k, v in grid.axes.items()}
-        param_space[SWEEP_KEY] = sweep
-        tuner = tune.Tuner(
-            tune.with_resources(fedrsu_trial, resources),
-            param_space=param_space,
-            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent),
-            run_config=tune.RunConfig(name=f"{grid.name}-{parent[:8]}", storage_path=storage_path, verbose=verbose),
-        )
+                 "experiment_id": state.experiment_id, "parent_run_id": state.parent_run_id, "node_cpus": cpus}
+        if resume:
+            tuner = tune.Tuner.restore(str(storage_path / name), _trainable(), resume_unfinished=True,
+                                       resume_errored=True, restart_errored=False)
+        else:
+            tuner = _new_tuner(grid, sweep, name, str(storage_path), max_concurrent, max_failures, [progress], verbose)
         results = tuner.fit()
         errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
+        finished = results.num_terminated
+        interrupted = finished + results.num_errors < len(trials)
         from mlflow.tracking import MlflowClient
 
-        MlflowClient(tracking_uri).set_terminated(parent, status="FAILED" if errors else "FINISHED")
-        return SweepResult(grid, tracking_uri, exp_id, parent, len(trials), errors, time.perf_counter() - t0)
+        status = "KILLED" if interrupted else ("FAILED" if errors else "FINISHED")
+        MlflowClient(tracking_uri).set_terminated(state.parent_run_id, status=status)
+        return SweepResult(grid, tracking_uri, state.experiment_id, state.parent_run_id, len(trials), errors,
+                           time.perf_counter() - t0, str(storage_path / name), interrupted, finished)
     finally:
         if started:
             ray.shutdown()
 
 
 def describe_dry_run(grid: GridSpec, cpus: list[float]) -> str:
-    lines = [f"grid '{grid.name}' ({grid.path}): {len(grid.trials())} trials on nodes with CPUs {cpus}"]
-    for t, r in zip(grid.trials(), plan_resources(grid, cpus)):
-        lines.append(f"  [{t.index:3d}] {t.name:<50} actors={r['actors']:<3} client_cpus={r['client_cpus']:<5g} "
-                     f"reserves {r['total_cpus']:g} CPU")
+    trials = grid.trials()
+    preset = f"preset '{grid.preset.name}' ({grid.preset.path})" if grid.preset else "no preset"
+    lines = [f"grid '{grid.name}' ({grid.path}), {preset}: {len(trials)} trials on nodes with CPUs {cpus}",
+             f"MLflow experiment '{grid.experiment}'; axes: " + ", ".join(f"{k} {v}" for k, v in grid.axes.items())]
+    if grid.exclude:
+        lines.append("excluded: " + "; ".join(", ".join(f"{k}={v}" for k, v in e.items()) for e in grid.exclude))
+    for t, r in zip(trials, plan_resources(grid, cpus)):
+        c = t.config
+        lines.append(f"  [{t.index:3d}] {t.name:<52} {c.model.backbone}/{c.model.preset} rounds={c.fl.rounds} "
+                     f"points={c.data.num_points} actors={r['actors']:<3} client_cpus={r['client_cpus']:<5g} "
+                     f"reserves {r['total_cpus']:g} CPU in {len(r['bundles']) - 1} bundles, {r['concurrent']} at once")
     return "\n".join(lines)
 
 
-__all__ = ["run_sweep", "SweepResult", "describe_dry_run", "plan_resources", "connect_ray", "to_dict"]
+__all__ = ["run_sweep", "SweepResult", "SweepState", "describe_dry_run", "plan_resources", "trial_plan",
+           "copies_that_fit", "connect_ray", "find_sweep", "ResourceError", "INDEX_KEY", "STATE_FILE"]

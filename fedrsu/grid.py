@@ -1,28 +1,42 @@
-"""Sweep grids: a YAML file naming a base config and axes whose cross product are trials.
+"""Sweep grids: a YAML file naming a scale preset, a base config and axes whose cross product are trials.
 
 ```yaml
-name: smoke
-experiment: fedrsu-smoke        # MLflow experiment (default: fedrsu-<name>)
+name: paper_gfl
+experiment: fedrsu-paper_gfl    # MLflow experiment (default: fedrsu-<name>)
+preset: paper                   # scale preset: sweeps/presets/paper.yaml (``--preset laptop`` switches it)
 base:                           # ExperimentConfig overrides shared by every trial
-  fl: {rounds: 3}
+  model: {backbone: flowstep3d}
 grid:                           # dotted config key -> values (full cross product)
   fl.algorithm: [fedavg, local, central]
   fl.participation: [1.0, 0.5]
+  seed: [0, 1, 2]
+exclude:                        # optional: drop the trials matching every key of an entry
+  - {fl.algorithm: central, fl.participation: 0.5}
 ```
-Every trial's config is built and validated before anything starts, so a typo in a grid
-fails in the driver with the key named, not hours later in a worker.
+
+A preset (``presets/<name>.yaml`` next to the grid file) holds the *scale* of a run (rounds,
+points, model size, batch, data size) under ``config:``; the grid's ``base`` holds what the
+experiment *is* (clients, backbone, loss). A key set in both is an error naming it, so
+switching ``--preset`` never silently keeps a value from the other scale. Precedence:
+preset < base < axes < ``--set`` overrides. Every trial's config is built and validated
+before anything starts, so a typo in a grid fails in the driver with the key named, not
+hours later in a worker.
 """
 from __future__ import annotations
 
+import hashlib
 import itertools
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 from fedrsu.config import ConfigError, ExperimentConfig, apply_overrides, config_from_dict, load_yaml, parse_override
-from fedrsu.configtools import deep_merge, set_dotted
+from fedrsu.configtools import deep_merge, flatten, set_dotted
 
-GRID_KEYS = {"name", "description", "experiment", "base", "grid", "tags"}
+GRID_KEYS = {"name", "description", "experiment", "preset", "base", "grid", "exclude", "tags"}
+PRESET_KEYS = {"description", "config"}
+PRESET_DIR = "presets"
 
 
 @dataclass(frozen=True)
@@ -34,30 +48,70 @@ class Trial:
 
 
 @dataclass(frozen=True)
+class Preset:
+    name: str
+    path: str
+    config: dict[str, Any]
+    description: str = ""
+
+
+@dataclass(frozen=True)
 class GridSpec:
     name: str
     experiment: str
-    base: dict[str, Any]
+    base: dict[str, Any]  # preset config + grid base + overrides, merged
     axes: dict[str, list[Any]]
     description: str = ""
     tags: dict[str, str] = field(default_factory=dict)
     path: str = ""
+    preset: Preset | None = None
+    exclude: tuple[dict[str, Any], ...] = ()
+    overrides: tuple[str, ...] = ()
 
     def trials(self) -> list[Trial]:
         return expand(self)
 
 
-def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> GridSpec:
-    """Read a grid file; ``overrides`` (``key=value``) apply to every trial's base config.
+def preset_path(name: str, grid_dir: str | Path) -> Path:
+    """``laptop`` -> ``<grid_dir>/presets/laptop.yaml``; a path ending in .yaml is taken as is."""
+    if name.endswith((".yaml", ".yml")):
+        return Path(name)
+    return Path(grid_dir) / PRESET_DIR / f"{name}.yaml"
 
-    An override whose key is a grid axis replaces that axis with the single value.
-    """
-    path = Path(path)
+
+def available_presets(grid_dir: str | Path) -> list[str]:
+    return sorted(p.stem for p in (Path(grid_dir) / PRESET_DIR).glob("*.yaml"))
+
+
+def load_preset(name: str, grid_dir: str | Path) -> Preset:
+    path = preset_path(name, grid_dir)
+    if not path.exists():
+        known = ", ".join(available_presets(grid_dir)) or "none"
+        raise ConfigError("preset", f"unknown preset '{name}' (no file {path}); known presets: {known}")
     data = load_yaml(path)
-    unknown = set(data) - GRID_KEYS
+    unknown = set(data) - PRESET_KEYS
     if unknown:
-        raise ConfigError(sorted(unknown)[0], f"unknown grid key in {path}; known: {', '.join(sorted(GRID_KEYS))}")
-    name = str(data.get("name") or path.stem)
+        raise ConfigError(sorted(unknown)[0], f"unknown preset key in {path}; known: {', '.join(sorted(PRESET_KEYS))}")
+    cfg = data.get("config") or {}
+    if not isinstance(cfg, Mapping):
+        raise ConfigError("config", f"{path}: must be a mapping of config sections")
+    try:
+        config_from_dict(cfg)
+    except ConfigError as exc:
+        err = ConfigError(exc.key, f"in preset {path}: {exc}")
+        raise err from exc
+    return Preset(name=path.stem, path=str(path), config=dict(cfg), description=str(data.get("description") or ""))
+
+
+def _check_preset_overlap(preset: Preset, base: Mapping[str, Any], path: Path) -> None:
+    owned = set(flatten(preset.config))
+    for key in flatten(base):
+        if key in owned or any(o.startswith(key + ".") for o in owned):
+            raise ConfigError(f"base.{key}", f"{path}: also set by preset '{preset.name}' ({preset.path}); the preset owns "
+                                             "the scale settings: remove it from the grid's base, make it an axis, or use --set")
+
+
+def _load_axes(data: Mapping[str, Any], path: Path) -> dict[str, list[Any]]:
     axes = data.get("grid") or {}
     if not isinstance(axes, Mapping):
         raise ConfigError("grid", f"{path}: must map config keys to lists of values")
@@ -65,9 +119,49 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
     for k, v in axes.items():
         if not v:
             raise ConfigError(f"grid.{k}", f"{path}: axis has no values")
+        if len({json.dumps(x, sort_keys=True, default=str) for x in v}) != len(v):
+            raise ConfigError(f"grid.{k}", f"{path}: axis lists a value twice: {v}")
+    return axes
+
+
+def _load_exclude(data: Mapping[str, Any], axes: Mapping[str, list[Any]], path: Path) -> tuple[dict[str, Any], ...]:
+    entries = data.get("exclude") or []
+    if not isinstance(entries, list):
+        raise ConfigError("exclude", f"{path}: must be a list of {{axis: value}} mappings")
+    out = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, Mapping) or not entry:
+            raise ConfigError(f"exclude[{i}]", f"{path}: must be a non-empty mapping of grid axes to values")
+        for k, v in entry.items():
+            if k not in axes:
+                raise ConfigError(f"exclude[{i}].{k}", f"{path}: not a grid axis; axes: {', '.join(axes)}")
+            if v not in axes[k]:
+                raise ConfigError(f"exclude[{i}].{k}", f"{path}: value {v!r} is not on the axis {axes[k]}")
+        out.append(dict(entry))
+    return tuple(out)
+
+
+def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), preset: str | None = None) -> GridSpec:
+    """Read a grid file; ``preset`` replaces the grid's ``preset:``; ``overrides`` (``key=value``)
+    apply to every trial. An override whose key is a grid axis replaces that axis with the single value.
+    """
+    path = Path(path)
+    data = load_yaml(path)
+    unknown = set(data) - GRID_KEYS
+    if unknown:
+        raise ConfigError(sorted(unknown)[0], f"unknown grid key in {path}; known: {', '.join(sorted(GRID_KEYS))}")
+    name = str(data.get("name") or path.stem)
+    axes = _load_axes(data, path)
+    exclude = _load_exclude(data, axes, path)
     base = data.get("base") or {}
     if not isinstance(base, Mapping):
         raise ConfigError("base", f"{path}: must be a mapping of config sections")
+    preset_name = preset or data.get("preset")
+    spec_preset = None
+    if preset_name:
+        spec_preset = load_preset(str(preset_name), path.parent)
+        _check_preset_overlap(spec_preset, base, path)
+        base = deep_merge(spec_preset.config, base)
     base_over = []
     for text in overrides:
         key, value = parse_override(text)
@@ -78,8 +172,10 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
     base = apply_overrides(base, base_over)
     tags = {str(k): str(v) for k, v in (data.get("tags") or {}).items()}
     spec = GridSpec(name=name, experiment=str(data.get("experiment") or f"fedrsu-{name}"), base=base, axes=axes,
-                    description=str(data.get("description") or ""), tags=tags, path=str(path))
-    expand(spec)  # validate every trial now
+                    description=str(data.get("description") or ""), tags=tags, path=str(path), preset=spec_preset,
+                    exclude=exclude, overrides=tuple(overrides))
+    if not expand(spec):  # validate every trial now
+        raise ConfigError("exclude", f"{path}: every trial of the grid is excluded")
     return spec
 
 
@@ -102,14 +198,27 @@ def check_names(cfg: ExperimentConfig) -> None:
 
 
 def _short(v: Any) -> str:
-    return f"{v:g}" if isinstance(v, float) else str(v).replace("/", "-")
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, Mapping):
+        return ",".join(f"{k}={_short(x)}" for k, x in v.items()) or "none"
+    if isinstance(v, (list, tuple)):
+        return "+".join(_short(x) for x in v) or "none"
+    return str(v).replace("/", "-")
+
+
+def _excluded(axes: Mapping[str, Any], exclude: tuple[dict[str, Any], ...]) -> bool:
+    return any(all(axes.get(k) == v for k, v in entry.items()) for entry in exclude)
 
 
 def expand(spec: GridSpec) -> list[Trial]:
     keys = list(spec.axes)
     trials = []
-    for i, values in enumerate(itertools.product(*(spec.axes[k] for k in keys))):
+    for values in itertools.product(*(spec.axes[k] for k in keys)):
         axes = dict(zip(keys, values))
+        if _excluded(axes, spec.exclude):
+            continue
+        i = len(trials)
         try:
             cfg = trial_config(spec.base, axes)
             check_names(cfg)
@@ -121,3 +230,9 @@ def expand(spec: GridSpec) -> list[Trial]:
         name = "_".join(f"{k.split('.')[-1]}={_short(v)}" for k, v in axes.items()) or "base"
         trials.append(Trial(index=i, name=name, axes=axes, config=cfg))
     return trials
+
+
+def fingerprint(trials: list[Trial]) -> str:
+    """A hash of every trial's name and full config: equal iff the grid expands to the same runs."""
+    blob = json.dumps([[t.name, t.config.to_dict()] for t in trials], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]

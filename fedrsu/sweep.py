@@ -7,22 +7,87 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
+
+EPILOG = """\
+examples:
+  python -m fedrsu.sweep --grid sweeps/smoke.yaml
+  python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset laptop --set seed=0 --dry-run
+  python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset laptop --resume     # after Ctrl+C
+  ray job submit --address http://127.0.0.1:8265 --working-dir . -- python -m fedrsu.sweep \\
+      --grid sweeps/paper_gfl.yaml --tracking-uri http://HEAD_IP:5000 --storage /shared/ray_results
+
+grid files live in sweeps/ (smoke, paper_gfl, paper_pfl, backbones, multimodal, vehicles); scale
+presets in sweeps/presets/ (smoke, laptop, paper). Interrupt a sweep with Ctrl+C (once: Tune saves
+its state) and rerun the same command with --resume: finished trials are skipped, unfinished ones
+continue from their last round checkpoint, and they log into the same MLflow runs.
+exit status: 0 all trials finished, 1 some trial failed, 2 bad grid/option/resources, 130 interrupted.
+"""
+
+
+def _cpu_list(text: str) -> list[float]:
+    try:
+        cpus = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated CPU counts per node, e.g. 64,64; got {text!r}") from None
+    if not cpus or min(cpus) <= 0:
+        raise argparse.ArgumentTypeError(f"expected positive CPU counts per node, got {text!r}")
+    return cpus
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m fedrsu.sweep", description=__doc__.splitlines()[0])
-    p.add_argument("--grid", required=True, help="grid file, e.g. sweeps/smoke.yaml")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key for every trial (repeatable), e.g. --set fl.rounds=5")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a new local Ray)")
-    p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite:///<project>/mlflow.db)")
-    p.add_argument("--storage", default=None, help="Ray Tune storage path (default: <project>/ray_results; shared path on clusters)")
-    p.add_argument("--project-dir", default=None, help="where the default MLflow store and results live (default: cwd)")
-    p.add_argument("--max-concurrent", type=int, default=None, help="at most this many trials at once")
-    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray started when no cluster is given")
-    p.add_argument("--dry-run", action="store_true", help="print the expanded trials and their resources, run nothing")
+    p = argparse.ArgumentParser(prog="python -m fedrsu.sweep", description=__doc__.splitlines()[0], epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("what to run")
+    g.add_argument("--grid", required=True, help="grid file, e.g. sweeps/smoke.yaml")
+    g.add_argument("--preset", default=None, metavar="NAME",
+                   help="scale preset replacing the grid's 'preset:' (sweeps/presets/NAME.yaml: smoke, laptop, paper) or a .yaml path")
+    g.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
+                   help="override a config key for every trial (repeatable; the value is YAML), e.g. --set fl.rounds=5; "
+                        "on a grid axis it replaces the axis, e.g. --set seed=0")
+    g.add_argument("--dry-run", action="store_true", help="print the expanded trials and the resources each reserves, run nothing")
+    g.add_argument("--cluster-cpus", type=_cpu_list, default=None, metavar="N,N,...",
+                   help="with --dry-run: plan for nodes with these CPU counts (default: --num-cpus or this machine)")
+    r = p.add_argument_group("where it runs")
+    r.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else a new local Ray)")
+    r.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray started when no cluster is given")
+    r.add_argument("--max-concurrent", type=int, default=None, metavar="N",
+                   help="at most N trials at once (default: as many as the cluster holds; each trial reserves all its actors)")
+    r.add_argument("--max-failures", type=int, default=1, metavar="N",
+                   help="restart a failed trial from its last checkpoint up to N times (default 1; -1 = forever)")
+    r.add_argument("--resume", nargs="?", const=True, default=False, metavar="SWEEP_DIR",
+                   help="continue the latest interrupted sweep of this grid (or the Tune directory given): finished trials "
+                        "are skipped, unfinished ones continue from their last checkpoint, no MLflow run is duplicated")
+    t = p.add_argument_group("where results go")
+    t.add_argument("--tracking-uri", default=None,
+                   help="MLflow tracking URI (default: sqlite:///<project>/mlflow.db; on a cluster http://HEAD_IP:5000)")
+    t.add_argument("--storage", default=None, metavar="PATH",
+                   help="Ray Tune storage (default: <project>/ray_results; a path all nodes share on clusters)")
+    t.add_argument("--project-dir", default=None, help="where the default MLflow store and results live (default: cwd)")
+    o = p.add_argument_group("output")
+    o.add_argument("--progress-interval", type=float, default=10.0, metavar="S",
+                   help="print trials done/running/pending and each running trial's round and metrics every S seconds (default 10)")
+    o.add_argument("--tune-verbose", type=int, choices=(0, 1, 2), default=0, help="Ray Tune's own output level (default 0)")
     return p
+
+
+def _dry_run(args, grid) -> str:
+    import os
+
+    from actors import sweep_driver
+
+    if args.cluster_cpus:
+        cpus = args.cluster_cpus
+    elif args.address:
+        import ray
+
+        from actors.launch import node_cpus
+
+        ray.init(address=args.address)
+        cpus = node_cpus()
+        ray.shutdown()
+    else:
+        cpus = [float(args.num_cpus or os.cpu_count() or 1)]
+    return sweep_driver.describe_dry_run(grid, cpus)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     from fedrsu.grid import load_grid
 
     try:
-        grid = load_grid(args.grid, args.overrides)
+        grid = load_grid(args.grid, args.overrides or (), args.preset)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -40,14 +105,13 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.dry_run:
-            import os
-
-            cpus = [float(args.num_cpus or os.cpu_count() or 1)]
-            print(sweep_driver.describe_dry_run(grid, cpus))
+            print(_dry_run(args, grid))
             return 0
         result = sweep_driver.run_sweep(
-            args.grid, overrides=args.overrides, address=args.address, tracking_uri=args.tracking_uri,
-            storage=args.storage, project_dir=args.project_dir, max_concurrent=args.max_concurrent, num_cpus=args.num_cpus,
+            args.grid, overrides=args.overrides, preset=args.preset, address=args.address,
+            tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
+            max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
+            resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
         )
     except (ConfigError, ResourceError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -56,10 +120,15 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     print(comparison_table(result.tracking_uri, result.parent_run_id))
-    print(f"\nsweep '{result.grid.name}': {result.num_trials} trials in {result.wall_s:.1f} s "
-          f"(MLflow experiment '{result.grid.experiment}', parent run {result.parent_run_id})")
+    print(f"\nsweep '{result.grid.name}': {result.finished}/{result.num_trials} trials finished in {result.wall_s:.1f} s "
+          f"(MLflow experiment '{result.grid.experiment}', parent run {result.parent_run_id}; Tune state {result.path})")
     uri = result.tracking_uri
     print(f"open the MLflow UI:  mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000")
+    print(f"build the report:    python -m dashboards.report --experiment {result.grid.experiment} --tracking-uri {uri} "
+          f"--out reports/{result.grid.name}")
+    if result.interrupted:
+        print(f"interrupted: rerun with --resume to continue ({result.path})", file=sys.stderr)
+        return 130
     if result.errors:
         print(f"{len(result.errors)} trial(s) failed:", file=sys.stderr)
         for e in result.errors:

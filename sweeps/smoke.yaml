@@ -3,16 +3,13 @@
 # Runs in a few minutes on a 2-core laptop: python -m fedrsu.sweep --grid sweeps/smoke.yaml
 name: smoke
 experiment: fedrsu-smoke
+preset: smoke
 base:
   data:
     source: synthetic
-    synthetic_size: smoke
     clients: [dair_v2x/yizhuang02, dair_v2x/yizhuang06, dair_v2x/yizhuang08, lumpi/client0, ips300/PC1]
     unseen_clients: [campus/rsu1]
-    num_points: 512
-  model: {backbone: flownet3d, preset: tiny}
-  train: {batch_size: 2, local_epochs: 1}
-  fl: {rounds: 3}
+  model: {backbone: flownet3d}
 grid:
   fl.algorithm: [fedavg, local, central]
   fl.participation: [1.0, 0.6]

@@ -1,0 +1,111 @@
+"""Terminal progress of a sweep: trials done / running / pending / failed, and each running
+trial's round and latest metrics, printed by a Tune callback in the driver process.
+
+Tune's own status table (``verbose=1``) lists Tune's bookkeeping columns every 30 s; this
+prints what an FL sweep needs, at a chosen interval and whenever a trial starts or ends.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+from ray import tune
+
+SHOWN_METRICS = ("train/loss", "seen/epe3d", "unseen/epe3d", "pfl/epe3d_mean")
+DONE, RUNNING, PENDING, FAILED = "TERMINATED", "RUNNING", "PENDING", "ERROR"
+
+
+@dataclass
+class TrialLine:
+    label: str
+    status: str
+    rounds: int
+    result: Mapping[str, Any] = field(default_factory=dict)
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def trial_line(t: TrialLine, metrics: Sequence[str] = SHOWN_METRICS) -> str:
+    r = t.result
+    parts = [f"round {int(r['round']) + 1}/{t.rounds}" if "round" in r else f"round -/{t.rounds}"]
+    parts += [f"{k} {_fmt(r[k])}" for k in metrics if k in r]
+    if "time/round_s" in r:
+        parts.append(f"{r['time/round_s']:.1f} s/round")
+    return f"  {t.label:<48} " + "  ".join(parts)
+
+
+def status_block(sweep: str, elapsed_s: float, lines: Sequence[TrialLine], metrics: Sequence[str] = SHOWN_METRICS) -> str:
+    """One progress report: the counts, then one line per running trial."""
+    count = {s: sum(1 for t in lines if t.status == s) for s in (DONE, RUNNING, FAILED)}
+    pending = len(lines) - sum(count.values())
+    h, rem = divmod(int(elapsed_s), 3600)
+    head = (f"[{sweep} {h:02d}:{rem // 60:02d}:{rem % 60:02d}] trials: {count[DONE]} done, {count[RUNNING]} running, "
+            f"{pending} pending, {count[FAILED]} failed (of {len(lines)})")
+    return "\n".join([head, *(trial_line(t, metrics) for t in lines if t.status == RUNNING)])
+
+
+class SweepProgress(tune.Callback):
+    """Prints :func:`status_block` every ``interval_s`` and on every trial start, end or error."""
+
+    def __init__(self, sweep: str, labels: Sequence[str], rounds: Sequence[int], index_key: str,
+                 interval_s: float = 10.0):
+        self.sweep, self.labels, self.rounds, self.index_key = sweep, list(labels), list(rounds), index_key
+        self.interval_s = interval_s
+        self._reset()
+
+    def _reset(self) -> None:
+        self._t0 = time.monotonic()
+        self._last = float("-inf")
+        self._results: dict[str, Mapping[str, Any]] = {}
+        self._dirty = True
+
+    def __getstate__(self) -> dict[str, Any]:  # pickled with the Tune experiment state; timers start afresh
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._reset()
+
+    def _label(self, trial) -> str:
+        i = trial.config.get(self.index_key)
+        return f"[{i}] {self.labels[i]}" if isinstance(i, int) and 0 <= i < len(self.labels) else trial.trial_id
+
+    def _print(self, text: str) -> None:
+        print(text, file=sys.stdout, flush=True)
+
+    def lines(self, trials) -> list[TrialLine]:
+        out = []
+        for t in trials:
+            i = t.config.get(self.index_key, 0)
+            out.append(TrialLine(self._label(t), t.status, self.rounds[i] if isinstance(i, int) and i < len(self.rounds) else 0,
+                                 self._results.get(t.trial_id, {})))
+        return out
+
+    def on_trial_start(self, iteration, trials, trial, **info):
+        self._dirty = True
+
+    def on_trial_result(self, iteration, trials, trial, result, **info):
+        self._results[trial.trial_id] = result
+
+    def on_trial_complete(self, iteration, trials, trial, **info):
+        r = self._results.get(trial.trial_id, {})
+        shown = "  ".join(f"{k} {_fmt(r[k])}" for k in SHOWN_METRICS if k in r)
+        self._print(f"done    {self._label(trial)}: {int(r.get('round', -1)) + 1} rounds  {shown}")
+        self._dirty = True
+
+    def on_trial_error(self, iteration, trials, trial, **info):
+        self._print(f"FAILED  {self._label(trial)} (see {getattr(trial, 'path', None) or trial.trial_id})")
+        self._dirty = True
+
+    def on_step_end(self, iteration, trials, **info):
+        now = time.monotonic()
+        if self._dirty or now - self._last >= self.interval_s:
+            self._print(status_block(self.sweep, now - self._t0, self.lines(trials)))
+            self._last, self._dirty = now, False
+
+    def on_experiment_end(self, trials, **info):
+        self._print(status_block(self.sweep, time.monotonic() - self._t0, self.lines(trials)))

@@ -1,0 +1,153 @@
+"""Grid files, scale presets and the resources every trial of every grid reserves (no Ray started)."""
+from pathlib import Path
+
+import pytest
+import yaml
+
+from fedrsu.config import ConfigError
+from fedrsu.data.catalog import DAIR_CLIENTS, SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
+from fedrsu.grid import available_presets, fingerprint, load_grid
+
+REPO = Path(__file__).resolve().parents[1]
+SWEEPS = REPO / "sweeps"
+GRIDS = sorted(p.stem for p in SWEEPS.glob("*.yaml"))
+LAPTOP, CLUSTER = [2.0], [64.0, 64.0, 32.0]
+
+
+def test_the_issue_grids_and_presets_exist():
+    assert {"smoke", "paper_gfl", "paper_pfl", "backbones", "multimodal", "vehicles"} <= set(GRIDS)
+    assert {"laptop", "paper", "smoke"} <= set(available_presets(SWEEPS))
+
+
+@pytest.mark.parametrize("name", GRIDS)
+@pytest.mark.parametrize("preset", [None, "laptop", "paper"])
+def test_every_grid_expands_and_every_trial_fits_laptop_and_cluster(name, preset):
+    from actors.launch import num_client_actors
+    from actors.sweep_driver import copies_that_fit
+    from actors.resources import derive_resources
+
+    grid = load_grid(SWEEPS / f"{name}.yaml", preset=preset)
+    trials = grid.trials()
+    assert trials and len({t.name for t in trials}) == len(trials)
+    assert [t.index for t in trials] == list(range(len(trials)))
+    for t in trials:
+        n = num_client_actors(t.config)
+        for cpus in (LAPTOP, CLUSTER):
+            res = derive_resources(t.config, n, cpus)
+            assert len(res.bundles) == n + 2  # empty head (the idle trial) + server + one per client actor
+            assert res.total_cpus <= sum(cpus) + 1e-9
+            assert copies_that_fit(res.bundles[1:], cpus) >= 1
+        if preset == "paper":
+            c = t.config
+            assert (c.fl.rounds, c.train.local_epochs, c.train.batch_size, c.train.lr, c.train.optimizer) == (50, 1.0, 32, 4e-4, "adam")
+            assert c.model.preset == "paper"
+        if preset == "laptop":
+            assert t.config.model.preset == "tiny" and t.config.fl.rounds <= 5 and t.config.data.num_points <= 512
+
+
+def test_paper_gfl_is_table3():
+    grid = load_grid(SWEEPS / "paper_gfl.yaml")
+    algos = ["central", "local", "fedavg", "fedavgm", "fedprox", "scaffold", "fednova", "fedadam"]
+    assert grid.axes["fl.algorithm"] == algos and grid.axes["fl.participation"] == [1.0, 0.5]
+    assert len(grid.axes["seed"]) >= 2  # mean +- std over seeds
+    trials = grid.trials()
+    assert len(trials) == (len(algos) * 2 - 2) * len(grid.axes["seed"])  # Central and Local run once (full)
+    assert not [t for t in trials if t.config.fl.algorithm in ("central", "local") and t.config.fl.participation < 1]
+    for t in trials:
+        assert t.config.data.clients == SEEN_RSU_CLIENTS and t.config.data.unseen_clients == UNSEEN_RSU_CLIENTS
+        assert t.config.model.backbone == "flowstep3d" and t.config.loss.multimodal_clients == 0
+
+
+def test_dair_grids_match_tables_5_to_8():
+    pfl = load_grid(SWEEPS / "paper_pfl.yaml").trials()
+    assert {t.config.fl.algorithm for t in pfl} == {"central", "local", "fedavg", "fedavg_ft", "fedprox", "fedprox_ft",
+                                                    "ditto", "fedper", "fedrep", "pfedme", "pfedgraph"}
+    mm = load_grid(SWEEPS / "multimodal.yaml").trials()
+    assert sorted({t.config.loss.multimodal_clients for t in mm}) == [0, 1, 3, 5, 7]
+    assert {t.config.loss.multimodal_clients for t in mm if t.config.fl.algorithm == "central"} == {0, 7}
+    veh = load_grid(SWEEPS / "vehicles.yaml").trials()
+    assert sorted({t.config.data.vehicle_clients for t in veh}) == [0, 1, 2, 3, 4]
+    assert {t.config.data.vehicle_clients for t in veh if t.config.fl.algorithm == "central"} == {0, 4}
+    bb = load_grid(SWEEPS / "backbones.yaml").trials()
+    assert {t.config.model.backbone for t in bb} == {"flowstep3d", "pointpwc", "flownet3d"}
+    assert {(t.config.fl.algorithm, t.config.loss.multimodal_clients) for t in bb} == {("fedavg", 7)}
+    for t in pfl + mm + veh + bb:
+        assert t.config.data.clients == DAIR_CLIENTS and t.config.data.unseen_clients == ()
+
+
+def test_smoke_grid_stays_small():
+    trials = load_grid(SWEEPS / "smoke.yaml").trials()
+    assert len(trials) == 6
+    for t in trials:
+        c = t.config
+        assert (c.model.preset, c.fl.rounds, c.data.num_points, c.data.synthetic_size) == ("tiny", 3, 512, "smoke")
+        assert len(c.data.clients) == 5
+
+
+def _write(tmp_path: Path, grid: dict, presets: dict | None = None) -> Path:
+    for name, body in (presets or {}).items():
+        (tmp_path / "presets").mkdir(exist_ok=True)
+        (tmp_path / "presets" / f"{name}.yaml").write_text(yaml.safe_dump(body))
+    path = tmp_path / "g.yaml"
+    path.write_text(yaml.safe_dump(grid))
+    return path
+
+
+BASE = {"data": {"clients": ["dair_v2x/yizhuang02", "ips300/PC1"], "unseen_clients": ["campus/rsu1"]}}
+SMALL = {"config": {"fl": {"rounds": 2}, "data": {"num_points": 128}, "model": {"preset": "tiny"}}}
+BIG = {"config": {"fl": {"rounds": 9}, "data": {"num_points": 1024}}}
+
+
+def test_precedence_preset_base_axes_overrides(tmp_path):
+    path = _write(tmp_path, {"name": "g", "preset": "small", "base": BASE,
+                             "grid": {"fl.algorithm": ["fedavg", "local"], "seed": [0, 1]}}, {"small": SMALL, "big": BIG})
+    grid = load_grid(path)
+    assert grid.preset.name == "small" and len(grid.trials()) == 4
+    assert {t.config.fl.rounds for t in grid.trials()} == {2}
+    big = load_grid(path, preset="big")
+    assert {(t.config.fl.rounds, t.config.data.num_points) for t in big.trials()} == {(9, 1024)}
+    over = load_grid(path, ["fl.rounds=3", "seed=1"])
+    assert [t.name for t in over.trials()] == ["algorithm=fedavg_seed=1", "algorithm=local_seed=1"]
+    assert {t.config.fl.rounds for t in over.trials()} == {3}
+    assert fingerprint(grid.trials()) == fingerprint(load_grid(path).trials())
+    assert fingerprint(grid.trials()) != fingerprint(over.trials())
+
+
+def test_preset_errors_name_the_key(tmp_path):
+    clash = _write(tmp_path, {"preset": "small", "base": {**BASE, "fl": {"rounds": 7}}, "grid": {"seed": [0]}}, {"small": SMALL})
+    with pytest.raises(ConfigError, match="also set by preset 'small'") as exc:
+        load_grid(clash)
+    assert exc.value.key == "base.fl.rounds"
+    missing = _write(tmp_path, {"preset": "huge", "base": BASE, "grid": {"seed": [0]}})
+    with pytest.raises(ConfigError, match="unknown preset 'huge'.*known presets: small"):
+        load_grid(missing)
+    _write(tmp_path, {}, {"typo": {"config": {"fl": {"roundz": 2}}}})
+    with pytest.raises(ConfigError, match="typo.yaml") as exc:
+        load_grid(_write(tmp_path, {"preset": "typo", "base": BASE, "grid": {"seed": [0]}}))
+    assert exc.value.key == "fl.roundz"
+
+
+def test_exclude_is_validated_and_applied(tmp_path):
+    axes = {"fl.algorithm": ["fedavg", "central"], "fl.participation": [1.0, 0.5]}
+    ok = _write(tmp_path, {"base": BASE, "grid": axes, "exclude": [{"fl.algorithm": "central", "fl.participation": 0.5}]})
+    assert [t.name for t in load_grid(ok).trials()] == [
+        "algorithm=fedavg_participation=1", "algorithm=fedavg_participation=0.5", "algorithm=central_participation=1"]
+    bad_key = _write(tmp_path, {"base": BASE, "grid": axes, "exclude": [{"seed": 0}]})
+    with pytest.raises(ConfigError, match="not a grid axis") as exc:
+        load_grid(bad_key)
+    assert exc.value.key == "exclude[0].seed"
+    bad_value = _write(tmp_path, {"base": BASE, "grid": axes, "exclude": [{"fl.algorithm": "centrall"}]})
+    with pytest.raises(ConfigError, match="not on the axis"):
+        load_grid(bad_value)
+    everything = _write(tmp_path, {"base": BASE, "grid": {"seed": [0]}, "exclude": [{"seed": 0}]})
+    with pytest.raises(ConfigError, match="every trial"):
+        load_grid(everything)
+
+
+def test_copies_that_fit_packs_bundles_into_nodes():
+    from actors.sweep_driver import copies_that_fit
+
+    assert copies_that_fit([{"CPU": 1.0}] * 4, [8.0]) == 2
+    assert copies_that_fit([{"CPU": 3.0}, {"CPU": 3.0}], [4.0, 4.0]) == 1  # 3 + 3 never share a 4-CPU node
+    assert copies_that_fit([{"CPU": 0.05}] + [{"CPU": 0.11}] * 17, [2.0]) == 1
+    assert copies_that_fit([{"CPU": 5.0}], [4.0]) == 0

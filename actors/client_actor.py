@@ -11,6 +11,8 @@ Fault handling lives here and in :mod:`actors.ray_executor`:
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import signal
 import time
@@ -29,6 +31,14 @@ CANCEL_POLL_S = 0.05
 
 class NotRestored(RuntimeError):
     """The actor was restarted after a failure and has not received its checkpointed state yet."""
+
+
+def release_memory() -> None:
+    """Hand freed training activations back to the OS (glibc keeps freed heap otherwise)."""
+    name = ctypes.util.find_library("c")
+    trim = getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    if trim is not None:
+        trim(0)
 
 
 def cancelled() -> bool:
@@ -57,14 +67,27 @@ def batch_gate(delay_s: float, crash: bool) -> Callable[[], bool]:
 @ray.remote
 class RSUClientActor:
     def __init__(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int):
+        self._configure(spec, cfg_dict, torch_threads)
+        self.restarts = int(ray.get_runtime_context().was_current_actor_reconstructed)
+        self.restored = not self.restarts  # a fresh actor's state is the run's initial state
+        # torch imports its compiler stack on the first optimizer (seconds): pay it at start-up,
+        # not inside the first round's deadline
+        torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+
+    def _configure(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int) -> None:
         torch.set_num_threads(torch_threads)
         cfg = config_from_dict(cfg_dict)
         self.client = RSUClient(spec, cfg)
         cid = spec.client_id
         self.delay_s = cfg.runtime.inject.delay_s.get(cid, 0.0)
         self.crash_rounds = set(cfg.runtime.inject.crash.get(cid, ()))
-        self.restarts = int(ray.get_runtime_context().was_current_actor_reconstructed)
-        self.restored = not self.restarts  # a fresh actor's state is the run's initial state
+
+    def reconfigure(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int) -> None:
+        """Become a fresh client of another run in this same process (actor reuse: no new
+        worker, no imports). A restart of this actor comes back as the original client, so the
+        executor that reuses it reconfigures it again before restoring its state."""
+        self._configure(spec, cfg_dict, torch_threads)
+        self.restored = True
 
     def _require_restored(self) -> None:
         if not self.restored:
@@ -90,10 +113,15 @@ class RSUClientActor:
         except BaseException:
             self.client.set_state(before)
             raise
+        finally:
+            release_memory()
 
     def evaluate(self, params, personal: bool):
         self._require_restored()
-        return self.client.evaluate(params, personal)
+        try:
+            return self.client.evaluate(params, personal)
+        finally:
+            release_memory()
 
     def personal_params(self):
         self._require_restored()

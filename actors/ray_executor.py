@@ -5,18 +5,21 @@ What can go wrong in a round, and what it costs (only that client's update, neve
 - the client's work raises: a failed client (its actor rolled its state back);
 - it misses ``runtime.round_timeout_s``: the task is cancelled (``ray.cancel``; the client's
   local loop sees ``is_canceled()`` before its next mini-batch) and the client is dropped as late;
-- its actor process dies: a failed client; Ray restarts the actor (``runtime.max_restarts``) and
-  this executor hands it the client state of the last checkpoint before it works again.
+- its actor process dies: a failed client; Ray restarts the actor (``runtime.max_restarts``) and,
+  before the client's next call, this executor waits for the restart (at most ``RESTART_WAIT_S``)
+  and hands it the client state of the last checkpoint. Calls to an actor that is still
+  restarting fail in Ray 2.60 (``ActorUnavailableError``), so the restore is a blocking step.
 
 The last checkpoint's client states are the ones :meth:`get_client_states` returned (the
 experiment checkpoints through it) or :meth:`set_client_states` loaded.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+import time
+from typing import Any, Callable, Iterable, Mapping
 
 import ray
-from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError, TaskCancelledError
+from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError, RayTaskError, TaskCancelledError
 
 from fedrsu.algorithm import Distribution
 from fedrsu.config import ExperimentConfig
@@ -26,6 +29,13 @@ from fedrsu.plan import ClientPlan
 from actors.client_actor import NotRestored, RSUClientActor
 from actors.placement import Placement
 
+RESTART_WAIT_S = 180.0  # how long a call waits for a dead client's actor to come back
+RESTART_POLL_S = 0.5
+
+
+class ClientStartError(RuntimeError):
+    """A client actor could not start (its data or model failed to load)."""
+
 
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
@@ -33,64 +43,126 @@ def _first_line(exc: BaseException) -> str:
 
 
 class RayExecutor:
+    """One :class:`~actors.client_actor.RSUClientActor` per client spec of ``plan``.
+
+    ``actors``: reuse running actors (e.g. of a finished run) instead of starting new
+    processes; they are reconfigured for this run and left running by :meth:`close`.
+    """
+
     def __init__(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                 placement: Placement | None = None):
+                 placement: Placement | None = None, actors: list[ray.actor.ActorHandle] | None = None):
         cfg_dict = cfg.to_dict()
         self.timeout_s = cfg.runtime.round_timeout_s
+        self.window = cfg.runtime.max_concurrent_fits
         self.actors: dict[str, ray.actor.ActorHandle] = {}
-        for i, spec in enumerate(plan.specs):
+        self._owned = actors is None
+        self._reconfigure: dict[str, tuple] = {}
+        if actors is not None:
+            if len(actors) < len(plan.specs):
+                raise ValueError(f"{len(actors)} actors to reuse for {len(plan.specs)} client specs")
+            self.actors = {s.client_id: a for s, a in zip(plan.specs, actors)}
+            self._reconfigure = {s.client_id: (s, cfg_dict, torch_threads) for s in plan.specs}
+        for i, spec in enumerate(plan.specs if actors is None else ()):
             opts: dict[str, Any] = {"num_cpus": client_cpus, "max_restarts": cfg.runtime.max_restarts, "max_task_retries": 0}
             if placement is not None:
                 opts["scheduling_strategy"] = placement.strategy(placement.client_bundles[i])
             self.actors[spec.client_id] = RSUClientActor.options(**opts).remote(spec, cfg_dict, torch_threads)
-        self.info: dict[str, dict[str, Any]] = {}
-        self.refresh_info()
         self.puts = 0  # ray.put calls of weights, for the one-put-per-round guarantee
         self.restores: list[str] = []  # clients handed their checkpointed state after a restart, in order
         self._last: tuple[Any, ray.ObjectRef] | None = None
         self._restore_point: dict[str, Any] = {}
+        self._recovering: set[str] = set()  # actors that died or restarted and still need their state
+        self.info: dict[str, dict[str, Any]] = {}
+        self._recovering.update(self._reconfigure)  # reused actors: reconfigure + initial state first
+        self._joining = set(self._reconfigure)  # their first "restore" is that, not a recovery
+        self.refresh_info()
+        if self._start_errors:
+            self.close()
+            raise ClientStartError(f"client actors failed to start: {self._start_errors}")
 
     def client_ids(self) -> list[str]:
         return list(self.actors)
 
     def refresh_info(self) -> dict[str, dict[str, Any]]:
         """Ask every actor where it runs (node, pid, restarted); dead ones keep their last answer."""
-        got = self._gather({cid: a.ready.remote() for cid, a in self.actors.items()})
+        got = self._call(self.actors, lambda c: self.actors[c].ready.remote())
         self.info.update({cid: v for cid, v in got.items() if not isinstance(v, ClientFailure)})
+        self._start_errors = {cid: v.reason for cid, v in got.items() if isinstance(v, ClientFailure)}
         return self.info
 
     # ------------------------------------------------------------------ faults
-    def _restore(self, cid: str) -> None:
-        """Queue the last checkpoint's state on a restarted actor; Ray runs it before later calls."""
-        self.actors[cid].set_state.remote(self._restore_point.get(cid))
-        self.restores.append(cid)
+    def _recover(self, client_ids: Iterable[str], wait_s: float = RESTART_WAIT_S) -> None:
+        """Wait for the restarted actors among ``client_ids`` and restore their checkpointed state.
+        An actor that is gone for good (restarts used up) stays failed."""
+        todo = [c for c in client_ids if c in self._recovering]
+        deadline = time.monotonic() + wait_s
+        while todo:
+            for c in todo:
+                if c in self._reconfigure:
+                    self.actors[c].reconfigure.remote(*self._reconfigure[c])
+            refs = {c: self.actors[c].set_state.remote(self._restore_point.get(c)) for c in todo}
+            ray.wait(list(refs.values()), num_returns=len(refs), timeout=max(0.0, deadline - time.monotonic()))
+            again = []
+            for c, ref in refs.items():
+                try:
+                    ray.get(ref, timeout=0)
+                    if c in self._joining:
+                        self._joining.discard(c)
+                    else:
+                        self.restores.append(c)
+                    self._recovering.discard(c)
+                except ActorDiedError:
+                    self._recovering.discard(c)  # permanently dead: every later call fails at once
+                except (RayActorError, GetTimeoutError):
+                    again.append(c)  # still restarting
+            if not again or time.monotonic() >= deadline:
+                return
+            time.sleep(RESTART_POLL_S)
+            todo = again
 
     def _failure(self, cid: str, exc: BaseException, late: bool = False) -> ClientFailure:
         if late:
             return ClientFailure(cid, f"late: no update within the {self.timeout_s:g} s round deadline (cancelled)")
         if isinstance(exc, RayActorError):
-            self._restore(cid)
+            self._recovering.add(cid)
             return ClientFailure(cid, f"actor died: {_first_line(exc)}")
         if isinstance(exc, RayTaskError) and isinstance(exc.cause, NotRestored):
-            self._restore(cid)
+            self._recovering.add(cid)
             return ClientFailure(cid, f"actor restarted: {_first_line(exc.cause)}")
         if isinstance(exc, TaskCancelledError):
             return ClientFailure(cid, "cancelled")
         cause = exc.cause if isinstance(exc, RayTaskError) and exc.cause is not None else exc
         return ClientFailure(cid, f"{type(cause).__name__}: {_first_line(cause)}")
 
-    def _gather(self, refs: Mapping[str, ray.ObjectRef], timeout_s: float | None = None) -> dict[str, Any]:
-        """Results by client; failures as :class:`ClientFailure`. Work still running after
-        ``timeout_s`` is cancelled and reported late."""
-        if not refs:
+    def _call(self, client_ids: Iterable[str], submit: Callable[[str], ray.ObjectRef],
+              timeout_s: float | None = None, window: int | None = None) -> dict[str, Any]:
+        """Recover restarted actors, submit one call per client (at most ``window`` in flight,
+        the next one as soon as one finishes), gather the results by client; failures as
+        :class:`ClientFailure`. Work not done after ``timeout_s`` is cancelled and reported late."""
+        queue = list(client_ids)
+        if not queue:
             return {}
-        _, pending = ray.wait(list(refs.values()), num_returns=len(refs), timeout=timeout_s)
-        late = set(pending)
-        for ref in late:
+        self._recover(queue)
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        limit = window or len(queue)
+        refs: dict[str, ray.ObjectRef] = {}
+        inflight: list[ray.ObjectRef] = []
+        while queue or inflight:
+            while queue and len(inflight) < limit:
+                cid = queue.pop(0)
+                refs[cid] = submit(cid)
+                inflight.append(refs[cid])
+            remaining = None if end is None else max(0.0, end - time.monotonic())
+            ready, inflight = ray.wait(inflight, num_returns=1 if queue else len(inflight), timeout=remaining)
+            if not ready and remaining is not None and time.monotonic() >= end:
+                break
+        late = set(inflight) | set(queue)
+        for ref in inflight:
             ray.cancel(ref)
         out: dict[str, Any] = {}
-        for cid, ref in refs.items():
-            if ref in late:
+        for cid in client_ids:
+            ref = refs.get(cid)
+            if ref is None or ref in late or cid in late:
                 out[cid] = self._failure(cid, GetTimeoutError(), late=True)
                 continue
             try:
@@ -101,7 +173,7 @@ class RayExecutor:
 
     # ------------------------------------------------------------------ executor protocol
     def planned_steps(self, client_ids: list[str]) -> dict[str, int]:
-        got = self._gather({cid: self.actors[cid].planned_steps.remote() for cid in client_ids})
+        got = self._call(client_ids, lambda c: self.actors[c].planned_steps.remote())
         return {cid: (0 if isinstance(v, ClientFailure) else int(v)) for cid, v in got.items()}
 
     def _weights_ref(self, params: Any) -> ray.ObjectRef | None:
@@ -118,35 +190,37 @@ class RayExecutor:
     def fit(self, round_idx: int, client_ids: list[str], distribution: Distribution, max_steps: Mapping[str, int | None]):
         shared = self._weights_ref(distribution.shared)
         extras = ray.put(dict(distribution.extras)) if distribution.extras else {}
-        refs = {}
-        for cid in client_ids:
+
+        def submit(cid: str) -> ray.ObjectRef:
             weights = self._weights_ref(distribution.per_client[cid]) if cid in distribution.per_client else shared
-            refs[cid] = self.actors[cid].fit.remote(round_idx, weights, extras, max_steps.get(cid))
-        got = self._gather(refs, self.timeout_s)
+            return self.actors[cid].fit.remote(round_idx, weights, extras, max_steps.get(cid))
+
+        got = self._call(client_ids, submit, self.timeout_s, self.window)
         return {cid: r for cid, r in got.items() if isinstance(r, (ClientUpdate, ClientFailure))}
 
     def evaluate(self, client_ids, params, personal):
         ref = self._weights_ref(params)
-        got = self._gather({cid: self.actors[cid].evaluate.remote(ref, personal) for cid in client_ids})
+        got = self._call(client_ids, lambda c: self.actors[c].evaluate.remote(ref, personal))
         return {cid: r for cid, r in got.items() if isinstance(r, (EvalResult, ClientFailure))}
 
     def personal_params(self, client_ids):
-        got = self._gather({cid: self.actors[cid].personal_params.remote() for cid in client_ids})
+        got = self._call(client_ids, lambda c: self.actors[c].personal_params.remote())
         return {cid: v for cid, v in got.items() if not isinstance(v, ClientFailure)}
 
     def get_client_states(self):
         """Every client's state; this becomes the restore point of restarted actors. A client
         whose actor cannot answer keeps its previous restore point (it lost what came after)."""
-        got = self._gather({cid: a.get_state.remote() for cid, a in self.actors.items()})
+        got = self._call(self.actors, lambda c: self.actors[c].get_state.remote())
         for cid, st in got.items():
             if not isinstance(st, ClientFailure):
                 self._restore_point[cid] = st
         return {cid: self._restore_point.get(cid) for cid in self.actors}
 
     def set_client_states(self, states) -> None:
-        refs = {cid: self.actors[cid].set_state.remote(st) for cid, st in states.items()}
         self._restore_point.update(states)
-        failed = {cid: f.reason for cid, f in self._gather(refs).items() if isinstance(f, ClientFailure)}
+        self._recovering -= set(states)  # the states being set are the restore
+        got = self._call(states, lambda c: self.actors[c].set_state.remote(states[c]))
+        failed = {cid: f.reason for cid, f in got.items() if isinstance(f, ClientFailure)}
         if failed:
             raise RuntimeError(f"could not restore client states: {failed}")
 
@@ -156,7 +230,9 @@ class RayExecutor:
         ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
 
     def close(self) -> None:
-        for a in self.actors.values():
-            ray.kill(a, no_restart=True)
+        """Kill the actors this executor started (reused ones keep running)."""
+        if self._owned:
+            for a in self.actors.values():
+                ray.kill(a, no_restart=True)
         self.actors.clear()
 

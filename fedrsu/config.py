@@ -185,6 +185,7 @@ class RuntimeConfig:
     round_timeout_s: float | None = None
     max_restarts: int = 3  # restarts of a dead client actor (it is restored from the last checkpoint)
     checkpoint_every: int = 1  # rounds between a trial's round checkpoints
+    max_concurrent_fits: int | None = None  # clients training at once (None: all sampled; fewer: less memory)
     inject: FaultInjection = field(default_factory=FaultInjection)
 
     def __post_init__(self) -> None:
@@ -194,6 +195,7 @@ class RuntimeConfig:
         _positive("runtime.round_timeout_s", self.round_timeout_s)
         _positive("runtime.max_restarts", self.max_restarts, allow_zero=True)
         _positive("runtime.checkpoint_every", self.checkpoint_every)
+        _positive("runtime.max_concurrent_fits", self.max_concurrent_fits)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,37 @@
+"""The FedAvg workload both harnesses of ``bench/vs_flower.py`` run, from fedrsu's model and data code.
+
+17 seen RSU clients of synthetic RSU-SF (smoke size: 6 training pairs each), FlowNet3D
+``tiny``, 512 points per cloud, batch 2 (3 local steps per round), Adam 4e-4, 5 rounds, every
+client every round, one torch thread per client. Importable without Ray (the Flower venv).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROUNDS = 5
+
+
+def workload_config():
+    from fedrsu.config import config_from_dict
+    from fedrsu.data.catalog import SEEN_RSU_CLIENTS
+
+    return config_from_dict({
+        "data": {"clients": list(SEEN_RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
+        "model": {"backbone": "flownet3d", "preset": "tiny"}, "train": {"batch_size": 2},
+        "fl": {"algorithm": "fedavg", "rounds": ROUNDS, "eval_every": 1000}, "runtime": {"torch_threads": 1},
+    })
+
+
+def save_result(path: str | Path, params: dict[str, np.ndarray], report: dict) -> None:
+    """Final global weights (``.npz``) and the timing report (``.json`` next to it)."""
+    path = Path(path)
+    np.savez(path.with_suffix(".npz"), **params)
+    path.with_suffix(".json").write_text(json.dumps(report, indent=1))
+
+
+def now() -> float:
+    return time.time()

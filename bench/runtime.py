@@ -1,0 +1,186 @@
+"""Ray runtime costs, measured side by side in one run on this machine.
+
+1. Orchestration efficiency: one FedAvg round with 17 client actors (FlowNet3D tiny) against
+   the ideal: the clients' own training time (each measured in this process, 1 torch thread)
+   spread over the cores, plus the aggregation measured in process. Also with at most
+   ``cores`` clients training at once (``runtime.max_concurrent_fits``), on the same actors.
+2. Start-up of 21 client actors (FlowStep3D ``paper`` preset), fresh and reused.
+3. Memory of those 21 actors: resident (RSS), proportional (PSS: shared library pages split
+   between processes) and private (USS) per actor and in total, idle after start-up, peak
+   during one training round, and idle after it.
+
+    python bench/runtime.py            # about 5-10 minutes on 2 cores
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+CORES = os.cpu_count() or 1
+MiB = 1024**2
+
+
+def proc_memory(pid: int) -> dict[str, float]:
+    """RSS, PSS, USS and peak RSS of one process in MiB (from /proc)."""
+    out = {}
+    with open(f"/proc/{pid}/smaps_rollup") as fh:
+        fields = {line.split(":")[0]: int(line.split()[1]) for line in fh if line.split()[1:2] and line.split()[1].isdigit()}
+    out["rss"], out["pss"] = fields["Rss"] / 1024, fields["Pss"] / 1024
+    out["uss"] = (fields["Private_Clean"] + fields["Private_Dirty"]) / 1024
+    with open(f"/proc/{pid}/status") as fh:
+        out["peak_rss"] = next(int(line.split()[1]) for line in fh if line.startswith("VmHWM")) / 1024
+    return out
+
+
+def memory_table(pids: list[int]) -> dict[str, float]:
+    per = [proc_memory(p) for p in pids]
+    return {f"{k}_{agg}": fn([m[k] for m in per]) for k in ("rss", "pss", "uss", "peak_rss")
+            for agg, fn in (("total", sum), ("mean", statistics.mean), ("max", max))}
+
+
+def efficiency_config(**runtime):
+    from fedrsu.config import config_from_dict
+    from fedrsu.data.catalog import SEEN_RSU_CLIENTS
+
+    return config_from_dict({
+        "data": {"clients": list(SEEN_RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
+        "model": {"backbone": "flownet3d", "preset": "tiny"}, "train": {"batch_size": 2},
+        "fl": {"algorithm": "fedavg", "rounds": 3, "eval_every": 1000}, "runtime": {"torch_threads": 1, **runtime},
+    })
+
+
+def ideal_round(cfg) -> dict[str, float]:
+    """Every client's own training time in this process, spread over the cores, plus aggregation."""
+    import torch
+
+    from fedrsu.algorithm import build_algorithm
+    from fedrsu.client import RSUClient, build_model, initial_params
+    from fedrsu.params import trainable_keys
+    from fedrsu.plan import plan_clients
+    from fedrsu.server_opt import ServerOptimizer
+
+    torch.set_num_threads(1)
+    algo = build_algorithm("fedavg")
+    params = initial_params(cfg)
+    clients = [RSUClient(s, cfg, algo) for s in plan_clients(cfg, algo).specs]
+    for c in clients:
+        c.fit(0, params, {})  # warm: first-call costs are not training time
+    times, updates = [], []
+    for c in clients:
+        t0 = time.perf_counter()
+        updates.append(c.fit(1, params, {}))
+        times.append(time.perf_counter() - t0)
+    opt = ServerOptimizer(algo.server_opt, params, set(trainable_keys(build_model(cfg))))
+    t0 = time.perf_counter()
+    opt.step(params, algo.aggregate(updates, params, frozenset(opt.keys)))
+    agg = time.perf_counter() - t0
+    return {"client_train_s_sum": sum(times), "client_train_s_max": max(times), "aggregate_s": agg,
+            "ideal_round_s": max(sum(times) / CORES, max(times)) + agg, "clients": len(clients)}
+
+
+def ray_rounds(exp, rounds: int) -> list[float]:
+    """Round-loop times (sampling, training, aggregation; no evaluation) after a warm round."""
+    exp.step()
+    out = []
+    for _ in range(rounds):
+        exp.step()
+        out.append(exp.last_record.duration_s)
+    return out
+
+
+def efficiency() -> dict[str, float]:
+    from actors.launch import local_server
+
+    cfg = efficiency_config()
+    ideal = ideal_round(cfg)
+    with local_server(cfg) as exp:
+        all_at_once = ray_rounds(exp, 2)
+        actors = list(exp.executor.actors.values())
+        cfg2 = efficiency_config(max_concurrent_fits=CORES)
+        with local_server(cfg2, actors=actors) as exp2:
+            windowed = ray_rounds(exp2, 2)
+        train_in_actors = exp.history[-1]
+    return {**ideal, "ray_round_s": min(all_at_once), "ray_round_window_s": min(windowed),
+            "ray_rounds_s": all_at_once, "ray_rounds_window_s": windowed, "last_train_loss": train_in_actors["train/loss"]}
+
+
+def memory_config(**runtime):
+    from fedrsu.config import config_from_dict
+    from fedrsu.data.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
+
+    return config_from_dict({
+        "data": {"clients": list(SEEN_RSU_CLIENTS), "unseen_clients": list(UNSEEN_RSU_CLIENTS), "num_points": 1024},
+        "model": {"backbone": "flowstep3d", "preset": "paper"}, "train": {"batch_size": 2, "max_local_steps": 1},
+        "fl": {"algorithm": "fedavg", "rounds": 1, "eval_every": 1000}, "runtime": {"torch_threads": 1, **runtime},
+    })
+
+
+def startup_and_memory() -> dict[str, float]:
+    from actors.launch import local_server
+    from fedrsu.round import run_round
+
+    cfg = memory_config(max_concurrent_fits=CORES)
+    t0 = time.perf_counter()
+    with local_server(cfg) as exp:
+        startup = time.perf_counter() - t0
+        pids = [i["pid"] for i in exp.executor.info.values()]
+        idle = memory_table(pids)
+        actors = list(exp.executor.actors.values())
+        t0 = time.perf_counter()
+        with local_server(cfg, actors=actors) as again:
+            reuse = time.perf_counter() - t0
+            # one training round of the 17 training clients (no evaluation)
+            run_round(again.state, again.algorithm, again.executor, again.plan.population, seed=0, participation=1.0)
+            after = memory_table(pids)
+    return {"actors": len(pids), "startup_s": startup, "reuse_s": reuse, "idle": idle, "after_round": after}
+
+
+def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import ray
+
+    from fedrsu.data.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
+    from fedrsu.data.sources import ensure_synthetic_dataset
+
+    ensure_synthetic_dataset(efficiency_config().data, list(SEEN_RSU_CLIENTS) + list(UNSEEN_RSU_CLIENTS))
+    ray.init(address="local", num_cpus=CORES, include_dashboard=False, object_store_memory=200 * MiB, log_to_driver=False)
+    try:
+        eff = efficiency()
+        mem = startup_and_memory()
+    finally:
+        ray.shutdown()
+    ratio, ratio_w = eff["ray_round_s"] / eff["ideal_round_s"], eff["ray_round_window_s"] / eff["ideal_round_s"]
+    print(f"\n1. one FedAvg round, {eff['clients']} clients (FlowNet3D tiny, 512 points), {CORES} cores")
+    print(f"   {'clients training time, sum / max':<44} {eff['client_train_s_sum']:7.2f} s / {eff['client_train_s_max']:.2f} s")
+    print(f"   {'aggregation in process':<44} {eff['aggregate_s']:7.3f} s")
+    print(f"   {'ideal round (sum / cores + aggregation)':<44} {eff['ideal_round_s']:7.2f} s")
+    print(f"   {'Ray round, all clients at once':<44} {eff['ray_round_s']:7.2f} s  = {ratio:.3f} x ideal  {eff['ray_rounds_s']}")
+    print(f"   {f'Ray round, {CORES} clients at once':<44} {eff['ray_round_window_s']:7.2f} s  = {ratio_w:.3f} x ideal  {eff['ray_rounds_window_s']}")
+    print(f"\n2. start-up of {mem['actors']} client actors (FlowStep3D paper): fresh {mem['startup_s']:.1f} s, "
+          f"reusing running actors {mem['reuse_s']:.1f} s")
+    print(f"\n3. memory of the {mem['actors']} actors (MiB)        total      mean       max")
+    for label, table in (("idle after start-up", mem["idle"]), ("after one training round", mem["after_round"])):
+        for k in ("rss", "pss", "uss", "peak_rss"):
+            print(f"   {label:<26} {k.upper():<8} {table[f'{k}_total']:9.0f} {table[f'{k}_mean']:9.0f} {table[f'{k}_max']:9.0f}")
+    print(json.dumps({
+        "bench": "runtime", "cores": CORES, "round_vs_ideal": round(ratio, 3), "round_vs_ideal_window": round(ratio_w, 3),
+        "ideal_round_s": round(eff["ideal_round_s"], 3), "ray_round_s": round(eff["ray_round_s"], 3),
+        "ray_round_window_s": round(eff["ray_round_window_s"], 3), "startup_21_actors_s": round(mem["startup_s"], 1),
+        "reuse_21_actors_s": round(mem["reuse_s"], 1),
+        "rss_total_gib": round(mem["after_round"]["rss_total"] / 1024, 2), "pss_total_gib": round(mem["after_round"]["pss_total"] / 1024, 2),
+        "pss_idle_total_gib": round(mem["idle"]["pss_total"] / 1024, 2),
+        "peak_rss_total_gib": round(mem["after_round"]["peak_rss_total"] / 1024, 2),
+        "rss_per_actor_mib": round(mem["after_round"]["rss_mean"]), "pss_per_actor_mib": round(mem["after_round"]["pss_mean"]),
+    }))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,164 @@
+"""fedrsu against Flower 1.42's Simulation Engine on the same FedAvg workload, side by side.
+
+The workload (``bench/flower/workload.py``): 17 synthetic RSU clients, FlowNet3D tiny, 512
+points, 3 local steps per round, 5 rounds, every client every round, one torch thread per
+client. Both harnesses use fedrsu's client, model, data and aggregation code; Flower runs in
+its own venv (``flwr[simulation]==1.42`` pins ``ray==2.55.1``), built here on first use under
+``build/flower-venv``. Runs alternate (Flower, fedrsu) so both see the same machine noise;
+each is a separate process, timed from launch to exit, with its process tree's memory sampled.
+The final global weights of both are scored with fedrsu's evaluation on the seen clients.
+
+    python bench/vs_flower.py [--repeats 2]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench" / "flower"))
+VENV = REPO / "build" / "flower-venv"
+WORK = REPO / "build" / "vs_flower"
+
+
+def ensure_flower_venv() -> Path:
+    python = VENV / "bin" / "python"
+    if python.exists():
+        return python
+    print(f"building {VENV} (torch 2.13.0 CPU first, then flwr[simulation]==1.42.0) ...", flush=True)
+    subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
+    pip = [str(VENV / "bin" / "pip"), "install", "-q"]
+    subprocess.run(pip + ["torch==2.13.0"], check=True)
+    subprocess.run(pip + ["flwr[simulation]==1.42.0"], check=True)
+    subprocess.run(pip + ["numpy", "pyarrow", "open3d", "pyyaml", "opencv-python-headless"], check=True)
+    return python
+
+
+def tree_rss_mib(root: int) -> float:
+    """Resident memory of ``root`` and all its descendants (MiB)."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            rss[int(d.name)] = int((d / "statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(d.name))
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        total += rss.get(pid, 0)
+        todo.extend(children.get(pid, []))
+    return total / 1024**2
+
+
+def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float]:
+    """(wall seconds from launch to exit, peak resident memory of the process tree in MiB)."""
+    t0 = time.perf_counter()
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO)
+        peak = [0.0]
+
+        def sample() -> None:
+            while proc.poll() is None:
+                peak[0] = max(peak[0], tree_rss_mib(proc.pid))
+                time.sleep(0.5)
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        rc = proc.wait()
+        sampler.join()
+    if rc != 0:
+        raise RuntimeError(f"{cmd[1]} failed (exit {rc}); see {log}")
+    return time.perf_counter() - t0, peak[0]
+
+
+def evaluate(params: dict[str, np.ndarray]) -> dict[str, float]:
+    from fedrsu.evaluate import evaluate_models
+    from fedrsu.experiment import Experiment
+    from workload import workload_config
+
+    exp = Experiment(workload_config())
+    out = evaluate_models(exp.executor, exp.algorithm, exp.plan, params)
+    return {k: v for k, v in out.items() if k.startswith("seen/")}
+
+
+def summary(runs: list[dict]) -> dict[str, float]:
+    med = lambda xs: statistics.median(xs)  # noqa: E731
+    return {"wall_s": med([r["wall_s"] for r in runs]), "run_s": med([r["run_s"] for r in runs]),
+            "startup_s": med([r["startup_s"] for r in runs]), "round1_s": med([r["rounds_s"][0] for r in runs]),
+            "steady_round_s": med([statistics.mean(r["rounds_s"][1:]) for r in runs]),
+            "teardown_s": med([r["teardown_s"] for r in runs]), "peak_tree_rss_mib": med([r["peak_mib"] for r in runs])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=2, help="runs of each harness, alternated")
+    args = ap.parse_args()
+    from fedrsu.data.sources import ensure_synthetic_dataset
+    from workload import workload_config
+
+    flower_python = ensure_flower_venv()
+    WORK.mkdir(parents=True, exist_ok=True)
+    cache = os.environ.get("FEDRSU_CACHE", str(REPO / "build" / "fedrsu-cache"))
+    env = {**os.environ, "FEDRSU_CACHE": cache, "PYTHONPATH": str(REPO), "RAY_USAGE_STATS_ENABLED": "0",
+           "FLWR_TELEMETRY_ENABLED": "0", "FLWR_DISABLE_UPDATE_CHECK": "1"}
+    env.pop("RAY_ADDRESS", None)
+    os.environ["FEDRSU_CACHE"] = cache
+    cfg = workload_config()
+    ensure_synthetic_dataset(cfg.data, list(cfg.data.clients))  # data exists before either harness starts
+    harnesses = {
+        "flower": lambda out: [str(flower_python), "bench/flower/run_flower.py", str(out), str(WORK / "raytmp")],
+        "fedrsu": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out)],
+    }
+    results: dict[str, list[dict]] = {"flower": [], "fedrsu": []}
+    for rep in range(args.repeats):
+        for name, cmd in harnesses.items():
+            out = WORK / f"{name}_{rep}"
+            wall, peak = run(cmd(out), env, out.with_suffix(".log"))
+            report = json.loads(out.with_suffix(".json").read_text())
+            results[name].append({**report, "wall_s": wall, "peak_mib": peak, "out": str(out)})
+            print(f"  {name:<7} run {rep + 1}: {wall:6.1f} s launch to exit, rounds {[round(x, 2) for x in report['rounds_s']]}",
+                  flush=True)
+    finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
+    max_diff = max(float(np.max(np.abs(finals["flower"][k].astype(np.float64) - v))) for k, v in finals["fedrsu"].items())
+    metrics = {n: evaluate(p) for n, p in finals.items()}
+    loss_diff = max(abs(a - b) for a, b in zip(results["flower"][-1]["train_loss"], results["fedrsu"][-1]["train_loss"]))
+    s = {n: summary(r) for n, r in results.items()}
+    print(f"\nFedAvg, {len(cfg.data.clients)} clients, {cfg.fl.rounds} rounds, FlowNet3D {cfg.model.preset}, "
+          f"{cfg.data.num_points} points, {os.cpu_count()} cores; medians of {args.repeats} runs each")
+    print(f"  {'':<32} {'Flower 1.42':>12} {'fedrsu':>12} {'fedrsu/Flower':>14}")
+    for key, label in (("wall_s", "launch to exit"), ("run_s", "run call (Ray start to stop)"), ("startup_s", "start-up"),
+                       ("round1_s", "round 1"), ("steady_round_s", "rounds 2-5, mean"), ("teardown_s", "teardown"),
+                       ("peak_tree_rss_mib", "peak RSS of process tree, MiB")):
+        a, b = s["flower"][key], s["fedrsu"][key]
+        print(f"  {label:<32} {a:12.2f} {b:12.2f} {b / a:14.3f}")
+    print(f"  final seen metrics  Flower {metrics['flower']}\n                      fedrsu {metrics['fedrsu']}")
+    print(f"  max |weight difference| {max_diff:.3g}, max |round train loss difference| {loss_diff:.3g}")
+    print(json.dumps({
+        "bench": "vs_flower", "wall_ratio": round(s["fedrsu"]["wall_s"] / s["flower"]["wall_s"], 3),
+        "run_ratio": round(s["fedrsu"]["run_s"] / s["flower"]["run_s"], 3),
+        "steady_round_ratio": round(s["fedrsu"]["steady_round_s"] / s["flower"]["steady_round_s"], 3),
+        "flower_wall_s": round(s["flower"]["wall_s"], 1), "fedrsu_wall_s": round(s["fedrsu"]["wall_s"], 1),
+        "flower_startup_s": round(s["flower"]["startup_s"], 1), "fedrsu_startup_s": round(s["fedrsu"]["startup_s"], 1),
+        "max_weight_diff": max_diff, "seen_epe3d_flower": metrics["flower"].get("seen/epe3d"),
+        "seen_epe3d_fedrsu": metrics["fedrsu"].get("seen/epe3d"), "repeats": args.repeats,
+    }))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,89 @@
+"""Real faults on the Ray runtime: a client actor process dies mid-round, every client dies, a
+client misses the wall-clock round deadline and its work is cancelled."""
+import numpy as np
+import pytest
+
+from fedrsu.round import AllClientsFailed
+
+from conftest import tiny_config
+
+pytestmark = pytest.mark.slow
+
+FAST, SLOW = "dair_v2x/yizhuang02", "ips300/PC1"
+
+
+def small(**sections):
+    base = {"data": {"clients": [FAST, SLOW], "unseen_clients": [], "num_points": 64},
+            "train": {"max_local_steps": 2, "batch_size": 2}, "eval": {"max_pairs": 1, "batch_size": 1}}
+    for k, v in sections.items():
+        base[k] = {**base.get(k, {}), **v}
+    return tiny_config(**base)
+
+
+def personal(states, cid):
+    return states[cid]["state"]["personal"]
+
+
+def test_actor_death_mid_round_costs_that_update_only_and_the_actor_is_restored(ray_local):
+    from actors.launch import local_server
+
+    cfg = small(fl={"algorithm": "ditto", "rounds": 3}, runtime={"inject": {"crash": {SLOW: [1]}}})
+    with local_server(cfg) as exp:
+        ex = exp.executor
+        pid_before = ex.info[SLOW]["pid"]
+        exp.step()
+        ckpt = exp.checkpoint()  # the restore point of a restarted actor
+        exp.step()
+        rec = exp.last_record
+        assert rec.round == 1 and rec.sampled == [FAST, SLOW] and rec.arrived == [FAST]
+        assert rec.dropped[SLOW].startswith("actor died"), rec.dropped
+        assert rec.client_bytes_up == {FAST: rec.bytes_up} and set(rec.client_bytes_down) == {FAST, SLOW}
+        assert ex.restores == [SLOW]
+        states = ex.get_client_states()
+        # the restarted client came back with its checkpointed personal model; the other one trained on
+        for k, v in personal(ckpt["clients"], SLOW).items():
+            assert np.array_equal(personal(states, SLOW)[k], v), k
+        assert any(not np.array_equal(personal(states, FAST)[k], v) for k, v in personal(ckpt["clients"], FAST).items())
+        info = ex.refresh_info()[SLOW]
+        assert info["restarted"] and info["pid"] != pid_before
+        exp.step()
+        assert exp.last_record.arrived == [FAST, SLOW] and exp.last_record.dropped == {}
+        assert exp.done and [h["round"] for h in exp.history] == [0, 1, 2]
+        assert [h["participation/arrived"] for h in exp.history] == [2, 1, 2]
+
+
+def test_a_round_where_every_client_dies_stops_the_run_and_keeps_the_checkpoint(ray_local):
+    from actors.launch import local_server
+
+    cfg = small(fl={"algorithm": "fedavg", "rounds": 3}, runtime={"inject": {"crash": {FAST: [1], SLOW: [1]}}})
+    with local_server(cfg) as exp:
+        exp.step()
+        ckpt = exp.checkpoint()
+        with pytest.raises(AllClientsFailed, match="round 1: every client asked to train failed") as err:
+            exp.step()
+        assert FAST in str(err.value) and SLOW in str(err.value) and "actor died" in str(err.value)
+        after = exp.checkpoint()
+        assert after["round"] == ckpt["round"] == 1 and len(after["history"]) == 1
+        for k, v in ckpt["params"].items():
+            assert np.array_equal(after["params"][k], v), k
+        exp.restore(after)  # the kept checkpoint restores into the same (restarted) actors
+
+
+def test_late_client_is_cancelled_at_the_round_deadline_and_rolled_back(ray_local):
+    from actors.launch import local_server
+
+    # the slow RSU sleeps 4 s before each of its 2 mini-batches: always past the 6 s deadline
+    cfg = small(fl={"algorithm": "ditto", "rounds": 2},
+                runtime={"round_timeout_s": 6.0, "inject": {"delay_s": {SLOW: 4.0}}})
+    with local_server(cfg) as exp:
+        before = exp.executor.get_client_states()
+        exp.step()
+        rec = exp.last_record
+        assert rec.arrived == [FAST]
+        assert rec.dropped == {SLOW: "late: no update within the 6 s round deadline (cancelled)"}
+        exp.executor.wait_idle()
+        states = exp.executor.get_client_states()
+        assert "personal" not in states[SLOW]["state"] and "personal" in states[FAST]["state"]
+        assert before[SLOW]["state"] == {}
+        exp.step()
+        assert exp.last_record.dropped.keys() == {SLOW} and exp.done

@@ -1,0 +1,77 @@
+"""Every registered algorithm runs through the Ray executor (client actors) and gives, for one
+seed, the metrics of the in-process executor; the simulated straggler clock drops the same
+clients on both. One set of client actors serves every algorithm (actor reuse: each run
+reconfigures them), so the test pays the actors' start-up once."""
+import math
+
+import pytest
+
+from fedrsu.algorithm import algorithm_names, build_algorithm
+from fedrsu.experiment import Experiment
+from fedrsu.plan import plan_clients
+
+from conftest import tiny_config
+
+pytestmark = pytest.mark.slow
+
+CLIENTS = ["dair_v2x/yizhuang02", "ips300/PC1"]
+
+
+def small(algorithm: str, **fl):
+    return tiny_config(data={"clients": CLIENTS, "unseen_clients": [], "num_points": 64},
+                       train={"max_local_steps": 1, "batch_size": 2}, eval={"max_pairs": 1, "batch_size": 1},
+                       fl={"algorithm": algorithm, "rounds": 2, **fl})
+
+
+@pytest.fixture(scope="module")
+def actors(ray_local):
+    """Client actors for the largest plan of this module (Central: pooled client + 2 seen)."""
+    from ray.util.placement_group import remove_placement_group
+
+    from actors.launch import create_placement, trial_resources
+    from actors.ray_executor import RayExecutor
+
+    cfg = small("central")
+    res = trial_resources(cfg)
+    placement = create_placement(res)
+    executor = RayExecutor(plan_clients(cfg, build_algorithm("central")), cfg, res.client_cpus, res.torch_threads, placement)
+    yield list(executor.actors.values())
+    executor.close()
+    remove_placement_group(placement.group)
+
+
+def assert_same_metrics(local: list[dict], remote: list[dict]) -> None:
+    assert len(local) == len(remote)
+    for a, b in zip(local, remote):
+        keys = {k for k in a if not k.startswith("time/")}
+        assert keys == {k for k in b if not k.startswith("time/")}
+        for k in keys:
+            if isinstance(a[k], float) and math.isnan(a[k]):
+                assert math.isnan(b[k]), k
+            else:
+                assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-7), k
+
+
+@pytest.mark.parametrize("name", algorithm_names())
+def test_algorithm_on_ray_equals_in_process(actors, name):
+    from actors.launch import local_server
+
+    cfg = small(name)
+    local = Experiment(cfg).run()
+    with local_server(cfg, actors=actors) as exp:
+        remote = exp.run()
+        assert len(exp.executor.info) == len(exp.plan.specs)  # one actor per client spec
+    assert_same_metrics(local, remote)
+    assert "seen/epe3d" in remote[-1] and math.isfinite(remote[-1]["seen/epe3d"])
+
+
+def test_simulated_stragglers_drop_the_same_clients_on_ray(actors):
+    from actors.launch import local_server
+
+    stragglers = {"policy": "deadline", "deadline_s": 1.5, "assign": {"ips300/PC1": "rural"}}
+    cfg = small("fedavg", stragglers=stragglers)
+    local = Experiment(cfg)
+    hist = local.run()
+    with local_server(cfg, actors=actors) as exp:
+        assert_same_metrics(hist, exp.run())
+    assert all(h["participation/dropped"] == 1 for h in hist)  # the rural RSU (2 s per step) misses 1.5 s

@@ -11,6 +11,7 @@ from fedrsu.backbones.__main__ import rows
 from fedrsu.config import LossConfig
 from fedrsu.configtools import ConfigError
 from fedrsu.losses import self_supervised_loss
+from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 ALL = [(name, preset) for name in backbone_names() for preset in backbone_spec(name).presets]
 PUBLISHED = {"flowstep3d": 689_239, "pointpwc": 7_722_284, "flownet3d": 1_230_595}  # the reference sizes

@@ -5,14 +5,7 @@ import torch
 from fedrsu.config import LossConfig
 from fedrsu.configtools import ConfigError
 from fedrsu.losses import chamfer_loss, default_iteration_weights, self_supervised_loss
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 
 def _clouds(seed=0, b=2, n=120, m=140):

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from fedrsu import ops
+from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 
 def _clouds(seed: int, b: int, m: int, n: int, scale: float = 3.0):

@@ -13,6 +13,7 @@ from fedrsu import ops
 from fedrsu.backbones import backbone_names, build_backbone
 from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
 from fedrsu.metrics import pair_metrics
+from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 PAIR = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "av2_sceneflow_val_pair" / "av2_pair_derived.npz"
 N = 4096

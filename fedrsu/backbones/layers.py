@@ -41,6 +41,79 @@ def norm_act(y: torch.Tensor, norm: nn.Module | None, act: str | None) -> torch.
     return _activate(norm(y.reshape(-1, shape[-1])), act).view(shape)
 
 
+class _NormActMax(torch.autograd.Function):
+    """max_k act(BN(y)) over neighbours without normalising the full (B, M, k, C) tensor.
+
+    BN is a per-channel affine map a*y + b (a = gamma / sigma) and ReLU is monotone, so
+    max_k relu(a y_k + b) = relu(a * max_k y_k + b) for a >= 0 (min_k for a < 0). The batch
+    statistics still use every neighbour; only the pooled values are normalised. The
+    backward is written out: the statistics' gradient is one affine pass c1 * y + c0 over y,
+    plus the pooled gradient scattered to the selected neighbours.
+    """
+
+    @staticmethod
+    def forward(ctx, y, gamma, beta, mean, invstd, var, relu: bool):
+        a = gamma * invstd
+        b = beta - mean * a
+        if bool((a >= 0).all()):
+            pooled, arg = y.max(2)
+        else:
+            hi, arg_hi = y.max(2)
+            lo, arg_lo = y.min(2)
+            neg = a < 0
+            pooled, arg = torch.where(neg, lo, hi), torch.where(neg, arg_lo, arg_hi)
+        out = torch.addcmul(b, pooled, a)
+        if relu:
+            out.clamp_min_(0)
+        ctx.relu, ctx.stats = relu, var is not None
+        ctx.save_for_backward(y, gamma, mean, invstd, pooled, arg, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        y, gamma, mean, invstd, pooled, arg, out = ctx.saved_tensors
+        if ctx.relu:
+            g = g * (out > 0)
+        a = gamma * invstd
+        dims = tuple(range(g.dim() - 1))
+        g_b = g.sum(dims)
+        g_a = (g * pooled).sum(dims)
+        g_gamma, g_beta = invstd * (g_a - mean * g_b), g_b
+        if ctx.stats:  # batch statistics: mean and invstd depend on every element of y
+            rows = y.numel() // y.shape[-1]
+            g_mean = -g_b * a
+            g_var = -0.5 * gamma * (g_a - mean * g_b) * invstd**3
+            c1 = 2.0 * g_var / rows
+            g_y = torch.addcmul((g_mean / rows - c1 * mean).expand_as(y), y, c1.expand_as(y))
+        else:
+            g_y = torch.zeros_like(y)
+        g_y.scatter_add_(2, arg.unsqueeze(2), (g * a).unsqueeze(2))
+        return g_y, g_gamma, g_beta, None, None, None, None
+
+
+def norm_act_max(y: torch.Tensor, norm: nn.BatchNorm1d, act: str | None) -> torch.Tensor:
+    """``norm_act(y).max(2)`` for neighbourhoods y (B, M, k, C), computed by :class:`_NormActMax`.
+
+    BatchNorm's running statistics are updated as ``nn.BatchNorm1d`` does in training mode.
+    """
+    if act not in ("relu", None):
+        return norm_act(y, norm, act).max(2).values
+    C = y.shape[-1]
+    if norm.training:
+        with torch.no_grad():
+            var, mean = torch.var_mean(y.reshape(-1, C), 0, correction=0)
+            rows = y.numel() // C
+            norm.num_batches_tracked.add_(1)
+            m = norm.momentum if norm.momentum is not None else 1.0 / float(norm.num_batches_tracked)
+            norm.running_mean.mul_(1 - m).add_(mean, alpha=m)
+            norm.running_var.mul_(1 - m).add_(var * (rows / max(rows - 1, 1)), alpha=m)
+    else:
+        mean, var = norm.running_mean, None
+    stat_var = var if var is not None else norm.running_var
+    invstd = torch.rsqrt(stat_var + norm.eps)
+    return _NormActMax.apply(y, norm.weight, norm.bias, mean, invstd, var, act == "relu")
+
+
 class Dense(nn.Module):
     """A 1x1 convolution on channel-last features: Linear, optional BatchNorm, activation."""
 
@@ -87,30 +160,33 @@ class NeighbourhoodMLP(nn.Module):
         self.mlp = MLP(3 + nbr_ch + ctr_ch, widths, bias=bias, norm=norm, act=act, last_act=last_act)
         self.out_ch = self.mlp.out_ch
 
+    def _first_linear(self, first: Dense, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor,
+                      idx: torch.Tensor, centre_feat: torch.Tensor | None) -> torch.Tensor:
+        """The first layer's linear map of every neighbourhood, evaluated per point and gathered."""
+        w = first.linear.weight
+        w_x, w_c = w[:, :3], w[:, 3 + self.nbr_ch:]
+        src = xyz if feat is None else torch.cat([xyz, feat], -1)
+        per_point = F.linear(src, w[:, : 3 + self.nbr_ch])
+        offset = -F.linear(centres, w_x)  # negated on the small tensor: the backward needs no negation
+        if centre_feat is not None:
+            offset = offset + F.linear(centre_feat, w_c)
+        if first.linear.bias is not None:
+            offset = offset + first.linear.bias
+        return ops.gather(per_point, idx) + offset.unsqueeze(2)
+
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor, idx: torch.Tensor,
                 centre_feat: torch.Tensor | None = None) -> torch.Tensor:
         layers = list(self.mlp)
         if not layers:
-            grouped = ops.group(xyz, centres, idx, feat)
+            x = ops.group(xyz, centres, idx, feat)
             if centre_feat is not None:
-                grouped = torch.cat([grouped, centre_feat.unsqueeze(2).expand(-1, -1, idx.shape[-1], -1)], -1)
-        else:
-            first = layers.pop(0)
-            w = first.linear.weight
-            w_x, w_f, w_c = w.split([3, self.nbr_ch, self.ctr_ch], 1)
-            src = xyz if feat is None else torch.cat([xyz, feat], -1)
-            per_point = F.linear(src, w[:, : 3 + self.nbr_ch])
-            offset = -F.linear(centres, w_x)  # negated on the small tensor: the backward needs no negation
-            if centre_feat is not None:
-                offset = offset + F.linear(centre_feat, w_c)
-            if first.linear.bias is not None:
-                offset = offset + first.linear.bias
-            grouped = first.post(ops.gather(per_point, idx) + offset.unsqueeze(2))
-        for layer in layers:
-            grouped = layer(grouped)
-        if self.pool == "max":
-            return grouped.max(2).values
-        return grouped
+                x = torch.cat([x, centre_feat.unsqueeze(2).expand(-1, -1, idx.shape[-1], -1)], -1)
+        for i, layer in enumerate(layers):
+            y = self._first_linear(layer, xyz, feat, centres, idx, centre_feat) if i == 0 else layer.linear(x)
+            if i == len(layers) - 1 and self.pool == "max" and layer.norm is not None:
+                return norm_act_max(y, layer.norm, layer.act)  # the last layer fuses BN + act + max-pool
+            x = layer.post(y)
+        return x.max(2).values if self.pool == "max" else x
 
 
 def level_sizes(n: int, spec: Sequence[int | float]) -> list[int]:

@@ -1,0 +1,219 @@
+"""Backbone throughput and accuracy, side by side in one run.
+
+1. Speed: per backbone and preset, pairs per second for one forward + backward of the
+   self-supervised loss at 2048 and 4096 points (batch ``--batch``), the peak memory of that
+   step (growth of the peak resident set of a fresh process), and the achieved FLOP rate
+   (matmul/conv FLOPs counted by ``torch.utils.flop_counter``, forward + backward) as a
+   share of this machine's fp32 matrix-multiply peak, measured in the same process right
+   after the model (best of square 2048/4096 ``torch.mm``). Each configuration runs in its own
+   child process, so memory figures do not leak into each other.
+2. Accuracy: each backbone trained centrally for ``--train-steps`` steps on synthetic RSU-SF
+   training pairs (self-supervised, the paper's loss), then epe3d on held-out synthetic test
+   pairs against the zero-flow and nearest-neighbour baselines on the same sampled points.
+
+The last line is one JSON object of headline figures.
+
+    python bench/backbones.py [--points 2048 4096] [--batch 2] [--train-steps 300] [--skip-speed] [--skip-train]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import torch
+
+from fedrsu.backbones import backbone_names, backbone_spec, build_backbone
+from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
+from fedrsu.config import LossConfig
+from fedrsu.data.batching import collate, iterate_batches, sample_pair
+from fedrsu.data.synthetic import synthesize_pairs
+from fedrsu.losses import self_supervised_loss
+from fedrsu.metrics import MetricSums, pair_metrics
+
+TRAIN_CLIENTS = ("dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "dair_v2x/yizhuang08", "ips300/PC1")
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def matmul_peak_gflops(reps: int = 5) -> float:
+    best = 0.0
+    for n in (2048, 4096):
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        a @ b
+        for _ in range(reps if n == 2048 else 2):
+            t0 = time.perf_counter()
+            a @ b
+            best = max(best, 2 * n**3 / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def synthetic_batch(batch: int, n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """A LiDAR-like pair (ground + moving boxes, +-40 m, centred) for speed measurements."""
+    rng = np.random.default_rng(seed)
+    pcs = []
+    for _ in range(batch):
+        ground = np.c_[rng.uniform(-40, 40, (int(0.6 * n), 2)), rng.normal(0, 0.03, int(0.6 * n))]
+        centres = np.c_[rng.uniform(-35, 35, (30, 2)), rng.uniform(0.5, 1.5, 30)]
+        boxes = centres[rng.integers(0, 30, n - len(ground))] + rng.uniform(-1, 1, (n - len(ground), 3))
+        pts = np.vstack([ground, boxes]).astype(np.float32)
+        pcs.append(pts - pts.mean(0))
+    pc1 = np.stack(pcs)
+    pc2 = pc1[:, rng.permutation(n)] + np.float32([0.4, 0.1, 0.0])
+    return torch.from_numpy(pc1), torch.from_numpy(pc2)
+
+
+def measure_one(name: str, preset: str, n: int, batch: int, reps: int) -> dict:
+    """Child process: memory of the first step, FLOPs of one step, best time over ``reps``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.manual_seed(0)
+    model = build_backbone(name, preset).train()
+    pc1, pc2 = synthetic_batch(batch, n)
+    cfg = LossConfig()
+
+    def step() -> None:
+        model.zero_grad(set_to_none=True)
+        loss, _ = self_supervised_loss(pc1, pc2, model(pc1, pc2), cfg)
+        loss.backward()
+
+    rss0 = _status_kb("VmRSS")
+    with open("/proc/self/clear_refs", "w") as f:  # reset the peak resident set (VmHWM)
+        f.write("5")
+    step()
+    peak_mb = (_status_kb("VmHWM") - rss0) / 1024
+    with FlopCounterMode(display=False) as counter:
+        step()
+    flops = counter.get_total_flops()
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        step()
+        best = min(best, time.perf_counter() - t0)
+    return {"time_s": best, "flops": flops, "peak_mb": peak_mb, "matmul_peak": matmul_peak_gflops()}
+
+
+def speed_table(points: list[int], batch: int, reps: int, threads: int | None) -> tuple[list[dict], dict]:
+    rows, headline = [], {}
+    for name in backbone_names():
+        for preset in backbone_spec(name).presets:
+            for n in points:
+                cmd = [sys.executable, __file__, "--child", name, preset, str(n), str(batch), str(reps)]
+                if threads:
+                    cmd += ["--threads", str(threads)]
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+                r = json.loads(out)
+                gflops = r["flops"] / r["time_s"] / 1e9
+                row = {"backbone": name, "preset": preset, "n": n, "pairs_s": batch / r["time_s"], "peak_mb": r["peak_mb"],
+                       "gflop_step": r["flops"] / 1e9, "gflops": gflops, "share": gflops / r["matmul_peak"],
+                       "matmul_peak": r["matmul_peak"]}
+                rows.append(row)
+                print(f"{name:<11} {preset:<6} {n:>5} {row['pairs_s']:>8.2f} {row['peak_mb']:>8.0f} {row['gflop_step']:>9.1f} "
+                      f"{gflops:>7.1f} {100 * row['share']:>6.1f}% {r['matmul_peak']:>7.0f}", flush=True)
+                key = f"{name}_{preset}_{n}"
+                headline[f"{key}_pairs_s"] = round(row["pairs_s"], 3)
+                headline[f"{key}_flop_share"] = round(row["share"], 3)
+                headline[f"{key}_peak_mb"] = round(row["peak_mb"])
+    return rows, headline
+
+
+def _eval_pairs(pairs, n: int, seed: int) -> list[dict]:
+    return [sample_pair(p, n, np.random.default_rng(seed + i)) for i, p in enumerate(pairs)]
+
+
+@torch.no_grad()
+def _epe(model: torch.nn.Module, samples: list[dict]) -> float:
+    sums = MetricSums()
+    model.eval()
+    for i in range(0, len(samples), 4):
+        batch = collate(samples[i: i + 4])
+        pred = model(batch.pc1, batch.pc2)[-1].numpy()
+        for b in range(batch.size):
+            sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
+    return sums.means()["epe3d"]
+
+
+def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float) -> tuple[list[dict], dict]:
+    train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", 24, seed=0, size="small")]
+    test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size="small")]
+    samples = _eval_pairs(test, n, seed=1000)
+    zero, nearest = _epe(ZeroFlow(), samples), _epe(NearestNeighbourFlow(), samples)
+    print(f"\nheld-out synthetic pairs: {len(test)} ({n} points); zero flow epe3d {zero:.4f} m, "
+          f"nearest-neighbour flow {nearest:.4f} m")
+    print(f"{'backbone':<11} {'preset':<6} {'steps':>6} {'train s':>8} {'epe3d':>8} {'vs zero':>8} {'loss 0->end':>16}")
+    rows, headline = [], {"zero_flow_epe3d": round(zero, 4), "nearest_neighbour_epe3d": round(nearest, 4)}
+    cfg = LossConfig()
+    for name in backbone_names():
+        torch.manual_seed(0)
+        rng = np.random.default_rng(0)
+        model = build_backbone(name, preset)
+        opt = torch.optim.Adam(model.parameters(), lr=lr)
+        losses, t0, done = [], time.perf_counter(), 0
+        model.train()
+        while done < steps:
+            for b in iterate_batches(train, batch, n, rng):
+                loss, _ = self_supervised_loss(b.pc1, b.pc2, model(b.pc1, b.pc2), cfg, b.static_prob)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+                done += 1
+                if done >= steps:
+                    break
+        secs = time.perf_counter() - t0
+        epe = _epe(model, samples)
+        ratio = epe / zero
+        rows.append({"backbone": name, "epe3d": epe, "vs_zero": ratio})
+        print(f"{name:<11} {preset:<6} {steps:>6} {secs:>8.1f} {epe:>8.4f} {ratio:>8.2f} "
+              f"{np.mean(losses[:10]):>7.3f}->{np.mean(losses[-10:]):.3f}", flush=True)
+        headline[f"{name}_{preset}_epe3d"] = round(epe, 4)
+        headline[f"{name}_{preset}_epe_vs_zero"] = round(ratio, 3)
+    return rows, headline
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", type=int, nargs="+", default=[2048, 4096])
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--train-steps", type=int, default=300)
+    ap.add_argument("--train-points", type=int, default=1024)
+    ap.add_argument("--train-batch", type=int, default=4)
+    ap.add_argument("--train-preset", default="tiny")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.child:
+        name, preset, n, batch, reps = args.child
+        print(json.dumps(measure_one(name, preset, int(n), int(batch), int(reps))))
+        return
+    headline: dict = {"bench": "backbones", "threads": torch.get_num_threads(), "batch": args.batch}
+    if not args.skip_speed:
+        print(f"forward+backward of the loss, batch {args.batch}, torch threads {torch.get_num_threads()}, best of {args.reps}")
+        print(f"{'backbone':<11} {'preset':<6} {'N':>5} {'pairs/s':>8} {'peak MB':>8} {'GFLOP/st':>9} {'GFLOP/s':>7} "
+              f"{'share':>7} {'peak GF':>7}")
+        rows, h = speed_table(args.points, args.batch, args.reps, args.threads)
+        headline["matmul_peak_gflops"] = round(max(r["matmul_peak"] for r in rows), 1)
+        headline.update(h)
+    if not args.skip_train:
+        _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr)
+        headline.update(h)
+    print(json.dumps(headline))
+
+
+if __name__ == "__main__":
+    main()

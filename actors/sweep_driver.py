@@ -139,6 +139,12 @@ def find_sweep(storage: Path, grid_name: str) -> Path:
     return max(found)[1]
 
 
+def _completed(result, trials) -> bool:
+    """A trial is complete once its last round was reported."""
+    i = (result.config or {}).get(INDEX_KEY)
+    return isinstance(i, int) and int((result.metrics or {}).get("round", -1)) + 1 >= trials[i].config.fl.rounds
+
+
 def _point_sampler(points: list[dict[str, Any]], key: str):
     return tune.sample_from(lambda config: points[config[INDEX_KEY]][key])
 
@@ -254,8 +260,8 @@ def run_sweep(
             tuner = _new_tuner(grid, sweep, name, str(storage_path), max_concurrent, max_failures, [progress], verbose)
         results = tuner.fit()
         errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
-        finished = results.num_terminated
-        interrupted = finished + results.num_errors < len(trials)
+        finished = sum(1 for r in results if r.error is None and _completed(r, trials))
+        interrupted = finished + len(errors) < len(trials)  # Ctrl+C: Tune stops (and counts as terminated) running trials
         from mlflow.tracking import MlflowClient
 
         status = "KILLED" if interrupted else ("FAILED" if errors else "FINISHED")

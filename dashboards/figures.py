@@ -1,0 +1,95 @@
+"""Report figures from MLflow histories: convergence curves per method and per-client bars.
+
+Curves are the per-round values logged by each trial (one value per round; a round re-logged
+after a resume counts once), averaged over seeds with the min-max band; bars are each
+client's final epe3d under each method (personalised models where the method has them).
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+from mlflow.tracking import MlflowClient
+
+from actors.tracking import metric_history
+from dashboards.paper_tables import SCALE, Labeller, group_runs
+from dashboards.runs import Sweep
+
+CURVES = (("train/loss", "training loss", 1.0), ("seen/epe3d", "seen clients epe3d (cm)", SCALE),
+          ("unseen/epe3d", "unseen clients epe3d (cm)", SCALE), ("pfl/epe3d_mean", "per-client mean epe3d (cm)", SCALE))
+
+
+def _figure(width: float, height: float, ncols: int = 1):
+    fig = Figure(figsize=(width, height))
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(1, ncols, squeeze=False)[0]
+
+
+def _colors(n: int) -> list:
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10" if n <= 10 else "tab20"]
+    return [cmap(i % cmap.N) for i in range(n)]
+
+
+def convergence_figure(tracking_uri: str, sweep: Sweep, path: Path) -> Path | None:
+    """One panel per curve in :data:`CURVES` that any run logged; one line per method."""
+    client = MlflowClient(tracking_uri)
+    groups = group_runs(sweep.runs, Labeller(sweep.runs))
+    panels = [(k, t, s) for k, t, s in CURVES if any(k in r.metrics for r in sweep.runs)]
+    if not panels or not groups:
+        return None
+    fig, axes = _figure(5.2 * len(panels), 4.2, len(panels))
+    colors = _colors(len(groups))
+    for ax, (key, title, scale) in zip(axes, panels):
+        for color, (label, runs) in zip(colors, groups.items()):
+            series = defaultdict(list)
+            for r in runs:
+                for step, v in metric_history(client, r.run_id, key):
+                    series[step].append(scale * v)
+            if not series:
+                continue
+            steps = sorted(series)
+            mean = [np.mean(series[s]) for s in steps]
+            ax.plot([s + 1 for s in steps], mean, marker="o", ms=3, color=color, label=label)
+            if any(len(series[s]) > 1 for s in steps):
+                ax.fill_between([s + 1 for s in steps], [min(series[s]) for s in steps], [max(series[s]) for s in steps],
+                                color=color, alpha=0.15)
+        ax.set_title(title)
+        ax.set_xlabel("round")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="best")
+    fig.suptitle(f"{sweep.title}: convergence (mean over seeds, band: min-max)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def per_client_figure(sweep: Sweep, path: Path, metric: str = "epe3d") -> Path | None:
+    """Grouped bars: each client's final ``metric`` (cm for epe3d) under each method, mean over seeds."""
+    groups = group_runs([r for r in sweep.runs if r.clients()], Labeller(sweep.runs))
+    clients = sorted({c for runs in groups.values() for r in runs for c in r.clients()})
+    if not clients:
+        return None
+    scale = SCALE
+    fig, (ax,) = _figure(min(18.0, 4.0 + 0.35 * len(clients) * len(groups) ** 0.5 + 0.3 * len(clients)), 4.5)
+    width = 0.8 / len(groups)
+    x = np.arange(len(clients))
+    for i, (color, (label, runs)) in enumerate(zip(_colors(len(groups)), groups.items())):
+        values = [np.mean([scale * r.clients()[c][metric] for r in runs if metric in r.clients().get(c, {})] or [np.nan])
+                  for c in clients]
+        ax.bar(x - 0.4 + (i + 0.5) * width, values, width, color=color, label=label)
+    ax.set_xticks(x)
+    ax.set_xticklabels(clients, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel(f"final {metric}" + (" (cm)" if metric == "epe3d" else " (%)"))
+    ax.set_title(f"{sweep.title}: per-client final {metric}")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return path

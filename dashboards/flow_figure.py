@@ -1,0 +1,123 @@
+"""The paper's Fig. 7: one test pair, source points and each method's predicted points.
+
+Black: the source cloud pc1. Predicted cloud pc1 + flow: blue where the point's end-point
+error is below 0.3 m, red elsewhere (FedRSU paper Sec. V-G). Panels follow the paper:
+Central, Federated (FedAvg), Local, each the trial's final model logged by
+``TrialRun.log_final`` (``model/global.npz``; Local: the client's ``model/client/<id>.npz``).
+The pair is the test pair with the most moving points of the first seen client with ground
+truth; its points are sampled exactly as the evaluation samples them.
+"""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from mlflow.tracking import MlflowClient
+
+from actors.tracking import model_artifact
+from fedrsu import params as P
+from fedrsu.backbones import build_backbone
+from fedrsu.config import ExperimentConfig
+from fedrsu.data.batching import sample_pair
+from fedrsu.data.catalog import client_info
+from fedrsu.data.seeding import stable_seed
+from fedrsu.data.sources import load_client_data
+
+from dashboards.paper_tables import Labeller
+from dashboards.runs import Sweep, TrialRecord, run_config
+
+EPE_OK = 0.3  # m: "correct" predicted point (paper Fig. 7)
+PANEL_ORDER = ("central", "fedavg", "local")
+DYNAMIC = 0.05  # m per frame
+
+
+def _models(run: TrialRecord) -> list[str]:
+    return [m for m in run.tags.get("fedrsu.models", "").split(",") if m]
+
+
+def pick_runs(sweep: Sweep, limit: int = 3) -> list[TrialRecord]:
+    """Central, FedAvg, Local (full participation, lowest seed) when they logged models, else any."""
+    with_models = sorted((r for r in sweep.runs if _models(r)), key=lambda r: (-r.participation, r.seed, r.M, r.V))
+    chosen = [next(r for r in with_models if r.algorithm == a) for a in PANEL_ORDER if any(r.algorithm == a for r in with_models)]
+    for r in with_models:
+        if len(chosen) >= limit:
+            break
+        if r.algorithm not in {c.algorithm for c in chosen}:
+            chosen.append(r)
+    return chosen[:limit]
+
+
+def load_params(client: MlflowClient, run: TrialRecord, name: str) -> P.Params:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = client.download_artifacts(run.run_id, model_artifact(name), tmp)
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+
+
+def figure_client(cfg: ExperimentConfig) -> str:
+    ids = [c for c in cfg.data.clients if client_info(c).has_gt]
+    if not ids:
+        raise LookupError("no training client with ground truth to picture")
+    return ids[0]
+
+
+def figure_sample(cfg: ExperimentConfig, client_id: str) -> dict[str, np.ndarray]:
+    """The test pair with the most moving points, sampled as ``RSUClient.evaluate`` samples it."""
+    pairs = load_client_data(cfg.data, client_id, need_train=False).test
+    if not pairs:
+        raise LookupError(f"client {client_id} has no test pairs")
+    i = int(np.argmax([(np.linalg.norm(p.flow, axis=1) > DYNAMIC).sum() for p in pairs]))
+    rng = np.random.default_rng(stable_seed("eval", cfg.data.seed, client_id, i))
+    return sample_pair(pairs[i], cfg.data.num_points, rng) | {"pair_id": pairs[i].pair_id}
+
+
+@torch.no_grad()
+def predict(cfg: ExperimentConfig, params: P.Params, sample: dict[str, np.ndarray]) -> np.ndarray:
+    model = build_backbone(cfg.model.backbone, cfg.model.preset, **cfg.model.options)
+    P.set_params(model, params)
+    model.eval()
+    pc1, pc2 = (torch.from_numpy(sample[k][None]) for k in ("pc1", "pc2"))
+    return model(pc1, pc2)[-1][0].numpy()
+
+
+def flow_figure(tracking_uri: str, sweep: Sweep, path: Path) -> tuple[Path, list[dict]] | None:
+    """Write the figure; returns it with one summary per panel (method, epe3d, share correct)."""
+    runs = pick_runs(sweep)
+    if not runs:
+        return None
+    client = MlflowClient(tracking_uri)
+    label = Labeller(sweep.runs)
+    cfg0 = run_config(client, runs[0])
+    cid = figure_client(cfg0)
+    sample = figure_sample(cfg0, cid)
+    fig = Figure(figsize=(5.0 * len(runs), 5.0))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(runs), squeeze=False)[0]
+    panels = []
+    for ax, run in zip(axes, runs):
+        cfg = run_config(client, run)
+        name = "global" if "global" in _models(run) else f"client/{cid}"
+        if name not in _models(run):
+            ax.set_title(f"{label(run)}: no model of {cid}")
+            continue
+        pred = predict(cfg, load_params(client, run, name), sample)
+        epe = np.linalg.norm(pred - sample["flow"], axis=1)
+        ok = epe < EPE_OK
+        warped = sample["pc1"] + pred
+        ax.scatter(sample["pc1"][:, 0], sample["pc1"][:, 1], s=2, c="black", label="source")
+        ax.scatter(warped[ok, 0], warped[ok, 1], s=3, c="blue", label=f"epe3d < {EPE_OK} m")
+        ax.scatter(warped[~ok, 0], warped[~ok, 1], s=3, c="red", label=f"epe3d >= {EPE_OK} m")
+        ax.set_aspect("equal")
+        ax.set_title(f"{label(run)}\nepe3d {100 * epe.mean():.1f} cm, {100 * ok.mean():.0f}% < {EPE_OK} m", fontsize=9)
+        ax.set_xlabel("x (m)")
+        panels.append({"method": label(run), "run_id": run.run_id, "model": name, "epe3d": float(epe.mean()),
+                       "correct": float(ok.mean())})
+    axes[0].legend(fontsize=7, loc="upper right", markerscale=3)
+    fig.suptitle(f"{sweep.title}: test pair {sample['pair_id']} of {cid} ({cfg0.data.num_points} points, bird's-eye view)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return path, panels

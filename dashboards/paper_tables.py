@@ -1,0 +1,263 @@
+"""The FedRSU paper's result tables, built from a sweep's trial runs.
+
+- :func:`generalization_table`: Tables 2/3 (seen / unseen clients x full / partial
+  participation x epe3d, accs, accr), the global model on the union of the clients' test data.
+- :func:`personalization_table`: Tables 4/6 (mean and std over clients of each client's final
+  metric, and the improved ratio: the share of clients better than in the Local run of the
+  same seed and setting).
+- :func:`multimodal_table` / :func:`vehicle_table` / :func:`backbone_table`: Tables 5, 8, 7,
+  the per-client mean (the paper's numbers there equal its Table 6 means).
+
+Every cell is mean ± sample std over the seeds of the runs it summarises; epe3d is in cm and
+accs, accr and ratios in %, as in the paper. A row is a method; the setting dimensions that
+vary within the sweep (multi-modal M, backbone, vehicles V, hyperparameters, scale preset)
+are added to its label, the ones a table pivots on become its columns.
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+from functools import lru_cache
+from typing import Callable
+
+from fedrsu.evaluate import improved_ratio
+from fedrsu.metrics import personalized_summary
+
+from dashboards.runs import Sweep, TrialRecord
+from dashboards.table_model import Cell, Table
+
+METRICS = (("epe3d", "epe3d (cm) ↓"), ("accs", "accs (%) ↑"), ("accr", "accr (%) ↑"))
+SCALE = 100.0  # m -> cm; fractions -> %
+ALGORITHM_ORDER = ("central", "local", "fedavg", "fedavgm", "fedprox", "scaffold", "fednova", "fedadam", "fedadagrad",
+                   "fedyogi", "feddyn", "fedavg_ft", "fedprox_ft", "ditto", "fedper", "fedrep", "pfedme", "pfedgraph")
+NAMES = {"fedavg": "FedAvg", "fedavgm": "FedAvgM", "fedprox": "FedProx", "scaffold": "SCAFFOLD", "fednova": "FedNova",
+         "fedadam": "FedAdam", "fedadagrad": "FedAdagrad", "fedyogi": "FedYogi", "feddyn": "FedDyn",
+         "fedavg_ft": "FedAvg+FT", "fedprox_ft": "FedProx+FT", "ditto": "Ditto", "fedper": "FedPer", "fedrep": "FedRep",
+         "pfedme": "pFedMe", "pfedgraph": "pFedGraph"}
+BACKBONES = {"flowstep3d": "FlowStep3D", "pointpwc": "PointPWC-Net", "flownet3d": "FlowNet3D"}
+SEEDS_NOTE = "Cells: mean ± sample std over seeds (one value: one seed)."
+REPEAT_NOTE = ("† participation does not apply to this method (pooled data, or no communication): its full-participation "
+               "value is repeated, as in the paper.")
+PER_CLIENT = "pfl/{}_mean"
+
+
+@lru_cache(maxsize=None)
+def participation_free(algorithm: str) -> bool:
+    """Central (one pooled client) and Local (no communication) do not depend on participation."""
+    from fedrsu.algorithm import build_algorithm
+
+    try:
+        alg = build_algorithm(algorithm, {})
+    except Exception:  # noqa: BLE001 - an algorithm unknown to this checkout: assume it depends on participation
+        return False
+    return alg.pooled_data or alg.upload == "none"
+
+
+def method_name(algorithm: str, mm: str = "") -> str:
+    """Paper row names: 'Central Learning', 'Local Learning + M.M.', 'FedRSU (FedAvg + M.M.)'."""
+    if algorithm == "central":
+        return "Central Learning" + (f" + {mm}" if mm else "")
+    if algorithm == "local":
+        return "Local Learning" + (f" + {mm}" if mm else "")
+    return f"FedRSU ({NAMES.get(algorithm, algorithm)}{' + ' + mm if mm else ''})"
+
+
+def _sort_key(r: TrialRecord) -> tuple:
+    a = r.algorithm
+    return (ALGORITHM_ORDER.index(a) if a in ALGORITHM_ORDER else len(ALGORITHM_ORDER), a, r.M, r.backbone, r.V,
+            r.hparams(), r.preset, -r.participation)
+
+
+class Labeller:
+    """Row labels showing exactly the setting dimensions that vary among the runs."""
+
+    DIMS: dict[str, Callable[[TrialRecord], object]] = {
+        "M": lambda r: r.M, "backbone": lambda r: r.backbone, "V": lambda r: r.V, "preset": lambda r: r.preset}
+
+    def __init__(self, runs: list[TrialRecord], hidden: tuple[str, ...] = ()):
+        self.show = {d for d, f in self.DIMS.items() if d not in hidden and len({f(r) for r in runs}) > 1}
+        nonzero_m = {r.M for r in runs if r.M > 0}
+        self.m_values = "M" not in hidden and len(nonzero_m) > 1
+        self.mm = "M" not in hidden and bool(nonzero_m)
+        hparams, fractions = defaultdict(set), defaultdict(set)
+        for r in runs:
+            hparams[r.algorithm].add(r.hparams())
+            fractions[r.algorithm].add(r.participation)
+        self.hp_vary = {a for a, hs in hparams.items() if len(hs) > 1}  # per algorithm: only where it differs
+        self.part_vary = set() if "participation" in hidden else {a for a, fs in fractions.items() if len(fs) > 1}
+
+    def __call__(self, r: TrialRecord) -> str:
+        mm = ""
+        if self.mm and r.M > 0:
+            mm = f"M.M. (M={r.M})" if self.m_values else "M.M."
+        label = method_name(r.algorithm, mm)
+        extra = []
+        if r.algorithm in self.hp_vary:
+            extra.append(", ".join(f"{k}={v}" for k, v in r.hparams()) or "defaults")
+        if "backbone" in self.show:
+            extra.append(BACKBONES.get(r.backbone, r.backbone))
+        if "V" in self.show:
+            extra.append(f"V={r.V}")
+        if "preset" in self.show:
+            extra.append(f"preset {r.preset}")
+        if r.algorithm in self.part_vary:
+            extra.append("full" if r.participation >= 1 else f"partial {r.participation:g}")
+        return label + (f" [{'; '.join(extra)}]" if extra else "")
+
+
+def group_runs(runs: list[TrialRecord], label: Callable[[TrialRecord], str]) -> dict[str, list[TrialRecord]]:
+    groups: dict[str, list[TrialRecord]] = {}
+    for r in sorted(runs, key=_sort_key):
+        groups.setdefault(label(r), []).append(r)
+    return groups
+
+
+def _cell(values: list[float], note: str = "") -> Cell | None:
+    return Cell(tuple(values), note) if values else None
+
+
+def _metric(runs: list[TrialRecord], key: str, note: str = "") -> Cell | None:
+    return _cell([SCALE * r.metrics[key] for r in runs if key in r.metrics], note)
+
+
+def _part_name(frac: float, partials: list[float]) -> str:
+    if frac >= 1.0:
+        return "Full"
+    return "Partial" if len(partials) == 1 else f"Partial ({frac:g})"
+
+
+def generalization_table(sweep: Sweep) -> Table | None:
+    """Paper Tables 2/3: the final global model on the seen and unseen clients' test data."""
+    runs = [r for r in sweep.runs if "seen/epe3d" in r.metrics]
+    if not runs:
+        return None
+    evals = [("seen", "On Seen Clients")]
+    if any("unseen/epe3d" in r.metrics for r in runs):
+        evals.append(("unseen", "On Unseen Clients"))
+    fracs = sorted({r.participation for r in runs}, reverse=True)
+    partials = [f for f in fracs if f < 1]
+    columns = [(title, _part_name(f, partials), label) for _, title in evals for f in fracs for _, label in METRICS]
+    label = Labeller(runs, hidden=("participation",))
+    table = Table("generalization", "Generalization", f"{sweep.title}: final global model on the union of the seen clients' "
+                  "test data and of the unseen (held-out) clients' test data, full and partial participation "
+                  "(paper Tables 2 and 3).", columns, notes=[SEEDS_NOTE])
+    repeated = False
+    for name, group in group_runs(runs, label).items():
+        by_frac = defaultdict(list)
+        for r in group:
+            by_frac[r.participation].append(r)
+        cells = []
+        for ev, _ in evals:
+            for f in fracs:
+                at, note = by_frac.get(f, []), ""
+                if not at and participation_free(group[0].algorithm) and by_frac:
+                    at, note = by_frac[max(by_frac)], "†"
+                    repeated = True
+                cells += [_metric(at, f"{ev}/{m}", note) for m, _ in METRICS]
+        table.rows.append((name, cells))
+    table.bold_min = [j for j, c in enumerate(columns) if c[2].startswith("epe3d")]
+    table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")}
+    if repeated:
+        table.notes.append(REPEAT_NOTE)
+    table.notes.append("Bold: lowest epe3d per column, Central Learning excluded (as in the paper).")
+    return table
+
+
+def local_baseline(run: TrialRecord, runs: list[TrialRecord]) -> TrialRecord | None:
+    """The Local run the improved ratio compares ``run`` with: same seed, backbone, V, preset and
+    clients; single-modal (M = 0) when there is one, else the same M."""
+    same = [r for r in runs if r.algorithm == "local" and r.seed == run.seed and r.backbone == run.backbone
+            and r.V == run.V and r.preset == run.preset and r.param_list("data.clients") == run.param_list("data.clients")]
+    return next((r for r in same if r.M == 0), None) or next((r for r in same if r.M == run.M), None)
+
+
+def personalization_table(sweep: Sweep) -> Table | None:
+    """Paper Tables 4/6: each client's own (personalised, where the method has one) model on its test split."""
+    runs = [r for r in sweep.runs if r.clients()]
+    if not runs:
+        return None
+    columns = [(label, stat) for _, label in METRICS for stat in ("Mean", "Std.", "Imp. (%) ↑")]
+    table = Table("personalization", "Personalization", f"{sweep.title}: mean and standard deviation over clients of "
+                  "each client's final metric on its own test split, and Imp., the share of clients better than in the "
+                  "Local run of the same seed and setting (paper Tables 4 and 6).", columns, notes=[SEEDS_NOTE])
+    for name, group in group_runs(runs, Labeller(runs)).items():
+        summaries, ratios = [], []
+        for r in group:
+            base = None if r.algorithm == "local" else local_baseline(r, runs)
+            if base is None:
+                summaries.append(personalized_summary(r.clients()))
+            else:
+                s = improved_ratio(r.metrics, base.metrics)
+                summaries.append(s)
+                ratios.append(s)
+        cells = []
+        for m, _ in METRICS:
+            cells.append(_cell([SCALE * s[f"{m}_mean"] for s in summaries if f"{m}_mean" in s]))
+            cells.append(_cell([SCALE * s[f"{m}_std"] for s in summaries if f"{m}_std" in s]))
+            cells.append(_cell([SCALE * s[f"{m}_improved_ratio"] for s in ratios if f"{m}_improved_ratio" in s]))
+        table.rows.append((name, cells))
+    return table
+
+
+def _client_mean(r: TrialRecord, metric: str) -> float | None:
+    if PER_CLIENT.format(metric) in r.metrics:
+        return r.metrics[PER_CLIENT.format(metric)]
+    s = personalized_summary(r.clients())
+    return s.get(f"{metric}_mean")
+
+
+def _pivot(sweep: Sweep, dim: str, values_of: Callable[[TrialRecord], int], key: str, title: str, caption: str,
+           head: str, descending: bool) -> Table | None:
+    runs = [r for r in sweep.runs if r.clients()]
+    values = sorted({values_of(r) for r in runs}, reverse=descending)
+    if len(values) < 2:
+        return None
+    columns = [(f"{head}={v}",) for v in values]
+    table = Table(key, title, f"{sweep.title}: {caption}", columns,
+                  row_header=f"{'Multi-Modal +' if dim == 'M' else 'Vehicle clients'}", notes=[SEEDS_NOTE])
+    for name, group in group_runs(runs, Labeller(runs, hidden=(dim,))).items():
+        cells = []
+        for v in values:
+            at = [_client_mean(r, "epe3d") for r in group if values_of(r) == v]
+            cells.append(_cell([SCALE * x for x in at if x is not None]))
+        table.rows.append((name, cells))
+    table.bold_min = list(range(len(columns)))
+    return table
+
+
+def multimodal_table(sweep: Sweep) -> Table | None:
+    """Paper Table 5: epe3d (cm, mean over clients) against the number M of multi-modal clients."""
+    return _pivot(sweep, "M", lambda r: r.M, "multimodal", "Multi-modal clients (M)",
+                  "epe3d (cm, mean over clients of each client's final epe3d) against the number M of clients whose "
+                  "Chamfer term is weighted by the static probability from optical flow (paper Table 5).", "M", True)
+
+
+def vehicle_table(sweep: Sweep) -> Table | None:
+    """Paper Table 8: epe3d (cm, mean over RSU clients) against the number V of vehicle clients."""
+    return _pivot(sweep, "V", lambda r: r.V, "vehicles", "Vehicle clients (V)",
+                  "epe3d (cm, mean over the RSU clients of each client's final epe3d) against the number V of vehicle "
+                  "clients joining training (paper Table 8).", "V", False)
+
+
+def backbone_table(sweep: Sweep) -> Table | None:
+    """Paper Table 7: the self-supervised backbones, per-client means of epe3d, accs, accr."""
+    runs = [r for r in sweep.runs if r.clients()]
+    if len({r.backbone for r in runs}) < 2:
+        return None
+    columns = [(label,) for _, label in METRICS]
+    table = Table("backbones", "Self-supervised backbones", f"{sweep.title}: mean over clients of each client's final "
+                  "metric per scene-flow backbone (paper Table 7).", columns, row_header="Base method + backbone",
+                  notes=[SEEDS_NOTE])
+    label = Labeller(runs, hidden=("backbone",))
+    for name, group in group_runs(runs, lambda r: f"{label(r)} + {BACKBONES.get(r.backbone, r.backbone)}").items():
+        table.rows.append((name, [_cell([SCALE * v for r in group if (v := _client_mean(r, m)) is not None])
+                                  for m, _ in METRICS]))
+    table.bold_min = [0]
+    return table
+
+
+TABLE_BUILDERS = (generalization_table, personalization_table, multimodal_table, backbone_table, vehicle_table)
+
+
+def paper_tables(sweep: Sweep) -> list[Table]:
+    """Every paper table this sweep's runs can fill, in the paper's order."""
+    return [t for build in TABLE_BUILDERS if (t := build(sweep)) is not None]

@@ -1,0 +1,170 @@
+"""``python -m dashboards.report``: the paper's tables and figures from a sweep's MLflow runs.
+
+Writes ``report.html`` (static; figures in ``figures/``), ``report.md`` (the same tables in
+Markdown) and ``runs.csv`` (every trial with its final metrics) under ``--out``. One section
+per experiment: its latest sweep by default (``--sweep all`` pools every sweep of it, or give a
+parent run id). Each section holds the paper tables its runs can fill (generalization,
+personalization, M, backbones, V), convergence curves, per-client bars, the Fig. 7 flow
+picture and the dataset statistics.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+from dashboards.figures import convergence_figure, per_client_figure
+from dashboards.page import FigureRef, Section, html_page, markdown_page
+from dashboards.paper_tables import paper_tables
+from dashboards.runs import Sweep, load_sweeps, run_config
+from dashboards.table_model import Table
+
+RUN_COLUMNS = ("seen/epe3d", "seen/accs", "seen/accr", "unseen/epe3d", "unseen/accs", "unseen/accr",
+               "pfl/epe3d_mean", "pfl/epe3d_std", "train/loss", "summary/best_seen_epe3d", "summary/train_time_s")
+
+
+@dataclass
+class Report:
+    out: Path
+    html: Path
+    markdown: Path
+    runs_csv: Path
+    tables: dict[str, list[Table]] = field(default_factory=dict)  # section title -> tables
+    figures: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_").lower() or "section"
+
+
+def _meta(sweep: Sweep) -> list[str]:
+    statuses: dict[str, int] = {}
+    for r in sweep.runs:
+        statuses[r.status] = statuses.get(r.status, 0) + 1
+    lines = [f"MLflow experiment '{sweep.experiment}', sweep run(s) {', '.join(sweep.sweep_ids)}; grid '{sweep.tags.get('grid', '?')}', "
+             f"preset '{sweep.tags.get('preset', '?')}'; {len(sweep.runs)} trial runs in the tables "
+             f"({', '.join(f'{n} {s}' for s, n in sorted(statuses.items())) or 'none'})."]
+    if sweep.skipped:
+        lines.append(f"{sweep.skipped} unfinished trial run(s) left out (--include-unfinished shows them).")
+    return lines
+
+
+def _section(tracking_uri: str, sweep: Sweep, fig_dir: Path, flow: bool, data_stats: bool, report: Report) -> Section:
+    slug = _slug(sweep.title)
+    sec = Section(sweep.title, slug, _meta(sweep), paper_tables(sweep))
+
+    def add(path: Path | None, caption: str) -> None:
+        if path is not None:
+            sec.figures.append(FigureRef(f"{fig_dir.name}/{path.name}", caption))
+            report.figures.append(path)
+
+    add(convergence_figure(tracking_uri, sweep, fig_dir / f"{slug}_convergence.png"),
+        "Convergence per method: training loss and epe3d after every round.")
+    add(per_client_figure(sweep, fig_dir / f"{slug}_clients.png"), "Per-client final epe3d of every method.")
+    if flow:
+        from dashboards.flow_figure import flow_figure
+
+        try:
+            made = flow_figure(tracking_uri, sweep, fig_dir / f"{slug}_flow.png")
+        except (LookupError, OSError, KeyError) as exc:
+            sec.notes.append(f"Flow picture skipped: {exc}")
+        else:
+            if made is None:
+                sec.notes.append("Flow picture skipped: no trial logged its final model (TrialRun.log_final).")
+            else:
+                path, panels = made
+                add(path, "Fig. 7 layout: source points (black) and predicted points, blue where epe3d < 0.3 m, red "
+                    "elsewhere: " + "; ".join(f"{p['method']} {100 * p['epe3d']:.1f} cm, {100 * p['correct']:.0f}% correct"
+                                               for p in panels))
+    if data_stats and sweep.runs:
+        from dashboards.data_stats import data_statistics, sweep_clients
+
+        try:
+            cfg = run_config(MlflowClient(tracking_uri), sweep.runs[0])
+            figure, table = data_statistics(cfg, sweep_clients(sweep.runs), fig_dir / f"{slug}_data_properties.png",
+                                            sweep.title)
+        except (OSError, LookupError, ValueError) as exc:
+            sec.notes.append(f"Dataset statistics skipped: {exc}")
+        else:
+            sec.tables.append(table)
+            add(figure, "Dataset statistics (layout of the paper's data-property figure, fig:data): points per sample, flow size and dynamic share, per "
+                        "sample (top) and per client (bottom).")
+    return sec
+
+
+def write_runs_csv(sweeps: list[Sweep], path: Path) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["experiment", "run_id", "name", "status", "algorithm", "backbone", "participation", "M", "V", "seed",
+                    "preset", *RUN_COLUMNS])
+        for s in sweeps:
+            for r in s.runs:
+                w.writerow([s.experiment, r.run_id, r.name, r.status, r.algorithm, r.backbone, f"{r.participation:g}", r.M,
+                            r.V, r.seed, r.preset, *(f"{r.metrics[k]:.6g}" if k in r.metrics else "" for k in RUN_COLUMNS)])
+
+
+def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *, sweep: str = "latest", flow: bool = True,
+                 data_stats: bool = True, include_unfinished: bool = False) -> Report:
+    out = Path(out)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    sweeps = load_sweeps(tracking_uri, experiments, sweep, include_unfinished)
+    report = Report(out, out / "report.html", out / "report.md", out / "runs.csv")
+    sections = []
+    for s in sweeps:
+        sec = _section(tracking_uri, s, fig_dir, flow, data_stats, report)
+        report.tables[s.title] = sec.tables
+        report.notes += sec.notes
+        sections.append(sec)
+    title = "FedRSU benchmark report"
+    intro = [f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} from {tracking_uri}, experiments: {', '.join(experiments)}.",
+             "epe3d in cm, accs / accr / ratios in %; each cell is the mean ± sample std over the seeds of its runs."]
+    report.html.write_text(html_page(title, intro, sections))
+    report.markdown.write_text(markdown_page(title, intro, sections))
+    write_runs_csv(sweeps, report.runs_csv)
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m dashboards.report", description=__doc__.splitlines()[0],
+                                epilog="example: python -m dashboards.report --experiment fedrsu-paper_gfl --out reports/gfl")
+    p.add_argument("--experiment", action="append", required=True, metavar="NAME",
+                   help="MLflow experiment (repeatable; one report section each), e.g. fedrsu-smoke")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (report.html, report.md, runs.csv, figures/)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite:///<cwd>/mlflow.db)")
+    p.add_argument("--sweep", default="latest", metavar="latest|all|RUN_ID",
+                   help="which sweep of each experiment: the latest (default), all pooled, or a parent run id")
+    p.add_argument("--include-unfinished", action="store_true", help="also tabulate trials that did not finish")
+    p.add_argument("--no-flow", action="store_true", help="skip the Fig. 7 flow picture (it runs the logged models)")
+    p.add_argument("--no-data-stats", action="store_true", help="skip the dataset statistics (they read the shards)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from actors.tracking import default_tracking_uri
+
+    uri = args.tracking_uri or default_tracking_uri(Path.cwd())
+    try:
+        report = build_report(uri, args.experiment, args.out, sweep=args.sweep, flow=not args.no_flow,
+                              data_stats=not args.no_data_stats, include_unfinished=args.include_unfinished)
+    except LookupError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for title, tables in report.tables.items():
+        print(f"{title}: {', '.join(t.title for t in tables) or 'no tables'}")
+    for note in report.notes:
+        print(f"note: {note}")
+    print(f"wrote {report.html}, {report.markdown}, {report.runs_csv} and {len(report.figures)} figures")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,233 @@
+"""The report from a real small MLflow store: real in-process FL runs logged exactly as a trial logs
+them (``TrialRun``: tags, params, per-round metrics, ``log_final``), then every paper table checked
+against numbers read back from MLflow independently, the figures, and a headless-Chromium render."""
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+from conftest import tiny_config
+
+pytestmark = pytest.mark.slow
+
+GFL = [  # (algorithm, participation, seed)
+    ("central", 1.0, 0), ("local", 1.0, 0), ("local", 1.0, 1), ("fedavg", 1.0, 0), ("fedavg", 1.0, 1), ("fedavg", 0.5, 0)]
+DIMS = [  # (backbone, M, V)
+    ("flownet3d", 0, 0), ("flownet3d", 1, 0), ("flownet3d", 0, 1), ("flowstep3d", 0, 0)]
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+def record_run(uri: str, exp_id: str, parent: str, cfg, name: str, grid: str) -> str:
+    """Run one experiment in process and log it the way ``actors.trial.fedrsu_trial`` does."""
+    from actors.tracking import TrialRun
+    from actors.trial import trial_tags
+    from fedrsu.experiment import Experiment
+
+    run = TrialRun(uri, exp_id, parent, name, tags=trial_tags(cfg, grid, name), params=cfg.to_dict())
+    run.log_dict(cfg.to_dict(), "config.yaml")
+    exp = Experiment(cfg)
+    for metrics in exp.rounds():
+        run.log_metrics(metrics, step=metrics["round"])
+    if exp.algorithm.upload == "none":
+        models = {f"client/{c}": p for c, p in exp.executor.personal_params(list(exp.plan.population)).items()}
+    else:
+        models = {"global": exp.state.params}
+    run.log_final(metrics, models)
+    run.finish()
+    exp.close()
+    return run.run_id
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    from actors.tracking import default_tracking_uri, prepare_experiment, start_parent_run
+
+    root = tmp_path_factory.mktemp("report_store")
+    uri = default_tracking_uri(root)
+    ids = {}
+    exp = prepare_experiment(uri, "rep-gfl", root / "mlartifacts")
+    parent = start_parent_run(uri, exp, "sweep-rep-gfl", {"grid": "rep-gfl", "preset": "tiny"}, {})
+    for alg, part, seed in GFL:
+        cfg = tiny_config(fl={"algorithm": alg, "participation": part, "rounds": 2}, seed=seed, data={"num_points": 128})
+        ids[(alg, part, seed)] = record_run(uri, exp, parent, cfg, f"{alg}-{part:g}-{seed}", "rep-gfl")
+    exp2 = prepare_experiment(uri, "rep-dims", root / "mlartifacts")
+    parent2 = start_parent_run(uri, exp2, "sweep-rep-dims", {"grid": "rep-dims"}, {})
+    for backbone, m, v in DIMS:
+        cfg = tiny_config(model={"backbone": backbone}, loss={"multimodal_clients": m}, fl={"rounds": 1},
+                          data={"num_points": 128, "vehicle_clients": v, "unseen_clients": []})
+        ids[(backbone, m, v)] = record_run(uri, exp2, parent2, cfg, f"{backbone}-M{m}-V{v}", "rep-dims")
+    MlflowClient(uri).set_terminated(parent)
+    return uri, ids, root
+
+
+@pytest.fixture(scope="module")
+def report(store):
+    from dashboards.report import build_report
+
+    uri, _, root = store
+    return build_report(uri, ["rep-gfl", "rep-dims"], root / "report")
+
+
+def final(uri: str, run_id: str) -> dict[str, float]:
+    return MlflowClient(uri).get_run(run_id).data.metrics
+
+
+def mean_std(values):
+    return float(np.mean(values)), (float(np.std(values, ddof=1)) if len(values) > 1 else 0.0)
+
+
+def test_trial_run_artifacts_and_summary(store):
+    from actors.tracking import read_client_table
+    from fedrsu.evaluate import client_metrics
+
+    uri, ids, root = store
+    client = MlflowClient(uri)
+    run_id = ids[("fedavg", 1.0, 0)]
+    paths = {a.path for a in client.list_artifacts(run_id)} | {a.path for a in client.list_artifacts(run_id, "model")}
+    assert {"config.yaml", "client_metrics.csv", "client_metrics.json", "model/global.npz"} <= paths
+    table = read_client_table(Path(client.download_artifacts(run_id, "client_metrics.csv", str(root))).read_text())
+    expected = client_metrics(final(uri, run_id))
+    assert set(table) == set(expected) == {"dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "ips300/PC1"}
+    for cid, values in expected.items():
+        assert table[cid] == pytest.approx(values, rel=1e-5)
+    metrics = final(uri, run_id)
+    seen = [m.value for m in client.get_metric_history(run_id, "seen/epe3d")]
+    assert metrics["summary/best_seen_epe3d"] == pytest.approx(min(seen)) and metrics["summary/rounds"] == 2
+    local = ids[("local", 1.0, 0)]
+    assert client.get_run(local).data.tags["fedrsu.models"] == "client/dair_v2x/yizhuang02,client/dair_v2x/yizhuang06,client/ips300/PC1"
+
+
+def test_generalization_table_matches_the_runs(store, report):
+    uri, ids, _ = store
+    gen = next(t for t in report.tables["rep-gfl"] if t.key == "generalization")
+    assert gen.labels() == ["Central Learning", "Local Learning", "FedRSU (FedAvg)"]
+    assert ("On Unseen Clients", "Partial", "accr (%) ↑") in gen.columns and len(gen.columns) == 12
+    for ev in ("seen", "unseen"):
+        title = "On Seen Clients" if ev == "seen" else "On Unseen Clients"
+        for metric, label in (("epe3d", "epe3d (cm) ↓"), ("accs", "accs (%) ↑"), ("accr", "accr (%) ↑")):
+            full = gen.cell("FedRSU (FedAvg)", (title, "Full", label))
+            mean, std = mean_std([100 * final(uri, ids[("fedavg", 1.0, s)])[f"{ev}/{metric}"] for s in (0, 1)])
+            assert (full.mean, full.std, len(full.values)) == (pytest.approx(mean), pytest.approx(std), 2)
+            partial = gen.cell("FedRSU (FedAvg)", (title, "Partial", label))
+            assert partial.mean == pytest.approx(100 * final(uri, ids[("fedavg", 0.5, 0)])[f"{ev}/{metric}"])
+            central = gen.cell("Central Learning", (title, "Partial", label))  # repeated full value, marked
+            assert central.note == "†" and central.values == gen.cell("Central Learning", (title, "Full", label)).values
+    text = (report.markdown).read_text()
+    assert f"{gen.cell('FedRSU (FedAvg)', ('On Seen Clients', 'Full', 'epe3d (cm) ↓')).text()}" in text
+
+
+def test_personalization_table_improved_ratio_against_local_of_the_same_seed(store, report):
+    uri, ids, _ = store
+    pfl = next(t for t in report.tables["rep-gfl"] if t.key == "personalization")
+    assert pfl.labels() == ["Central Learning", "Local Learning", "FedRSU (FedAvg) [full]", "FedRSU (FedAvg) [partial 0.5]"]
+    assert pfl.cell("Local Learning", ("epe3d (cm) ↓", "Imp. (%) ↑")) is None
+    ratios, means = [], []
+    for seed in (0, 1):
+        mine, base = final(uri, ids[("fedavg", 1.0, seed)]), final(uri, ids[("local", 1.0, seed)])
+        clients = sorted({k.split("/")[1] + "/" + k.split("/")[2] for k in mine if k.startswith("client/") and k.endswith("/epe3d")})
+        ratios.append(100 * np.mean([mine[f"client/{c}/epe3d"] < base[f"client/{c}/epe3d"] for c in clients]))
+        means.append(100 * np.mean([mine[f"client/{c}/epe3d"] for c in clients]))
+    imp = pfl.cell("FedRSU (FedAvg) [full]", ("epe3d (cm) ↓", "Imp. (%) ↑"))
+    assert imp.values == pytest.approx(tuple(ratios))
+    assert pfl.cell("FedRSU (FedAvg) [full]", ("epe3d (cm) ↓", "Mean")).values == pytest.approx(tuple(means))
+
+
+def test_dimension_tables_m_v_and_backbones(store, report):
+    uri, ids, _ = store
+    tables = {t.key: t for t in report.tables["rep-dims"]}
+    assert {"generalization", "personalization", "multimodal", "vehicles", "backbones", "dataset"} <= set(tables)
+    mm = tables["multimodal"]
+    assert mm.columns == [("M=1",), ("M=0",)]
+    row = "FedRSU (FedAvg) [FlowNet3D; V=0]"
+    for m in (0, 1):
+        expected = 100 * final(uri, ids[("flownet3d", m, 0)])["pfl/epe3d_mean"]
+        assert mm.cell(row, (f"M={m}",)).values == pytest.approx((expected,))
+    assert mm.cell("FedRSU (FedAvg) [FlowStep3D; V=0]", ("M=1",)) is None
+    veh = tables["vehicles"]
+    assert veh.columns == [("V=0",), ("V=1",)]
+    assert veh.cell("FedRSU (FedAvg) [FlowNet3D]", ("V=1",)).values == pytest.approx(
+        (100 * final(uri, ids[("flownet3d", 0, 1)])["pfl/epe3d_mean"],))
+    bb = tables["backbones"]
+    assert "FedRSU (FedAvg) [V=0] + FlowStep3D" in bb.labels()
+    assert bb.cell("FedRSU (FedAvg) [V=0] + FlowStep3D", ("accr (%) ↑",)).values == pytest.approx(
+        (100 * final(uri, ids[("flowstep3d", 0, 0)])["pfl/accr_mean"],))
+    assert "dair_v2x/yizhuang02" in " ".join(tables["dataset"].labels()) and "vehicle/yizhuang06" in " ".join(tables["dataset"].labels())
+
+
+def test_report_files_figures_and_flow_picture(store, report):
+    html = report.html.read_text()
+    total_tables = sum(len(t) for t in report.tables.values())
+    assert html.count("<table>") == total_tables
+    for src in re.findall(r"<img src='([^']+)'", html):
+        assert (report.out / src).stat().st_size > 5000, src
+    names = {p.name for p in report.figures}
+    assert {"rep_gfl_convergence.png", "rep_gfl_clients.png", "rep_gfl_flow.png", "rep_gfl_data_properties.png"} <= names
+    assert "Central Learning" in html and "Local Learning" in html and "FedRSU (FedAvg)" in html  # Fig. 7 panels
+    rows = report.runs_csv.read_text().splitlines()
+    assert len(rows) == 1 + len(GFL) + len(DIMS)
+
+
+def test_flow_picture_scores_match_evaluation(store):
+    """The Fig. 7 panel of the FedAvg run re-runs its final model on a test pair with the evaluation's points."""
+    from dashboards.flow_figure import figure_client, figure_sample, load_params, predict
+    from dashboards.runs import load_sweeps, run_config
+
+    uri, ids, root = store
+    sweep = load_sweeps(uri, ["rep-gfl"])[0]
+    run = next(r for r in sweep.runs if r.run_id == ids[("fedavg", 1.0, 0)])
+    client = MlflowClient(uri)
+    cfg = run_config(client, run)
+    assert cfg.fl.algorithm == "fedavg" and cfg.data.num_points == 128
+    cid = figure_client(cfg)
+    sample = figure_sample(cfg, cid)
+    pred = predict(cfg, load_params(client, run, "global"), sample)
+    epe = np.linalg.norm(pred - sample["flow"], axis=1).mean()
+    assert 0 < epe < 5 and pred.shape == sample["pc1"].shape
+
+
+def test_report_cli_and_missing_experiment(store, tmp_path, capsys):
+    from dashboards.report import main
+
+    uri, _, _ = store
+    assert main(["--experiment", "rep-gfl", "--tracking-uri", uri, "--out", str(tmp_path / "r"), "--no-flow",
+                 "--no-data-stats"]) == 0
+    assert "Generalization, Personalization" in capsys.readouterr().out and (tmp_path / "r" / "report.html").exists()
+    assert main(["--experiment", "nope", "--tracking-uri", uri, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "no MLflow experiment 'nope'" in err and "rep-gfl" in err
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+def test_html_report_renders_in_headless_chromium(report, tmp_path, request):
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install -y chromium; .ci/run installs it)")
+    from PIL import Image
+
+    shot = Path(request.config.rootpath) / "build" / "test-output" / "report_screenshot.png"  # git-ignored
+    shot.parent.mkdir(parents=True, exist_ok=True)
+    base = [browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
+    url = report.html.resolve().as_uri()
+    dom = subprocess.run([*base, "--dump-dom", url], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    assert dom.stdout.count("<table>") == sum(len(t) for t in report.tables.values())
+    assert "Generalization" in dom.stdout and "Personalization" in dom.stdout
+    out = subprocess.run([*base, "--window-size=1400,2600", f"--screenshot={shot}", url], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and shot.exists(), out.stderr[-2000:]
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    assert img.shape[:2] == (2600, 1400)
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 200  # text, tables and plots, not a blank page
+    blue = (img[..., 2] > 150) & (img[..., 0] < 90) & (img[..., 1] < 140)
+    assert blue.sum() > 500  # the figures' blue (tab:blue curves and bars) rendered
+    print(f"screenshot: {shot}")

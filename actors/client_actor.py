@@ -33,12 +33,16 @@ class NotRestored(RuntimeError):
     """The actor was restarted after a failure and has not received its checkpointed state yet."""
 
 
+_LIBC: dict[str, Any] = {}
+
+
 def release_memory() -> None:
     """Hand freed training activations back to the OS (glibc keeps freed heap otherwise)."""
-    name = ctypes.util.find_library("c")
-    trim = getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
-    if trim is not None:
-        trim(0)
+    if "trim" not in _LIBC:
+        name = ctypes.util.find_library("c")
+        _LIBC["trim"] = getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    if _LIBC["trim"] is not None:
+        _LIBC["trim"](0)
 
 
 def cancelled() -> bool:

@@ -2,8 +2,9 @@
 
 1. Orchestration efficiency: one FedAvg round with 17 client actors (FlowNet3D tiny) against
    the ideal: the clients' own training time (each measured in this process, 1 torch thread)
-   spread over the cores, plus the aggregation measured in process. Also with at most
-   ``cores`` clients training at once (``runtime.max_concurrent_fits``), on the same actors.
+   spread over the cores, plus the aggregation measured in process; each Ray round right after
+   its ideal, the ratio is the median over pairs. Also with at most ``cores`` clients training
+   at once (``runtime.max_concurrent_fits``), on the same actors.
 2. Start-up of 21 client actors (FlowStep3D ``paper`` preset), fresh and reused.
 3. Memory of those 21 actors: resident (RSS), proportional (PSS: shared library pages split
    between processes) and private (USS) per actor and in total, idle after start-up, peak
@@ -52,63 +53,72 @@ def efficiency_config(**runtime):
     return config_from_dict({
         "data": {"clients": list(SEEN_RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
         "model": {"backbone": "flownet3d", "preset": "tiny"}, "train": {"batch_size": 2},
-        "fl": {"algorithm": "fedavg", "rounds": 3, "eval_every": 1000}, "runtime": {"torch_threads": 1, **runtime},
+        "fl": {"algorithm": "fedavg", "rounds": 10, "eval_every": 1000}, "runtime": {"torch_threads": 1, **runtime},
     })
 
 
-def ideal_round(cfg) -> dict[str, float]:
+class IdealRound:
     """Every client's own training time in this process, spread over the cores, plus aggregation."""
-    import torch
 
-    from fedrsu.algorithm import build_algorithm
-    from fedrsu.client import RSUClient, build_model, initial_params
-    from fedrsu.params import trainable_keys
-    from fedrsu.plan import plan_clients
-    from fedrsu.server_opt import ServerOptimizer
+    def __init__(self, cfg):
+        import torch
 
-    torch.set_num_threads(1)
-    algo = build_algorithm("fedavg")
-    params = initial_params(cfg)
-    clients = [RSUClient(s, cfg, algo) for s in plan_clients(cfg, algo).specs]
-    for c in clients:
-        c.fit(0, params, {})  # warm: first-call costs are not training time
-    times, updates = [], []
-    for c in clients:
+        from fedrsu.algorithm import build_algorithm
+        from fedrsu.client import RSUClient, build_model, initial_params
+        from fedrsu.params import trainable_keys
+        from fedrsu.plan import plan_clients
+        from fedrsu.server_opt import ServerOptimizer
+
+        torch.set_num_threads(1)
+        self.algo = build_algorithm("fedavg")
+        self.params = initial_params(cfg)
+        self.clients = [RSUClient(s, cfg, self.algo) for s in plan_clients(cfg, self.algo).specs]
+        for c in self.clients:
+            c.fit(0, self.params, {})  # warm: first-call costs are not training time
+        self.opt = ServerOptimizer(self.algo.server_opt, self.params, set(trainable_keys(build_model(cfg))))
+
+    def measure(self, round_idx: int) -> dict[str, float]:
+        times, updates = [], []
+        for c in self.clients:
+            t0 = time.perf_counter()
+            updates.append(c.fit(round_idx, self.params, {}))
+            times.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        updates.append(c.fit(1, params, {}))
-        times.append(time.perf_counter() - t0)
-    opt = ServerOptimizer(algo.server_opt, params, set(trainable_keys(build_model(cfg))))
-    t0 = time.perf_counter()
-    opt.step(params, algo.aggregate(updates, params, frozenset(opt.keys)))
-    agg = time.perf_counter() - t0
-    return {"client_train_s_sum": sum(times), "client_train_s_max": max(times), "aggregate_s": agg,
-            "ideal_round_s": max(sum(times) / CORES, max(times)) + agg, "clients": len(clients)}
+        self.opt.step(self.params, self.algo.aggregate(updates, self.params, frozenset(self.opt.keys)))
+        agg = time.perf_counter() - t0
+        return {"client_train_s_sum": sum(times), "client_train_s_max": max(times), "aggregate_s": agg,
+                "ideal_round_s": max(sum(times) / CORES, max(times)) + agg, "clients": len(self.clients)}
 
 
-def ray_rounds(exp, rounds: int) -> list[float]:
-    """Round-loop times (sampling, training, aggregation; no evaluation) after a warm round."""
+def paired_rounds(exp, ideal: IdealRound, pairs: int) -> list[tuple[dict, float]]:
+    """(ideal, Ray round-loop time) pairs measured back to back, after a warm Ray round. The
+    round-loop time covers sampling, training and aggregation (no evaluation)."""
     exp.step()
     out = []
-    for _ in range(rounds):
+    for _ in range(pairs):
+        ref = ideal.measure(exp.state.round)
         exp.step()
-        out.append(exp.last_record.duration_s)
+        out.append((ref, exp.last_record.duration_s))
     return out
 
 
-def efficiency() -> dict[str, float]:
+def efficiency(pairs: int = 2) -> dict[str, float]:
     from actors.launch import local_server
 
     cfg = efficiency_config()
-    ideal = ideal_round(cfg)
+    ideal = IdealRound(cfg)
     with local_server(cfg) as exp:
-        all_at_once = ray_rounds(exp, 2)
+        at_once = paired_rounds(exp, ideal, pairs)
         actors = list(exp.executor.actors.values())
-        cfg2 = efficiency_config(max_concurrent_fits=CORES)
-        with local_server(cfg2, actors=actors) as exp2:
-            windowed = ray_rounds(exp2, 2)
-        train_in_actors = exp.history[-1]
-    return {**ideal, "ray_round_s": min(all_at_once), "ray_round_window_s": min(windowed),
-            "ray_rounds_s": all_at_once, "ray_rounds_window_s": windowed, "last_train_loss": train_in_actors["train/loss"]}
+        with local_server(efficiency_config(max_concurrent_fits=CORES), actors=actors) as exp2:
+            windowed = paired_rounds(exp2, ideal, pairs)
+    ratio = lambda ps: statistics.median(r / i["ideal_round_s"] for i, r in ps)  # noqa: E731
+    last = at_once[-1][0]
+    return {**last, "ratio": ratio(at_once), "ratio_window": ratio(windowed),
+            "ideal_round_s": statistics.median(i["ideal_round_s"] for i, _ in at_once),
+            "ray_round_s": statistics.median(r for _, r in at_once), "ray_round_window_s": statistics.median(r for _, r in windowed),
+            "pairs": [(round(i["ideal_round_s"], 2), round(r, 2)) for i, r in at_once],
+            "pairs_window": [(round(i["ideal_round_s"], 2), round(r, 2)) for i, r in windowed]}
 
 
 def memory_config(**runtime):
@@ -157,13 +167,13 @@ def main() -> None:
         mem = startup_and_memory()
     finally:
         ray.shutdown()
-    ratio, ratio_w = eff["ray_round_s"] / eff["ideal_round_s"], eff["ray_round_window_s"] / eff["ideal_round_s"]
+    ratio, ratio_w = eff["ratio"], eff["ratio_window"]
     print(f"\n1. one FedAvg round, {eff['clients']} clients (FlowNet3D tiny, 512 points), {CORES} cores")
     print(f"   {'clients training time, sum / max':<44} {eff['client_train_s_sum']:7.2f} s / {eff['client_train_s_max']:.2f} s")
     print(f"   {'aggregation in process':<44} {eff['aggregate_s']:7.3f} s")
     print(f"   {'ideal round (sum / cores + aggregation)':<44} {eff['ideal_round_s']:7.2f} s")
-    print(f"   {'Ray round, all clients at once':<44} {eff['ray_round_s']:7.2f} s  = {ratio:.3f} x ideal  {eff['ray_rounds_s']}")
-    print(f"   {f'Ray round, {CORES} clients at once':<44} {eff['ray_round_window_s']:7.2f} s  = {ratio_w:.3f} x ideal  {eff['ray_rounds_window_s']}")
+    print(f"   {'Ray round, all clients at once':<44} {eff['ray_round_s']:7.2f} s  = {ratio:.3f} x ideal  (ideal, Ray) {eff['pairs']}")
+    print(f"   {f'Ray round, {CORES} clients at once':<44} {eff['ray_round_window_s']:7.2f} s  = {ratio_w:.3f} x ideal  (ideal, Ray) {eff['pairs_window']}")
     print(f"\n2. start-up of {mem['actors']} client actors (FlowStep3D paper): fresh {mem['startup_s']:.1f} s, "
           f"reusing running actors {mem['reuse_s']:.1f} s")
     print(f"\n3. memory of the {mem['actors']} actors (MiB)        total      mean       max")

@@ -50,6 +50,7 @@ def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
 
     fa, fb = flatten(a), flatten(b)
     keys = sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+    keys = [k for k in keys if not any(o.startswith(k + ".") for o in keys)]  # {} against filled sections
     return [k for k in keys if not any(k == r or k.startswith(r if r.endswith(".") else r + ".") for r in RESUMABLE_CHANGES)]
 
 

@@ -40,7 +40,7 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
 
     base = tiny_config_dict(data={"clients": ["dair_v2x/yizhuang02", SLOW], "unseen_clients": [], "num_points": 64},
                             train={"max_local_steps": 2, "batch_size": 2}, eval={"max_pairs": 1, "batch_size": 1},
-                            fl={"algorithm": "scaffold", "rounds": 3},
+                            fl={"algorithm": "scaffold", "rounds": 2},
                             runtime={"inject": {"delay_s": {SLOW: 1.5}}})  # rounds of >= 3 s: the kill lands mid-round
     cfg = trial_config(base, {})
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -60,19 +60,19 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
     )
     result = tuner.fit()[0]
     killer.join(timeout=5)
-    assert killed and result.error is None and result.metrics["round"] == 2
+    assert killed and result.error is None and result.metrics["round"] == 1
 
     client = MlflowClient(uri)
     runs = client.search_runs([exp_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent}'")
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"  # the restarted trial reused its run
     run_id = runs[0].info.run_id
     resumed = [m.value for m in client.get_metric_history(run_id, "fault/resumed_from_round")]
-    assert len(resumed) == 2 and resumed[0] == 0 and resumed[1] >= 1  # two attempts, the second from a checkpoint
-    assert sorted({m.step for m in client.get_metric_history(run_id, "seen/epe3d")}) == [0, 1, 2]
-    assert [a.path for a in client.list_artifacts(run_id, "rounds")] == [f"rounds/round_000{r}.json" for r in range(3)]
+    assert resumed == [0, 1]  # two attempts, the second from the checkpoint after round 0
+    assert sorted({m.step for m in client.get_metric_history(run_id, "seen/epe3d")}) == [0, 1]
+    assert [a.path for a in client.list_artifacts(run_id, "rounds")] == ["rounds/round_0000.json", "rounds/round_0001.json"]
 
     final = load_checkpoint(result.checkpoint.path)
-    assert final.meta["mlflow_run_id"] == run_id and final.state["round"] == 3
+    assert final.meta["mlflow_run_id"] == run_id and final.state["round"] == 2
     reference = Experiment(cfg)
     reference.run()
     for k, v in reference.state.params.items():

@@ -1,0 +1,35 @@
+"""The sweep CLI without starting Ray: validation errors name the key, dry runs show trials and resources."""
+from pathlib import Path
+
+from test_sweep import write_grid
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_cli_rejects_a_bad_grid_with_the_key_named(tmp_path, capsys):
+    from fedrsu.sweep import main
+
+    grid = write_grid(tmp_path / "bad.yaml", {"fl.algorithm": ["fedavg", "fedavgg"]})
+    assert main(["--grid", str(grid), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "fl.algorithm" in err and "fedavgg" in err and "trial 1" in err
+    good = write_grid(tmp_path / "good.yaml", {"fl.algorithm": ["fedavg", "central"], "fl.participation": [1.0, 0.5]})
+    assert main(["--grid", str(good), "--dry-run", "--num-cpus", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "4 trials" in out and out.count("reserves") == 4 and "1 at once" in out
+    assert main(["--grid", str(REPO / "sweeps" / "paper_gfl.yaml"), "--preset", "laptop", "--set", "seed=0", "--dry-run",
+                 "--cluster-cpus", "64,64"]) == 0
+    out = capsys.readouterr().out
+    assert "14 trials" in out and "preset 'laptop'" in out and "flowstep3d/tiny rounds=4" in out and "excluded:" in out
+    assert main(["--grid", str(good), "--resume", "--project-dir", str(tmp_path)]) == 2
+    assert "no sweep of grid 't' to resume" in capsys.readouterr().err
+
+
+def test_help_names_every_option():
+    from fedrsu.sweep import build_parser
+
+    text = build_parser().format_help()
+    for flag in ("--grid", "--preset", "--set", "--dry-run", "--cluster-cpus", "--address", "--num-cpus", "--max-concurrent",
+                 "--max-failures", "--resume", "--tracking-uri", "--storage", "--project-dir", "--progress-interval"):
+        assert flag in text
+    assert "Ctrl+C" in text and "exit status" in text

@@ -38,13 +38,16 @@ def trial_line(t: TrialLine, metrics: Sequence[str] = SHOWN_METRICS) -> str:
     return f"  {t.label:<48} " + "  ".join(parts)
 
 
-def status_block(sweep: str, elapsed_s: float, lines: Sequence[TrialLine], metrics: Sequence[str] = SHOWN_METRICS) -> str:
-    """One progress report: the counts, then one line per running trial."""
+def status_block(sweep: str, elapsed_s: float, lines: Sequence[TrialLine], total: int | None = None,
+                 metrics: Sequence[str] = SHOWN_METRICS) -> str:
+    """One progress report: the counts, then one line per running trial. ``total`` counts the trials
+    Tune has not created yet (it creates them lazily) as pending."""
+    total = max(total or 0, len(lines))
     count = {s: sum(1 for t in lines if t.status == s) for s in (DONE, RUNNING, FAILED)}
-    pending = len(lines) - sum(count.values())
+    pending = total - sum(count.values())
     h, rem = divmod(int(elapsed_s), 3600)
     head = (f"[{sweep} {h:02d}:{rem // 60:02d}:{rem % 60:02d}] trials: {count[DONE]} done, {count[RUNNING]} running, "
-            f"{pending} pending, {count[FAILED]} failed (of {len(lines)})")
+            f"{pending} pending, {count[FAILED]} failed (of {total})")
     return "\n".join([head, *(trial_line(t, metrics) for t in lines if t.status == RUNNING)])
 
 
@@ -104,8 +107,8 @@ class SweepProgress(tune.Callback):
     def on_step_end(self, iteration, trials, **info):
         now = time.monotonic()
         if self._dirty or now - self._last >= self.interval_s:
-            self._print(status_block(self.sweep, now - self._t0, self.lines(trials)))
+            self._print(status_block(self.sweep, now - self._t0, self.lines(trials), len(self.labels)))
             self._last, self._dirty = now, False
 
     def on_experiment_end(self, trials, **info):
-        self._print(status_block(self.sweep, time.monotonic() - self._t0, self.lines(trials)))
+        self._print(status_block(self.sweep, time.monotonic() - self._t0, self.lines(trials), len(self.labels)))

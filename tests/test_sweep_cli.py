@@ -33,3 +33,16 @@ def test_help_names_every_option():
                  "--max-failures", "--resume", "--tracking-uri", "--storage", "--project-dir", "--progress-interval"):
         assert flag in text
     assert "Ctrl+C" in text and "exit status" in text
+
+
+def test_progress_block_counts_trials_tune_has_not_created_yet():
+    from actors.progress import TrialLine, status_block
+
+    lines = [TrialLine("[0] algorithm=fedavg", "TERMINATED", 4, {"round": 3}),
+             TrialLine("[1] algorithm=local", "RUNNING", 4, {"round": 1, "train/loss": 2.5, "seen/epe3d": 0.41234,
+                                                             "time/round_s": 3.21}),
+             TrialLine("[2] algorithm=central", "PENDING", 4)]
+    text = status_block("g", 3725, lines, total=6)
+    head, *running = text.splitlines()
+    assert head == "[g 01:02:05] trials: 1 done, 1 running, 4 pending, 0 failed (of 6)"
+    assert running == [f"  {'[1] algorithm=local':<48} round 2/4  train/loss 2.5  seen/epe3d 0.4123  3.2 s/round"]

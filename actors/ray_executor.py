@@ -15,6 +15,7 @@ experiment checkpoints through it) or :meth:`set_client_states` loaded.
 """
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, Callable, Iterable, Mapping
 
@@ -53,7 +54,9 @@ class RayExecutor:
                  placement: Placement | None = None, actors: list[ray.actor.ActorHandle] | None = None):
         cfg_dict = cfg.to_dict()
         self.timeout_s = cfg.runtime.round_timeout_s
-        self.window = cfg.runtime.max_concurrent_fits
+        # clients training at once: as many as the CPUs reserved for them (2 on a 2-core laptop,
+        # all of them when each has its own CPU); more only time-slice the same cores
+        self.window = cfg.runtime.max_concurrent_fits or max(1, math.ceil(client_cpus * len(plan.specs) - 1e-6))
         self.actors: dict[str, ray.actor.ActorHandle] = {}
         self._owned = actors is None
         self._reconfigure: dict[str, tuple] = {}
@@ -124,6 +127,9 @@ class RayExecutor:
         if late:
             return ClientFailure(cid, f"late: no update within the {self.timeout_s:g} s round deadline (cancelled)")
         if isinstance(exc, RayActorError):
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+            if "creation task" in str(exc) and lines:  # __init__ raised: the cause is the last line
+                return ClientFailure(cid, f"actor failed to start: {lines[-1][:500]}")
             self._recovering.add(cid)
             return ClientFailure(cid, f"actor died: {_first_line(exc)}")
         if isinstance(exc, RayTaskError) and isinstance(exc.cause, NotRestored):

@@ -1,11 +1,12 @@
 """Ray runtime costs, measured side by side in one run on this machine.
 
-1. Orchestration efficiency: one FedAvg round with 17 client actors (FlowNet3D tiny) against
+1. Orchestration efficiency: one FedAvg round with 17 client actors (the RSUs, FlowNet3D tiny) against
    the ideal: the clients' own training time (each measured in this process, 1 torch thread)
    spread over the cores, plus the aggregation measured in process; each Ray round right after
-   its ideal, the ratio is the median over pairs. Also with at most ``cores`` clients training
-   at once (``runtime.max_concurrent_fits``), on the same actors.
-2. Start-up of 21 client actors (FlowStep3D ``paper`` preset), fresh and reused.
+   its ideal, the ratio is the median over pairs. By default as many clients train at once as
+   they have CPUs (``runtime.max_concurrent_fits``); also all 17 at once, on the same actors.
+2. Start-up of 21 client actors (the 17 RSUs and 4 vehicles, FlowStep3D ``paper`` preset,
+   1024 points), fresh and reused.
 3. Memory of those 21 actors: resident (RSS), proportional (PSS: shared library pages split
    between processes) and private (USS) per actor and in total, idle after start-up, peak
    during one training round, and idle after it.
@@ -48,10 +49,10 @@ def memory_table(pids: list[int]) -> dict[str, float]:
 
 def efficiency_config(**runtime):
     from fedrsu.config import config_from_dict
-    from fedrsu.data.catalog import SEEN_RSU_CLIENTS
+    from fedrsu.data.catalog import RSU_CLIENTS
 
-    return config_from_dict({
-        "data": {"clients": list(SEEN_RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
+    return config_from_dict({  # the 17 RSUs of RSU-SF, all training
+        "data": {"clients": list(RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
         "model": {"backbone": "flownet3d", "preset": "tiny"}, "train": {"batch_size": 2},
         "fl": {"algorithm": "fedavg", "rounds": 10, "eval_every": 1000}, "runtime": {"torch_threads": 1, **runtime},
     })
@@ -78,16 +79,18 @@ class IdealRound:
         self.opt = ServerOptimizer(self.algo.server_opt, self.params, set(trainable_keys(build_model(cfg))))
 
     def measure(self, round_idx: int) -> dict[str, float]:
-        times, updates = [], []
+        times, cpu, updates = [], [], []
         for c in self.clients:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             updates.append(c.fit(round_idx, self.params, {}))
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         t0 = time.perf_counter()
         self.opt.step(self.params, self.algo.aggregate(updates, self.params, frozenset(self.opt.keys)))
         agg = time.perf_counter() - t0
-        return {"client_train_s_sum": sum(times), "client_train_s_max": max(times), "aggregate_s": agg,
-                "ideal_round_s": max(sum(times) / CORES, max(times)) + agg, "clients": len(self.clients)}
+        return {"client_train_s_sum": sum(times), "client_train_s_max": max(times), "client_cpu_s_sum": sum(cpu),
+                "aggregate_s": agg, "ideal_round_s": max(sum(times) / CORES, max(times)) + agg,
+                "cpu_ideal_round_s": sum(cpu) / CORES + agg, "clients": len(self.clients)}
 
 
 def paired_rounds(exp, ideal: IdealRound, pairs: int) -> list[tuple[dict, float]]:
@@ -105,16 +108,17 @@ def paired_rounds(exp, ideal: IdealRound, pairs: int) -> list[tuple[dict, float]
 def efficiency(pairs: int = 2) -> dict[str, float]:
     from actors.launch import local_server
 
-    cfg = efficiency_config()
+    cfg = efficiency_config()  # default: as many clients train at once as they have CPUs (2 here)
     ideal = IdealRound(cfg)
     with local_server(cfg) as exp:
-        at_once = paired_rounds(exp, ideal, pairs)
+        windowed = paired_rounds(exp, ideal, pairs)
         actors = list(exp.executor.actors.values())
-        with local_server(efficiency_config(max_concurrent_fits=CORES), actors=actors) as exp2:
-            windowed = paired_rounds(exp2, ideal, pairs)
-    ratio = lambda ps: statistics.median(r / i["ideal_round_s"] for i, r in ps)  # noqa: E731
-    last = at_once[-1][0]
+        with local_server(efficiency_config(max_concurrent_fits=len(cfg.data.clients)), actors=actors) as exp2:
+            at_once = paired_rounds(exp2, ideal, pairs)
+    ratio = lambda ps, key="ideal_round_s": statistics.median(r / i[key] for i, r in ps)  # noqa: E731
+    last = windowed[-1][0]
     return {**last, "ratio": ratio(at_once), "ratio_window": ratio(windowed),
+            "ratio_window_cpu": ratio(windowed, "cpu_ideal_round_s"),
             "ideal_round_s": statistics.median(i["ideal_round_s"] for i, _ in at_once),
             "ray_round_s": statistics.median(r for _, r in at_once), "ray_round_window_s": statistics.median(r for _, r in windowed),
             "pairs": [(round(i["ideal_round_s"], 2), round(r, 2)) for i, r in at_once],
@@ -123,10 +127,10 @@ def efficiency(pairs: int = 2) -> dict[str, float]:
 
 def memory_config(**runtime):
     from fedrsu.config import config_from_dict
-    from fedrsu.data.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
+    from fedrsu.data.catalog import RSU_CLIENTS
 
-    return config_from_dict({
-        "data": {"clients": list(SEEN_RSU_CLIENTS), "unseen_clients": list(UNSEEN_RSU_CLIENTS), "num_points": 1024},
+    return config_from_dict({  # all 21 clients of RSU-SF train: 17 RSUs and the 4 vehicles
+        "data": {"clients": list(RSU_CLIENTS), "unseen_clients": [], "vehicle_clients": 4, "num_points": 1024},
         "model": {"backbone": "flowstep3d", "preset": "paper"}, "train": {"batch_size": 2, "max_local_steps": 1},
         "fl": {"algorithm": "fedavg", "rounds": 1, "eval_every": 1000}, "runtime": {"torch_threads": 1, **runtime},
     })
@@ -136,7 +140,7 @@ def startup_and_memory() -> dict[str, float]:
     from actors.launch import local_server
     from fedrsu.round import run_round
 
-    cfg = memory_config(max_concurrent_fits=CORES)
+    cfg = memory_config()
     t0 = time.perf_counter()
     with local_server(cfg) as exp:
         startup = time.perf_counter() - t0
@@ -146,7 +150,7 @@ def startup_and_memory() -> dict[str, float]:
         t0 = time.perf_counter()
         with local_server(cfg, actors=actors) as again:
             reuse = time.perf_counter() - t0
-            # one training round of the 17 training clients (no evaluation)
+            # one training round of the 21 clients (no evaluation)
             run_round(again.state, again.algorithm, again.executor, again.plan.population, seed=0, participation=1.0)
             after = memory_table(pids)
     return {"actors": len(pids), "startup_s": startup, "reuse_s": reuse, "idle": idle, "after_round": after}
@@ -157,10 +161,13 @@ def main() -> None:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
 
-    from fedrsu.data.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
+    from fedrsu.data.catalog import ALL_CLIENT_IDS
     from fedrsu.data.sources import ensure_synthetic_dataset
 
-    ensure_synthetic_dataset(efficiency_config().data, list(SEEN_RSU_CLIENTS) + list(UNSEEN_RSU_CLIENTS))
+    ensure_synthetic_dataset(efficiency_config().data, list(ALL_CLIENT_IDS))
+    # Ray runs its workers at niceness 15; the ideal runs here at 0. On a shared machine that alone
+    # starves the actors, so they run at the driver's priority for a like-for-like comparison.
+    os.environ.setdefault("RAY_worker_niceness", "0")
     ray.init(address="local", num_cpus=CORES, include_dashboard=False, object_store_memory=200 * MiB, log_to_driver=False)
     try:
         eff = efficiency()
@@ -171,9 +178,11 @@ def main() -> None:
     print(f"\n1. one FedAvg round, {eff['clients']} clients (FlowNet3D tiny, 512 points), {CORES} cores")
     print(f"   {'clients training time, sum / max':<44} {eff['client_train_s_sum']:7.2f} s / {eff['client_train_s_max']:.2f} s")
     print(f"   {'aggregation in process':<44} {eff['aggregate_s']:7.3f} s")
-    print(f"   {'ideal round (sum / cores + aggregation)':<44} {eff['ideal_round_s']:7.2f} s")
+    print(f"   {'clients CPU time, sum':<44} {eff['client_cpu_s_sum']:7.2f} s")
+    print(f"   {'ideal round (sum / cores + aggregation)':<44} {eff['ideal_round_s']:7.2f} s  (from CPU time: {eff['cpu_ideal_round_s']:.2f} s)")
+    print(f"   {f'Ray round, {CORES} clients at once (default)':<44} {eff['ray_round_window_s']:7.2f} s  = {ratio_w:.3f} x ideal "
+          f"({eff['ratio_window_cpu']:.3f} x CPU ideal)  (ideal, Ray) {eff['pairs_window']}")
     print(f"   {'Ray round, all clients at once':<44} {eff['ray_round_s']:7.2f} s  = {ratio:.3f} x ideal  (ideal, Ray) {eff['pairs']}")
-    print(f"   {f'Ray round, {CORES} clients at once':<44} {eff['ray_round_window_s']:7.2f} s  = {ratio_w:.3f} x ideal  (ideal, Ray) {eff['pairs_window']}")
     print(f"\n2. start-up of {mem['actors']} client actors (FlowStep3D paper): fresh {mem['startup_s']:.1f} s, "
           f"reusing running actors {mem['reuse_s']:.1f} s")
     print(f"\n3. memory of the {mem['actors']} actors (MiB)        total      mean       max")
@@ -181,7 +190,8 @@ def main() -> None:
         for k in ("rss", "pss", "uss", "peak_rss"):
             print(f"   {label:<26} {k.upper():<8} {table[f'{k}_total']:9.0f} {table[f'{k}_mean']:9.0f} {table[f'{k}_max']:9.0f}")
     print(json.dumps({
-        "bench": "runtime", "cores": CORES, "round_vs_ideal": round(ratio, 3), "round_vs_ideal_window": round(ratio_w, 3),
+        "bench": "runtime", "cores": CORES, "round_vs_ideal": round(ratio_w, 3), "round_vs_cpu_ideal": round(eff["ratio_window_cpu"], 3),
+        "round_vs_ideal_all_at_once": round(ratio, 3),
         "ideal_round_s": round(eff["ideal_round_s"], 3), "ray_round_s": round(eff["ray_round_s"], 3),
         "ray_round_window_s": round(eff["ray_round_window_s"], 3), "startup_21_actors_s": round(mem["startup_s"], 1),
         "reuse_21_actors_s": round(mem["reuse_s"], 1),

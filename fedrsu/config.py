@@ -185,7 +185,7 @@ class RuntimeConfig:
     round_timeout_s: float | None = None
     max_restarts: int = 3  # restarts of a dead client actor (it is restored from the last checkpoint)
     checkpoint_every: int = 1  # rounds between a trial's round checkpoints
-    max_concurrent_fits: int | None = None  # clients training at once (None: all sampled; fewer: less memory)
+    max_concurrent_fits: int | None = None  # clients training at once (None: as many as their reserved CPUs)
     inject: FaultInjection = field(default_factory=FaultInjection)
 
     def __post_init__(self) -> None:

@@ -87,3 +87,14 @@ def test_late_client_is_cancelled_at_the_round_deadline_and_rolled_back(ray_loca
         assert before[SLOW]["state"] == {}
         exp.step()
         assert exp.last_record.dropped.keys() == {SLOW} and exp.done
+
+
+def test_a_client_whose_data_cannot_load_stops_the_run_before_it_starts(ray_local, tmp_path):
+    from actors.launch import local_server
+    from actors.ray_executor import ClientStartError
+
+    cfg = small(data={"source": "shards", "shard_dir": str(tmp_path)}, fl={"rounds": 1})
+    with pytest.raises(ClientStartError, match="client actors failed to start") as err:
+        with local_server(cfg):
+            pass
+    assert FAST in str(err.value) and SLOW in str(err.value) and str(tmp_path) in str(err.value)

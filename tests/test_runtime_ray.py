@@ -22,12 +22,14 @@ def _run_on_ray(cfg):
 
     handle = start_server(cfg)
     try:
-        history = []
+        history, records = [], []
         while not ray.get(handle.actor.done.remote()):
-            history.append(ray.get(handle.actor.step.remote()))
+            metrics, record = ray.get(handle.actor.step_record.remote())
+            history.append(metrics)
+            records.append(record)
         info = ray.get(handle.actor.info.remote())
         puts = ray.get(handle.actor.weight_puts.remote())
-        return history, info, puts
+        return history, info, puts, records
     finally:
         handle.stop()
 
@@ -35,7 +37,7 @@ def _run_on_ray(cfg):
 def test_ray_run_equals_in_process_run_for_one_seed(ray_local):
     cfg = tiny_config(fl={"algorithm": "fedavg", "rounds": 2, "participation": 0.67})
     local_hist = Experiment(cfg).run()
-    ray_hist, info, puts = _run_on_ray(cfg)
+    ray_hist, info, puts, records = _run_on_ray(cfg)
     assert len(ray_hist) == len(local_hist) == 2
     for a, b in zip(local_hist, ray_hist):
         assert a["participation/sampled"] == b["participation/sampled"]
@@ -46,6 +48,11 @@ def test_ray_run_equals_in_process_run_for_one_seed(ray_local):
     assert len(info["clients"]) == 4 and len({c["pid"] for c in info["clients"].values()}) == 4
     # the global weights go out with one ray.put per round (plus the initial model)
     assert puts == cfg.fl.rounds + 1
+    # the server's participation record of each round: who was sampled, arrived, dropped; bytes per client
+    for r, (rec, local) in enumerate(zip(records, local_hist)):
+        assert rec["round"] == r and len(rec["sampled"]) == local["participation/sampled"] == 2
+        assert rec["arrived"] == rec["sampled"] and rec["dropped"] == {} and rec["restored"] == []
+        assert set(rec["client_bytes_up"]) == set(rec["arrived"]) and sum(rec["client_bytes_up"].values()) == rec["bytes_up"]
 
 
 def test_updates_carry_weights_and_numbers_only(ray_local):

@@ -117,9 +117,8 @@ STATE: dict = {}
 @server_app.main()
 def main_server(grid: Grid, context: Context) -> None:
     from fedrsu.client import initial_params
-    from fedrsu.data.catalog import SEEN_RSU_CLIENTS
 
-    n = len(SEEN_RSU_CLIENTS)
+    n = len(workload_config().data.clients)
     strategy = TimedFedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=n, min_available_nodes=n)
     result = strategy.start(grid=grid, initial_arrays=to_record(initial_params(workload_config())),
                             num_rounds=workload_config().fl.rounds)
@@ -128,11 +127,9 @@ def main_server(grid: Grid, context: Context) -> None:
 
 
 def main(out: str, raytmp: str) -> None:
-    from fedrsu.data.catalog import SEEN_RSU_CLIENTS
-
     t_imports = now()
     t0 = now()
-    run_simulation(server_app=server_app, client_app=client_app, num_supernodes=len(SEEN_RSU_CLIENTS),
+    run_simulation(server_app=server_app, client_app=client_app, num_supernodes=len(workload_config().data.clients),
                    backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0}, "init_args": {"_temp_dir": raytmp}})
     t1 = now()
     s = STATE["strategy"]

@@ -1,6 +1,6 @@
 """The FedAvg workload both harnesses of ``bench/vs_flower.py`` run, from fedrsu's model and data code.
 
-17 seen RSU clients of synthetic RSU-SF (smoke size: 6 training pairs each), FlowNet3D
+The 17 RSU clients of synthetic RSU-SF (smoke size: 6 training pairs each), FlowNet3D
 ``tiny``, 512 points per cloud, batch 2 (3 local steps per round), Adam 4e-4, 5 rounds, every
 client every round, one torch thread per client. Importable without Ray (the Flower venv).
 """
@@ -17,10 +17,10 @@ ROUNDS = 5
 
 def workload_config():
     from fedrsu.config import config_from_dict
-    from fedrsu.data.catalog import SEEN_RSU_CLIENTS
+    from fedrsu.data.catalog import RSU_CLIENTS
 
     return config_from_dict({
-        "data": {"clients": list(SEEN_RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
+        "data": {"clients": list(RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
         "model": {"backbone": "flownet3d", "preset": "tiny"}, "train": {"batch_size": 2},
         "fl": {"algorithm": "fedavg", "rounds": ROUNDS, "eval_every": 1000}, "runtime": {"torch_threads": 1},
     })

@@ -1,4 +1,4 @@
-"""Fig. 5 statistics (table + plots) and the synth / stats commands."""
+"""Data-property statistics (table + plots like the paper's fig:data) and the synth / stats commands."""
 import csv
 
 import numpy as np
@@ -37,7 +37,7 @@ def test_write_statistics_on_synthetic_shards(tmp_path):
     for job in jobs_for(["lumpi/client2", "campus/rsu3"], "smoke", 0, tmp_path / "shards"):
         run_job(job)
     paths = write_statistics(tmp_path / "shards", tmp_path / "stats")
-    for key in ("figure5", "class_counts"):
+    for key in ("data_properties", "class_counts"):
         assert paths[key].read_bytes()[:8] == PNG and paths[key].stat().st_size > 10_000
     with open(paths["clients"]) as f:
         clients = list(csv.DictReader(f))
@@ -57,7 +57,7 @@ def test_synth_and_stats_commands(tmp_path, capsys):
                  "--workers", "1"]) == 0
     text = capsys.readouterr().out
     assert "2 shards, 12 pairs" in text and "| 19 | vehicle/yizhuang10 |" in text
-    assert (out / "vehicle" / "yizhuang10" / "train.parquet").exists() and (out / "stats" / "figure5.png").exists()
+    assert (out / "vehicle" / "yizhuang10" / "train.parquet").exists() and (out / "stats" / "data_properties.png").exists()
     assert main(["synth", "--profile", "smoke", "--clients", "lumpi/client2", "--out", str(out), "--no-stats"]) == 0
     assert "0 shards, 0 pairs" in capsys.readouterr().out
     assert main(["stats", "--shards", str(out), "--out", str(tmp_path / "st")]) == 0

@@ -3,7 +3,7 @@
 * ``convert --src ROOT --dst DIR``: released RSU-SF tree -> shards (resumable, with a report).
 * ``synth --profile default [--out DIR]``: the synthetic RSU-SF in parallel (default: into the
   cache that ``data.source: synthetic`` reads), then its statistics.
-* ``stats --shards DIR [--out DIR]``: the Fig. 5 statistics of any shard root.
+* ``stats --shards DIR [--out DIR]``: the data-property statistics (paper `fig:data`) of any shard root.
 """
 from __future__ import annotations
 
@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="regenerate existing shards")
     s.add_argument("--no-stats", action="store_true", help="skip the statistics")
     s.set_defaults(func=cmd_synth)
-    t = sub.add_parser("stats", help="statistics of a shard root (table + Fig. 5 plots)")
+    t = sub.add_parser("stats", help="statistics of a shard root (table + plots like the paper's data-property figure)")
     t.add_argument("--shards", required=True)
     t.add_argument("--out", default=None, help="output directory (default: SHARDS/stats)")
     t.set_defaults(func=cmd_stats)

@@ -1,4 +1,8 @@
-"""Dataset statistics like the paper's Fig. 5 and its appendix class-count figure.
+"""Dataset statistics like the paper's data-property figure and its appendix class-count figure.
+
+The data-property figure is ``fig:data`` in the paper source (Sec. IV-B; Fig. 6 by source order,
+"Fig. 5" in issue 3): six panels, sample-level histograms and client-level bars.
+
 
 Per sample (paper Sec. IV-B): the number of points (training splits), the mean ground-truth
 flow magnitude and the share of dynamic points (evaluation splits). Per client: the averages
@@ -125,8 +129,8 @@ def client_table(stats: list[ClientStat]) -> str:
     return "\n".join(lines)
 
 
-def plot_figure5(samples: list[SampleStat], stats: list[ClientStat], path: Path) -> None:
-    """Sample-level histograms (top) and client-level bars (bottom), as in the paper's Fig. 5."""
+def plot_data_properties(samples: list[SampleStat], stats: list[ClientStat], path: Path) -> None:
+    """Sample-level histograms (top) and client-level bars (bottom), as in the paper's ``fig:data``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -181,7 +185,7 @@ def plot_class_counts(stats: list[ClientStat], path: Path) -> None:
 
 
 def write_statistics(root: str | Path, out: str | Path) -> dict[str, Path]:
-    """samples.csv, clients.csv, clients.md, figure5.png and class_counts.png under ``out``."""
+    """samples.csv, clients.csv, clients.md, data_properties.png and class_counts.png under ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     samples = sample_stats(root)
@@ -189,11 +193,11 @@ def write_statistics(root: str | Path, out: str | Path) -> dict[str, Path]:
         raise FileNotFoundError(f"no shards found under '{root}'")
     stats = client_stats(samples)
     paths = {"samples": out / "samples.csv", "clients": out / "clients.csv", "table": out / "clients.md",
-             "figure5": out / "figure5.png", "class_counts": out / "class_counts.png"}
+             "data_properties": out / "data_properties.png", "class_counts": out / "class_counts.png"}
     _write_csv(paths["samples"], samples)
     _write_csv(paths["clients"], stats)
     paths["table"].write_text(client_table(stats) + "\n")
-    plot_figure5(samples, stats, paths["figure5"])
+    plot_data_properties(samples, stats, paths["data_properties"])
     if any(s.cars is not None for s in stats):
         plot_class_counts(stats, paths["class_counts"])
     else:

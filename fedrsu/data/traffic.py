@@ -4,7 +4,7 @@ Cars, cyclists and pedestrians spawn along the world's paths with a class- and s
 dependent density (gap process with a minimum headway), speed and turning share; each
 moves as a kinematic unicycle (constant speed and yaw rate over a sequence, closed form).
 Each client scales its scenario's densities and speeds by a fixed factor, so the seven
-DAIR-V2X crossroads differ in traffic as well as layout (paper Fig. 5, client heterogeneity).
+DAIR-V2X crossroads differ in traffic as well as layout (paper Sec. IV-B, client-level heterogeneity).
 Actors whose footprints would ever overlap an accepted actor or a pole/tree/parked car are
 dropped, so every LiDAR return lies in at most one box and box-derived flow is unambiguous.
 """

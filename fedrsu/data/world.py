@@ -1,7 +1,8 @@
-"""Static worlds of the three RSU-SF scenario types (paper Sec. IV-A, Fig. 4).
+"""Static worlds of the three RSU-SF scenario types (paper Sec. IV-A and its base-dataset figure).
 
 * ``crossroads`` (DAIR-V2X): two roads of 2-3 lanes per direction crossing at 75-105 deg,
-  sidewalks, corner buildings, street lights, traffic-light poles, trees, a few parked cars.
+  sidewalks, corner buildings, street lights, traffic-light poles, trees, median guard rails,
+  hedges, roadside cabinets, a few parked cars.
 * ``busy_intersection`` (LUMPI, IPS300+): the same layout with wider roads (3-4 lanes per
   direction), several sensor poles around one intersection.
 * ``campus_roadside`` (Campus): a narrow two-lane road next to buildings, with a pedestrian

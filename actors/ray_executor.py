@@ -20,7 +20,7 @@ import time
 from typing import Any, Callable, Iterable, Mapping
 
 import ray
-from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError, RayTaskError, TaskCancelledError
+from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError, RayError, RayTaskError, TaskCancelledError
 
 from fedrsu.algorithm import Distribution
 from fedrsu.config import ExperimentConfig
@@ -126,10 +126,10 @@ class RayExecutor:
     def _failure(self, cid: str, exc: BaseException, late: bool = False) -> ClientFailure:
         if late:
             return ClientFailure(cid, f"late: no update within the {self.timeout_s:g} s round deadline (cancelled)")
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        if "creation task" in str(exc) and lines:  # __init__ raised (its error may not even unpickle here)
+            return ClientFailure(cid, f"actor failed to start: {lines[-1][:500]}")
         if isinstance(exc, RayActorError):
-            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-            if "creation task" in str(exc) and lines:  # __init__ raised: the cause is the last line
-                return ClientFailure(cid, f"actor failed to start: {lines[-1][:500]}")
             self._recovering.add(cid)
             return ClientFailure(cid, f"actor died: {_first_line(exc)}")
         if isinstance(exc, RayTaskError) and isinstance(exc.cause, NotRestored):
@@ -173,7 +173,7 @@ class RayExecutor:
                 continue
             try:
                 out[cid] = ray.get(ref)
-            except (RayActorError, RayTaskError, TaskCancelledError) as exc:
+            except RayError as exc:  # actor death, task errors, cancellation, unpicklable errors
                 out[cid] = self._failure(cid, exc)
         return out
 

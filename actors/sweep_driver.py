@@ -232,8 +232,12 @@ def run_sweep(
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
     started = connect_ray(address, num_cpus, object_store_memory)
     try:
-        cpus = state.node_cpus if state else node_cpus()
-        trial_plan(grid, cpus)
+        here = node_cpus()
+        cpus = state.node_cpus if state else here  # a resumed trial keeps the bundles it started with
+        for t, res in zip(trials, trial_plan(grid, cpus)):
+            if copies_that_fit(res.bundles[1:], here) < 1:
+                raise ResourceError(f"trial {t.name} reserves {res.total_cpus:g} CPUs in {res.num_clients + 1} bundles "
+                                    f"(planned for nodes {cpus}), which this cluster ({here}) cannot place")
         if state is None:
             exp_id = prepare_experiment(tracking_uri, grid.experiment, artifact_root=project / "mlartifacts")
             parent = start_parent_run(

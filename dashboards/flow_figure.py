@@ -5,7 +5,7 @@ error is below 0.3 m, red elsewhere (FedRSU paper Sec. V-G). Panels follow the p
 Central, Federated (FedAvg), Local, each the trial's final model logged by
 ``TrialRun.log_final`` (``model/global.npz``; Local: the client's ``model/client/<id>.npz``).
 The pair is the test pair with the most moving points of the first seen client with ground
-truth; its points are sampled exactly as the evaluation samples them.
+truth; its points are the ones the evaluation scored (:mod:`dashboards.evaluation_points`).
 """
 from __future__ import annotations
 
@@ -22,11 +22,9 @@ from actors.tracking import model_artifact
 from fedrsu import params as P
 from fedrsu.backbones import build_backbone
 from fedrsu.config import ExperimentConfig
-from fedrsu.data.batching import sample_pair
 from fedrsu.data.catalog import client_info
-from fedrsu.data.seeding import stable_seed
-from fedrsu.data.sources import load_client_data
 
+from dashboards.evaluation_points import eval_pairs, eval_sample
 from dashboards.paper_tables import Labeller
 from dashboards.runs import Sweep, TrialRecord, run_config
 
@@ -66,13 +64,12 @@ def figure_client(cfg: ExperimentConfig) -> str:
 
 
 def figure_sample(cfg: ExperimentConfig, client_id: str) -> dict[str, np.ndarray]:
-    """The test pair with the most moving points, sampled as ``RSUClient.evaluate`` samples it."""
-    pairs = load_client_data(cfg.data, client_id, need_train=False).test
+    """The test pair with the most moving points, with the points the evaluation scored."""
+    pairs = eval_pairs(cfg, client_id)
     if not pairs:
         raise LookupError(f"client {client_id} has no test pairs")
     i = int(np.argmax([(np.linalg.norm(p.flow, axis=1) > DYNAMIC).sum() for p in pairs]))
-    rng = np.random.default_rng(stable_seed("eval", cfg.data.seed, client_id, i))
-    return sample_pair(pairs[i], cfg.data.num_points, rng) | {"pair_id": pairs[i].pair_id}
+    return eval_sample(cfg, client_id, i, pairs[i]) | {"pair_id": pairs[i].pair_id}
 
 
 @torch.no_grad()

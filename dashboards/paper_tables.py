@@ -125,8 +125,14 @@ def _part_name(frac: float, partials: list[float]) -> str:
     return "Partial" if len(partials) == 1 else f"Partial ({frac:g})"
 
 
-def generalization_table(sweep: Sweep) -> Table | None:
-    """Paper Tables 2/3: the final global model on the seen and unseen clients' test data."""
+REFERENCE_ROW = "Zero flow (f = 0, reference)"
+
+
+def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None) -> Table | None:
+    """Paper Tables 2/3: the final global model on the seen and unseen clients' test data.
+
+    ``reference`` (``seen/<metric>``, ``unseen/<metric>``, e.g. the zero-flow answer) adds a
+    last row, repeated across participation columns and never highlighted."""
     runs = [r for r in sweep.runs if "seen/epe3d" in r.metrics]
     if not runs:
         return None
@@ -154,8 +160,11 @@ def generalization_table(sweep: Sweep) -> Table | None:
                     repeated = True
                 cells += [_metric(at, f"{ev}/{m}", note) for m, _ in METRICS]
         table.rows.append((name, cells))
+    if reference:
+        table.rows.append((REFERENCE_ROW, [_cell([SCALE * reference[f"{ev}/{m}"]] if f"{ev}/{m}" in reference else [])
+                                           for ev, _ in evals for _ in fracs for m, _ in METRICS]))
     table.bold_min = [j for j, c in enumerate(columns) if c[2].startswith("epe3d")]
-    table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")}
+    table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")} | {REFERENCE_ROW}
     if repeated:
         table.notes.append(REPEAT_NOTE)
     table.notes.append("Bold: lowest epe3d per column, Central Learning excluded (as in the paper).")
@@ -258,6 +267,8 @@ def backbone_table(sweep: Sweep) -> Table | None:
 TABLE_BUILDERS = (generalization_table, personalization_table, multimodal_table, backbone_table, vehicle_table)
 
 
-def paper_tables(sweep: Sweep) -> list[Table]:
-    """Every paper table this sweep's runs can fill, in the paper's order."""
-    return [t for build in TABLE_BUILDERS if (t := build(sweep)) is not None]
+def paper_tables(sweep: Sweep, reference: dict[str, float] | None = None) -> list[Table]:
+    """Every paper table this sweep's runs can fill, in the paper's order (``reference``: see
+    :func:`generalization_table`)."""
+    tables = [generalization_table(sweep, reference)] + [build(sweep) for build in TABLE_BUILDERS[1:]]
+    return [t for t in tables if t is not None]

@@ -56,9 +56,24 @@ def _meta(sweep: Sweep) -> list[str]:
     return lines
 
 
+def _reference(tracking_uri: str, sweep: Sweep, notes: list[str]) -> dict[str, float] | None:
+    """The zero-flow answer on the test points of the sweep's first run (needs its shards)."""
+    from dashboards.evaluation_points import zero_flow_reference
+
+    if not sweep.runs:
+        return None
+    try:
+        return zero_flow_reference(run_config(MlflowClient(tracking_uri), sweep.runs[0]))
+    except (OSError, LookupError, ValueError) as exc:
+        notes.append(f"Zero-flow reference skipped: {exc}")
+        return None
+
+
 def _section(tracking_uri: str, sweep: Sweep, fig_dir: Path, flow: bool, data_stats: bool, report: Report) -> Section:
     slug = _slug(sweep.title)
-    sec = Section(sweep.title, slug, _meta(sweep), paper_tables(sweep))
+    notes: list[str] = []
+    reference = _reference(tracking_uri, sweep, notes) if data_stats else None
+    sec = Section(sweep.title, slug, _meta(sweep), paper_tables(sweep, reference), notes=notes)
 
     def add(path: Path | None, caption: str) -> None:
         if path is not None:
@@ -143,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="which sweep of each experiment: the latest (default), all pooled, or a parent run id")
     p.add_argument("--include-unfinished", action="store_true", help="also tabulate trials that did not finish")
     p.add_argument("--no-flow", action="store_true", help="skip the Fig. 7 flow picture (it runs the logged models)")
-    p.add_argument("--no-data-stats", action="store_true", help="skip the dataset statistics (they read the shards)")
+    p.add_argument("--no-data-stats", action="store_true",
+                   help="skip what reads the shards: the dataset statistics and the zero-flow reference row")
     return p
 
 

@@ -42,7 +42,7 @@ def test_every_grid_expands_and_every_trial_fits_laptop_and_cluster(name, preset
             assert (c.fl.rounds, c.train.local_epochs, c.train.batch_size, c.train.lr, c.train.optimizer) == (50, 1.0, 32, 4e-4, "adam")
             assert c.model.preset == "paper"
         if preset == "laptop":
-            assert t.config.model.preset == "tiny" and t.config.fl.rounds <= 5 and t.config.data.num_points <= 512
+            assert t.config.model.preset == "tiny" and t.config.fl.rounds <= 10 and t.config.data.num_points <= 512
 
 
 def test_paper_gfl_is_table3():

@@ -107,7 +107,7 @@ def test_trial_run_artifacts_and_summary(store):
 def test_generalization_table_matches_the_runs(store, report):
     uri, ids, _ = store
     gen = next(t for t in report.tables["rep-gfl"] if t.key == "generalization")
-    assert gen.labels() == ["Central Learning", "Local Learning", "FedRSU (FedAvg)"]
+    assert gen.labels() == ["Central Learning", "Local Learning", "FedRSU (FedAvg)", "Zero flow (f = 0, reference)"]
     assert ("On Unseen Clients", "Partial", "accr (%) ↑") in gen.columns and len(gen.columns) == 12
     for ev in ("seen", "unseen"):
         title = "On Seen Clients" if ev == "seen" else "On Unseen Clients"
@@ -121,6 +121,26 @@ def test_generalization_table_matches_the_runs(store, report):
             assert central.note == "†" and central.values == gen.cell("Central Learning", (title, "Full", label)).values
     text = (report.markdown).read_text()
     assert f"{gen.cell('FedRSU (FedAvg)', ('On Seen Clients', 'Full', 'epe3d (cm) ↓')).text()}" in text
+
+
+def test_zero_flow_reference_is_scored_on_the_evaluation_points():
+    """The reference row re-draws the evaluation's points: a model whose output layer is zero, evaluated
+    by the real client code, gives exactly the same metrics."""
+    from fedrsu import params as P
+    from fedrsu.client import RSUClient, build_model
+    from fedrsu.plan import ClientSpec
+
+    from dashboards.evaluation_points import zero_flow_metrics
+
+    cfg = tiny_config(data={"num_points": 128})
+    cid = "ips300/PC1"
+    params = P.get_params(build_model(cfg))
+    params = {k: (np.zeros_like(v) if k.startswith("head.1.") else v) for k, v in params.items()}
+    real = RSUClient(ClientSpec(cid, (), cid), cfg).evaluate(params).sums.means()
+    mine = zero_flow_metrics(cfg, [cid])
+    assert real["epe3d"] > 0.01
+    for k in ("epe3d", "accs", "accr", "outliers", "epe3d_dyn"):
+        assert mine[k] == pytest.approx(real[k], rel=1e-6), k
 
 
 def test_personalization_table_improved_ratio_against_local_of_the_same_seed(store, report):

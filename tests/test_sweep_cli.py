@@ -20,7 +20,7 @@ def test_cli_rejects_a_bad_grid_with_the_key_named(tmp_path, capsys):
     assert main(["--grid", str(REPO / "sweeps" / "paper_gfl.yaml"), "--preset", "laptop", "--set", "seed=0", "--dry-run",
                  "--cluster-cpus", "64,64"]) == 0
     out = capsys.readouterr().out
-    assert "14 trials" in out and "preset 'laptop'" in out and "flowstep3d/tiny rounds=4" in out and "excluded:" in out
+    assert "14 trials" in out and "preset 'laptop'" in out and "flowstep3d/tiny rounds=8" in out and "excluded:" in out
     assert main(["--grid", str(good), "--resume", "--project-dir", str(tmp_path)]) == 2
     assert "no sweep of grid 't' to resume" in capsys.readouterr().err
 

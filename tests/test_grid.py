@@ -15,7 +15,7 @@ LAPTOP, CLUSTER = [2.0], [64.0, 64.0, 32.0]
 
 
 def test_the_issue_grids_and_presets_exist():
-    assert {"smoke", "paper_gfl", "paper_pfl", "backbones", "multimodal", "vehicles"} <= set(GRIDS)
+    assert {"smoke", "paper_gfl", "paper_mm_gfl", "paper_pfl", "backbones", "multimodal", "vehicles"} <= set(GRIDS)
     assert {"laptop", "paper", "smoke"} <= set(available_presets(SWEEPS))
 
 
@@ -56,6 +56,14 @@ def test_paper_gfl_is_table3():
     for t in trials:
         assert t.config.data.clients == SEEN_RSU_CLIENTS and t.config.data.unseen_clients == UNSEEN_RSU_CLIENTS
         assert t.config.model.backbone == "flowstep3d" and t.config.loss.multimodal_clients == 0
+
+
+def test_paper_mm_gfl_is_table2():
+    trials = load_grid(SWEEPS / "paper_mm_gfl.yaml", ["seed=0"]).trials()
+    rows = sorted((t.config.fl.algorithm, t.config.loss.multimodal_clients, t.config.fl.participation) for t in trials)
+    assert rows == [("central", 0, 1.0), ("fedavg", 0, 0.5), ("fedavg", 0, 1.0), ("fedavg", 7, 0.5), ("fedavg", 7, 1.0),
+                    ("local", 0, 1.0), ("local", 7, 1.0)]
+    assert load_grid(SWEEPS / "paper_mm_gfl.yaml").experiment == load_grid(SWEEPS / "paper_gfl.yaml").experiment
 
 
 def test_dair_grids_match_tables_5_to_8():

@@ -252,6 +252,13 @@ def random_order(batch: int, n: int, generator: torch.Generator | None = None, m
     return torch.stack([torch.randperm(n, generator=generator)[:m] for _ in range(batch)])
 
 
+def check_sampling(method: str) -> str:
+    """``method`` if it is a known sampling method, else a ValueError naming the known ones."""
+    if method not in SAMPLING_METHODS:
+        raise ValueError(f"unknown sampling method '{method}'; known: {', '.join(SAMPLING_METHODS)}")
+    return method
+
+
 _EVAL_SEED = 0x5F3D  # fixed generator for random sampling outside training: reproducible evaluation
 
 
@@ -263,10 +270,9 @@ def sample_order(xyz: torch.Tensor, m: int, method: str = "fps", training: bool 
     """
     if method == "fps":
         return farthest_point_order(xyz, m)
-    if method == "random":
-        gen = None if training else torch.Generator().manual_seed(_EVAL_SEED)
-        return random_order(xyz.shape[0], xyz.shape[1], gen, m).to(xyz.device)
-    raise ValueError(f"unknown sampling method '{method}'; known: {', '.join(SAMPLING_METHODS)}")
+    check_sampling(method)
+    gen = None if training else torch.Generator().manual_seed(_EVAL_SEED)
+    return random_order(xyz.shape[0], xyz.shape[1], gen, m).to(xyz.device)
 
 
 def centre_clouds(pc1: torch.Tensor, pc2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

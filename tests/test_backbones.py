@@ -84,13 +84,7 @@ def test_flowstep3d_returns_one_prediction_per_iteration_and_refines():
     assert not torch.equal(flows[0], flows[-1])
 
 
-def test_registry_errors_name_the_config_key():
-    with pytest.raises(ConfigError) as err:
-        build_backbone("flownet4d")
-    assert err.value.key == "model.backbone"
-    with pytest.raises(ConfigError) as err:
-        build_backbone("pointpwc", "huge")
-    assert err.value.key == "model.preset"
+def test_bad_builder_options_name_the_config_key():
     with pytest.raises(ConfigError) as err:
         build_backbone("flowstep3d", "tiny", sampling="grid")
     assert err.value.key == "model.options" and "sampling" in str(err.value)

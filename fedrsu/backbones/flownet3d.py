@@ -55,12 +55,10 @@ class FlowNet3D(nn.Module):
     def __init__(self, width: float = 1.0, levels: Sequence[int | float] = (1024, 256, 64, 16), fe_k: int = 64,
                  sampling: str = "fps", radii: Sequence[float] = (0.5, 1.0, 2.0, 4.0)):
         super().__init__()
-        if sampling not in ops.SAMPLING_METHODS:
-            raise ValueError(f"sampling must be one of {ops.SAMPLING_METHODS}, got '{sampling}'")
         if len(levels) != 4 or len(radii) != 4:
             raise ValueError("levels and radii need 4 entries (SA1..SA4)")
         w = lambda *c: scaled(c, width)  # noqa: E731
-        self.levels, self.sampling = tuple(levels), sampling
+        self.levels, self.sampling = tuple(levels), ops.check_sampling(sampling)
         self.sa1 = SetAbstraction(16, 3, w(32, 32, 64), radius=radii[0])
         self.sa2 = SetAbstraction(16, self.sa1.out_ch, w(64, 64, 128), radius=radii[1])
         c2 = self.sa2.out_ch

@@ -110,12 +110,11 @@ class FlowStep3D(nn.Module):
     def __init__(self, width: float = 1.0, iters: int = 4, loc_flow_nn: int = 8, loc_flow_rad: float = 1.5,
                  k_decay_fact: float = 1.0, sampling: str = "fps", levels: Sequence[float] = LEVELS):
         super().__init__()
-        if sampling not in ops.SAMPLING_METHODS:
-            raise ValueError(f"sampling must be one of {ops.SAMPLING_METHODS}, got '{sampling}'")
         if iters < 1 or len(levels) != 5:
             raise ValueError("FlowStep3D needs iters >= 1 and 5 sampling levels")
         w = lambda *c: scaled(c, width)  # noqa: E731
-        self.iters, self.k_decay_fact, self.sampling, self.levels = iters, k_decay_fact, sampling, tuple(levels)
+        self.iters, self.k_decay_fact, self.levels = iters, k_decay_fact, tuple(levels)
+        self.sampling = ops.check_sampling(sampling)
         self.loc_sa1 = SetAbstraction(32, 3, w(32, 32, 32))
         self.loc_sa2 = SetAbstraction(32, self.loc_sa1.out_ch, w(64, 64, 64))
         c_loc = self.loc_sa2.out_ch

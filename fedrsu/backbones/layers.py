@@ -24,10 +24,11 @@ LEAKY_SLOPE = 0.1  # PointPWC-Net's LeakyReLU rate
 
 
 def _activate(x: torch.Tensor, act: str | None) -> torch.Tensor:
+    inplace = x._base is None  # in place on a view would make autograd copy slices back
     if act == "relu":
-        return F.relu(x, inplace=True)
+        return F.relu(x, inplace=inplace)
     if act == "leaky":
-        return F.leaky_relu(x, LEAKY_SLOPE, inplace=True)
+        return F.leaky_relu(x, LEAKY_SLOPE, inplace=inplace)
     if act is None:
         return x
     raise ValueError(f"unknown activation '{act}'")

@@ -124,12 +124,10 @@ class PointPWCNet(nn.Module):
     def __init__(self, width: float = 1.0, levels: Sequence[int | float] = (2048, 512, 256, 64), sampling: str = "fps",
                  feat_k: int = 16, flow_k: int = 32):
         super().__init__()
-        if sampling not in ops.SAMPLING_METHODS:
-            raise ValueError(f"sampling must be one of {ops.SAMPLING_METHODS}, got '{sampling}'")
         if len(levels) != 4:
             raise ValueError("PointPWC-Net needs 4 sampling levels")
         c = lambda x: scaled([x], width)[0]  # noqa: E731
-        self.levels, self.sampling, self.feat_k = tuple(levels), sampling, feat_k
+        self.levels, self.sampling, self.feat_k = tuple(levels), ops.check_sampling(sampling), feat_k
         self.level0 = nn.Sequential(conv1d(3, c(32)), conv1d(c(32), c(32)))
         self.level0_2 = conv1d(c(32), c(64))
         self.down = nn.ModuleList([PointConv(c(64), c(64), norm=False), PointConv(c(128), c(128), norm=False),

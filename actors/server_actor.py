@@ -57,5 +57,11 @@ class ServerActor:
     def global_params(self):
         return self.exp.state.params
 
+    def final_models(self) -> dict[str, Any]:
+        """What a finished run keeps: the global model, or (Local: no global model) each client's personal one."""
+        if self.exp.algorithm.upload == "none":
+            return {f"client/{c}": p for c, p in self.exp.executor.personal_params(list(self.exp.plan.population)).items()}
+        return {"global": self.exp.state.params}
+
     def close(self) -> None:
         self.exp.close()

@@ -81,6 +81,7 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
             ray.get(server.restore.remote(restored.state))
             start = restored.state["round"]
         run.log_metrics({"time/startup_s": info["startup_s"], "fault/resumed_from_round": start}, step=start)
+        metrics = None
         for r in range(start, cfg.fl.rounds):
             metrics, record = ray.get(server.step_record.remote())
             run.log_metrics(metrics, step=metrics["round"])
@@ -93,6 +94,8 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
                     tune.report(numeric_metrics(metrics), checkpoint=tune.Checkpoint.from_directory(d))
             else:
                 tune.report(numeric_metrics(metrics))
+        if metrics is not None:  # summary, per-client table and final model(s) as artifacts
+            run.log_final(metrics, ray.get(server.final_models.remote()))
         status = "FINISHED"
     finally:
         run.finish(status)

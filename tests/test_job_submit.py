@@ -48,8 +48,14 @@ def head_node():
            "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
     gcs, dash = _free_port(), _free_port()
+    # Every agent port explicit and free: the defaults (dashboard agent 52365, ...) may be held by
+    # the session's local Ray (the `ray_local` fixture), and a head whose agent cannot bind
+    # answers every submission with "No available agent to submit job".
+    agent_ports = [f"--dashboard-agent-listen-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}",
+                   f"--runtime-env-agent-port={_free_port()}", f"--metrics-export-port={_free_port()}",
+                   f"--ray-client-server-port={_free_port()}"]
     cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", f"--port={gcs}", "--node-ip-address=127.0.0.1",
-           "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}", "--include-dashboard=true", "--num-cpus=2",
+           *agent_ports, "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}", "--include-dashboard=true", "--num-cpus=2",
            "--object-store-memory=200000000", f"--temp-dir={tmp / 'ray'}", "--disable-usage-stats", "--block"]
     log = open(tmp / "head.log", "w")
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -70,6 +76,20 @@ def head_node():
         assert not leftover, f"processes of the test cluster outlived it: {leftover}"
 
 
+def _submit_when_agent_ready(cmd: list[str], env: dict[str, str], wait_s: float = 90) -> subprocess.CompletedProcess:
+    """`ray job submit`, retried while the head's job agent has not registered yet.
+
+    Ray's dashboard answers 500 "No available agent to submit job, please try again later"
+    until the node's dashboard agent is up; that can take a minute on a loaded 2-core box.
+    """
+    deadline = time.time() + wait_s
+    while True:
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900, cwd=REPO)
+        if out.returncode == 0 or "No available agent" not in out.stderr + out.stdout or time.time() > deadline:
+            return out
+        time.sleep(3)
+
+
 def test_smoke_sweep_runs_as_a_ray_job(head_node):
     from mlflow.tracking import MlflowClient
 
@@ -80,7 +100,7 @@ def test_smoke_sweep_runs_as_a_ray_job(head_node):
            str(REPO), "--runtime-env-json", json.dumps(runtime_env), "--", "python", "-m", "fedrsu.sweep", "--grid",
            "sweeps/smoke.yaml", "--tracking-uri", uri, "--storage", str(tmp / "results"), "--set", "fl.rounds=1",
            "--set", "fl.algorithm=fedavg"]
-    out = subprocess.run(cmd, env=head_node["env"], capture_output=True, text=True, timeout=900, cwd=REPO)
+    out = _submit_when_agent_ready(cmd, head_node["env"])
     assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
     assert "succeeded" in out.stdout + out.stderr
     assert "seen epe3d" in out.stdout and "mlflow ui --backend-store-uri" in out.stdout

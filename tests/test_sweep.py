@@ -51,7 +51,14 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
         steps = [m.step for m in client.get_metric_history(child.info.run_id, "seen/epe3d")]
         assert steps == [0, 1]
         assert [m.value for m in client.get_metric_history(child.info.run_id, "participation/sampled")] == [2.0, 2.0]
-        assert "config.yaml" in [a.path for a in client.list_artifacts(child.info.run_id)]
+        top = [a.path for a in client.list_artifacts(child.info.run_id)]
+        assert {"config.yaml", "client_metrics.csv", "client_metrics.json"} <= set(top)
+        models = [a.path for a in client.list_artifacts(child.info.run_id, "model")]
+        if tags["algorithm"] == "fedavg":
+            assert models == ["model/global.npz"] and tags["fedrsu.models"] == "global"
+        else:  # Local keeps no global model: each sampled client's own
+            assert models and all(m.startswith("model/client") for m in models)
+        assert child.data.metrics["summary/rounds"] == 2.0
     a, b = sorted(children, key=lambda c: c.info.start_time)
     assert b.info.start_time < a.info.end_time  # both trials held their placement groups at once
     table = comparison_table(result.tracking_uri, result.parent_run_id)

@@ -15,7 +15,9 @@ import ctypes
 import ctypes.util
 import os
 import signal
+import threading
 import time
+import warnings
 from typing import Any, Callable
 
 import ray
@@ -45,6 +47,12 @@ def release_memory() -> None:
         _LIBC["trim"](0)
 
 
+def release_memory_soon() -> None:
+    """:func:`release_memory` on a short-lived thread, so that the call that freed the memory
+    returns (and its result travels) at once; ctypes drops the GIL while glibc trims."""
+    threading.Thread(target=release_memory, name="malloc-trim", daemon=True).start()
+
+
 def cancelled() -> bool:
     """True when Ray cancelled the task this actor is running (``ray.cancel``)."""
     return bool(ray.get_runtime_context().is_canceled())
@@ -72,11 +80,10 @@ def batch_gate(delay_s: float, crash: bool) -> Callable[[], bool]:
 class RSUClientActor:
     def __init__(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int):
         self._configure(spec, cfg_dict, torch_threads)
-        self.restarts = int(ray.get_runtime_context().was_current_actor_reconstructed)
+        with warnings.catch_warnings():  # Ray 2.60 reads its own deprecated actor_id property here
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.restarts = int(ray.get_runtime_context().was_current_actor_reconstructed)
         self.restored = not self.restarts  # a fresh actor's state is the run's initial state
-        # torch imports its compiler stack on the first optimizer (seconds): pay it at start-up,
-        # not inside the first round's deadline
-        torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
     def _configure(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int) -> None:
         torch.set_num_threads(torch_threads)
@@ -118,14 +125,14 @@ class RSUClientActor:
             self.client.set_state(before)
             raise
         finally:
-            release_memory()
+            release_memory_soon()
 
     def evaluate(self, params, personal: bool):
         self._require_restored()
         try:
             return self.client.evaluate(params, personal)
         finally:
-            release_memory()
+            release_memory_soon()
 
     def personal_params(self):
         self._require_restored()

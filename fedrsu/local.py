@@ -20,6 +20,7 @@ from fedrsu.config import LossConfig, TrainConfig
 from fedrsu.data.batching import iterate_batches
 from fedrsu.data.pairs import ScenePair
 from fedrsu.losses import self_supervised_loss
+from fedrsu.optim import SGD, Adam, LocalOptimizer
 
 
 class LocalTrainingError(RuntimeError):
@@ -73,10 +74,11 @@ class LocalResult:
     parts: dict[str, float] = field(default_factory=dict)  # mean of each loss part
 
 
-def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.optim.Optimizer:
+def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> LocalOptimizer:
+    """A fresh local optimizer per phase (``torch.optim``'s rules; see :mod:`fedrsu.optim` for why not it)."""
     if cfg.optimizer == "adam":
-        return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+        return Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
 
 
 def select_trainable(model: torch.nn.Module, which: str) -> list[torch.nn.Parameter]:

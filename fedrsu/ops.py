@@ -24,8 +24,11 @@ Float32 distance maths loses precision at LiDAR coordinates (~2e-4 m^2 at 40 m f
 from __future__ import annotations
 
 import numpy as np
-import open3d.core as o3c
 import torch
+
+from fedrsu.o3d import open3d
+
+o3c = open3d.core
 
 SAMPLING_METHODS = ("fps", "random")
 _DENSE_CHUNK = 1 << 24  # query x reference entries per chunk of the dense search

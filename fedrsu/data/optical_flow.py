@@ -12,14 +12,13 @@ depth).
 """
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from fedrsu.data.camera import PinholeCamera
 
 DEFAULT_ALPHA = 2.0
-DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-               "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+DIS_PRESETS = {"ultrafast": "DISOPTICAL_FLOW_PRESET_ULTRAFAST", "fast": "DISOPTICAL_FLOW_PRESET_FAST",
+               "medium": "DISOPTICAL_FLOW_PRESET_MEDIUM"}  # names of OpenCV's constants
 
 
 def dis_flow(image1: np.ndarray, image2: np.ndarray, preset: str = "medium") -> np.ndarray:
@@ -28,7 +27,9 @@ def dis_flow(image1: np.ndarray, image2: np.ndarray, preset: str = "medium") -> 
         raise ValueError(f"unknown DIS preset '{preset}'; known: {sorted(DIS_PRESETS)}")
     if image1.shape != image2.shape or image1.dtype != np.uint8:
         raise ValueError(f"need two uint8 images of one shape, got {image1.shape} {image1.dtype} and {image2.shape}")
-    return cv2.DISOpticalFlow_create(DIS_PRESETS[preset]).calc(image1, image2, None)
+    import cv2  # here, not at module level: the processes that only train never load OpenCV
+
+    return cv2.DISOpticalFlow_create(getattr(cv2, DIS_PRESETS[preset])).calc(image1, image2, None)
 
 
 def static_probability(flow_px: np.ndarray, alpha: float = DEFAULT_ALPHA) -> np.ndarray:

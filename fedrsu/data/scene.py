@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+from fedrsu.o3d import open3d as o3d
 
 from fedrsu.data.geometry import rot_z
 from fedrsu.data.traffic import Track

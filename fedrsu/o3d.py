@@ -1,0 +1,70 @@
+"""open3d, imported without its Plotly/Dash web viewer.
+
+``import open3d`` always runs ``open3d.visualization.draw_plotly``, which imports Dash, Plotly,
+Flask and IPython: about 0.35 s and 27 MiB of private memory per process (measured with
+``/proc/<pid>/smaps_rollup``), paid by every RSU client actor although fedrsu only uses open3d's
+tensor core (neighbour search) and ray casting. This module registers that viewer module as a
+proxy before open3d is imported; its three functions load the real module on first call, so
+``open3d.visualization.draw_plotly(...)`` still works for anyone who wants it.
+
+Import open3d through here (``from fedrsu.o3d import open3d``); if open3d was already imported
+elsewhere, this changes nothing.
+"""
+from __future__ import annotations
+
+import importlib.machinery
+import importlib.util
+import sys
+import types
+
+VIEWER = "open3d.visualization.draw_plotly"
+VIEWER_FUNCTIONS = ("get_plotly_fig", "draw_plotly", "draw_plotly_server")
+
+
+def _load_viewer() -> types.ModuleType:
+    """Replace the proxy by the real viewer module (importing Dash and Plotly now)."""
+    current = sys.modules.get(VIEWER)
+    if current is not None and not getattr(current, "__fedrsu_proxy__", False):
+        return current
+    package = sys.modules["open3d.visualization"]
+    spec = importlib.machinery.PathFinder.find_spec(VIEWER, package.__path__)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[VIEWER] = module
+    spec.loader.exec_module(module)
+    for name in VIEWER_FUNCTIONS:  # the package re-exports them: point those at the real ones
+        setattr(package, name, getattr(module, name))
+    return module
+
+
+def _forwarder(name: str):
+    def call(*args, **kwargs):
+        return getattr(_load_viewer(), name)(*args, **kwargs)
+
+    call.__name__ = name
+    call.__doc__ = f"open3d.visualization.{name}, loaded on first use (see fedrsu.o3d)."
+    return call
+
+
+def _other_attribute(attr: str):
+    """Any other public name: from the real module. Dunders (``__path__``, asked by the import
+    system itself) are not forwarded, or importing open3d would load the viewer at once."""
+    if attr.startswith("__"):
+        raise AttributeError(attr)
+    return getattr(_load_viewer(), attr)
+
+
+def _install_proxy() -> None:
+    if "open3d" in sys.modules or VIEWER in sys.modules:
+        return
+    proxy = types.ModuleType(VIEWER, "Proxy of open3d's Plotly viewer; loads it on first use (fedrsu.o3d).")
+    proxy.__fedrsu_proxy__ = True
+    for name in VIEWER_FUNCTIONS:
+        setattr(proxy, name, _forwarder(name))
+    proxy.__getattr__ = _other_attribute
+    sys.modules[VIEWER] = proxy
+
+
+_install_proxy()
+import open3d  # noqa: E402  (after the proxy, on purpose)
+
+__all__ = ["open3d"]

@@ -70,6 +70,7 @@ class RayExecutor:
             if placement is not None:
                 opts["scheduling_strategy"] = placement.strategy(placement.client_bundles[i])
             self.actors[spec.client_id] = RSUClientActor.options(**opts).remote(spec, cfg_dict, torch_threads)
+        self._fit_s: dict[str, float] = {}  # each client's last measured training time (dispatch order)
         self.puts = 0  # ray.put calls of weights, for the one-put-per-round guarantee
         self.restores: list[str] = []  # clients handed their checkpointed state after a restart, in order
         self._last: tuple[Any, ray.ObjectRef] | None = None
@@ -201,8 +202,17 @@ class RayExecutor:
             weights = self._weights_ref(distribution.per_client[cid]) if cid in distribution.per_client else shared
             return self.actors[cid].fit.remote(round_idx, weights, extras, max_steps.get(cid))
 
-        got = self._call(client_ids, submit, self.timeout_s, self.window)
-        return {cid: r for cid, r in got.items() if isinstance(r, (ClientUpdate, ClientFailure))}
+        got = self._call(self._longest_first(client_ids), submit, self.timeout_s, self.window)
+        for cid, r in got.items():
+            if isinstance(r, ClientUpdate):
+                self._fit_s[cid] = r.train_time_s
+        return {cid: got[cid] for cid in client_ids if isinstance(got.get(cid), (ClientUpdate, ClientFailure))}
+
+    def _longest_first(self, client_ids: list[str]) -> list[str]:
+        """Dispatch order of a round's fits: longest last-measured training first (clients not
+        measured yet lead), so the window's last slots get short jobs and the cores finish
+        together (longest-processing-time-first list scheduling). Results keep the round's order."""
+        return sorted(client_ids, key=lambda c: -self._fit_s.get(c, math.inf))
 
     def evaluate(self, client_ids, params, personal):
         ref = self._weights_ref(params)

@@ -105,7 +105,7 @@ def paired_rounds(exp, ideal: IdealRound, pairs: int) -> list[tuple[dict, float]
     return out
 
 
-def efficiency(pairs: int = 2) -> dict[str, float]:
+def efficiency(pairs: int = 5) -> dict[str, float]:
     from actors.launch import local_server
 
     cfg = efficiency_config()  # default: as many clients train at once as they have CPUs (2 here)

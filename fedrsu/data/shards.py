@@ -64,6 +64,8 @@ _ARROW_TYPES = {
     "prob": pa.list_(pa.float32()),
     "labels": pa.list_(pa.int8()),
 }
+_PRIMITIVE_NUMPY = {pa.int8(): np.int8, pa.int32(): np.int32, pa.int64(): np.int64, pa.float32(): np.float32,
+                    pa.float64(): np.float64}  # Arrow buffers read as numpy (list offsets and values)
 _NUMPY_TYPES = {"points": np.float32, "mask": np.bool_, "prob": np.float32, "labels": np.int8}
 
 
@@ -159,19 +161,40 @@ def _column_values(path: Path, name: str, col: pa.ChunkedArray) -> tuple[np.ndar
     if not col.type.equals(want):
         raise ShardError(path, f"has type {col.type}, expected {want}", column=name)
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    nulls = arr.is_null().to_numpy(zero_copy_only=False)
+    # Arrow's boolean to_numpy imports pandas; the common case (no nulls) needs no conversion
+    nulls = np.zeros(len(arr), bool) if arr.null_count == 0 else arr.is_null().to_numpy(zero_copy_only=False)
     if nulls.any() and spec.required:
         raise ShardError(path, "is null", row=int(np.argmax(nulls)), column=name)
-    offsets = arr.offsets.to_numpy()
+    offsets = _numpy(arr.offsets)
     values = arr.values
     if spec.kind == "points":
         values = values.flatten()
-    flat = values.to_numpy(zero_copy_only=False)
-    return offsets, flat, nulls
+    return offsets, _numpy(values), nulls
+
+
+def _numpy(arr: pa.Array) -> np.ndarray:
+    """A primitive Arrow array as numpy, read from its buffers. ``Array.to_numpy`` imports pandas
+    in pyarrow 26 (~0.4 s and ~30 MiB per client actor); it remains the path for arrays with nulls."""
+    if arr.null_count:
+        return arr.to_numpy(zero_copy_only=False)
+    data = arr.buffers()[1]
+    if pa.types.is_boolean(arr.type):
+        bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
+        return bits[arr.offset: arr.offset + len(arr)].astype(bool)
+    dtype = np.dtype(_PRIMITIVE_NUMPY[arr.type])
+    return np.frombuffer(data, dtype, count=len(arr), offset=arr.offset * dtype.itemsize)
 
 
 def _first_bad_row(offsets: np.ndarray, bad_index: int) -> int:
     return int(np.searchsorted(offsets, bad_index, side="right") - 1)
+
+
+def read_parquet(path: Path) -> pa.Table:
+    """One Parquet file as a table. ``pq.ParquetFile`` rather than ``pq.read_table``: the latter
+    goes through ``pyarrow.dataset``, which imports pandas (~0.4 s and ~30 MiB in every client
+    actor) to read a single file."""
+    with pq.ParquetFile(path) as f:
+        return f.read()
 
 
 def read_shard(path: str | Path) -> Shard:
@@ -180,7 +203,7 @@ def read_shard(path: str | Path) -> Shard:
     if not path.exists():
         raise ShardError(path, "file does not exist")
     try:
-        table = pq.read_table(path)
+        table = read_parquet(path)
     except (pa.ArrowException, OSError) as exc:
         raise ShardError(path, f"not a readable Parquet file ({exc})") from exc
     client, split, meta = _check_metadata(path, table.schema)
@@ -258,7 +281,7 @@ def merge_shards(parts: Iterable[str | Path], path: str | Path, *, client: str, 
     try:
         with pq.ParquetWriter(tmp, schema, compression="zstd") as writer:
             for p in parts:
-                table = pq.read_table(p)
+                table = read_parquet(p)
                 cols = [table.column(n) if n in table.column_names else pa.nulls(table.num_rows, f.type)
                         for n, f in zip(names, fields)]
                 writer.write_table(pa.Table.from_arrays(cols, schema=schema), row_group_size=64)

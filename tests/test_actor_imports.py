@@ -1,0 +1,38 @@
+"""What training processes import: open3d through fedrsu.o3d (no Dash/Plotly; the viewer still loads on use), no OpenCV, no pandas."""
+import subprocess
+import sys
+
+
+def _run(code: str) -> list[str]:
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.split()
+
+
+def test_client_code_imports_open3d_without_the_web_viewer(tmp_path):
+    """What a client actor loads to start and read its shard: open3d, but no web viewer, no OpenCV
+    (only data generation needs it) and no pandas (pyarrow's read_table / to_numpy would import it)."""
+    import numpy as np
+
+    from fedrsu.data.pairs import ScenePair
+    from fedrsu.data.shards import write_shard
+
+    pair = ScenePair("p0", np.ones((5, 3), np.float32), np.ones((6, 3), np.float32), flow=np.zeros((5, 3), np.float32),
+                     tracked1=np.array([1, 0, 1, 1, 0], bool))
+    path = write_shard(tmp_path / "s.parquet", [pair], client="c", split="test")
+    got = _run("import sys, actors.client_actor, fedrsu.client, fedrsu.ops, fedrsu.data.scene\n"
+               "from fedrsu.data.shards import read_shard\n"
+               f"s = read_shard({str(path)!r})\n"
+               "assert s.pairs[0].tracked1.tolist() == [True, False, True, True, False], s.pairs[0].tracked1\n"
+               "print(*[m in sys.modules for m in ('open3d', 'dash', 'plotly', 'IPython', 'cv2', 'pandas')])")
+    assert got == ["True", "False", "False", "False", "False", "False"]
+
+
+def test_the_viewer_loads_on_first_use_and_works():
+    got = _run("import sys\n"
+               "from fedrsu.o3d import open3d as o3d\n"
+               "pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector([[0, 0, 0], [1, 1, 1]]))\n"
+               "fig = o3d.visualization.get_plotly_fig([pcd])\n"
+               "print('dash' in sys.modules, type(fig).__name__, len(fig.data[0].x))\n"
+               "print(o3d.visualization.draw_plotly.__module__)")
+    assert got == ["True", "Figure", "2", "open3d.visualization.draw_plotly"]

@@ -9,7 +9,10 @@
    child process, so memory figures do not leak into each other.
 2. Accuracy: each backbone trained centrally for ``--train-steps`` steps on synthetic RSU-SF
    training pairs (self-supervised, the paper's loss), then epe3d on held-out synthetic test
-   pairs against the zero-flow and nearest-neighbour baselines on the same sampled points.
+   pairs against the zero-flow and nearest-neighbour baselines on the same sampled points,
+   and against the loss's own per-pair optimum (a free flow field optimised on each test
+   pair): when that optimum is worse than zero flow, the loss itself, not the backbone,
+   limits what self-supervision can reach on the data.
 
 The last line is one JSON object of headline figures.
 
@@ -142,15 +145,43 @@ def _epe(model: torch.nn.Module, samples: list[dict]) -> float:
     return sums.means()["epe3d"]
 
 
-def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float) -> tuple[list[dict], dict]:
-    train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", 24, seed=0, size="small")]
-    test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size="small")]
+def loss_optimum_epe(samples: list[dict], cfg: LossConfig, steps: int = 200, lr: float = 0.02) -> tuple[float, float, float]:
+    """Diagnostic: a free per-point flow optimised on each test pair itself (no network).
+
+    Returns (epe3d, mean loss at that optimum, mean loss at the true flow): how far the
+    self-supervised loss's own minimum is from the ground truth on this data.
+    """
+    sums, opt_losses, gt_losses = MetricSums(), [], []
+    for i in range(0, len(samples), 4):
+        b = collate(samples[i: i + 4])
+        flow = torch.zeros_like(b.pc1, requires_grad=True)
+        opt = torch.optim.Adam([flow], lr=lr)
+        for _ in range(steps):
+            loss, _ = self_supervised_loss(b.pc1, b.pc2, [flow], cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            opt_losses.append(float(self_supervised_loss(b.pc1, b.pc2, [flow], cfg)[0]))
+            gt_losses.append(float(self_supervised_loss(b.pc1, b.pc2, [b.flow], cfg)[0]))
+        for j in range(b.size):
+            sums.add(pair_metrics(flow[j].detach().numpy(), b.flow[j].numpy()))
+    return sums.means()["epe3d"], float(np.mean(opt_losses)), float(np.mean(gt_losses))
+
+
+def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, size: str) -> tuple[list[dict], dict]:
+    train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", 24, seed=0, size=size)]
+    test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size=size)]
     samples = _eval_pairs(test, n, seed=1000)
     zero, nearest = _epe(ZeroFlow(), samples), _epe(NearestNeighbourFlow(), samples)
-    print(f"\nheld-out synthetic pairs: {len(test)} ({n} points); zero flow epe3d {zero:.4f} m, "
-          f"nearest-neighbour flow {nearest:.4f} m")
+    optimum, opt_loss, gt_loss = loss_optimum_epe(samples, LossConfig())
+    print(f"\nheld-out synthetic pairs ('{size}'): {len(test)} ({n} points); epe3d of zero flow {zero:.4f} m, "
+          f"nearest-neighbour flow {nearest:.4f} m, per-pair loss optimum {optimum:.4f} m "
+          f"(loss there {opt_loss:.4f} vs {gt_loss:.4f} at the true flow)")
     print(f"{'backbone':<11} {'preset':<6} {'steps':>6} {'train s':>8} {'epe3d':>8} {'vs zero':>8} {'loss 0->end':>16}")
-    rows, headline = [], {"zero_flow_epe3d": round(zero, 4), "nearest_neighbour_epe3d": round(nearest, 4)}
+    rows, headline = [], {"zero_flow_epe3d": round(zero, 4), "nearest_neighbour_epe3d": round(nearest, 4),
+                          "loss_optimum_epe3d": round(optimum, 4), "loss_at_optimum": round(opt_loss, 4),
+                          "loss_at_true_flow": round(gt_loss, 4)}
     cfg = LossConfig()
     for name in backbone_names():
         torch.manual_seed(0)
@@ -187,9 +218,10 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--train-steps", type=int, default=300)
-    ap.add_argument("--train-points", type=int, default=1024)
+    ap.add_argument("--train-points", type=int, default=2048)
     ap.add_argument("--train-batch", type=int, default=4)
     ap.add_argument("--train-preset", default="tiny")
+    ap.add_argument("--train-size", default="small", help="synthetic RSU-SF size preset")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
@@ -210,7 +242,8 @@ def main() -> None:
         headline["matmul_peak_gflops"] = round(max(r["matmul_peak"] for r in rows), 1)
         headline.update(h)
     if not args.skip_train:
-        _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr)
+        _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
+                                  args.train_size)
         headline.update(h)
     print(json.dumps(headline))
 

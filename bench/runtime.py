@@ -5,6 +5,8 @@
    spread over the cores, plus the aggregation measured in process; each Ray round right after
    its ideal, the ratio is the median over pairs. By default as many clients train at once as
    they have CPUs (``runtime.max_concurrent_fits``); also all 17 at once, on the same actors.
+   Also the CPU the idle runtime burns between rounds (the client actors and Ray's own
+   processes): on 2 cores, a share of the machine every round pays on top of training.
 2. Start-up of 21 client actors (the 17 RSUs and 4 vehicles, FlowStep3D ``paper`` preset,
    1024 points), fresh and reused.
 3. Memory of those 21 actors: resident (RSS), proportional (PSS: shared library pages split
@@ -39,6 +41,45 @@ def proc_memory(pid: int) -> dict[str, float]:
     with open(f"/proc/{pid}/status") as fh:
         out["peak_rss"] = next(int(line.split()[1]) for line in fh if line.startswith("VmHWM")) / 1024
     return out
+
+
+def _cpu_ticks(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])  # utime + stime
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    children.setdefault(int(fh.read().rsplit(")", 1)[1].split()[1]), []).append(int(d))
+            except OSError:
+                continue
+    out, todo = [], [root]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def idle_cpu(actor_pids: list[int], seconds: float = 10.0) -> dict[str, float]:
+    """CPU the idle runtime burns, in % of one core: the client actors between rounds, and Ray's
+    own processes (raylet, GCS, agents). On 2 cores this is what a round pays on top of training."""
+    system = [p for p in _descendants(os.getpid()) if p not in set(actor_pids)]
+    before = {p: _cpu_ticks(p) for p in actor_pids + system}
+    time.sleep(seconds)
+    used = {}
+    for p, t in before.items():
+        try:
+            used[p] = _cpu_ticks(p) - t
+        except OSError:
+            continue
+    pct = lambda ps: 100.0 * sum(used.get(p, 0) for p in ps) / os.sysconf("SC_CLK_TCK") / seconds  # noqa: E731
+    return {"actors_pct_core": pct(actor_pids), "system_pct_core": pct(system), "actors": len(actor_pids)}
 
 
 def memory_table(pids: list[int]) -> dict[str, float]:
@@ -112,12 +153,13 @@ def efficiency(pairs: int = 5) -> dict[str, float]:
     ideal = IdealRound(cfg)
     with local_server(cfg) as exp:
         windowed = paired_rounds(exp, ideal, pairs)
+        idle = idle_cpu([i["pid"] for i in exp.executor.info.values()])
         actors = list(exp.executor.actors.values())
         with local_server(efficiency_config(max_concurrent_fits=len(cfg.data.clients)), actors=actors) as exp2:
             at_once = paired_rounds(exp2, ideal, pairs)
     ratio = lambda ps, key="ideal_round_s": statistics.median(r / i[key] for i, r in ps)  # noqa: E731
     last = windowed[-1][0]
-    return {**last, "ratio": ratio(at_once), "ratio_window": ratio(windowed),
+    return {**last, "idle": idle, "ratio": ratio(at_once), "ratio_window": ratio(windowed),
             "ratio_window_cpu": ratio(windowed, "cpu_ideal_round_s"),
             "ideal_round_s": statistics.median(i["ideal_round_s"] for i, _ in at_once),
             "ray_round_s": statistics.median(r for _, r in at_once), "ray_round_window_s": statistics.median(r for _, r in windowed),
@@ -183,6 +225,10 @@ def main() -> None:
     print(f"   {f'Ray round, {CORES} clients at once (default)':<44} {eff['ray_round_window_s']:7.2f} s  = {ratio_w:.3f} x ideal "
           f"({eff['ratio_window_cpu']:.3f} x CPU ideal)  (ideal, Ray) {eff['pairs_window']}")
     print(f"   {'Ray round, all clients at once':<44} {eff['ray_round_s']:7.2f} s  = {ratio:.3f} x ideal  (ideal, Ray) {eff['pairs']}")
+    idle = eff["idle"]
+    idle_share = (idle["actors_pct_core"] + idle["system_pct_core"]) / CORES
+    print(f"   {'idle runtime between rounds':<44} {idle['actors']} client actors {idle['actors_pct_core']:.1f} % of a core, "
+          f"Ray's processes {idle['system_pct_core']:.1f} %: {idle_share:.1f} % of the {CORES} cores")
     print(f"\n2. start-up of {mem['actors']} client actors (FlowStep3D paper): fresh {mem['startup_s']:.1f} s, "
           f"reusing running actors {mem['reuse_s']:.1f} s")
     print(f"\n3. memory of the {mem['actors']} actors (MiB)        total      mean       max")
@@ -192,6 +238,7 @@ def main() -> None:
     print(json.dumps({
         "bench": "runtime", "cores": CORES, "round_vs_ideal": round(ratio_w, 3), "round_vs_cpu_ideal": round(eff["ratio_window_cpu"], 3),
         "round_vs_ideal_all_at_once": round(ratio, 3),
+        "idle_runtime_pct_of_cores": round(idle_share, 1), "idle_actor_pct_core_each": round(idle["actors_pct_core"] / idle["actors"], 2),
         "ideal_round_s": round(eff["ideal_round_s"], 3), "ray_round_s": round(eff["ray_round_s"], 3),
         "ray_round_window_s": round(eff["ray_round_window_s"], 3), "startup_21_actors_s": round(mem["startup_s"], 1),
         "reuse_21_actors_s": round(mem["reuse_s"], 1),

@@ -27,6 +27,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from tools.proctree import descendants  # noqa: E402  (bench/ is on the path as the script's folder)
+
 CORES = os.cpu_count() or 1
 MiB = 1024**2
 
@@ -49,27 +51,10 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])  # utime + stime
 
 
-def _descendants(root: int) -> list[int]:
-    children: dict[int, list[int]] = {}
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as fh:
-                    children.setdefault(int(fh.read().rsplit(")", 1)[1].split()[1]), []).append(int(d))
-            except OSError:
-                continue
-    out, todo = [], [root]
-    while todo:
-        for c in children.get(todo.pop(), []):
-            out.append(c)
-            todo.append(c)
-    return out
-
-
 def idle_cpu(actor_pids: list[int], seconds: float = 10.0) -> dict[str, float]:
     """CPU the idle runtime burns, in % of one core: the client actors between rounds, and Ray's
     own processes (raylet, GCS, agents). On 2 cores this is what a round pays on top of training."""
-    system = [p for p in _descendants(os.getpid()) if p not in set(actor_pids)]
+    system = [p for p in descendants(os.getpid()) if p not in set(actor_pids)]
     before = {p: _cpu_ticks(p) for p in actor_pids + system}
     time.sleep(seconds)
     used = {}

@@ -27,6 +27,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench" / "flower"))
+sys.path.insert(0, str(REPO / "bench"))
+
+from tools.proctree import descendants  # noqa: E402
+
 VENV = REPO / "build" / "flower-venv"
 WORK = REPO / "build" / "vs_flower"
 
@@ -46,23 +50,13 @@ def ensure_flower_venv() -> Path:
 
 def tree_rss_mib(root: int) -> float:
     """Resident memory of ``root`` and all its descendants (MiB)."""
-    children: dict[int, list[int]] = {}
-    rss: dict[int, int] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
+    total = 0
+    for pid in [root, *descendants(root)]:
         try:
-            stat = (d / "stat").read_text()
-            ppid = int(stat.rsplit(")", 1)[1].split()[1])
-            rss[int(d.name)] = int((d / "statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+            with open(f"/proc/{pid}/statm") as fh:
+                total += int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
         except (OSError, ValueError, IndexError):
-            continue
-        children.setdefault(ppid, []).append(int(d.name))
-    total, todo = 0, [root]
-    while todo:
-        pid = todo.pop()
-        total += rss.get(pid, 0)
-        todo.extend(children.get(pid, []))
+            continue  # exited while we looked
     return total / 1024**2
 
 

@@ -61,7 +61,9 @@ class Adam(LocalOptimizer):
     def step(self) -> None:
         b1, b2 = self.betas
         for i, p, g in self._gradients():
-            st = self.state.setdefault(i, {"step": 0, "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)})
+            st = self.state.get(i)
+            if st is None:  # first step of this parameter: zero moments
+                st = self.state[i] = {"step": 0, "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}
             st["step"] += 1
             t = st["step"]
             st["exp_avg"].lerp_(g, 1 - b1)

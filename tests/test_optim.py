@@ -50,8 +50,8 @@ def test_matches_torch_optim(name, frozen_last):
     ours, theirs = CASES[name]
     a, b = _trajectory(ours, frozen_last), _trajectory(theirs, frozen_last)
     assert len(a) == 12
-    moved = max(float((a[-1][i] - _problem(0)[0].state_dict()[k]).abs().max())
-                for i, k in enumerate(_problem(0)[0].state_dict()))
+    start = list(_problem(0)[0].parameters())
+    moved = max(float((last - first).abs().max()) for last, first in zip(a[-1], start))
     assert moved > 1e-3  # the trajectory really moves the weights
     for step, (pa, pb) in enumerate(zip(a, b)):
         for x, y in zip(pa, pb):

@@ -56,7 +56,7 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
         models = [a.path for a in client.list_artifacts(child.info.run_id, "model")]
         if tags["algorithm"] == "fedavg":
             assert models == ["model/global.npz"] and tags["fedrsu.models"] == "global"
-        else:  # Local keeps no global model: each sampled client's own
+        else:  # Local keeps no global model: each client's own
             assert models and all(m.startswith("model/client") for m in models)
         assert child.data.metrics["summary/rounds"] == 2.0
     a, b = sorted(children, key=lambda c: c.info.start_time)

@@ -161,8 +161,7 @@ def _column_values(path: Path, name: str, col: pa.ChunkedArray) -> tuple[np.ndar
     if not col.type.equals(want):
         raise ShardError(path, f"has type {col.type}, expected {want}", column=name)
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    # Arrow's boolean to_numpy imports pandas; the common case (no nulls) needs no conversion
-    nulls = np.zeros(len(arr), bool) if arr.null_count == 0 else arr.is_null().to_numpy(zero_copy_only=False)
+    nulls = _numpy(arr.is_null())
     if nulls.any() and spec.required:
         raise ShardError(path, "is null", row=int(np.argmax(nulls)), column=name)
     offsets = _numpy(arr.offsets)

@@ -11,11 +11,8 @@ Fault handling lives here and in :mod:`actors.ray_executor`:
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import os
 import signal
-import threading
 import time
 import warnings
 from typing import Any, Callable
@@ -26,6 +23,7 @@ import torch
 from fedrsu.client import RSUClient
 from fedrsu.config import config_from_dict
 from fedrsu.experiment import rng_state, set_rng_state
+from fedrsu.memory import release_memory_soon, reuse_freed_memory
 from fedrsu.plan import ClientSpec
 
 CANCEL_POLL_S = 0.05
@@ -33,24 +31,6 @@ CANCEL_POLL_S = 0.05
 
 class NotRestored(RuntimeError):
     """The actor was restarted after a failure and has not received its checkpointed state yet."""
-
-
-_LIBC: dict[str, Any] = {}
-
-
-def release_memory() -> None:
-    """Hand freed training activations back to the OS (glibc keeps freed heap otherwise)."""
-    if "trim" not in _LIBC:
-        name = ctypes.util.find_library("c")
-        _LIBC["trim"] = getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
-    if _LIBC["trim"] is not None:
-        _LIBC["trim"](0)
-
-
-def release_memory_soon() -> None:
-    """:func:`release_memory` on a short-lived thread, so that the call that freed the memory
-    returns (and its result travels) at once; ctypes drops the GIL while glibc trims."""
-    threading.Thread(target=release_memory, name="malloc-trim", daemon=True).start()
 
 
 def cancelled() -> bool:
@@ -79,6 +59,7 @@ def batch_gate(delay_s: float, crash: bool) -> Callable[[], bool]:
 @ray.remote
 class RSUClientActor:
     def __init__(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int):
+        reuse_freed_memory()  # training reuses its freed heap; release_memory_soon() trims after each call
         self._configure(spec, cfg_dict, torch_threads)
         with warnings.catch_warnings():  # Ray 2.60 reads its own deprecated actor_id property here
             warnings.simplefilter("ignore", DeprecationWarning)

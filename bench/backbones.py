@@ -12,7 +12,9 @@
    pairs against the zero-flow and nearest-neighbour baselines on the same sampled points,
    and against the loss's own per-pair optimum (a free flow field optimised on each test
    pair): when that optimum is worse than zero flow, the loss itself, not the backbone,
-   limits what self-supervision can reach on the data.
+   limits what self-supervision can reach on the data. Each model's error is split into
+   static and moving points (with the flow it predicts on static points), and repeated on
+   test clouds drawn 80 % from tracked boxes (the FedRSU reference's test sampler).
 
 The last line is one JSON object of headline figures.
 
@@ -35,6 +37,7 @@ from fedrsu.config import LossConfig
 from fedrsu.data.batching import collate, iterate_batches, sample_pair
 from fedrsu.data.synthetic import synthesize_pairs
 from fedrsu.losses import self_supervised_loss
+from fedrsu.memory import reuse_freed_memory
 from fedrsu.metrics import MetricSums, pair_metrics
 
 TRAIN_CLIENTS = ("dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "dair_v2x/yizhuang08", "ips300/PC1")
@@ -129,20 +132,32 @@ def speed_table(points: list[int], batch: int, reps: int, threads: int | None) -
     return rows, headline
 
 
-def _eval_pairs(pairs, n: int, seed: int) -> list[dict]:
-    return [sample_pair(p, n, np.random.default_rng(seed + i)) for i, p in enumerate(pairs)]
+def _eval_pairs(pairs, n: int, seed: int, tracked_share: float = 0.0) -> list[dict]:
+    return [sample_pair(p, n, np.random.default_rng(seed + i), tracked_share) for i, p in enumerate(pairs)]
 
 
 @torch.no_grad()
-def _epe(model: torch.nn.Module, samples: list[dict]) -> float:
-    sums = MetricSums()
+def _epe_split(model: torch.nn.Module, samples: list[dict]) -> dict[str, float]:
+    """epe3d over all points, on static and on moving points (|GT| > 5 cm), and the mean
+    predicted flow length on static points (spurious motion)."""
+    sums, static, moving, spurious = MetricSums(), [], [], []
     model.eval()
     for i in range(0, len(samples), 4):
         batch = collate(samples[i: i + 4])
         pred = model(batch.pc1, batch.pc2)[-1].numpy()
         for b in range(batch.size):
-            sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
-    return sums.means()["epe3d"]
+            gt = batch.flow[b].numpy()
+            sums.add(pair_metrics(pred[b], gt))
+            err, still = np.linalg.norm(pred[b] - gt, axis=-1), np.linalg.norm(gt, axis=-1) <= 0.05
+            static.append(err[still])
+            moving.append(err[~still])
+            spurious.append(np.linalg.norm(pred[b][still], axis=-1))
+    cat = lambda xs: float(np.concatenate(xs).mean())  # noqa: E731
+    return {"epe3d": sums.means()["epe3d"], "static": cat(static), "moving": cat(moving), "static_pred": cat(spurious)}
+
+
+def _epe(model: torch.nn.Module, samples: list[dict]) -> float:
+    return _epe_split(model, samples)["epe3d"]
 
 
 def loss_optimum_epe(samples: list[dict], cfg: LossConfig, steps: int = 200, lr: float = 0.02) -> tuple[float, float, float]:
@@ -173,13 +188,18 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
     train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", 24, seed=0, size=size)]
     test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size=size)]
     samples = _eval_pairs(test, n, seed=1000)
+    tracked = _eval_pairs(test, n, seed=1000, tracked_share=0.8)  # the FedRSU reference's test sampler
     zero, nearest = _epe(ZeroFlow(), samples), _epe(NearestNeighbourFlow(), samples)
+    zero_tracked = _epe(ZeroFlow(), tracked)
     optimum, opt_loss, gt_loss = loss_optimum_epe(samples, LossConfig())
     print(f"\nheld-out synthetic pairs ('{size}'): {len(test)} ({n} points); epe3d of zero flow {zero:.4f} m, "
           f"nearest-neighbour flow {nearest:.4f} m, per-pair loss optimum {optimum:.4f} m "
-          f"(loss there {opt_loss:.4f} vs {gt_loss:.4f} at the true flow)")
-    print(f"{'backbone':<11} {'preset':<6} {'steps':>6} {'train s':>8} {'epe3d':>8} {'vs zero':>8} {'loss 0->end':>16}")
+          f"(loss there {opt_loss:.4f} vs {gt_loss:.4f} at the true flow); with 80 % tracked points "
+          f"(the reference's test sampler) zero flow scores {zero_tracked:.4f} m")
+    print(f"{'backbone':<11} {'preset':<6} {'steps':>6} {'train s':>8} {'epe3d':>8} {'vs zero':>8} {'static':>7} "
+          f"{'|f| st.':>7} {'moving':>7} {'80% trk':>8} {'vs zero':>8} {'loss 0->end':>16}")
     rows, headline = [], {"zero_flow_epe3d": round(zero, 4), "nearest_neighbour_epe3d": round(nearest, 4),
+                          "zero_flow_epe3d_tracked80": round(zero_tracked, 4),
                           "loss_optimum_epe3d": round(optimum, 4), "loss_at_optimum": round(opt_loss, 4),
                           "loss_at_true_flow": round(gt_loss, 4)}
     cfg = LossConfig()
@@ -201,13 +221,16 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
                 if done >= steps:
                     break
         secs = time.perf_counter() - t0
-        epe = _epe(model, samples)
-        ratio = epe / zero
+        split, epe_tracked = _epe_split(model, samples), _epe(model, tracked)
+        epe, ratio, ratio_tracked = split["epe3d"], split["epe3d"] / zero, epe_tracked / zero_tracked
         rows.append({"backbone": name, "epe3d": epe, "vs_zero": ratio})
-        print(f"{name:<11} {preset:<6} {steps:>6} {secs:>8.1f} {epe:>8.4f} {ratio:>8.2f} "
+        print(f"{name:<11} {preset:<6} {steps:>6} {secs:>8.1f} {epe:>8.4f} {ratio:>8.2f} {split['static']:>7.3f} "
+              f"{split['static_pred']:>7.3f} {split['moving']:>7.3f} {epe_tracked:>8.4f} {ratio_tracked:>8.2f} "
               f"{np.mean(losses[:10]):>7.3f}->{np.mean(losses[-10:]):.3f}", flush=True)
         headline[f"{name}_{preset}_epe3d"] = round(epe, 4)
         headline[f"{name}_{preset}_epe_vs_zero"] = round(ratio, 3)
+        headline[f"{name}_{preset}_epe_vs_zero_tracked80"] = round(ratio_tracked, 3)
+        headline[f"{name}_{preset}_static_pred_m"] = round(split["static_pred"], 3)
     return rows, headline
 
 
@@ -227,6 +250,7 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
     args = ap.parse_args()
+    reuse_freed_memory()  # the heap policy of fedrsu's client actors (fedrsu.memory)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.child:

@@ -92,11 +92,13 @@ class IdealRound:
 
         from fedrsu.algorithm import build_algorithm
         from fedrsu.client import RSUClient, build_model, initial_params
+        from fedrsu.memory import reuse_freed_memory
         from fedrsu.params import trainable_keys
         from fedrsu.plan import plan_clients
         from fedrsu.server_opt import ServerOptimizer
 
         torch.set_num_threads(1)
+        reuse_freed_memory()  # the client actors' heap policy (fedrsu.memory)
         self.algo = build_algorithm("fedavg")
         self.params = initial_params(cfg)
         self.clients = [RSUClient(s, cfg, self.algo) for s in plan_clients(cfg, self.algo).specs]

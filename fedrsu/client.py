@@ -217,7 +217,7 @@ class RSUClient(FLClient):
             samples = []
             for i in range(start, min(start + bs, len(self.test_pairs))):
                 rng = np.random.default_rng(stable_seed("eval", self.cfg.data.seed, self.spec.eval_source, i))
-                samples.append(sample_pair(self.test_pairs[i], n, rng))
+                samples.append(sample_pair(self.test_pairs[i], n, rng, self.cfg.eval.tracked_share))
             batch = collate(samples)
             pred = module(batch.pc1, batch.pc2)[-1].numpy()
             for b in range(batch.size):

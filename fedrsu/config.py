@@ -202,10 +202,16 @@ class RuntimeConfig:
 class EvalConfig:
     max_pairs: int | None = None  # cap test pairs per client
     batch_size: int = 4
+    # share of each test cloud drawn from points inside tracked boxes: 0 samples uniformly;
+    # 0.8 is the FedRSU reference's test sampler (scene_flow.py: 80 % tracked, 20 % other);
+    # pairs without tracked masks are sampled uniformly
+    tracked_share: float = 0.0
 
     def __post_init__(self) -> None:
         _positive("eval.max_pairs", self.max_pairs)
         _positive("eval.batch_size", self.batch_size)
+        if not 0.0 <= self.tracked_share < 1.0:
+            raise ValueError(f"eval.tracked_share must be in [0, 1), got {self.tracked_share}")
 
 
 @dataclass(frozen=True)

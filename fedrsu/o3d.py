@@ -7,13 +7,17 @@ tensor core (neighbour search) and ray casting. This module registers that viewe
 proxy before open3d is imported; its three functions load the real module on first call, so
 ``open3d.visualization.draw_plotly(...)`` still works for anyone who wants it.
 
+It also makes open3d's thread pool honour ``OMP_NUM_THREADS`` (see :func:`_import_open3d`).
+
 Import open3d through here (``from fedrsu.o3d import open3d``); if open3d was already imported
 elsewhere, this changes nothing.
 """
 from __future__ import annotations
 
+import importlib
 import importlib.machinery
 import importlib.util
+import os
 import sys
 import types
 
@@ -64,7 +68,38 @@ def _install_proxy() -> None:
     sys.modules[VIEWER] = proxy
 
 
+def pool_threads() -> int | None:
+    """The thread budget a process was given (``OMP_NUM_THREADS``, which Ray sets for every
+    actor from its ``num_cpus``), when it is below the CPUs the process may run on."""
+    try:
+        threads = int(os.environ.get("OMP_NUM_THREADS", ""))
+    except ValueError:
+        return None
+    return threads if 0 < threads < len(os.sched_getaffinity(0)) else None
+
+
+def _import_open3d() -> types.ModuleType:
+    """Import open3d, its TBB pool sized to :func:`pool_threads`.
+
+    open3d's neighbour search runs on a TBB pool that ignores ``OMP_NUM_THREADS`` and takes one
+    thread per CPU of the importing thread's affinity mask, read once when the library loads.
+    In a client actor given one CPU, the extra pool thread only competes with the actor training
+    next to it on the other core: on 2 cores a round of 17 one-thread clients spent ~12 % more
+    CPU than the same fits run on one pinned core. So the import runs with the mask narrowed to
+    the budget, and restored right after: only the pool's size changes, not where threads run.
+    """
+    threads = pool_threads()
+    if threads is None:
+        return importlib.import_module("open3d")
+    mask = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, sorted(mask)[:threads])
+    try:
+        return importlib.import_module("open3d")
+    finally:
+        os.sched_setaffinity(0, mask)
+
+
 _install_proxy()
-import open3d  # noqa: E402  (after the proxy, on purpose)
+open3d = _import_open3d()
 
 __all__ = ["open3d"]

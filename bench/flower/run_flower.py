@@ -56,9 +56,11 @@ def rsu_client(pid: int):
 
         from fedrsu.algorithm import build_algorithm
         from fedrsu.client import RSUClient
+        from fedrsu.memory import reuse_freed_memory
         from fedrsu.plan import plan_clients
 
         torch.set_num_threads(1)
+        reuse_freed_memory()  # the heap policy fedrsu's client actors use: same training speed on both sides
         cfg = workload_config()
         algo = build_algorithm("fedavg")
         _CLIENTS[pid] = RSUClient(plan_clients(cfg, algo).specs[pid], cfg, algo)

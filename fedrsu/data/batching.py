@@ -33,9 +33,36 @@ def sample_indices(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([rng.permutation(n), rng.choice(n, k - n, replace=True)])
 
 
-def sample_pair(pair: ScenePair, n_points: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    i1 = sample_indices(len(pair.pc1), n_points, rng)
-    i2 = sample_indices(len(pair.pc2), n_points, rng)
+def split_indices(mask: np.ndarray, k: int, share: float, rng: np.random.Generator, replace_tracked: bool) -> np.ndarray:
+    """``k`` indices of which ``int(k * share)`` come from ``mask`` (the tracked points) and the
+    rest from the other points: FedRSU's test sampler (reference ``scene_flow.py``, Sec. IV-B).
+
+    Without enough tracked points all of them are taken and the untracked part grows; the
+    untracked part is drawn without replacement while it can be. ``replace_tracked`` draws the
+    tracked part with replacement (the reference does so for pc2)."""
+    tracked, other = np.flatnonzero(mask), np.flatnonzero(~mask)
+    want = int(k * share)
+    if len(tracked) == 0 or len(other) == 0:
+        return sample_indices(len(mask), k, rng)
+    if replace_tracked:
+        t = rng.choice(tracked, want, replace=True)
+    else:
+        t = rng.choice(tracked, min(want, len(tracked)), replace=False)
+    rest = k - len(t)
+    o = rng.choice(other, rest, replace=rest > len(other))
+    return rng.permutation(np.concatenate([t, o]))
+
+
+def sample_pair(pair: ScenePair, n_points: int, rng: np.random.Generator,
+                tracked_share: float = 0.0) -> dict[str, np.ndarray]:
+    """``n_points`` per cloud, centred on pc1's centroid. ``tracked_share`` > 0 (test pairs with
+    tracked boxes) draws that share of each cloud from points inside tracked boxes."""
+    if tracked_share > 0 and pair.tracked1 is not None and pair.tracked2 is not None:
+        i1 = split_indices(pair.tracked1, n_points, tracked_share, rng, replace_tracked=False)
+        i2 = split_indices(pair.tracked2, n_points, tracked_share, rng, replace_tracked=True)
+    else:
+        i1 = sample_indices(len(pair.pc1), n_points, rng)
+        i2 = sample_indices(len(pair.pc2), n_points, rng)
     centre = pair.pc1.mean(axis=0, dtype=np.float64).astype(np.float32)
     out = {"pc1": pair.pc1[i1] - centre, "pc2": pair.pc2[i2] - centre}
     if pair.flow is not None:

@@ -83,10 +83,10 @@ def _import_open3d() -> types.ModuleType:
 
     open3d's neighbour search runs on a TBB pool that ignores ``OMP_NUM_THREADS`` and takes one
     thread per CPU of the importing thread's affinity mask, read once when the library loads.
-    In a client actor given one CPU, the extra pool thread only competes with the actor training
-    next to it on the other core: on 2 cores a round of 17 one-thread clients spent ~12 % more
-    CPU than the same fits run on one pinned core. So the import runs with the mask narrowed to
-    the budget, and restored right after: only the pool's size changes, not where threads run.
+    A client actor given one CPU on an N-core node would get N - 1 pool threads competing with
+    the actors next to it (on an idle 2-core machine a 2048-point kNN loop used 1.8x its wall
+    time in CPU through that pool). So the import runs with the mask narrowed to the budget, and
+    restored right after: only the pool's size changes, not where threads run.
     """
     threads = pool_threads()
     if threads is None:

@@ -92,7 +92,10 @@ def _import_open3d() -> types.ModuleType:
     if threads is None:
         return importlib.import_module("open3d")
     mask = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, sorted(mask)[:threads])
+    try:
+        os.sched_setaffinity(0, sorted(mask)[:threads])
+    except OSError:  # a sandbox that forbids changing the mask: open3d keeps its default pool
+        return importlib.import_module("open3d")
     try:
         return importlib.import_module("open3d")
     finally:

@@ -88,18 +88,19 @@ def _import_open3d() -> types.ModuleType:
     time in CPU through that pool). So the import runs with the mask narrowed to the budget, and
     restored right after: only the pool's size changes, not where threads run.
     """
-    threads = pool_threads()
-    if threads is None:
-        return importlib.import_module("open3d")
-    mask = os.sched_getaffinity(0)
-    try:
-        os.sched_setaffinity(0, sorted(mask)[:threads])
-    except OSError:  # a sandbox that forbids changing the mask: open3d keeps its default pool
-        return importlib.import_module("open3d")
+    threads, mask = pool_threads(), os.sched_getaffinity(0)
+    narrowed = False
+    if threads is not None:
+        try:
+            os.sched_setaffinity(0, sorted(mask)[:threads])
+            narrowed = True
+        except OSError:  # a sandbox that forbids changing the mask: open3d keeps its default pool
+            pass
     try:
         return importlib.import_module("open3d")
     finally:
-        os.sched_setaffinity(0, mask)
+        if narrowed:
+            os.sched_setaffinity(0, mask)
 
 
 _install_proxy()

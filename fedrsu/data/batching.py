@@ -35,7 +35,8 @@ def sample_indices(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
 
 def split_indices(mask: np.ndarray, k: int, share: float, rng: np.random.Generator, replace_tracked: bool) -> np.ndarray:
     """``k`` indices of which ``int(k * share)`` come from ``mask`` (the tracked points) and the
-    rest from the other points: FedRSU's test sampler (reference ``scene_flow.py``, Sec. IV-B).
+    rest from the other points: the FedRSU reference code's test sampler (``datasets/scene_flow.py``;
+    the paper does not describe it).
 
     Without enough tracked points all of them are taken and the untracked part grows; the
     untracked part is drawn without replacement while it can be. ``replace_tracked`` draws the

@@ -2,11 +2,15 @@
 
 1. Speed: per backbone and preset, pairs per second for one forward + backward of the
    self-supervised loss at 2048 and 4096 points (batch ``--batch``), the peak memory of that
-   step (growth of the peak resident set of a fresh process), and the achieved FLOP rate
-   (matmul/conv FLOPs counted by ``torch.utils.flop_counter``, forward + backward) as a
-   share of this machine's fp32 matrix-multiply peak, measured in the same process right
-   after the model (best of square 2048/4096 ``torch.mm``). Each configuration runs in its own
-   child process, so memory figures do not leak into each other.
+   step (growth of the peak resident set of a fresh process), and the achieved FLOP rate as a
+   share of this machine's fp32 matrix-multiply peak, measured in the same process right after
+   the model (best of square 2048/4096 ``torch.mm``). FLOPs are the matmul/conv FLOPs of one
+   forward + backward counted by ``torch.utils.flop_counter``, twice: as the published network
+   computes them (every 1x1 convolution on every neighbour; the *model* share, the usual
+   model-FLOP utilisation) and as fedrsu executes them (first layers evaluated per point and
+   gathered, :mod:`fedrsu.backbones.layers`; the *executed* share). The step time is the same
+   for both: only the numerator differs. Each configuration runs in its own child process, so
+   memory figures do not leak into each other.
 2. Accuracy: each backbone trained centrally for ``--train-steps`` steps on synthetic RSU-SF
    training pairs (self-supervised, the paper's loss), then epe3d on held-out synthetic test
    pairs against the zero-flow and nearest-neighbour baselines on the same sampled points,
@@ -32,6 +36,7 @@ import numpy as np
 import torch
 
 from fedrsu.backbones import backbone_names, backbone_spec, build_backbone
+from fedrsu.backbones.layers import use_published_first_layers
 from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
 from fedrsu.config import LossConfig
 from fedrsu.data.batching import collate, iterate_batches, sample_pair
@@ -100,12 +105,18 @@ def measure_one(name: str, preset: str, n: int, batch: int, reps: int) -> dict:
     with FlopCounterMode(display=False) as counter:
         step()
     flops = counter.get_total_flops()
+    with FlopCounterMode(display=False) as counter:
+        use_published_first_layers(model)
+        step()
+        use_published_first_layers(model, published=False)
+    model_flops = counter.get_total_flops()
     best = float("inf")
     for _ in range(reps):
         t0 = time.perf_counter()
         step()
         best = min(best, time.perf_counter() - t0)
-    return {"time_s": best, "flops": flops, "peak_mb": peak_mb, "matmul_peak": matmul_peak_gflops()}
+    return {"time_s": best, "flops": flops, "model_flops": model_flops, "peak_mb": peak_mb,
+            "matmul_peak": matmul_peak_gflops()}
 
 
 def speed_table(points: list[int], batch: int, reps: int, threads: int | None) -> tuple[list[dict], dict]:
@@ -118,16 +129,19 @@ def speed_table(points: list[int], batch: int, reps: int, threads: int | None) -
                     cmd += ["--threads", str(threads)]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
                 r = json.loads(out)
-                gflops = r["flops"] / r["time_s"] / 1e9
+                rate = {kind: r[field] / r["time_s"] / 1e9 for kind, field in (("model", "model_flops"), ("executed", "flops"))}
                 row = {"backbone": name, "preset": preset, "n": n, "pairs_s": batch / r["time_s"], "peak_mb": r["peak_mb"],
-                       "gflop_step": r["flops"] / 1e9, "gflops": gflops, "share": gflops / r["matmul_peak"],
+                       "model_gflop_step": r["model_flops"] / 1e9, "gflop_step": r["flops"] / 1e9,
+                       "model_share": rate["model"] / r["matmul_peak"], "share": rate["executed"] / r["matmul_peak"],
                        "matmul_peak": r["matmul_peak"]}
                 rows.append(row)
-                print(f"{name:<11} {preset:<6} {n:>5} {row['pairs_s']:>8.2f} {row['peak_mb']:>8.0f} {row['gflop_step']:>9.1f} "
-                      f"{gflops:>7.1f} {100 * row['share']:>6.1f}% {r['matmul_peak']:>7.0f}", flush=True)
+                print(f"{name:<11} {preset:<6} {n:>5} {row['pairs_s']:>8.2f} {row['peak_mb']:>8.0f} "
+                      f"{row['model_gflop_step']:>8.1f} {100 * row['model_share']:>6.1f}% "
+                      f"{row['gflop_step']:>8.1f} {100 * row['share']:>6.1f}% {r['matmul_peak']:>7.0f}", flush=True)
                 key = f"{name}_{preset}_{n}"
                 headline[f"{key}_pairs_s"] = round(row["pairs_s"], 3)
-                headline[f"{key}_flop_share"] = round(row["share"], 3)
+                headline[f"{key}_model_flop_share"] = round(row["model_share"], 3)
+                headline[f"{key}_executed_flop_share"] = round(row["share"], 3)
                 headline[f"{key}_peak_mb"] = round(row["peak_mb"])
     return rows, headline
 
@@ -260,8 +274,9 @@ def main() -> None:
     headline: dict = {"bench": "backbones", "threads": torch.get_num_threads(), "batch": args.batch}
     if not args.skip_speed:
         print(f"forward+backward of the loss, batch {args.batch}, torch threads {torch.get_num_threads()}, best of {args.reps}")
-        print(f"{'backbone':<11} {'preset':<6} {'N':>5} {'pairs/s':>8} {'peak MB':>8} {'GFLOP/st':>9} {'GFLOP/s':>7} "
-              f"{'share':>7} {'peak GF':>7}")
+        print(f"{'':<11} {'':<6} {'':>5} {'':>8} {'':>8} {'model FLOPs':>15} {'executed FLOPs':>15}")
+        print(f"{'backbone':<11} {'preset':<6} {'N':>5} {'pairs/s':>8} {'peak MB':>8} {'GFLOP':>8} {'share':>6} "
+              f"{'GFLOP':>8} {'share':>6} {'peak GF':>7}")
         rows, h = speed_table(args.points, args.batch, args.reps, args.threads)
         headline["matmul_peak_gflops"] = round(max(r["matmul_peak"] for r in rows), 1)
         headline.update(h)

@@ -77,3 +77,53 @@ def test_fused_layer_matches_the_reference_in_evaluation_and_cumulative_momentum
     fused.eval(), ref.eval()
     args = inputs(4)
     torch.testing.assert_close(fused(*args), reference(ref, *args), rtol=1e-4, atol=1e-5)
+
+
+def test_published_first_layers_compute_the_same_model_with_more_flops():
+    """The switch the throughput bench counts FLOPs with: same outputs and gradients, the published work."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from fedrsu.backbones import build_backbone
+    from fedrsu.backbones.layers import use_published_first_layers
+
+    torch.manual_seed(0)
+    model = build_backbone("flowstep3d", "tiny").eval()
+    g = torch.Generator().manual_seed(1)
+    pc1 = torch.randn(1, 256, 3, generator=g) * 5
+    pc2 = pc1 + 0.1
+
+    def run():
+        model.zero_grad(set_to_none=True)
+        with FlopCounterMode(display=False) as counter:
+            out = model(pc1, pc2)[-1]
+            out.square().sum().backward()
+        return out.detach(), [p.grad.clone() for p in model.parameters() if p.grad is not None], counter.get_total_flops()
+
+    fused, fused_grads, fused_flops = run()
+    use_published_first_layers(model)
+    published, published_grads, published_flops = run()
+    torch.testing.assert_close(published, fused, rtol=1e-4, atol=1e-5)
+    for a, b in zip(published_grads, fused_grads):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
+    assert published_flops > 1.2 * fused_flops
+    use_published_first_layers(model, published=False)
+    assert run()[2] == fused_flops
+
+
+def test_neighbour_max_pool_matches_torch_max_values_rows_and_gradient():
+    from fedrsu.backbones.layers import max_over_neighbours, max_with_rows
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 7, 5, 3, generator=g)
+    x[0, 1, 3] = x[0, 1, 1]  # a duplicated neighbour (FlowEmbedding's radius replacement makes these)
+    values, rows = max_with_rows(x)
+    ref = x.max(2)
+    assert torch.equal(values, ref.values)
+    assert torch.equal(rows % 5, ref.indices) and torch.equal(rows // 5, torch.arange(7).view(1, 7, 1).expand_as(rows))
+    a = x.clone().requires_grad_()
+    b = x.clone().requires_grad_()
+    w = torch.randn(2, 7, 3, generator=g)
+    (max_over_neighbours(a) * w).sum().backward()
+    (b.max(2).values * w).sum().backward()
+    torch.testing.assert_close(a.grad.sum(2), b.grad.sum(2))  # same total per centre, one neighbour each
+    assert int((a.grad != 0).sum()) == int((b.grad != 0).sum())

@@ -8,7 +8,9 @@ parameter counts and the function computed match the Conv1d/Conv2d originals.
 :class:`NeighbourhoodMLP` evaluates the first layer of a grouped MLP per *point* and
 gathers the result: for input ``[xyz_j - c_i, f_j, g_i]`` the first linear map equals
 ``W_s [xyz_j, f_j] + (b + W_g g_i - W_x c_i)``. This is exact (the layer is linear and
-BatchNorm sees the same values) and costs N instead of M*k rows.
+BatchNorm sees the same values) and costs N instead of M*k rows. :func:`use_published_first_layers`
+switches a model back to the published evaluation on the grouped input (same function, the
+published network's FLOPs), which is what throughput is measured against.
 """
 from __future__ import annotations
 
@@ -42,6 +44,28 @@ def norm_act(y: torch.Tensor, norm: nn.Module | None, act: str | None) -> torch.
     return _activate(norm(y.reshape(-1, shape[-1])), act).view(shape)
 
 
+def max_with_rows(y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Max over the neighbour axis of contiguous ``y`` (B, M, k, C): values (B, M, C) and, for each,
+    the row ``m * k + j`` of ``y.view(B, M * k, C)`` that holds it (the first of equal values).
+
+    Runs as a (1, k) max-pool on ``y`` seen as a channels-last image (N=B, H=M, W=k), whose
+    vectorised kernel is ~8x faster than ``y.max(2)`` with indices on this strided axis.
+    """
+    B, M, k, C = y.shape
+    values, rows = F.max_pool2d(y.permute(0, 3, 1, 2), (1, k), return_indices=True)  # (B, C, M, 1), NHWC memory
+    return values.squeeze(3).permute(0, 2, 1), rows.squeeze(3).permute(0, 2, 1)  # (B, M, C), contiguous
+
+
+def max_over_neighbours(x: torch.Tensor) -> torch.Tensor:
+    """``x.max(2).values`` for neighbourhoods (B, M, k, C): rows found by :func:`max_with_rows`, then
+    gathered, so the gradient goes to the selected neighbour as ``max``'s does."""
+    B, M, k, C = x.shape
+    x = x.contiguous()
+    with torch.no_grad():
+        _, rows = max_with_rows(x)
+    return x.view(B, M * k, C).gather(1, rows)
+
+
 class _NormActMax(torch.autograd.Function):
     """max_k act(BN(y)) over neighbours without normalising the full (B, M, k, C) tensor.
 
@@ -56,13 +80,14 @@ class _NormActMax(torch.autograd.Function):
     def forward(ctx, y, gamma, beta, mean, invstd, var, relu: bool):
         a = gamma * invstd
         b = beta - mean * a
+        y = y.contiguous()
         if bool((a >= 0).all()):
-            pooled, arg = y.max(2)
+            pooled, arg = max_with_rows(y)
         else:
-            hi, arg_hi = y.max(2)
-            lo, arg_lo = y.min(2)
+            hi, arg_hi = max_with_rows(y)
+            lo, arg_lo = max_with_rows(-y)
             neg = a < 0
-            pooled, arg = torch.where(neg, lo, hi), torch.where(neg, arg_lo, arg_hi)
+            pooled, arg = torch.where(neg, -lo, hi), torch.where(neg, arg_lo, arg_hi)
         out = torch.addcmul(b, pooled, a)
         if relu:
             out.clamp_min_(0)
@@ -88,7 +113,8 @@ class _NormActMax(torch.autograd.Function):
             g_y = torch.addcmul((g_mean / rows - c1 * mean).expand_as(y), y, c1.expand_as(y))
         else:
             g_y = torch.zeros_like(y)
-        g_y.scatter_add_(2, arg.unsqueeze(2), (g * a).unsqueeze(2))
+        B, M, k, C = y.shape
+        g_y.view(B, M * k, C).scatter_add_(1, arg, g * a)
         return g_y, g_gamma, g_beta, None, None, None, None
 
 
@@ -98,7 +124,7 @@ def norm_act_max(y: torch.Tensor, norm: nn.BatchNorm1d, act: str | None) -> torc
     BatchNorm's running statistics are updated as ``nn.BatchNorm1d`` does in training mode.
     """
     if act not in ("relu", None):
-        return norm_act(y, norm, act).max(2).values
+        return max_over_neighbours(norm_act(y, norm, act))
     if norm.training:  # batch statistics, running statistics updated as nn.BatchNorm1d does
         norm.num_batches_tracked.add_(1)
         m = norm.momentum if norm.momentum is not None else 1.0 / float(norm.num_batches_tracked)
@@ -110,6 +136,33 @@ def norm_act_max(y: torch.Tensor, norm: nn.BatchNorm1d, act: str | None) -> torc
     stat_var = var if var is not None else norm.running_var
     invstd = torch.rsqrt(stat_var + norm.eps)
     return _NormActMax.apply(y, norm.weight, norm.bias, mean, invstd, var, act == "relu")
+
+
+class _GatherShift(torch.autograd.Function):
+    """``ops.gather(x, idx) + shift.unsqueeze(2)``: rows of x (B, N, C) at idx (B, M, k), plus a
+    per-centre shift (B, M, C), with the shift added in place into the gathered copy (a broadcast
+    add into a new (B, M, k, C) tensor costs ~4x as much)."""
+
+    @staticmethod
+    def forward(ctx, x, idx, shift):
+        B, N, C = x.shape
+        rows = (idx + (torch.arange(B, device=idx.device) * N).view(B, 1, 1)).reshape(-1)
+        out = x.reshape(B * N, C).index_select(0, rows).view(*idx.shape, C)
+        out.add_(shift.unsqueeze(2))
+        ctx.save_for_backward(rows)
+        ctx.x_shape = x.shape
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        (rows,) = ctx.saved_tensors
+        B, N, C = ctx.x_shape
+        g_x = g_shift = None
+        if ctx.needs_input_grad[0]:
+            g_x = g.new_zeros(B * N, C).index_add_(0, rows, g.reshape(-1, C)).view(B, N, C)
+        if ctx.needs_input_grad[2]:
+            g_shift = g.sum(2)
+        return g_x, None, g_shift
 
 
 class Dense(nn.Module):
@@ -155,12 +208,15 @@ class NeighbourhoodMLP(nn.Module):
                  act: str | None = "relu", last_act: bool = True, pool: str | None = "max"):
         super().__init__()
         self.nbr_ch, self.ctr_ch, self.pool = nbr_ch, ctr_ch, pool
+        self.per_point_first = True  # False: first layer on the grouped input, as the published Conv2d
         self.mlp = MLP(3 + nbr_ch + ctr_ch, widths, bias=bias, norm=norm, act=act, last_act=last_act)
         self.out_ch = self.mlp.out_ch
 
     def _first_linear(self, first: Dense, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor,
                       idx: torch.Tensor, centre_feat: torch.Tensor | None) -> torch.Tensor:
         """The first layer's linear map of every neighbourhood, evaluated per point and gathered."""
+        if not self.per_point_first:
+            return first.linear(self._grouped(xyz, feat, centres, idx, centre_feat))
         w = first.linear.weight
         w_x, w_c = w[:, :3], w[:, 3 + self.nbr_ch:]
         src = xyz if feat is None else torch.cat([xyz, feat], -1)
@@ -170,21 +226,37 @@ class NeighbourhoodMLP(nn.Module):
             offset = offset + F.linear(centre_feat, w_c)
         if first.linear.bias is not None:
             offset = offset + first.linear.bias
-        return ops.gather(per_point, idx) + offset.unsqueeze(2)
+        return _GatherShift.apply(per_point, idx, offset)
+
+    @staticmethod
+    def _grouped(xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor, idx: torch.Tensor,
+                 centre_feat: torch.Tensor | None) -> torch.Tensor:
+        """The grouped input ``[xyz_j - c_i, f_j, g_i]`` (B, M, k, 3 + nbr_ch + ctr_ch)."""
+        x = ops.group(xyz, centres, idx, feat)
+        if centre_feat is None:
+            return x
+        return torch.cat([x, centre_feat.unsqueeze(2).expand(-1, -1, idx.shape[-1], -1)], -1)
 
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor, idx: torch.Tensor,
                 centre_feat: torch.Tensor | None = None) -> torch.Tensor:
         layers = list(self.mlp)
         if not layers:
-            x = ops.group(xyz, centres, idx, feat)
-            if centre_feat is not None:
-                x = torch.cat([x, centre_feat.unsqueeze(2).expand(-1, -1, idx.shape[-1], -1)], -1)
+            x = self._grouped(xyz, feat, centres, idx, centre_feat)
         for i, layer in enumerate(layers):
             y = self._first_linear(layer, xyz, feat, centres, idx, centre_feat) if i == 0 else layer.linear(x)
             if i == len(layers) - 1 and self.pool == "max" and layer.norm is not None:
                 return norm_act_max(y, layer.norm, layer.act)  # the last layer fuses BN + act + max-pool
             x = layer.post(y)
-        return x.max(2).values if self.pool == "max" else x
+        return max_over_neighbours(x) if self.pool == "max" else x
+
+
+def use_published_first_layers(model: nn.Module, published: bool = True) -> nn.Module:
+    """Evaluate every :class:`NeighbourhoodMLP`'s first layer on the grouped input (``published``)
+    or per point and gathered (the default). The function is the same; only the work differs."""
+    for m in model.modules():
+        if isinstance(m, NeighbourhoodMLP):
+            m.per_point_first = not published
+    return model
 
 
 def level_sizes(n: int, spec: Sequence[int | float]) -> list[int]:

@@ -198,15 +198,20 @@ def loss_optimum_epe(samples: list[dict], cfg: LossConfig, steps: int = 200, lr:
     return sums.means()["epe3d"], float(np.mean(opt_losses)), float(np.mean(gt_losses))
 
 
-def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, size: str) -> tuple[list[dict], dict]:
+def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, size: str,
+                       cfg: LossConfig | None = None) -> tuple[list[dict], dict]:
+    """Central self-supervised training of every backbone (the loss of ``cfg``, without the
+    multi-modal static weighting, which FL runs switch on per client), then held-out epe3d."""
+    cfg = cfg or LossConfig()
     train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", 24, seed=0, size=size)]
     test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size=size)]
     samples = _eval_pairs(test, n, seed=1000)
     tracked = _eval_pairs(test, n, seed=1000, tracked_share=0.8)  # the FedRSU reference's test sampler
     zero, nearest = _epe(ZeroFlow(), samples), _epe(NearestNeighbourFlow(), samples)
     zero_tracked = _epe(ZeroFlow(), tracked)
-    optimum, opt_loss, gt_loss = loss_optimum_epe(samples, LossConfig())
-    print(f"\nheld-out synthetic pairs ('{size}'): {len(test)} ({n} points); epe3d of zero flow {zero:.4f} m, "
+    optimum, opt_loss, gt_loss = loss_optimum_epe(samples, cfg)
+    print(f"\nloss: Chamfer '{cfg.chamfer}', smoothness '{cfg.smoothness}'; "
+          f"held-out synthetic pairs ('{size}'): {len(test)} ({n} points); epe3d of zero flow {zero:.4f} m, "
           f"nearest-neighbour flow {nearest:.4f} m, per-pair loss optimum {optimum:.4f} m "
           f"(loss there {opt_loss:.4f} vs {gt_loss:.4f} at the true flow); with 80 % tracked points "
           f"(the reference's test sampler) zero flow scores {zero_tracked:.4f} m")
@@ -215,8 +220,7 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
     rows, headline = [], {"zero_flow_epe3d": round(zero, 4), "nearest_neighbour_epe3d": round(nearest, 4),
                           "zero_flow_epe3d_tracked80": round(zero_tracked, 4),
                           "loss_optimum_epe3d": round(optimum, 4), "loss_at_optimum": round(opt_loss, 4),
-                          "loss_at_true_flow": round(gt_loss, 4)}
-    cfg = LossConfig()
+                          "loss_at_true_flow": round(gt_loss, 4), "chamfer": cfg.chamfer}
     for name in backbone_names():
         torch.manual_seed(0)
         rng = np.random.default_rng(0)
@@ -226,7 +230,7 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
         model.train()
         while done < steps:
             for b in iterate_batches(train, batch, n, rng):
-                loss, _ = self_supervised_loss(b.pc1, b.pc2, model(b.pc1, b.pc2), cfg, b.static_prob)
+                loss, _ = self_supervised_loss(b.pc1, b.pc2, model(b.pc1, b.pc2), cfg)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -260,6 +264,8 @@ def main() -> None:
     ap.add_argument("--train-preset", default="tiny")
     ap.add_argument("--train-size", default="small", help="synthetic RSU-SF size preset")
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--chamfer", default="paper", choices=["paper", "bidirectional", "reference", "pointpwc"],
+                    help="Chamfer variant of the training loss (loss.chamfer)")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
@@ -282,7 +288,7 @@ def main() -> None:
         headline.update(h)
     if not args.skip_train:
         _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
-                                  args.train_size)
+                                  args.train_size, LossConfig(chamfer=args.chamfer))
         headline.update(h)
     print(json.dumps(headline))
 

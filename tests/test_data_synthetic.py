@@ -89,3 +89,19 @@ def test_cache_lives_under_fedrsu_cache_and_is_reused(tmp_path, monkeypatch):
     assert data.num_train == SIZES["smoke"].train_pairs and data.test == []
     assert sources.ensure_synthetic_shards(cfg, "lumpi/client2")["train"].stat().st_mtime_ns == mtime
     assert not list(paths["train"].parent.glob(".tmp-*")), "atomic writes leave no temp files"
+
+
+def test_a_fixed_sensor_keeps_its_rays_so_static_returns_coincide_across_frames():
+    """One ray subset and one dropout mask per sequence: a static point's ray returns in the next
+    frame at the same spot, up to range noise, unless a moving actor blocks it."""
+    pairs = synthesize_pairs("dair_v2x/yizhuang02", "test", 2, size="small")
+    for p in pairs:
+        assert p.ray1 is not None and len(p.ray1) == len(p.pc1) and len(np.unique(p.ray1)) == len(p.ray1)
+        static = ~p.tracked1 & (np.linalg.norm(p.flow, axis=1) == 0)
+        where = {int(r): i for i, r in enumerate(p.ray2)}
+        twins = [(i, where[int(r)]) for i, r in enumerate(p.ray1) if static[i] and int(r) in where]
+        assert len(twins) > 0.9 * static.sum()  # dropout and a new subset per frame would leave ~10-50 %
+        a, b = np.array(twins).T
+        gap = np.linalg.norm(p.pc1[a] - p.pc2[b], axis=1)
+        assert np.median(gap) < 0.05 and (gap < 0.2).mean() > 0.95
+    assert np.array_equal(pairs[0].ray2, pairs[1].ray1)  # consecutive pairs share a frame

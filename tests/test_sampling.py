@@ -51,3 +51,33 @@ def test_uniform_sampling_is_the_default_and_pairs_without_masks_fall_back_to_it
 def test_tracked_share_out_of_range_names_the_option(bad):
     with pytest.raises(ValueError, match="eval.tracked_share"):
         config_from_dict({"eval": {"tracked_share": bad}})
+
+
+def test_ray_consistent_sampling_keeps_the_same_rays_in_both_clouds():
+    from fedrsu.data.batching import ray_consistent_indices
+
+    rng = np.random.default_rng(5)
+    shared = rng.choice(100_000, 3000, replace=False)
+    ray1 = np.concatenate([shared, rng.choice(np.arange(100_000, 110_000), 400, replace=False)]).astype(np.int32)
+    ray2 = np.concatenate([shared, rng.choice(np.arange(110_000, 120_000), 300, replace=False)]).astype(np.int32)
+    rng.shuffle(ray1), rng.shuffle(ray2)
+    i1, i2 = ray_consistent_indices(ray1, ray2, 1024, np.random.default_rng(7))
+    assert len(np.unique(i1)) == 1024 and len(np.unique(i2)) == 1024
+    common = np.intersect1d(ray1[i1], ray2[i2])
+    assert len(common) > 0.85 * 1024  # most sampled rays have their twin; independently drawn it would be ~30 %
+    again = ray_consistent_indices(ray1, ray2, 1024, np.random.default_rng(8))
+    assert len(np.intersect1d(ray1[again[0]], ray1[i1])) < 0.5 * 1024  # another draw, another subset
+    small1, _ = ray_consistent_indices(ray1[:500], ray2, 1024, np.random.default_rng(9))
+    assert len(small1) == 1024 and len(np.unique(small1)) == 500  # a small cloud is taken whole and padded
+
+
+def test_sample_pair_uses_beam_indices_when_the_pair_has_them():
+    rng = np.random.default_rng(0)
+    pc = rng.normal(size=(4000, 3)).astype(np.float32)
+    rays = rng.permutation(4000).astype(np.int32)
+    p = ScenePair(pair_id="p", pc1=pc, pc2=pc[::-1].copy(), ray1=rays, ray2=rays[::-1].copy())
+    s = sample_pair(p, 1000, np.random.default_rng(1))
+    assert np.array_equal(np.sort(s["pc1"], axis=0), np.sort(s["pc2"], axis=0))  # a static scene: the same points
+    p.ray1 = p.ray2 = None
+    s = sample_pair(p, 1000, np.random.default_rng(1))
+    assert not np.array_equal(np.sort(s["pc1"], axis=0), np.sort(s["pc2"], axis=0))

@@ -21,6 +21,8 @@ def make_pair(i: int, n1: int = 50, n2: int = 60, full: bool = True) -> ScenePai
         pair.static_prob = rng.random(n1).astype(np.float32)
         pair.static_valid = rng.random(n1) > 0.2
         pair.labels1 = rng.integers(0, 4, n1).astype(np.int8)
+        pair.ray1 = rng.choice(1000, n1, replace=False).astype(np.int32)
+        pair.ray2 = rng.choice(1000, n2, replace=False).astype(np.int32)
     return pair
 
 
@@ -72,6 +74,8 @@ def _set_row(table: pa.Table, column: str, row: int, values) -> pa.Table:
         ("flow", 2, lambda v: v[:-3], "entries but 'pc1' has"),
         ("tracked2", 1, lambda v: v + [True], "entries but 'pc2' has"),
         ("pc2", 3, lambda v: [], "point cloud is empty"),
+        ("ray1", 1, lambda v: [-4] + v[1:], "beam indices must be non-negative"),
+        ("ray2", 0, lambda v: v[:-1], "entries but 'pc2' has"),
     ],
 )
 def test_row_errors_name_file_row_and_column(good_shard, column, row, corrupt, message):

@@ -54,13 +54,40 @@ def split_indices(mask: np.ndarray, k: int, share: float, rng: np.random.Generat
     return rng.permutation(np.concatenate([t, o]))
 
 
+def ray_consistent_indices(ray1: np.ndarray, ray2: np.ndarray, k: int, rng: np.random.Generator
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """``k`` indices into each cloud that keep the same rays in both: the rays of either frame are
+    ranked once at random, and each cloud keeps its ``k`` points of the lowest-ranked rays
+    (clouds of at most ``k`` points are taken whole and padded as :func:`sample_indices` does).
+
+    Each cloud alone is still a uniform random sample, but a static surface point of pc1 keeps
+    its pc2 twin (the same ray's return) wherever both frames have it, as in a sensor with fewer
+    beams. Drawn independently, a 2,048-of-4,096 sample leaves half of the static points without
+    their twin, and Chamfer then rewards moving them onto the next return.
+    """
+    rays = np.union1d(ray1, ray2)
+    rank = np.empty(int(rays[-1]) + 1, np.int64)
+    rank[rng.permutation(rays)] = np.arange(len(rays))
+
+    def lowest(ray: np.ndarray) -> np.ndarray:
+        if len(ray) <= k:
+            return sample_indices(len(ray), k, rng)
+        return rng.permutation(np.argpartition(rank[ray], k - 1)[:k])
+
+    return lowest(ray1), lowest(ray2)
+
+
 def sample_pair(pair: ScenePair, n_points: int, rng: np.random.Generator,
                 tracked_share: float = 0.0) -> dict[str, np.ndarray]:
     """``n_points`` per cloud, centred on pc1's centroid. ``tracked_share`` > 0 (test pairs with
-    tracked boxes) draws that share of each cloud from points inside tracked boxes."""
+    tracked boxes) draws that share of each cloud from points inside tracked boxes; otherwise
+    pairs with beam indices keep the same rays in both clouds (:func:`ray_consistent_indices`)
+    and others are sampled uniformly, each cloud on its own."""
     if tracked_share > 0 and pair.tracked1 is not None and pair.tracked2 is not None:
         i1 = split_indices(pair.tracked1, n_points, tracked_share, rng, replace_tracked=False)
         i2 = split_indices(pair.tracked2, n_points, tracked_share, rng, replace_tracked=True)
+    elif pair.ray1 is not None and pair.ray2 is not None:
+        i1, i2 = ray_consistent_indices(pair.ray1, pair.ray2, n_points, rng)
     else:
         i1 = sample_indices(len(pair.pc1), n_points, rng)
         i2 = sample_indices(len(pair.pc2), n_points, rng)

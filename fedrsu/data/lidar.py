@@ -5,7 +5,9 @@ every azimuth step of its horizontal FOV. The beam fan is tilted down by the ins
 angle and placed at the installation height; returns beyond the range limit and a share of
 dropped rays are removed, and Gaussian range noise with the profile's range accuracy is added
 along each ray (so a point keeps its beam's exact direction). Ground points are then removed
-by a height threshold, as in RSU-SF (paper Sec. IV-A), and at most ``max_points`` points are kept.
+by a height threshold, as in RSU-SF (paper Sec. IV-A), and at most ``max_points`` points are kept:
+a sequence is thinned to one fixed subset of rays (:func:`ray_subset`), so its frames stay
+consistent, as a fixed sensor's sweeps are.
 
 Coordinates: the *stored frame* of a sensor has its origin on the ground below the sensor, x
 along the horizontal boresight, z up (gravity aligned, like DAIR-V2X's virtual-LiDAR frame).
@@ -73,8 +75,14 @@ def object_distances(scene: FrameScene, rays: np.ndarray, threads: int = 1, base
 
 
 def scan(scene: FrameScene, rays: np.ndarray, spec: LidarSpec, rng: np.random.Generator, threads: int = 1,
-         distances: np.ndarray | None = None) -> np.ndarray:
-    """World-frame returns (n, 3) of one sweep, ground returns excluded.
+         distances: np.ndarray | None = None, with_rays: bool = False, dropped: np.ndarray | None = None
+         ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """World-frame returns (n, 3) of one sweep, ground returns excluded (and with ``with_rays``
+    the index of each return's ray in ``rays``).
+
+    ``dropped`` (n_rays,) marks the rays without a return; without it each ray is dropped with
+    the profile's probability. A sequence passes one mask for all its frames
+    (:func:`dropped_rays`): the surfaces that return nothing (dark or specular) stay the same.
 
     Returns from the ground plane never clear :data:`GROUND_THRESHOLD` (their height error is
     the range noise times the beam's sine, a few cm), so they are dropped before noise is drawn;
@@ -85,15 +93,38 @@ def scan(scene: FrameScene, rays: np.ndarray, spec: LidarSpec, rng: np.random.Ge
         distances = object_distances(scene, rays, threads)
     idx = np.nonzero(np.isfinite(distances))[0]
     t = distances[idx]
-    keep = (t <= spec.range_m) & (rng.random(len(idx)) >= spec.dropout)
+    returned = rng.random(len(idx)) >= spec.dropout if dropped is None else ~dropped[idx]
+    keep = (t <= spec.range_m) & returned
     idx = idx[keep]
     t = t[keep] + rng.normal(0.0, spec.range_accuracy_m, len(idx)).astype(np.float32)
-    return rays[idx, :3] + t[:, None] * rays[idx, 3:]
+    points = rays[idx, :3] + t[:, None] * rays[idx, 3:]
+    return (points, idx) if with_rays else points
+
+
+def dropped_rays(spec: LidarSpec, n_rays: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_rays,) mask of rays that return nothing, each with the profile's dropout probability."""
+    return rng.random(n_rays) < spec.dropout
 
 
 def remove_ground(points: np.ndarray) -> np.ndarray:
     """Mask of points above the ground height threshold (paper Sec. IV-A); world or stored frame."""
     return points[:, 2] > GROUND_THRESHOLD
+
+
+def ray_subset(n_rays: int, returns: int, max_points: int, rng: np.random.Generator,
+               headroom: float = 0.9) -> np.ndarray | None:
+    """A fixed subset of a sweep's rays (sorted indices) expected to give ``headroom * max_points``
+    of ``returns`` returns, or None when every ray fits.
+
+    A sequence keeps one subset for all its frames, so a static surface is hit by the same rays
+    in every frame, as consecutive sweeps of a fixed sensor are; drawing ``max_points`` of the
+    returns independently per frame would put a static point of one frame 10-50 cm from the
+    nearest point of the next. :func:`bound` still trims a frame whose traffic exceeds the headroom.
+    """
+    if returns <= max_points:
+        return None
+    keep = int(np.ceil(n_rays * headroom * max_points / returns))
+    return np.sort(rng.choice(n_rays, min(n_rays, keep), replace=False))
 
 
 def bound(n: int, max_points: int, rng: np.random.Generator) -> np.ndarray:

@@ -42,7 +42,7 @@ class ShardError(ValueError):
 @dataclass(frozen=True)
 class ColumnSpec:
     name: str
-    kind: str  # points | mask | prob | labels
+    kind: str  # points | mask | prob | labels | rays
     length_of: str | None = None  # must match the per-row length of this column
     required: bool = False
 
@@ -56,6 +56,8 @@ COLUMNS: tuple[ColumnSpec, ...] = (
     ColumnSpec("static_prob", "prob", length_of="pc1"),
     ColumnSpec("static_valid", "mask", length_of="pc1"),
     ColumnSpec("labels1", "labels", length_of="pc1"),
+    ColumnSpec("ray1", "rays", length_of="pc1"),
+    ColumnSpec("ray2", "rays", length_of="pc2"),
 )
 COLUMN_BY_NAME = {c.name: c for c in COLUMNS}
 _ARROW_TYPES = {
@@ -63,10 +65,11 @@ _ARROW_TYPES = {
     "mask": pa.list_(pa.bool_()),
     "prob": pa.list_(pa.float32()),
     "labels": pa.list_(pa.int8()),
+    "rays": pa.list_(pa.int32()),
 }
 _PRIMITIVE_NUMPY = {pa.int8(): np.int8, pa.int32(): np.int32, pa.int64(): np.int64, pa.float32(): np.float32,
                     pa.float64(): np.float64}  # Arrow buffers read as numpy (list offsets and values)
-_NUMPY_TYPES = {"points": np.float32, "mask": np.bool_, "prob": np.float32, "labels": np.int8}
+_NUMPY_TYPES = {"points": np.float32, "mask": np.bool_, "prob": np.float32, "labels": np.int8, "rays": np.int32}
 
 
 @dataclass
@@ -235,6 +238,9 @@ def read_shard(path: str | Path) -> Shard:
             if out_of_range.any():
                 bad = int(np.argmax(out_of_range))
                 raise ShardError(path, "probabilities must lie in [0, 1]", row=_first_bad_row(offsets, bad), column=spec.name)
+        if spec.kind == "rays" and (flat < 0).any():
+            bad = int(np.argmax(flat < 0))
+            raise ShardError(path, "beam indices must be non-negative", row=_first_bad_row(offsets, bad), column=spec.name)
         decoded[spec.name] = (offsets, flat.reshape(-1, 3) if width == 3 else flat, nulls)
     for name in ("pc1", "pc2"):
         empty = lengths[name] == 0

@@ -150,6 +150,7 @@ class _Frame:
     points: np.ndarray  # stored frame, float32
     world_from_stored: np.ndarray
     raw_points: int  # returns after ground removal, before the max_points bound
+    rays: np.ndarray  # (n,) int32 index of each point's ray in the sweep (the same rays every frame)
     image: np.ndarray | None = None
     depth: np.ndarray | None = None
 
@@ -161,6 +162,8 @@ class _Sequence:
         self.client_id, self.seed, self.preset, self.threads = client_id, seed, preset, threads
         self.key = (seed, client_id, split, index)
         self.moving = client_info(client_id).vehicle
+        self.rays: np.ndarray | None = None  # mask of the sweep's rays this sequence keeps (lidar.ray_subset)
+        self.dropped: np.ndarray | None = None  # rays without a return, the same in every frame
         self.labelled = split != "train"  # self-supervised training splits carry no labels
         self.profile: SensorProfile = sensor_profile(client_id)
         if preset.azimuth_decimation > 1:
@@ -223,11 +226,25 @@ class _Sequence:
         scene = build_frame_scene(self.world, self.tracks, self.meshes, k, self.threads)
         rng = rng_for("frame", *self.key, k)
         sweep, distances = self._lidar(scene, k)
-        pts = lidar.scan(scene, sweep, self.profile.lidar, rng, self.threads, distances)
-        pts = pts[lidar.remove_ground(pts)]  # world z == stored-frame z (ground plane z = 0)
+        if self.dropped is None:
+            self.dropped = lidar.dropped_rays(self.profile.lidar, len(sweep), rng_for("dropout", *self.key))
+        pts, ray = lidar.scan(scene, sweep, self.profile.lidar, rng, self.threads, distances, with_rays=True,
+                              dropped=self.dropped)
+        above = lidar.remove_ground(pts)  # world z == stored-frame z (ground plane z = 0)
+        pts, ray = pts[above], ray[above]
         raw = len(pts)
-        pts = pts[lidar.bound(raw, self.preset.max_points, rng)]
-        frame = _Frame(apply(inverse(self.poses[k]), pts.astype(np.float64)).astype(np.float32), self.poses[k], raw)
+        if self.rays is None:  # fixed by the first frame, for the whole sequence
+            subset = lidar.ray_subset(len(sweep), raw, self.preset.max_points, rng_for("rays", *self.key))
+            self.rays = np.ones(len(sweep), bool)
+            if subset is not None:
+                self.rays[:] = False
+                self.rays[subset] = True
+        kept = self.rays[ray]
+        pts, ray = pts[kept], ray[kept]
+        kept = lidar.bound(len(pts), self.preset.max_points, rng)
+        pts, ray = pts[kept], ray[kept]
+        frame = _Frame(apply(inverse(self.poses[k]), pts.astype(np.float64)).astype(np.float32), self.poses[k], raw,
+                       rays=ray.astype(np.int32))
         if self.camera is not None:
             frame.image, frame.depth = self._image(scene, k, rng)
         return frame
@@ -240,7 +257,7 @@ class _Sequence:
     def pair(self, f1: _Frame, f2: _Frame, k: int, pair_id: str) -> ScenePair:
         if len(f1.points) == 0 or len(f2.points) == 0:
             raise RuntimeError(f"synthetic client '{self.client_id}' produced an empty frame (sequence {self.key}, frame {k})")
-        pair = ScenePair(pair_id=pair_id, pc1=f1.points, pc2=f2.points,
+        pair = ScenePair(pair_id=pair_id, pc1=f1.points, pc2=f2.points, ray1=f1.rays, ray2=f2.rays,
                          meta={"client": self.client_id, "sequence": self.key[3], "frame": k, "raw_points": f1.raw_points})
         if self.labelled:
             boxes = self.boxes(k, k + 1)

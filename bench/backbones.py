@@ -12,7 +12,8 @@
    for both: only the numerator differs. Each configuration runs in its own child process, so
    memory figures do not leak into each other.
 2. Accuracy: each backbone trained centrally for ``--train-steps`` steps on synthetic RSU-SF
-   training pairs (self-supervised, the paper's loss), then epe3d on held-out synthetic test
+   training pairs (self-supervised: the paper's loss, or the Chamfer variant ``--chamfer``, without
+   the multi-modal static weighting), then epe3d on held-out synthetic test
    pairs against the zero-flow and nearest-neighbour baselines on the same sampled points,
    and against the loss's own per-pair optimum (a free flow field optimised on each test
    pair): when that optimum is worse than zero flow, the loss itself, not the backbone,
@@ -22,7 +23,8 @@
 
 The last line is one JSON object of headline figures.
 
-    python bench/backbones.py [--points 2048 4096] [--batch 2] [--train-steps 300] [--skip-speed] [--skip-train]
+    python bench/backbones.py [--points 2048 4096] [--batch 2] [--train-steps 300] [--chamfer bidirectional]
+                              [--skip-speed] [--skip-train]
 """
 from __future__ import annotations
 

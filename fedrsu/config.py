@@ -211,7 +211,7 @@ class EvalConfig:
         _positive("eval.max_pairs", self.max_pairs)
         _positive("eval.batch_size", self.batch_size)
         if not 0.0 <= self.tracked_share < 1.0:
-            raise ValueError(f"eval.tracked_share must be in [0, 1), got {self.tracked_share}")
+            raise ConfigError("eval.tracked_share", f"must be in [0, 1), got {self.tracked_share!r}")
 
 
 @dataclass(frozen=True)

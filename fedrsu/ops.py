@@ -151,6 +151,12 @@ def ball_query(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) ->
     return torch.from_numpy(out)
 
 
+def batch_rows(idx: torch.Tensor, n: int) -> torch.Tensor:
+    """Indices ``idx`` (B, ...) into clouds of ``n`` points as flat rows of the (B * n, C) view."""
+    B = idx.shape[0]
+    return (idx + (torch.arange(B, device=idx.device) * n).view(B, *([1] * (idx.dim() - 1)))).reshape(-1)
+
+
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Rows of ``x`` (B, N, C) at ``idx`` (B, ...) -> (B, ..., C). Differentiable in ``x``.
 
@@ -158,9 +164,7 @@ def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     fast as an element-wise ``torch.gather`` forward and backward.
     """
     B, N, C = x.shape
-    offset = (torch.arange(B, device=idx.device) * N).view(B, *([1] * (idx.dim() - 1)))
-    out = x.reshape(B * N, C).index_select(0, (idx + offset).reshape(-1))
-    return out.view(*idx.shape, C)
+    return x.reshape(B * N, C).index_select(0, batch_rows(idx, N)).view(*idx.shape, C)
 
 
 def group(xyz: torch.Tensor, centres: torch.Tensor, idx: torch.Tensor, feat: torch.Tensor | None = None) -> torch.Tensor:

@@ -146,7 +146,7 @@ class _GatherShift(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, idx, shift):
         B, N, C = x.shape
-        rows = (idx + (torch.arange(B, device=idx.device) * N).view(B, 1, 1)).reshape(-1)
+        rows = ops.batch_rows(idx, N)
         out = x.reshape(B * N, C).index_select(0, rows).view(*idx.shape, C)
         out.add_(shift.unsqueeze(2))
         ctx.save_for_backward(rows)

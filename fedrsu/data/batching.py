@@ -65,14 +65,13 @@ def ray_consistent_indices(ray1: np.ndarray, ray2: np.ndarray, k: int, rng: np.r
     beams. Drawn independently, a 2,048-of-4,096 sample leaves half of the static points without
     their twin, and Chamfer then rewards moving them onto the next return.
     """
-    rays = np.union1d(ray1, ray2)
-    rank = np.empty(int(rays[-1]) + 1, np.int64)
-    rank[rng.permutation(rays)] = np.arange(len(rays))
+    rays = np.union1d(ray1, ray2)  # sorted
+    rank = rng.permutation(len(rays))  # of each ray, by its position in ``rays``
 
     def lowest(ray: np.ndarray) -> np.ndarray:
         if len(ray) <= k:
             return sample_indices(len(ray), k, rng)
-        return rng.permutation(np.argpartition(rank[ray], k - 1)[:k])
+        return rng.permutation(np.argpartition(rank[np.searchsorted(rays, ray)], k - 1)[:k])
 
     return lowest(ray1), lowest(ray2)
 

@@ -112,19 +112,21 @@ def remove_ground(points: np.ndarray) -> np.ndarray:
 
 
 def ray_subset(n_rays: int, returns: int, max_points: int, rng: np.random.Generator,
-               headroom: float = 0.9) -> np.ndarray | None:
-    """A fixed subset of a sweep's rays (sorted indices) expected to give ``headroom * max_points``
-    of ``returns`` returns, or None when every ray fits.
+               headroom: float = 0.9) -> np.ndarray:
+    """(n_rays,) mask of a fixed subset of a sweep's rays expected to give ``headroom * max_points``
+    of ``returns`` returns; every ray when they all fit.
 
     A sequence keeps one subset for all its frames, so a static surface is hit by the same rays
     in every frame, as consecutive sweeps of a fixed sensor are; drawing ``max_points`` of the
     returns independently per frame would put a static point of one frame 10-50 cm from the
     nearest point of the next. :func:`bound` still trims a frame whose traffic exceeds the headroom.
     """
-    if returns <= max_points:
-        return None
-    keep = int(np.ceil(n_rays * headroom * max_points / returns))
-    return np.sort(rng.choice(n_rays, min(n_rays, keep), replace=False))
+    mask = np.ones(n_rays, bool)
+    if returns > max_points:
+        keep = int(np.ceil(n_rays * headroom * max_points / returns))
+        mask[:] = False
+        mask[rng.choice(n_rays, min(n_rays, keep), replace=False)] = True
+    return mask
 
 
 def bound(n: int, max_points: int, rng: np.random.Generator) -> np.ndarray:

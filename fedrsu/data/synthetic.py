@@ -234,11 +234,7 @@ class _Sequence:
         pts, ray = pts[above], ray[above]
         raw = len(pts)
         if self.rays is None:  # fixed by the first frame, for the whole sequence
-            subset = lidar.ray_subset(len(sweep), raw, self.preset.max_points, rng_for("rays", *self.key))
-            self.rays = np.ones(len(sweep), bool)
-            if subset is not None:
-                self.rays[:] = False
-                self.rays[subset] = True
+            self.rays = lidar.ray_subset(len(sweep), raw, self.preset.max_points, rng_for("rays", *self.key))
         kept = self.rays[ray]
         pts, ray = pts[kept], ray[kept]
         kept = lidar.bound(len(pts), self.preset.max_points, rng)

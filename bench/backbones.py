@@ -12,19 +12,22 @@
    for both: only the numerator differs. Each configuration runs in its own child process, so
    memory figures do not leak into each other.
 2. Accuracy: each backbone trained centrally for ``--train-steps`` steps on synthetic RSU-SF
-   training pairs (self-supervised: the paper's loss, or the Chamfer variant ``--chamfer``, without
-   the multi-modal static weighting), then epe3d on held-out synthetic test
+   training pairs (self-supervised: the paper's loss, or the variants ``--chamfer`` and
+   ``--smoothness``, without the multi-modal static weighting), then epe3d on held-out synthetic test
    pairs against the zero-flow and nearest-neighbour baselines on the same sampled points,
    and against the loss's own per-pair optimum (a free flow field optimised on each test
    pair): when that optimum is worse than zero flow, the loss itself, not the backbone,
    limits what self-supervision can reach on the data. Each model's error is split into
    static and moving points (with the flow it predicts on static points), and repeated on
    test clouds drawn 80 % from tracked boxes (the FedRSU reference's test sampler).
+   ``--supervised`` adds, per backbone, the same budget trained on the end-point error against
+   labels: when even that stays above zero flow, the budget (steps, preset), not the loss,
+   is what the short training lacks.
 
 The last line is one JSON object of headline figures.
 
     python bench/backbones.py [--points 2048 4096] [--batch 2] [--train-steps 300] [--chamfer bidirectional]
-                              [--skip-speed] [--skip-train]
+                              [--smoothness reference] [--supervised] [--skip-speed] [--skip-train]
 """
 from __future__ import annotations
 
@@ -43,7 +46,7 @@ from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
 from fedrsu.config import LossConfig
 from fedrsu.data.batching import collate, iterate_batches, sample_pair
 from fedrsu.data.synthetic import synthesize_pairs
-from fedrsu.losses import self_supervised_loss
+from fedrsu.losses import self_supervised_loss, supervised_epe_loss
 from fedrsu.memory import reuse_freed_memory
 from fedrsu.metrics import MetricSums, pair_metrics
 
@@ -200,13 +203,37 @@ def loss_optimum_epe(samples: list[dict], cfg: LossConfig, steps: int = 200, lr:
     return sums.means()["epe3d"], float(np.mean(opt_losses)), float(np.mean(gt_losses))
 
 
+def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: float, loss_of) -> tuple[list[float], float]:
+    """``steps`` Adam steps of ``loss_of(batch, predictions)`` over epochs of ``pairs``; (losses, seconds)."""
+    rng = np.random.default_rng(0)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    losses, t0 = [], time.perf_counter()
+    model.train()
+    while len(losses) < steps:
+        for b in iterate_batches(pairs, batch, n, rng):
+            loss = loss_of(b, model(b.pc1, b.pc2))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if len(losses) >= steps:
+                break
+    return losses, time.perf_counter() - t0
+
+
 def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, size: str,
-                       cfg: LossConfig | None = None) -> tuple[list[dict], dict]:
+                       cfg: LossConfig | None = None, supervised: bool = False) -> tuple[list[dict], dict]:
     """Central self-supervised training of every backbone (the loss of ``cfg``, without the
-    multi-modal static weighting, which FL runs switch on per client), then held-out epe3d."""
+    multi-modal static weighting, which FL runs switch on per client), then held-out epe3d.
+
+    With ``supervised``, each backbone is also trained with the same budget on the end-point
+    error against labels (labelled pairs of other sequences of the same clients): the upper
+    bound that separates what the budget allows from what the self-supervised loss finds.
+    """
     cfg = cfg or LossConfig()
     train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", 24, seed=0, size=size)]
     test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size=size)]
+    labelled = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 24, seed=1, size=size)] if supervised else []
     samples = _eval_pairs(test, n, seed=1000)
     tracked = _eval_pairs(test, n, seed=1000, tracked_share=0.8)  # the FedRSU reference's test sampler
     zero, nearest = _epe(ZeroFlow(), samples), _epe(NearestNeighbourFlow(), samples)
@@ -217,40 +244,31 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
           f"nearest-neighbour flow {nearest:.4f} m, per-pair loss optimum {optimum:.4f} m "
           f"(loss there {opt_loss:.4f} vs {gt_loss:.4f} at the true flow); with 80 % tracked points "
           f"(the reference's test sampler) zero flow scores {zero_tracked:.4f} m")
-    print(f"{'backbone':<11} {'preset':<6} {'steps':>6} {'train s':>8} {'epe3d':>8} {'vs zero':>8} {'static':>7} "
-          f"{'|f| st.':>7} {'moving':>7} {'80% trk':>8} {'vs zero':>8} {'loss 0->end':>16}")
+    print(f"{'backbone':<11} {'preset':<6} {'training':<10} {'steps':>6} {'train s':>8} {'epe3d':>8} {'vs zero':>8} "
+          f"{'static':>7} {'|f| st.':>7} {'moving':>7} {'80% trk':>8} {'vs zero':>8} {'loss 0->end':>16}")
     rows, headline = [], {"zero_flow_epe3d": round(zero, 4), "nearest_neighbour_epe3d": round(nearest, 4),
                           "zero_flow_epe3d_tracked80": round(zero_tracked, 4),
                           "loss_optimum_epe3d": round(optimum, 4), "loss_at_optimum": round(opt_loss, 4),
-                          "loss_at_true_flow": round(gt_loss, 4), "chamfer": cfg.chamfer}
+                          "loss_at_true_flow": round(gt_loss, 4), "chamfer": cfg.chamfer, "smoothness": cfg.smoothness}
+    runs = [("self-sup", train, lambda b, flows: self_supervised_loss(b.pc1, b.pc2, flows, cfg)[0])]
+    if supervised:
+        runs.append(("supervised", labelled, lambda b, flows: supervised_epe_loss(flows, b.flow, cfg)))
     for name in backbone_names():
-        torch.manual_seed(0)
-        rng = np.random.default_rng(0)
-        model = build_backbone(name, preset)
-        opt = torch.optim.Adam(model.parameters(), lr=lr)
-        losses, t0, done = [], time.perf_counter(), 0
-        model.train()
-        while done < steps:
-            for b in iterate_batches(train, batch, n, rng):
-                loss, _ = self_supervised_loss(b.pc1, b.pc2, model(b.pc1, b.pc2), cfg)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                losses.append(float(loss.detach()))
-                done += 1
-                if done >= steps:
-                    break
-        secs = time.perf_counter() - t0
-        split, epe_tracked = _epe_split(model, samples), _epe(model, tracked)
-        epe, ratio, ratio_tracked = split["epe3d"], split["epe3d"] / zero, epe_tracked / zero_tracked
-        rows.append({"backbone": name, "epe3d": epe, "vs_zero": ratio})
-        print(f"{name:<11} {preset:<6} {steps:>6} {secs:>8.1f} {epe:>8.4f} {ratio:>8.2f} {split['static']:>7.3f} "
-              f"{split['static_pred']:>7.3f} {split['moving']:>7.3f} {epe_tracked:>8.4f} {ratio_tracked:>8.2f} "
-              f"{np.mean(losses[:10]):>7.3f}->{np.mean(losses[-10:]):.3f}", flush=True)
-        headline[f"{name}_{preset}_epe3d"] = round(epe, 4)
-        headline[f"{name}_{preset}_epe_vs_zero"] = round(ratio, 3)
-        headline[f"{name}_{preset}_epe_vs_zero_tracked80"] = round(ratio_tracked, 3)
-        headline[f"{name}_{preset}_static_pred_m"] = round(split["static_pred"], 3)
+        for training, pairs, loss_of in runs:
+            torch.manual_seed(0)
+            model = build_backbone(name, preset)
+            losses, secs = _train(model, pairs, steps, n, batch, lr, loss_of)
+            split, epe_tracked = _epe_split(model, samples), _epe(model, tracked)
+            epe, ratio, ratio_tracked = split["epe3d"], split["epe3d"] / zero, epe_tracked / zero_tracked
+            rows.append({"backbone": name, "training": training, "epe3d": epe, "vs_zero": ratio})
+            print(f"{name:<11} {preset:<6} {training:<10} {steps:>6} {secs:>8.1f} {epe:>8.4f} {ratio:>8.2f} "
+                  f"{split['static']:>7.3f} {split['static_pred']:>7.3f} {split['moving']:>7.3f} {epe_tracked:>8.4f} "
+                  f"{ratio_tracked:>8.2f} {np.mean(losses[:10]):>7.3f}->{np.mean(losses[-10:]):.3f}", flush=True)
+            key = f"{name}_{preset}" + ("_supervised" if training == "supervised" else "")
+            headline[f"{key}_epe3d"] = round(epe, 4)
+            headline[f"{key}_epe_vs_zero"] = round(ratio, 3)
+            headline[f"{key}_epe_vs_zero_tracked80"] = round(ratio_tracked, 3)
+            headline[f"{key}_static_pred_m"] = round(split["static_pred"], 3)
     return rows, headline
 
 
@@ -268,6 +286,10 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--chamfer", default="paper", choices=["paper", "bidirectional", "reference", "pointpwc"],
                     help="Chamfer variant of the training loss (loss.chamfer)")
+    ap.add_argument("--smoothness", default="knn", choices=["knn", "reference", "pointpwc"],
+                    help="smoothness variant of the training loss (loss.smoothness)")
+    ap.add_argument("--supervised", action="store_true",
+                    help="also train each backbone on labelled pairs with the same budget (upper bound)")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
@@ -290,7 +312,8 @@ def main() -> None:
         headline.update(h)
     if not args.skip_train:
         _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
-                                  args.train_size, LossConfig(chamfer=args.chamfer))
+                                  args.train_size, LossConfig(chamfer=args.chamfer, smoothness=args.smoothness),
+                                  args.supervised)
         headline.update(h)
     print(json.dumps(headline))
 

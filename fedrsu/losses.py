@@ -29,6 +29,11 @@ pc1 (pc1's neighbourhoods) against pc2's Laplacian interpolated at the warped po
 from its ``lap_interp_k`` nearest with weights 1 / (d^2 + 1e-8); squared difference,
 averaged over points.
 
+Supervised (:func:`supervised_epe_loss`, not part of the paper's training): the mean end-point
+error ||f_a - f*_a||_2 per prediction with the same iteration weights, as FlowStep3D's and
+PointPWC-Net's supervised training use it. fedrsu uses it only as an upper bound in
+``bench/backbones.py``: what a backbone reaches in the same budget when labels are available.
+
 Per prediction L_i = beta_ch * Chamfer + beta_reg * Smoothness + beta_lap * Laplacian
 (Eq. (3); 0.75 / 0.25 in the paper) and the total is sum_i w_i L_i with
 ``iteration_weights`` w (default: :func:`default_iteration_weights`).
@@ -149,6 +154,19 @@ def chamfer_weights(static_prob: torch.Tensor | None, cfg: LossConfig) -> torch.
     return static_prob if cfg.static_weighting == "static" else 1.0 - static_prob
 
 
+def _checked_iteration_weights(cfg: LossConfig, n: int) -> tuple[float, ...]:
+    weights = cfg.iteration_weights or default_iteration_weights(n)
+    if len(weights) != n:
+        raise ValueError(f"loss.iteration_weights has {len(weights)} entries but the model returned {n} predictions")
+    return weights
+
+
+def supervised_epe_loss(flows: list[torch.Tensor], gt_flow: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+    """Iteration-weighted mean end-point error of the predictions against labels (B, N, 3); see the module doc."""
+    weights = _checked_iteration_weights(cfg, len(flows))
+    return sum(w * (flow - gt_flow).norm(dim=-1).mean() for w, flow in zip(weights, flows))
+
+
 def self_supervised_loss(
     pc1: torch.Tensor,
     pc2: torch.Tensor,
@@ -161,9 +179,7 @@ def self_supervised_loss(
     Returns the loss and the final prediction's terms ``{"chamfer", "smoothness"}`` (and
     ``"laplacian"`` when ``beta_lap`` > 0) as floats.
     """
-    weights = cfg.iteration_weights or default_iteration_weights(len(flows))
-    if len(weights) != len(flows):
-        raise ValueError(f"loss.iteration_weights has {len(weights)} entries but the model returned {len(flows)} predictions")
+    weights = _checked_iteration_weights(cfg, len(flows))
     nbrs = neighbourhoods(pc1, pc2, cfg)
     w_ch = chamfer_weights(static_prob, cfg)
     total = pc1.new_zeros(())

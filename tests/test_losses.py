@@ -4,7 +4,7 @@ import torch
 
 from fedrsu.config import LossConfig
 from fedrsu.configtools import ConfigError
-from fedrsu.losses import chamfer_loss, default_iteration_weights, self_supervised_loss
+from fedrsu.losses import chamfer_loss, default_iteration_weights, self_supervised_loss, supervised_epe_loss
 from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 
@@ -140,6 +140,20 @@ def test_iteration_weights_default_and_sum():
     assert float(custom) == pytest.approx(2 * singles[2], rel=1e-5)
     with pytest.raises(ValueError, match="3 predictions"):
         self_supervised_loss(pc1, pc2, flows, LossConfig(iteration_weights=(1.0, 1.0)))
+
+
+def test_supervised_epe_loss_is_the_weighted_mean_end_point_error():
+    _, _, gt = _clouds(9)
+    off = torch.zeros_like(gt)
+    off[..., 2] = 0.5  # every end point 0.5 m off
+    flows = [gt + off, gt.clone().requires_grad_(True)]
+    loss = supervised_epe_loss(flows, gt, LossConfig())
+    assert float(loss) == pytest.approx(0.5 * 0.5 + 0.3 * 0.0, rel=1e-6)
+    wrong = (gt + off).requires_grad_(True)
+    supervised_epe_loss([wrong], gt, LossConfig()).backward()  # d/df mean ||f - gt|| = unit vectors / (B N)
+    assert torch.allclose(wrong.grad[..., 2], torch.full_like(gt[..., 0], 1 / gt[..., 0].numel()))
+    with pytest.raises(ValueError, match="2 predictions"):
+        supervised_epe_loss(flows, gt, LossConfig(iteration_weights=(1.0,)))
 
 
 def test_paper_loss_weights_terms_with_beta():

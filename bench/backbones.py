@@ -36,6 +36,7 @@ import json
 import subprocess
 import sys
 import time
+from typing import get_args, get_type_hints
 
 import numpy as np
 import torch
@@ -284,10 +285,10 @@ def main() -> None:
     ap.add_argument("--train-preset", default="tiny")
     ap.add_argument("--train-size", default="small", help="synthetic RSU-SF size preset")
     ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--chamfer", default="paper", choices=["paper", "bidirectional", "reference", "pointpwc"],
-                    help="Chamfer variant of the training loss (loss.chamfer)")
-    ap.add_argument("--smoothness", default="knn", choices=["knn", "reference", "pointpwc"],
-                    help="smoothness variant of the training loss (loss.smoothness)")
+    for variant in ("chamfer", "smoothness"):  # the choices are LossConfig's own
+        ap.add_argument(f"--{variant}", default=getattr(LossConfig(), variant),
+                        choices=get_args(get_type_hints(LossConfig)[variant]),
+                        help=f"{variant} variant of the training loss (loss.{variant})")
     ap.add_argument("--supervised", action="store_true",
                     help="also train each backbone on labelled pairs with the same budget (upper bound)")
     ap.add_argument("--skip-speed", action="store_true")

@@ -28,6 +28,8 @@ The last line is one JSON object of headline figures.
 
     python bench/backbones.py [--points 2048 4096] [--batch 2] [--train-steps 300] [--chamfer bidirectional]
                               [--smoothness reference] [--supervised] [--skip-speed] [--skip-train]
+                              [--backbones flownet3d] [--train-pairs 24] [--labelled-pairs 250]
+                              [--model-options '{"sampling": "fps"}']
 """
 from __future__ import annotations
 
@@ -45,6 +47,7 @@ from fedrsu.backbones import backbone_names, backbone_spec, build_backbone
 from fedrsu.backbones.layers import use_published_first_layers
 from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
 from fedrsu.config import LossConfig
+from fedrsu.configtools import ConfigError
 from fedrsu.data.batching import collate, iterate_batches, sample_pair
 from fedrsu.data.synthetic import synthesize_pairs
 from fedrsu.losses import self_supervised_loss, supervised_epe_loss
@@ -223,24 +226,30 @@ def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: fl
 
 
 def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, size: str,
-                       cfg: LossConfig | None = None, supervised: bool = False) -> tuple[list[dict], dict]:
+                       cfg: LossConfig | None = None, supervised: bool = False, backbones: list[str] | None = None,
+                       train_pairs: int = 24, labelled_pairs: int = 24, options: dict | None = None
+                       ) -> tuple[list[dict], dict]:
     """Central self-supervised training of every backbone (the loss of ``cfg``, without the
     multi-modal static weighting, which FL runs switch on per client), then held-out epe3d.
 
     With ``supervised``, each backbone is also trained with the same budget on the end-point
     error against labels (labelled pairs of other sequences of the same clients): the upper
     bound that separates what the budget allows from what the self-supervised loss finds.
+    ``train_pairs`` and ``labelled_pairs`` are per client (4 clients); ``backbones`` limits the
+    run to those names (default: every registered backbone); ``options`` override the preset's
+    constructor arguments (``build_backbone``), e.g. FlowNet3D's ``radii``.
     """
     cfg = cfg or LossConfig()
-    train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", 24, seed=0, size=size)]
+    train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", train_pairs, seed=0, size=size)]
     test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size=size)]
-    labelled = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 24, seed=1, size=size)] if supervised else []
+    labelled = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", labelled_pairs, seed=1, size=size)] if supervised else []
     samples = _eval_pairs(test, n, seed=1000)
     tracked = _eval_pairs(test, n, seed=1000, tracked_share=0.8)  # the FedRSU reference's test sampler
     zero, nearest = _epe(ZeroFlow(), samples), _epe(NearestNeighbourFlow(), samples)
     zero_tracked = _epe(ZeroFlow(), tracked)
     optimum, opt_loss, gt_loss = loss_optimum_epe(samples, cfg)
     print(f"\nloss: Chamfer '{cfg.chamfer}', smoothness '{cfg.smoothness}'; "
+          f"training pairs {len(train)}" + (f", labelled {len(labelled)}" if supervised else "") + "; "
           f"held-out synthetic pairs ('{size}'): {len(test)} ({n} points); epe3d of zero flow {zero:.4f} m, "
           f"nearest-neighbour flow {nearest:.4f} m, per-pair loss optimum {optimum:.4f} m "
           f"(loss there {opt_loss:.4f} vs {gt_loss:.4f} at the true flow); with 80 % tracked points "
@@ -250,14 +259,16 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
     rows, headline = [], {"zero_flow_epe3d": round(zero, 4), "nearest_neighbour_epe3d": round(nearest, 4),
                           "zero_flow_epe3d_tracked80": round(zero_tracked, 4),
                           "loss_optimum_epe3d": round(optimum, 4), "loss_at_optimum": round(opt_loss, 4),
-                          "loss_at_true_flow": round(gt_loss, 4), "chamfer": cfg.chamfer, "smoothness": cfg.smoothness}
+                          "loss_at_true_flow": round(gt_loss, 4), "chamfer": cfg.chamfer, "smoothness": cfg.smoothness,
+                          "train_steps": steps, "train_pairs": len(train), "labelled_pairs": len(labelled),
+                          "model_options": options or {}}
     runs = [("self-sup", train, lambda b, flows: self_supervised_loss(b.pc1, b.pc2, flows, cfg)[0])]
     if supervised:
         runs.append(("supervised", labelled, lambda b, flows: supervised_epe_loss(flows, b.flow, cfg)))
-    for name in backbone_names():
+    for name in backbones or backbone_names():
         for training, pairs, loss_of in runs:
             torch.manual_seed(0)
-            model = build_backbone(name, preset)
+            model = build_backbone(name, preset, **(options or {}))
             losses, secs = _train(model, pairs, steps, n, batch, lr, loss_of)
             split, epe_tracked = _epe_split(model, samples), _epe(model, tracked)
             epe, ratio, ratio_tracked = split["epe3d"], split["epe3d"] / zero, epe_tracked / zero_tracked
@@ -271,6 +282,23 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
             headline[f"{key}_epe_vs_zero_tracked80"] = round(ratio_tracked, 3)
             headline[f"{key}_static_pred_m"] = round(split["static_pred"], 3)
     return rows, headline
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"needs at least 1, got {value}")
+    return value
+
+
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc}): {text!r}") from exc
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"needs a JSON object of constructor arguments, got {text!r}")
+    return value
 
 
 def main() -> None:
@@ -291,6 +319,12 @@ def main() -> None:
                         help=f"{variant} variant of the training loss (loss.{variant})")
     ap.add_argument("--supervised", action="store_true",
                     help="also train each backbone on labelled pairs with the same budget (upper bound)")
+    ap.add_argument("--train-pairs", type=_positive, default=24, help="self-supervised training pairs per client (4 clients)")
+    ap.add_argument("--labelled-pairs", type=_positive, default=24, help="labelled pairs per client for --supervised")
+    ap.add_argument("--backbones", nargs="+", choices=backbone_names(), default=None,
+                    help="train only these backbones (default: all)")
+    ap.add_argument("--model-options", type=_json_object, default={},
+                    help='JSON constructor overrides of the trained preset, e.g. \'{"radii": [2, 4, 8, 16]}\'')
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
@@ -312,9 +346,15 @@ def main() -> None:
         headline["matmul_peak_gflops"] = round(max(r["matmul_peak"] for r in rows), 1)
         headline.update(h)
     if not args.skip_train:
+        for name in args.backbones or backbone_names():  # fail on a bad preset or option before the data is built
+            try:
+                build_backbone(name, args.train_preset, **args.model_options)
+            except ConfigError as exc:
+                ap.error(str(exc))
         _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
                                   args.train_size, LossConfig(chamfer=args.chamfer, smoothness=args.smoothness),
-                                  args.supervised)
+                                  args.supervised, args.backbones, args.train_pairs, args.labelled_pairs,
+                                  args.model_options)
         headline.update(h)
     print(json.dumps(headline))
 

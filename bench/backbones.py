@@ -239,7 +239,9 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
     run to those names (default: every registered backbone); ``options`` override the preset's
     constructor arguments (``build_backbone``), e.g. FlowNet3D's ``radii``.
     """
-    cfg = cfg or LossConfig()
+    cfg, names, options = cfg or LossConfig(), backbones or backbone_names(), options or {}
+    for name in names:  # a bad preset or option fails here, before the data is built
+        build_backbone(name, preset, **options)
     train = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "train", train_pairs, seed=0, size=size)]
     test = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", 8, seed=0, size=size)]
     labelled = [p for c in TRAIN_CLIENTS for p in synthesize_pairs(c, "test", labelled_pairs, seed=1, size=size)] if supervised else []
@@ -261,14 +263,14 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
                           "loss_optimum_epe3d": round(optimum, 4), "loss_at_optimum": round(opt_loss, 4),
                           "loss_at_true_flow": round(gt_loss, 4), "chamfer": cfg.chamfer, "smoothness": cfg.smoothness,
                           "train_steps": steps, "train_pairs": len(train), "labelled_pairs": len(labelled),
-                          "model_options": options or {}}
+                          "model_options": options}
     runs = [("self-sup", train, lambda b, flows: self_supervised_loss(b.pc1, b.pc2, flows, cfg)[0])]
     if supervised:
         runs.append(("supervised", labelled, lambda b, flows: supervised_epe_loss(flows, b.flow, cfg)))
-    for name in backbones or backbone_names():
+    for name in names:
         for training, pairs, loss_of in runs:
             torch.manual_seed(0)
-            model = build_backbone(name, preset, **(options or {}))
+            model = build_backbone(name, preset, **options)
             losses, secs = _train(model, pairs, steps, n, batch, lr, loss_of)
             split, epe_tracked = _epe_split(model, samples), _epe(model, tracked)
             epe, ratio, ratio_tracked = split["epe3d"], split["epe3d"] / zero, epe_tracked / zero_tracked
@@ -285,7 +287,10 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
 
 
 def _positive(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"needs a whole number, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"needs at least 1, got {value}")
     return value
@@ -346,15 +351,13 @@ def main() -> None:
         headline["matmul_peak_gflops"] = round(max(r["matmul_peak"] for r in rows), 1)
         headline.update(h)
     if not args.skip_train:
-        for name in args.backbones or backbone_names():  # fail on a bad preset or option before the data is built
-            try:
-                build_backbone(name, args.train_preset, **args.model_options)
-            except ConfigError as exc:
-                ap.error(str(exc))
-        _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
-                                  args.train_size, LossConfig(chamfer=args.chamfer, smoothness=args.smoothness),
-                                  args.supervised, args.backbones, args.train_pairs, args.labelled_pairs,
-                                  args.model_options)
+        try:
+            _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
+                                      args.train_size, LossConfig(chamfer=args.chamfer, smoothness=args.smoothness),
+                                      args.supervised, args.backbones, args.train_pairs, args.labelled_pairs,
+                                      args.model_options)
+        except ConfigError as exc:  # a bad preset or --model-options, raised before any data is built
+            ap.error(str(exc))
         headline.update(h)
     print(json.dumps(headline))
 

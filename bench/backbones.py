@@ -29,7 +29,7 @@ The last line is one JSON object of headline figures.
     python bench/backbones.py [--points 2048 4096] [--batch 2] [--train-steps 300] [--chamfer bidirectional]
                               [--smoothness reference] [--supervised] [--skip-speed] [--skip-train]
                               [--backbones flownet3d] [--train-pairs 24] [--labelled-pairs 250]
-                              [--model-options '{"sampling": "fps"}']
+                              [--model-options '{"sampling": "fps"}'] [--eval-every 500]
 """
 from __future__ import annotations
 
@@ -207,11 +207,16 @@ def loss_optimum_epe(samples: list[dict], cfg: LossConfig, steps: int = 200, lr:
     return sums.means()["epe3d"], float(np.mean(opt_losses)), float(np.mean(gt_losses))
 
 
-def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: float, loss_of) -> tuple[list[float], float]:
-    """``steps`` Adam steps of ``loss_of(batch, predictions)`` over epochs of ``pairs``; (losses, seconds)."""
+def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: float, loss_of,
+           every: int = 0, checkpoint=None) -> tuple[list[float], float]:
+    """``steps`` Adam steps of ``loss_of(batch, predictions)`` over epochs of ``pairs``; (losses, seconds).
+
+    With ``every`` > 0, ``checkpoint(step)`` runs after every ``every`` steps before the last
+    (a held-out evaluation); its time is not counted in the seconds.
+    """
     rng = np.random.default_rng(0)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    losses, t0 = [], time.perf_counter()
+    losses, t0, paused = [], time.perf_counter(), 0.0
     model.train()
     while len(losses) < steps:
         for b in iterate_batches(pairs, batch, n, rng):
@@ -222,13 +227,18 @@ def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: fl
             losses.append(float(loss.detach()))
             if len(losses) >= steps:
                 break
-    return losses, time.perf_counter() - t0
+            if every and checkpoint is not None and len(losses) % every == 0:
+                t_pause = time.perf_counter()
+                checkpoint(len(losses))
+                model.train()
+                paused += time.perf_counter() - t_pause
+    return losses, time.perf_counter() - t0 - paused
 
 
 def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, size: str,
                        cfg: LossConfig | None = None, supervised: bool = False, backbones: list[str] | None = None,
-                       train_pairs: int = 24, labelled_pairs: int = 24, options: dict | None = None
-                       ) -> tuple[list[dict], dict]:
+                       train_pairs: int = 24, labelled_pairs: int = 24, options: dict | None = None,
+                       eval_every: int = 0) -> tuple[list[dict], dict]:
     """Central self-supervised training of every backbone (the loss of ``cfg``, without the
     multi-modal static weighting, which FL runs switch on per client), then held-out epe3d.
 
@@ -237,7 +247,9 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
     bound that separates what the budget allows from what the self-supervised loss finds.
     ``train_pairs`` and ``labelled_pairs`` are per client (4 clients); ``backbones`` limits the
     run to those names (default: every registered backbone); ``options`` override the preset's
-    constructor arguments (``build_backbone``), e.g. FlowNet3D's ``radii``.
+    constructor arguments (``build_backbone``), e.g. FlowNet3D's ``radii``. With ``eval_every``,
+    the held-out epe3d is also measured every that many steps (a learning curve, printed and
+    kept in the headline as ``<backbone>_<preset>_curve``: [step, epe3d vs zero] pairs).
     """
     cfg, names, options = cfg or LossConfig(), backbones or backbone_names(), options or {}
     for name in names:  # a bad preset or option fails here, before the data is built
@@ -271,7 +283,13 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
         for training, pairs, loss_of in runs:
             torch.manual_seed(0)
             model = build_backbone(name, preset, **options)
-            losses, secs = _train(model, pairs, steps, n, batch, lr, loss_of)
+            curve: list[list[float]] = []
+
+            def checkpoint(step: int) -> None:
+                curve.append([step, round(_epe(model, samples) / zero, 3)])
+                print(f"  {name} {training} step {step}: held-out epe3d {curve[-1][1]:.3f}x zero flow", flush=True)
+
+            losses, secs = _train(model, pairs, steps, n, batch, lr, loss_of, eval_every, checkpoint)
             split, epe_tracked = _epe_split(model, samples), _epe(model, tracked)
             epe, ratio, ratio_tracked = split["epe3d"], split["epe3d"] / zero, epe_tracked / zero_tracked
             rows.append({"backbone": name, "training": training, "epe3d": epe, "vs_zero": ratio})
@@ -283,6 +301,8 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
             headline[f"{key}_epe_vs_zero"] = round(ratio, 3)
             headline[f"{key}_epe_vs_zero_tracked80"] = round(ratio_tracked, 3)
             headline[f"{key}_static_pred_m"] = round(split["static_pred"], 3)
+            if eval_every:
+                headline[f"{key}_curve"] = curve + [[steps, round(ratio, 3)]]
     return rows, headline
 
 
@@ -330,6 +350,8 @@ def main() -> None:
                     help="train only these backbones (default: all)")
     ap.add_argument("--model-options", type=_json_object, default={},
                     help='JSON constructor overrides of the trained preset, e.g. \'{"radii": [2, 4, 8, 16]}\'')
+    ap.add_argument("--eval-every", type=_positive, default=0,
+                    help="also measure held-out epe3d every N training steps (a learning curve)")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
@@ -355,7 +377,7 @@ def main() -> None:
             _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
                                       args.train_size, LossConfig(chamfer=args.chamfer, smoothness=args.smoothness),
                                       args.supervised, args.backbones, args.train_pairs, args.labelled_pairs,
-                                      args.model_options)
+                                      args.model_options, args.eval_every)
         except ConfigError as exc:  # a bad preset or --model-options, raised before any data is built
             ap.error(str(exc))
         headline.update(h)

@@ -30,6 +30,7 @@ The last line is one JSON object of headline figures.
                               [--smoothness reference] [--supervised] [--skip-speed] [--skip-train]
                               [--backbones flownet3d] [--train-pairs 24] [--labelled-pairs 250]
                               [--model-options '{"sampling": "fps"}'] [--eval-every 500]
+                              [--lr 1e-3] [--lr-schedule cosine]
 """
 from __future__ import annotations
 
@@ -208,14 +209,18 @@ def loss_optimum_epe(samples: list[dict], cfg: LossConfig, steps: int = 200, lr:
 
 
 def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: float, loss_of,
-           every: int = 0, checkpoint=None) -> tuple[list[float], float]:
+           every: int = 0, checkpoint=None, schedule: str = "constant") -> tuple[list[float], float]:
     """``steps`` Adam steps of ``loss_of(batch, predictions)`` over epochs of ``pairs``; (losses, seconds).
 
+    ``schedule`` "cosine" anneals the lr from ``lr`` to 0 over the ``steps`` (one cosine half-period),
+    so the last step is taken at a small lr; "constant" keeps ``lr`` (the reference's behaviour:
+    its scheduler is re-created every round and never reaches a milestone).
     With ``every`` > 0, ``checkpoint(step)`` runs after every ``every`` steps before the last
     (a held-out evaluation); its time is not counted in the seconds.
     """
     rng = np.random.default_rng(0)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if schedule == "cosine" else None
     losses, t0, paused = [], time.perf_counter(), 0.0
     model.train()
     while len(losses) < steps:
@@ -224,6 +229,8 @@ def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: fl
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if decay is not None:
+                decay.step()
             losses.append(float(loss.detach()))
             if len(losses) >= steps:
                 break
@@ -238,7 +245,7 @@ def _train(model: torch.nn.Module, pairs, steps: int, n: int, batch: int, lr: fl
 def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, size: str,
                        cfg: LossConfig | None = None, supervised: bool = False, backbones: list[str] | None = None,
                        train_pairs: int = 24, labelled_pairs: int = 24, options: dict | None = None,
-                       eval_every: int = 0) -> tuple[list[dict], dict]:
+                       eval_every: int = 0, schedule: str = "constant") -> tuple[list[dict], dict]:
     """Central self-supervised training of every backbone (the loss of ``cfg``, without the
     multi-modal static weighting, which FL runs switch on per client), then held-out epe3d.
 
@@ -250,6 +257,7 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
     constructor arguments (``build_backbone``), e.g. FlowNet3D's ``radii``. With ``eval_every``,
     the held-out epe3d is also measured every that many steps (a learning curve, printed and
     kept in the headline as ``<backbone>_<preset>_curve``: [step, epe3d vs zero] pairs).
+    ``schedule`` is the lr schedule of :func:`_train` ("constant" or "cosine").
     """
     cfg, names, options = cfg or LossConfig(), backbones or backbone_names(), options or {}
     for name in names:  # a bad preset or option fails here, before the data is built
@@ -275,7 +283,7 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
                           "loss_optimum_epe3d": round(optimum, 4), "loss_at_optimum": round(opt_loss, 4),
                           "loss_at_true_flow": round(gt_loss, 4), "chamfer": cfg.chamfer, "smoothness": cfg.smoothness,
                           "train_steps": steps, "train_pairs": len(train), "labelled_pairs": len(labelled),
-                          "model_options": options}
+                          "model_options": options, "lr": lr, "lr_schedule": schedule}
     runs = [("self-sup", train, lambda b, flows: self_supervised_loss(b.pc1, b.pc2, flows, cfg)[0])]
     if supervised:
         runs.append(("supervised", labelled, lambda b, flows: supervised_epe_loss(flows, b.flow, cfg)))
@@ -289,7 +297,7 @@ def train_and_evaluate(steps: int, n: int, batch: int, preset: str, lr: float, s
                 curve.append([step, round(_epe(model, samples) / zero, 3)])
                 print(f"  {name} {training} step {step}: held-out epe3d {curve[-1][1]:.3f}x zero flow", flush=True)
 
-            losses, secs = _train(model, pairs, steps, n, batch, lr, loss_of, eval_every, checkpoint)
+            losses, secs = _train(model, pairs, steps, n, batch, lr, loss_of, eval_every, checkpoint, schedule)
             split, epe_tracked = _epe_split(model, samples), _epe(model, tracked)
             epe, ratio, ratio_tracked = split["epe3d"], split["epe3d"] / zero, epe_tracked / zero_tracked
             rows.append({"backbone": name, "training": training, "epe3d": epe, "vs_zero": ratio})
@@ -338,6 +346,8 @@ def main() -> None:
     ap.add_argument("--train-preset", default="tiny")
     ap.add_argument("--train-size", default="small", help="synthetic RSU-SF size preset")
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                    help="lr over the training: constant, or cosine-annealed to 0 at the last step")
     for variant in ("chamfer", "smoothness"):  # the choices are LossConfig's own
         ap.add_argument(f"--{variant}", default=getattr(LossConfig(), variant),
                         choices=get_args(get_type_hints(LossConfig)[variant]),
@@ -377,7 +387,7 @@ def main() -> None:
             _, h = train_and_evaluate(args.train_steps, args.train_points, args.train_batch, args.train_preset, args.lr,
                                       args.train_size, LossConfig(chamfer=args.chamfer, smoothness=args.smoothness),
                                       args.supervised, args.backbones, args.train_pairs, args.labelled_pairs,
-                                      args.model_options, args.eval_every)
+                                      args.model_options, args.eval_every, args.lr_schedule)
         except ConfigError as exc:  # a bad preset or --model-options, raised before any data is built
             ap.error(str(exc))
         headline.update(h)

@@ -20,10 +20,10 @@ from typing import Any, Callable
 import ray
 import torch
 
-from fedrsu.client import RSUClient
-from fedrsu.config import config_from_dict
-from fedrsu.experiment import rng_state, set_rng_state
-from fedrsu.memory import release_memory_soon, reuse_freed_memory
+from fedrsu.rsu.client import RSUClient
+from fedrsu.config import ExperimentConfig
+from fedrsu.rng_state import rng_state, set_rng_state
+from fedrsu.tuning.memory import release_memory_soon, reuse_freed_memory
 from fedrsu.plan import ClientSpec
 
 CANCEL_POLL_S = 0.05
@@ -56,30 +56,24 @@ def batch_gate(delay_s: float, crash: bool) -> Callable[[], bool]:
     return gate
 
 
-@ray.remote
-class RSUClientActor:
-    def __init__(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int):
+class RSUClientProcess:
+    """What a client's actor process runs; :data:`RSUClientActor` is this class as a Ray actor.
+    It stays a plain class because Ray forbids subclassing actor classes."""
+
+    def __init__(self, spec: ClientSpec, cfg: ExperimentConfig, torch_threads: int):
         reuse_freed_memory()  # training reuses its freed heap; release_memory_soon() trims after each call
-        self._configure(spec, cfg_dict, torch_threads)
+        self._configure(spec, cfg, torch_threads)
         with warnings.catch_warnings():  # Ray 2.60 reads its own deprecated actor_id property here
             warnings.simplefilter("ignore", DeprecationWarning)
             self.restarts = int(ray.get_runtime_context().was_current_actor_reconstructed)
         self.restored = not self.restarts  # a fresh actor's state is the run's initial state
 
-    def _configure(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int) -> None:
+    def _configure(self, spec: ClientSpec, cfg: ExperimentConfig, torch_threads: int) -> None:
         torch.set_num_threads(torch_threads)
-        cfg = config_from_dict(cfg_dict)
         self.client = RSUClient(spec, cfg)
         cid = spec.client_id
         self.delay_s = cfg.runtime.inject.delay_s.get(cid, 0.0)
         self.crash_rounds = set(cfg.runtime.inject.crash.get(cid, ()))
-
-    def reconfigure(self, spec: ClientSpec, cfg_dict: dict[str, Any], torch_threads: int) -> None:
-        """Become a fresh client of another run in this same process (actor reuse: no new
-        worker, no imports). A restart of this actor comes back as the original client, so the
-        executor that reuses it reconfigures it again before restoring its state."""
-        self._configure(spec, cfg_dict, torch_threads)
-        self.restored = True
 
     def _require_restored(self) -> None:
         if not self.restored:
@@ -130,3 +124,6 @@ class RSUClientActor:
             if "rng" in state:
                 set_rng_state(state["rng"])
         self.restored = True
+
+
+RSUClientActor = ray.remote(RSUClientProcess)

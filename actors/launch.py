@@ -13,7 +13,7 @@ from typing import Iterator
 import ray
 from ray.util.placement_group import PlacementGroup, placement_group, remove_placement_group
 
-from fedrsu.algorithm import build_algorithm
+from fedrsu.algorithms import build_algorithm
 from fedrsu.config import ExperimentConfig
 from fedrsu.experiment import Experiment
 from fedrsu.plan import plan_clients
@@ -77,24 +77,22 @@ def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
     opts = {"num_cpus": res.server_cpus, "scheduling_strategy": placement.strategy(placement.server_bundle)}
     if name is not None:
         opts["name"] = name
-    actor = ServerActor.options(**opts).remote(cfg.to_dict(), res.client_cpus, res.torch_threads, placement)
+    actor = ServerActor.options(**opts).remote(cfg, res.client_cpus, res.torch_threads, placement)
     return ServerHandle(actor, res, placement, own)
 
 
 @contextmanager
-def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0,
-                 actors: list[ray.actor.ActorHandle] | None = None) -> Iterator[Experiment]:
+def local_server(cfg: ExperimentConfig, res: TrialResources | None = None,
+                 ready_timeout_s: float = 60.0) -> Iterator[Experiment]:
     """An :class:`Experiment` in this process whose clients are Ray actors (this process is the
-    server): for benches, tests and notebooks. ``actors``: reuse these running client actors
-    (see :class:`RayExecutor`). Actors started here and the placement group go away on exit."""
+    server): for benches, tests and notebooks. The actors and the placement group go away on exit."""
     res = res or trial_resources(cfg)
-    placement = create_placement(res, ready_timeout_s) if actors is None else None
+    placement = create_placement(res, ready_timeout_s)
     exp = None
     try:
-        exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement, actors))
+        exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement))
         yield exp
     finally:
         if exp is not None:
             exp.close()
-        if placement is not None:
-            remove_placement_group(placement.group)
+        remove_placement_group(placement.group)

@@ -13,7 +13,9 @@ from typing import Any, Mapping, Sequence
 
 from ray import tune
 
-SHOWN_METRICS = ("train/loss", "seen/epe3d", "unseen/epe3d", "pfl/epe3d_mean")
+from fedrsu import tracking_schema as S
+
+SHOWN_METRICS = (S.TRAIN_LOSS, S.SEEN_EPE3D, S.UNSEEN_EPE3D, S.pfl_mean("epe3d"))
 DONE, RUNNING, PENDING, FAILED = "TERMINATED", "RUNNING", "PENDING", "ERROR"
 
 
@@ -31,10 +33,10 @@ def _fmt(v: Any) -> str:
 
 def trial_line(t: TrialLine, metrics: Sequence[str] = SHOWN_METRICS) -> str:
     r = t.result
-    parts = [f"round {int(r['round']) + 1}/{t.rounds}" if "round" in r else f"round -/{t.rounds}"]
+    parts = [f"round {int(r[S.ROUND]) + 1}/{t.rounds}" if S.ROUND in r else f"round -/{t.rounds}"]
     parts += [f"{k} {_fmt(r[k])}" for k in metrics if k in r]
-    if "time/round_s" in r:
-        parts.append(f"{r['time/round_s']:.1f} s/round")
+    if S.TIME_ROUND_S in r:
+        parts.append(f"{r[S.TIME_ROUND_S]:.1f} s/round")
     return f"  {t.label:<48} " + "  ".join(parts)
 
 
@@ -97,7 +99,7 @@ class SweepProgress(tune.Callback):
     def on_trial_complete(self, iteration, trials, trial, **info):
         r = self._results.get(trial.trial_id, {})
         shown = "  ".join(f"{k} {_fmt(r[k])}" for k in SHOWN_METRICS if k in r)
-        self._print(f"done    {self._label(trial)}: {int(r.get('round', -1)) + 1} rounds  {shown}")
+        self._print(f"done    {self._label(trial)}: {int(r.get(S.ROUND, -1)) + 1} rounds  {shown}")
         self._dirty = True
 
     def on_trial_error(self, iteration, trials, trial, **info):

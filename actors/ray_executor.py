@@ -22,9 +22,9 @@ from typing import Any, Callable, Iterable, Mapping
 import ray
 from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError, RayError, RayTaskError, TaskCancelledError
 
-from fedrsu.algorithm import Distribution
+from fedrsu.wire import Distribution
 from fedrsu.config import ExperimentConfig
-from fedrsu.execution import ClientFailure, ClientUpdate, EvalResult
+from fedrsu.wire import ClientFailure, ClientUpdate, EvalResult
 from fedrsu.plan import ClientPlan
 
 from actors.client_actor import NotRestored, RSUClientActor
@@ -44,32 +44,19 @@ def _first_line(exc: BaseException) -> str:
 
 
 class RayExecutor:
-    """One :class:`~actors.client_actor.RSUClientActor` per client spec of ``plan``.
+    """One :class:`~actors.client_actor.RSUClientActor` per client spec of ``plan``, started here
+    and killed by :meth:`close`. :meth:`_start_actors` and :meth:`_restore` are the seams where a
+    variant obtains its actors or restores them otherwise (the actor-reusing executor of the tests
+    and benches, ``bench/tools/actor_reuse.py``)."""
 
-    ``actors``: reuse running actors (e.g. of a finished run) instead of starting new
-    processes; they are reconfigured for this run and left running by :meth:`close`.
-    """
+    actor_class = RSUClientActor  # the Ray actor class of the clients
 
     def __init__(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                 placement: Placement | None = None, actors: list[ray.actor.ActorHandle] | None = None):
-        cfg_dict = cfg.to_dict()
+                 placement: Placement | None = None):
         self.timeout_s = cfg.runtime.round_timeout_s
         # clients training at once: as many as the CPUs reserved for them (2 on a 2-core laptop,
         # all of them when each has its own CPU); more only time-slice the same cores
         self.window = cfg.runtime.max_concurrent_fits or max(1, math.ceil(client_cpus * len(plan.specs) - 1e-6))
-        self.actors: dict[str, ray.actor.ActorHandle] = {}
-        self._owned = actors is None
-        self._reconfigure: dict[str, tuple] = {}
-        if actors is not None:
-            if len(actors) < len(plan.specs):
-                raise ValueError(f"{len(actors)} actors to reuse for {len(plan.specs)} client specs")
-            self.actors = {s.client_id: a for s, a in zip(plan.specs, actors)}
-            self._reconfigure = {s.client_id: (s, cfg_dict, torch_threads) for s in plan.specs}
-        for i, spec in enumerate(plan.specs if actors is None else ()):
-            opts: dict[str, Any] = {"num_cpus": client_cpus, "max_restarts": cfg.runtime.max_restarts, "max_task_retries": 0}
-            if placement is not None:
-                opts["scheduling_strategy"] = placement.strategy(placement.client_bundles[i])
-            self.actors[spec.client_id] = RSUClientActor.options(**opts).remote(spec, cfg_dict, torch_threads)
         self._fit_s: dict[str, float] = {}  # each client's last measured training time (dispatch order)
         self.puts = 0  # ray.put calls of weights, for the one-put-per-round guarantee
         self.restores: list[str] = []  # clients handed their checkpointed state after a restart, in order
@@ -77,12 +64,27 @@ class RayExecutor:
         self._restore_point: dict[str, Any] = {}
         self._recovering: set[str] = set()  # actors that died or restarted and still need their state
         self.info: dict[str, dict[str, Any]] = {}
-        self._recovering.update(self._reconfigure)  # reused actors: reconfigure + initial state first
-        self._joining = set(self._reconfigure)  # their first "restore" is that, not a recovery
+        self.actors: dict[str, ray.actor.ActorHandle] = self._start_actors(plan, cfg, client_cpus, torch_threads,
+                                                                           placement)
         self.refresh_info()
         if self._start_errors:
             self.close()
             raise ClientStartError(f"client actors failed to start: {self._start_errors}")
+
+    def _start_actors(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
+                      placement: Placement | None) -> dict[str, ray.actor.ActorHandle]:
+        """A new :attr:`actor_class` actor per client spec, in its bundle of ``placement``."""
+        actors = {}
+        for i, spec in enumerate(plan.specs):
+            opts: dict[str, Any] = {"num_cpus": client_cpus, "max_restarts": cfg.runtime.max_restarts, "max_task_retries": 0}
+            if placement is not None:
+                opts["scheduling_strategy"] = placement.strategy(placement.client_bundles[i])
+            actors[spec.client_id] = self.actor_class.options(**opts).remote(spec, cfg, torch_threads)
+        return actors
+
+    def _restore(self, client_id: str, state: Any) -> ray.ObjectRef:
+        """Hand a restarted actor its checkpointed client state (``None``: the initial state)."""
+        return self.actors[client_id].set_state.remote(state)
 
     def client_ids(self) -> list[str]:
         return list(self.actors)
@@ -101,19 +103,13 @@ class RayExecutor:
         todo = [c for c in client_ids if c in self._recovering]
         deadline = time.monotonic() + wait_s
         while todo:
-            for c in todo:
-                if c in self._reconfigure:
-                    self.actors[c].reconfigure.remote(*self._reconfigure[c])
-            refs = {c: self.actors[c].set_state.remote(self._restore_point.get(c)) for c in todo}
+            refs = {c: self._restore(c, self._restore_point.get(c)) for c in todo}
             ray.wait(list(refs.values()), num_returns=len(refs), timeout=max(0.0, deadline - time.monotonic()))
             again = []
             for c, ref in refs.items():
                 try:
                     ray.get(ref, timeout=0)
-                    if c in self._joining:
-                        self._joining.discard(c)
-                    else:
-                        self.restores.append(c)
+                    self.restores.append(c)
                     self._recovering.discard(c)
                 except ActorDiedError:
                     self._recovering.discard(c)  # permanently dead: every later call fails at once
@@ -246,9 +242,8 @@ class RayExecutor:
         ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
 
     def close(self) -> None:
-        """Kill the actors this executor started (reused ones keep running)."""
-        if self._owned:
-            for a in self.actors.values():
-                ray.kill(a, no_restart=True)
+        """Kill the client actors."""
+        for a in self.actors.values():
+            ray.kill(a, no_restart=True)
         self.actors.clear()
 

@@ -6,7 +6,8 @@ from typing import Any
 
 import ray
 
-from fedrsu.config import config_from_dict
+from fedrsu import tracking_schema as S
+from fedrsu.config import ExperimentConfig
 from fedrsu.experiment import Experiment
 
 from actors.placement import Placement
@@ -18,9 +19,8 @@ log = logging.getLogger("fedrsu.server")
 
 @ray.remote
 class ServerActor:
-    def __init__(self, cfg_dict: dict[str, Any], client_cpus: float, torch_threads: int, placement: Placement | None = None):
+    def __init__(self, cfg: ExperimentConfig, client_cpus: float, torch_threads: int, placement: Placement | None = None):
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        cfg = config_from_dict(cfg_dict)
         self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, client_cpus, torch_threads, placement))
 
     def info(self) -> dict[str, Any]:
@@ -60,8 +60,8 @@ class ServerActor:
     def final_models(self) -> dict[str, Any]:
         """What a finished run keeps: the global model, or (Local: no global model) each client's personal one."""
         if self.exp.algorithm.upload == "none":
-            return {f"client/{c}": p for c, p in self.exp.executor.personal_params(list(self.exp.plan.population)).items()}
-        return {"global": self.exp.state.params}
+            return {S.client_model(c): p for c, p in self.exp.executor.personal_params(list(self.exp.plan.population)).items()}
+        return {S.GLOBAL_MODEL: self.exp.state.params}
 
     def close(self) -> None:
         self.exp.close()

@@ -24,14 +24,15 @@ from typing import Any
 import ray
 from ray import tune
 
+from fedrsu import tracking_schema as S
 from fedrsu.config import ConfigError
-from fedrsu.grid import GridSpec, fingerprint, load_grid, trial_config
+from fedrsu.grid import GridSpec, fingerprint, load_grid
 
 from actors.launch import node_cpus, num_client_actors
 from actors.progress import SweepProgress
 from actors.resources import ResourceError, TrialResources, derive_resources
-from actors.tracking import default_tracking_uri, prepare_experiment, reopen_parent_run, start_parent_run
-from actors.trial import SWEEP_KEY, fedrsu_trial
+from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
+from actors.trial import SWEEP_KEY, TRIAL_KEY, PlannedTrial, fedrsu_trial
 
 DEFAULT_OBJECT_STORE = 512 * 1024**2
 INDEX_KEY = "fedrsu_trial_index"
@@ -142,7 +143,7 @@ def find_sweep(storage: Path, grid_name: str) -> Path:
 def _completed(result, trials) -> bool:
     """A trial is complete once its last round was reported."""
     i = (result.config or {}).get(INDEX_KEY)
-    return isinstance(i, int) and int((result.metrics or {}).get("round", -1)) + 1 >= trials[i].config.fl.rounds
+    return isinstance(i, int) and int((result.metrics or {}).get(S.ROUND, -1)) + 1 >= trials[i].config.fl.rounds
 
 
 def _point_sampler(points: list[dict[str, Any]], key: str):
@@ -151,9 +152,7 @@ def _point_sampler(points: list[dict[str, Any]], key: str):
 
 def _trainable():
     def resources(tune_cfg: dict[str, Any]) -> tune.PlacementGroupFactory:
-        sweep = tune_cfg[SWEEP_KEY]
-        cfg = trial_config(sweep["base"], {k: tune_cfg[k] for k in sweep["axes"]})
-        res = derive_resources(cfg, num_client_actors(cfg), sweep["node_cpus"])
+        res = tune_cfg[TRIAL_KEY].resources
         return tune.PlacementGroupFactory(res.bundles, strategy=res.strategy)
 
     return tune.with_resources(fedrsu_trial, resources)
@@ -165,12 +164,13 @@ def _run_config(name: str, storage_path: str, callbacks: list, max_failures: int
                           checkpoint_config=tune.CheckpointConfig(num_to_keep=2))
 
 
-def _new_tuner(grid: GridSpec, sweep: dict[str, Any], name: str, storage_path: str, max_concurrent: int | None,
-               max_failures: int, callbacks: list, verbose: int) -> tune.Tuner:
+def _new_tuner(grid: GridSpec, planned: list[PlannedTrial], sweep: dict[str, Any], name: str, storage_path: str,
+               max_concurrent: int | None, max_failures: int, callbacks: list, verbose: int) -> tune.Tuner:
     trials = grid.trials()
     points = [t.axes for t in trials]
     labels = [t.name for t in trials]
-    space: dict[str, Any] = {INDEX_KEY: tune.grid_search(list(range(len(trials)))), SWEEP_KEY: sweep}
+    space: dict[str, Any] = {INDEX_KEY: tune.grid_search(list(range(len(trials)))), SWEEP_KEY: sweep,
+                             TRIAL_KEY: tune.sample_from(lambda config: planned[config[INDEX_KEY]])}
     for key in grid.axes:
         space[key] = _point_sampler(points, key)
     prefix = grid.name
@@ -225,7 +225,7 @@ def run_sweep(
         storage_path, name = exp_dir.parent, exp_dir.name
     else:
         grid = load_grid(grid_path, overrides or (), preset)
-        tracking_uri = tracking_uri or default_tracking_uri(project)
+        tracking_uri = tracking_uri or S.default_tracking_uri(project)
         name = f"{grid.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     trials = grid.trials()
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
@@ -234,18 +234,20 @@ def run_sweep(
     try:
         here = node_cpus()
         cpus = state.node_cpus if state else here  # a resumed trial keeps the bundles it started with
-        for t, res in zip(trials, trial_plan(grid, cpus)):
+        resources = trial_plan(grid, cpus)  # derived once; each trial gets its config and resources
+        for t, res in zip(trials, resources):
             if copies_that_fit(res.bundles[1:], here) < 1:
                 raise ResourceError(f"trial {t.name} reserves {res.total_cpus:g} CPUs in {res.num_clients + 1} bundles "
                                     f"(planned for nodes {cpus}), which this cluster ({here}) cannot place")
         if state is None:
             exp_id = prepare_experiment(tracking_uri, grid.experiment, artifact_root=project / "mlartifacts")
+            preset_name = grid.preset.name if grid.preset else S.NO_PRESET
             parent = start_parent_run(
                 tracking_uri, exp_id, f"sweep-{name}",
-                tags={"grid": grid.name, **grid.tags, "num_trials": str(len(trials)),
-                      "preset": grid.preset.name if grid.preset else "none", "tune_path": str(storage_path / name)},
+                tags={S.TAG_GRID: grid.name, **grid.tags, S.TAG_NUM_TRIALS: str(len(trials)),
+                      S.TAG_PRESET: preset_name, S.TAG_TUNE_PATH: str(storage_path / name)},
                 params={"grid": grid.path, "overrides": list(grid.overrides), "axes": grid.axes,
-                        "exclude": list(grid.exclude), "preset": grid.preset.name if grid.preset else "none"})
+                        "exclude": list(grid.exclude), "preset": preset_name})
             state = SweepState(grid_path=str(Path(grid_path).resolve()), grid_name=grid.name,
                                preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
                                fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
@@ -255,13 +257,15 @@ def run_sweep(
             reopen_parent_run(tracking_uri, state.parent_run_id)
         progress = SweepProgress(grid.name, [t.name for t in trials], [t.config.fl.rounds for t in trials], INDEX_KEY,
                                  interval_s=progress_interval_s)
-        sweep = {"axes": list(grid.axes), "base": grid.base, "grid": grid.name, "tracking_uri": tracking_uri,
-                 "experiment_id": state.experiment_id, "parent_run_id": state.parent_run_id, "node_cpus": cpus}
+        sweep = {"grid": grid.name, "tracking_uri": tracking_uri, "experiment_id": state.experiment_id,
+                 "parent_run_id": state.parent_run_id}
         if resume:
             tuner = tune.Tuner.restore(str(storage_path / name), _trainable(), resume_unfinished=True,
                                        resume_errored=True, restart_errored=False)
         else:
-            tuner = _new_tuner(grid, sweep, name, str(storage_path), max_concurrent, max_failures, [progress], verbose)
+            planned = [PlannedTrial(t.config, res) for t, res in zip(trials, resources)]
+            tuner = _new_tuner(grid, planned, sweep, name, str(storage_path), max_concurrent, max_failures, [progress],
+                               verbose)
         results = tuner.fit()
         errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
         finished = sum(1 for r in results if r.error is None and _completed(r, trials))

@@ -7,12 +7,11 @@ child run through ``MlflowClient`` with an explicit tracking URI, batching every
 A trial's child run survives interruption: a restored trial passes the run id it kept in
 its checkpoint (or found by its trial-id tag, ``actors.trial``), so ``--resume`` never
 creates a second run per trial. Metric steps re-logged after a restore are resolved by
-:func:`metric_history` (latest value per step wins).
+:func:`metric_history` (latest value per step wins). Metric keys, tags and artifact paths are
+those of :mod:`fedrsu.tracking_schema`; reading runs back is ``dashboards.store``'s job.
 """
 from __future__ import annotations
 
-import csv
-import io
 import math
 import tempfile
 import time
@@ -23,16 +22,11 @@ import numpy as np
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
+from fedrsu import tracking_schema as S
 from fedrsu.configtools import flatten
-from fedrsu.evaluate import client_metrics
+from fedrsu.tracking_schema import client_metrics, client_table_csv, model_artifact
 
 MAX_PARAM_LEN = 6000
-CLIENT_TABLE = "client_metrics.csv"
-MODEL_DIR = "model"
-
-
-def default_tracking_uri(project_dir: str | Path) -> str:
-    return f"sqlite:///{Path(project_dir).resolve() / 'mlflow.db'}"
 
 
 def is_local_store(tracking_uri: str) -> bool:
@@ -56,7 +50,7 @@ def prepare_experiment(tracking_uri: str, name: str, artifact_root: str | Path |
 
 def start_parent_run(tracking_uri: str, experiment_id: str, run_name: str, tags: Mapping[str, str], params: Mapping[str, Any]) -> str:
     client = MlflowClient(tracking_uri)
-    run = client.create_run(experiment_id, run_name=run_name, tags={**tags, "fedrsu.kind": "sweep"})
+    run = client.create_run(experiment_id, run_name=run_name, tags={**tags, S.TAG_KIND: S.KIND_SWEEP})
     log_params(client, run.info.run_id, params)
     return run.info.run_id
 
@@ -65,9 +59,9 @@ def reopen_parent_run(tracking_uri: str, run_id: str) -> int:
     """Mark a resumed sweep's parent run RUNNING again; returns how often it was resumed."""
     client = MlflowClient(tracking_uri)
     run = client.get_run(run_id)
-    resumes = int(run.data.tags.get("fedrsu.resumes", "0")) + 1
+    resumes = int(run.data.tags.get(S.TAG_RESUMES, "0")) + 1
     client.update_run(run_id, status="RUNNING")
-    client.set_tag(run_id, "fedrsu.resumes", str(resumes))
+    client.set_tag(run_id, S.TAG_RESUMES, str(resumes))
     return resumes
 
 
@@ -89,33 +83,7 @@ def numeric_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
 
 def metric_history(client: MlflowClient, run_id: str, key: str) -> list[tuple[int, float]]:
     """``[(step, value)]`` sorted by step, one value per step (the latest logged one)."""
-    latest: dict[int, tuple[int, float]] = {}
-    for m in client.get_metric_history(run_id, key):
-        if m.step not in latest or m.timestamp >= latest[m.step][0]:
-            latest[m.step] = (m.timestamp, m.value)
-    return [(s, latest[s][1]) for s in sorted(latest)]
-
-
-def client_table_csv(metrics: Mapping[str, Any]) -> str:
-    """The per-client metrics of one round's flat metrics as CSV (one row per client)."""
-    per_client = client_metrics(metrics)
-    names = sorted({k for m in per_client.values() for k in m})
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["client", *names])
-    for cid in sorted(per_client):
-        w.writerow([cid, *(f"{per_client[cid][n]:.6g}" if n in per_client[cid] else "" for n in names)])
-    return buf.getvalue()
-
-
-def read_client_table(text: str) -> dict[str, dict[str, float]]:
-    rows = list(csv.DictReader(io.StringIO(text)))
-    return {r["client"]: {k: float(v) for k, v in r.items() if k != "client" and v != ""} for r in rows}
-
-
-def model_artifact(name: str) -> str:
-    """Artifact path of a logged model: ``global`` -> ``model/global.npz``."""
-    return f"{MODEL_DIR}/{name}.npz"
+    return S.latest_per_step((m.step, m.timestamp, m.value) for m in client.get_metric_history(run_id, key))
 
 
 class TrialRun:
@@ -127,7 +95,7 @@ class TrialRun:
         self.resumed = run_id is not None
         if run_id is None:
             run = self.client.create_run(experiment_id, run_name=run_name,
-                                         tags={**tags, "mlflow.parentRunId": parent_run_id, "fedrsu.kind": "trial"})
+                                         tags={**tags, S.TAG_PARENT_RUN: parent_run_id, S.TAG_KIND: S.KIND_TRIAL})
             run_id = run.info.run_id
             log_params(self.client, run_id, params)
         else:
@@ -151,31 +119,30 @@ class TrialRun:
         bytes moved, measured and simulated time."""
         h = lambda key: metric_history(self.client, self.run_id, key)  # noqa: E731
         out: dict[str, float] = {}
-        seen = h("seen/epe3d")
+        seen = h(S.SEEN_EPE3D)
         if seen:
             best_step, best = min(seen, key=lambda sv: sv[1])
-            out.update({"summary/best_seen_epe3d": best, "summary/best_round": float(best_step)})
-        for key, name in (("comm/bytes_up", "bytes_up"), ("comm/bytes_down", "bytes_down"),
-                          ("time/round_s", "train_time_s"), ("time/eval_s", "eval_time_s")):
+            out.update({S.SUMMARY_BEST_SEEN_EPE3D: best, S.SUMMARY_BEST_ROUND: float(best_step)})
+        for key, total in S.SUMMARY_TOTALS:
             values = h(key)
             if values:
-                out[f"summary/{name}"] = float(sum(v for _, v in values))
-        rounds = h("train/loss") or h("participation/sampled")
+                out[total] = float(sum(v for _, v in values))
+        rounds = next((r for r in map(h, S.ROUND_COUNTERS) if r), None)
         if rounds:
-            out["summary/rounds"] = float(len(rounds))
-        clock = h("time/sim_clock_s")
+            out[S.SUMMARY_ROUNDS] = float(len(rounds))
+        clock = h(S.TIME_SIM_CLOCK_S)
         if clock:
-            out["summary/sim_time_s"] = clock[-1][1]
+            out[S.SUMMARY_SIM_TIME_S] = clock[-1][1]
         return out
 
     def log_final(self, metrics: Mapping[str, Any], models: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> None:
         """After the last round: summary metrics, the per-client metrics table (CSV + JSON) of
         ``metrics`` (the last round's flat metrics) and each model as ``model/<name>.npz``
         (``global`` for the global model, ``client/<id>`` for personal models)."""
-        step = int(metrics.get("round", 0))
+        step = int(metrics.get(S.ROUND, 0))
         self.log_metrics(self.summary(), step=step)
-        self.client.log_text(self.run_id, client_table_csv(metrics), CLIENT_TABLE)
-        self.client.log_dict(self.run_id, client_metrics(metrics), CLIENT_TABLE.replace(".csv", ".json"))
+        self.client.log_text(self.run_id, client_table_csv(metrics), S.CLIENT_TABLE)
+        self.client.log_dict(self.run_id, client_metrics(metrics), S.CLIENT_TABLE_JSON)
         names = []
         with tempfile.TemporaryDirectory() as tmp:
             for name, params in (models or {}).items():
@@ -187,7 +154,7 @@ class TrialRun:
                 self.client.log_artifact(self.run_id, str(path), str(Path(model_artifact(name)).parent))
                 names.append(name)
         if names:
-            self.set_tags({"fedrsu.models": ",".join(names)})
+            self.set_tags({S.TAG_MODELS: S.models_tag(names)})
 
     def finish(self, status: str = "FINISHED") -> None:
         self.client.set_terminated(self.run_id, status=status)

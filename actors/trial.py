@@ -13,28 +13,39 @@ trial that failed before its first checkpoint finds its run by the ``fedrsu.tria
 from __future__ import annotations
 
 import tempfile
+from dataclasses import dataclass
 from typing import Any
 
 import ray
 from ray import tune
 
-from fedrsu.grid import trial_config
+from fedrsu import tracking_schema as S
+from fedrsu.config import ExperimentConfig
 
 from actors.checkpoint_store import load_checkpoint, save_checkpoint
-from actors.launch import num_client_actors, start_server
-from actors.resources import derive_resources
+from actors.launch import start_server
+from actors.resources import TrialResources
 from actors.tracking import TrialRun, numeric_metrics
 
-SWEEP_KEY = "fedrsu_sweep"
-TRIAL_ID_TAG = "fedrsu.trial_id"
+SWEEP_KEY = "fedrsu_sweep"  # what every trial of a sweep shares: tracking store, parent run, grid name
+TRIAL_KEY = "fedrsu_planned"  # this trial's PlannedTrial
+
+
+@dataclass(frozen=True)
+class PlannedTrial:
+    """A trial's validated config and its resources, derived once by the driver and passed down
+    (placement-group factory, trial, server actor, client actors) without being derived again."""
+
+    config: ExperimentConfig
+    resources: TrialResources
 
 
 def trial_tags(cfg, grid: str, trial_name: str) -> dict[str, str]:
     return {
-        "algorithm": cfg.fl.algorithm, "backbone": cfg.model.backbone, "preset": cfg.model.preset,
-        "participation": "full" if cfg.fl.participation >= 1.0 else "partial",
-        "participation_fraction": f"{cfg.fl.participation:g}", "M": str(cfg.loss.multimodal_clients),
-        "V": str(cfg.data.vehicle_clients), "seed": str(cfg.seed), "grid": grid, "trial": trial_name,
+        S.TAG_ALGORITHM: cfg.fl.algorithm, S.TAG_BACKBONE: cfg.model.backbone, S.TAG_PRESET: cfg.model.preset,
+        S.TAG_PARTICIPATION: S.participation_tag(cfg.fl.participation),
+        S.TAG_PARTICIPATION_FRACTION: f"{cfg.fl.participation:g}", S.TAG_M: str(cfg.loss.multimodal_clients),
+        S.TAG_V: str(cfg.data.vehicle_clients), S.TAG_SEED: str(cfg.seed), S.TAG_GRID: grid, S.TAG_TRIAL: trial_name,
     }
 
 
@@ -48,16 +59,15 @@ def existing_run_id(tracking_uri: str, experiment_id: str, parent_run_id: str, t
     from mlflow.tracking import MlflowClient
 
     runs = MlflowClient(tracking_uri).search_runs(
-        [experiment_id], filter_string=f"tags.`{TRIAL_ID_TAG}` = '{trial_id}' and tags.`mlflow.parentRunId` = '{parent_run_id}'",
+        [experiment_id], filter_string=f"{S.tag_filter(S.TAG_TRIAL_ID, trial_id)} and {S.tag_filter(S.TAG_PARENT_RUN, parent_run_id)}",
         max_results=1)
     return runs[0].info.run_id if runs else None
 
 
 def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     sweep = tune_config[SWEEP_KEY]
-    axes = {k: tune_config[k] for k in sweep["axes"]}
-    cfg = trial_config(sweep["base"], axes)
-    res = derive_resources(cfg, num_client_actors(cfg), sweep["node_cpus"])
+    planned: PlannedTrial = tune_config[TRIAL_KEY]
+    cfg, res = planned.config, planned.resources
     ctx = tune.get_context()
     trial_name, trial_id = ctx.get_trial_name(), ctx.get_trial_id()
     restored = None
@@ -67,10 +77,10 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     run_id = restored.meta.get("mlflow_run_id") if restored else None
     run_id = run_id or existing_run_id(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_id)
     run = TrialRun(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_name,
-                   tags={**trial_tags(cfg, sweep["grid"], trial_name), TRIAL_ID_TAG: trial_id}, params=cfg.to_dict(),
+                   tags={**trial_tags(cfg, sweep["grid"], trial_name), S.TAG_TRIAL_ID: trial_id}, params=cfg.to_dict(),
                    run_id=run_id)
     if run_id is None:
-        run.log_dict(cfg.to_dict(), "config.yaml")
+        run.log_dict(cfg.to_dict(), S.CONFIG_ARTIFACT)
     handle = start_server(cfg, res, name=server_actor_name(trial_id))
     server = handle.actor
     status = "FAILED"
@@ -80,12 +90,12 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
         if restored is not None:
             ray.get(server.restore.remote(restored.state))
             start = restored.state["round"]
-        run.log_metrics({"time/startup_s": info["startup_s"], "fault/resumed_from_round": start}, step=start)
+        run.log_metrics({S.TIME_STARTUP_S: info["startup_s"], S.FAULT_RESUMED_FROM_ROUND: start}, step=start)
         metrics = None
         for r in range(start, cfg.fl.rounds):
             metrics, record = ray.get(server.step_record.remote())
-            run.log_metrics(metrics, step=metrics["round"])
-            run.log_dict(record, f"rounds/round_{metrics['round']:04d}.json")
+            run.log_metrics(metrics, step=metrics[S.ROUND])
+            run.log_dict(record, S.round_artifact(metrics[S.ROUND]))
             last = r + 1 == cfg.fl.rounds
             if last or (r + 1) % cfg.runtime.checkpoint_every == 0:
                 state = ray.get(server.checkpoint.remote())

@@ -14,9 +14,9 @@ import statistics
 
 import torch
 
-from fedrsu.algorithm import algorithm_names
+from fedrsu.algorithms import algorithm_names
 from fedrsu.config import config_from_dict
-from fedrsu.experiment import Experiment
+from fedrsu.in_process import in_process_experiment
 from fedrsu.round import run_round
 
 CLIENTS = ["dair_v2x/yizhuang02", "ips300/PC1"]
@@ -34,7 +34,7 @@ def main() -> None:
         cfg = config_from_dict({"data": {"clients": CLIENTS, "unseen_clients": [], "num_points": args.points},
                                 "train": {"max_local_steps": args.steps, "batch_size": 2},
                                 "fl": {"algorithm": name, "rounds": args.rounds + 1}})
-        exps[name] = Experiment(cfg)
+        exps[name] = in_process_experiment(cfg)
     times: dict[str, list[float]] = {n: [] for n in exps}
     for r in range(args.rounds + 1):  # round 0 warms up
         for name, exp in exps.items():

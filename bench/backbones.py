@@ -45,14 +45,14 @@ import numpy as np
 import torch
 
 from fedrsu.backbones import backbone_names, backbone_spec, build_backbone
-from fedrsu.backbones.layers import use_published_first_layers
+from fedrsu.backbones.layers import use_fused_kernels
 from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
 from fedrsu.config import LossConfig
 from fedrsu.configtools import ConfigError
-from fedrsu.data.batching import collate, iterate_batches, sample_pair
-from fedrsu.data.synthetic import synthesize_pairs
+from fedrsu.data.sim.synthetic import synthesize_pairs
+from fedrsu.data.training.batching import collate, iterate_batches, sample_pair
 from fedrsu.losses import self_supervised_loss, supervised_epe_loss
-from fedrsu.memory import reuse_freed_memory
+from fedrsu.tuning.memory import reuse_freed_memory
 from fedrsu.metrics import MetricSums, pair_metrics
 
 TRAIN_CLIENTS = ("dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "dair_v2x/yizhuang08", "ips300/PC1")
@@ -116,9 +116,9 @@ def measure_one(name: str, preset: str, n: int, batch: int, reps: int) -> dict:
         step()
     flops = counter.get_total_flops()
     with FlopCounterMode(display=False) as counter:
-        use_published_first_layers(model)
+        use_fused_kernels(model, fused=False)
         step()
-        use_published_first_layers(model, published=False)
+        use_fused_kernels(model)
     model_flops = counter.get_total_flops()
     best = float("inf")
     for _ in range(reps):
@@ -366,7 +366,7 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
     args = ap.parse_args()
-    reuse_freed_memory()  # the heap policy of fedrsu's client actors (fedrsu.memory)
+    reuse_freed_memory()  # the heap policy of fedrsu's client actors (fedrsu.tuning.memory)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.child:

@@ -25,13 +25,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fedrsu.data import lidar, visibility  # noqa: E402
-from fedrsu.data.camera import camera_for, render, shade  # noqa: E402
-from fedrsu.data.catalog import ALL_CLIENT_IDS  # noqa: E402
-from fedrsu.data.generate import generate_many, jobs_for  # noqa: E402
+from fedrsu.catalog import ALL_CLIENT_IDS  # noqa: E402
 from fedrsu.data.optical_flow import dis_flow  # noqa: E402
-from fedrsu.data.scene import ActorMeshes, build_frame_scene  # noqa: E402
-from fedrsu.data.synthetic import SIZES, _Sequence, box_flow, splits_for, synthesize_pairs  # noqa: E402
+from fedrsu.data.sim import lidar, visibility  # noqa: E402
+from fedrsu.data.sim.camera import camera_for, render, shade  # noqa: E402
+from fedrsu.data.sim.generate import generate_many, jobs_for  # noqa: E402
+from fedrsu.data.sim.scene import ActorMeshes, build_frame_scene  # noqa: E402
+from fedrsu.data.sim.synthetic import SIZES, _Sequence, box_flow, splits_for, synthesize_pairs  # noqa: E402
 
 
 def best_of(fn, repeat: int = 5) -> float:

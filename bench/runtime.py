@@ -75,7 +75,7 @@ def memory_table(pids: list[int]) -> dict[str, float]:
 
 def efficiency_config(**runtime):
     from fedrsu.config import config_from_dict
-    from fedrsu.data.catalog import RSU_CLIENTS
+    from fedrsu.catalog import RSU_CLIENTS
 
     return config_from_dict({  # the 17 RSUs of RSU-SF, all training
         "data": {"clients": list(RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
@@ -90,15 +90,16 @@ class IdealRound:
     def __init__(self, cfg):
         import torch
 
-        from fedrsu.algorithm import build_algorithm
-        from fedrsu.client import RSUClient, build_model, initial_params
-        from fedrsu.memory import reuse_freed_memory
+        from fedrsu.algorithms import build_algorithm
+        from fedrsu.model import build_model, initial_params
+        from fedrsu.rsu.client import RSUClient
+        from fedrsu.tuning.memory import reuse_freed_memory
         from fedrsu.params import trainable_keys
         from fedrsu.plan import plan_clients
         from fedrsu.server_opt import ServerOptimizer
 
         torch.set_num_threads(1)
-        reuse_freed_memory()  # the client actors' heap policy (fedrsu.memory)
+        reuse_freed_memory()  # the client actors' heap policy (fedrsu.tuning.memory)
         self.algo = build_algorithm("fedavg")
         self.params = initial_params(cfg)
         self.clients = [RSUClient(s, cfg, self.algo) for s in plan_clients(cfg, self.algo).specs]
@@ -134,15 +135,15 @@ def paired_rounds(exp, ideal: IdealRound, pairs: int) -> list[tuple[dict, float]
 
 
 def efficiency(pairs: int = 5) -> dict[str, float]:
-    from actors.launch import local_server
+    from tools.actor_reuse import reusable_local_server, reusing_local_server
 
     cfg = efficiency_config()  # default: as many clients train at once as they have CPUs (2 here)
     ideal = IdealRound(cfg)
-    with local_server(cfg) as exp:
+    with reusable_local_server(cfg) as exp:
         windowed = paired_rounds(exp, ideal, pairs)
         idle = idle_cpu([i["pid"] for i in exp.executor.info.values()])
         actors = list(exp.executor.actors.values())
-        with local_server(efficiency_config(max_concurrent_fits=len(cfg.data.clients)), actors=actors) as exp2:
+        with reusing_local_server(efficiency_config(max_concurrent_fits=len(cfg.data.clients)), actors) as exp2:
             at_once = paired_rounds(exp2, ideal, pairs)
     ratio = lambda ps, key="ideal_round_s": statistics.median(r / i[key] for i, r in ps)  # noqa: E731
     last = windowed[-1][0]
@@ -156,7 +157,7 @@ def efficiency(pairs: int = 5) -> dict[str, float]:
 
 def memory_config(**runtime):
     from fedrsu.config import config_from_dict
-    from fedrsu.data.catalog import RSU_CLIENTS
+    from fedrsu.catalog import RSU_CLIENTS
 
     return config_from_dict({  # all 21 clients of RSU-SF train: 17 RSUs and the 4 vehicles
         "data": {"clients": list(RSU_CLIENTS), "unseen_clients": [], "vehicle_clients": 4, "num_points": 1024},
@@ -166,18 +167,18 @@ def memory_config(**runtime):
 
 
 def startup_and_memory() -> dict[str, float]:
-    from actors.launch import local_server
     from fedrsu.round import run_round
+    from tools.actor_reuse import reusable_local_server, reusing_local_server
 
     cfg = memory_config()
     t0 = time.perf_counter()
-    with local_server(cfg) as exp:
+    with reusable_local_server(cfg) as exp:
         startup = time.perf_counter() - t0
         pids = [i["pid"] for i in exp.executor.info.values()]
         idle = memory_table(pids)
         actors = list(exp.executor.actors.values())
         t0 = time.perf_counter()
-        with local_server(cfg, actors=actors) as again:
+        with reusing_local_server(cfg, actors) as again:
             reuse = time.perf_counter() - t0
             # one training round of the 21 clients (no evaluation)
             run_round(again.state, again.algorithm, again.executor, again.plan.population, seed=0, participation=1.0)
@@ -190,8 +191,8 @@ def main() -> None:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
 
-    from fedrsu.data.catalog import ALL_CLIENT_IDS
-    from fedrsu.data.sources import ensure_synthetic_dataset
+    from fedrsu.catalog import ALL_CLIENT_IDS
+    from fedrsu.data.training.sources import ensure_synthetic_dataset
 
     ensure_synthetic_dataset(efficiency_config().data, list(ALL_CLIENT_IDS))
     # Ray runs its workers at niceness 15; the ideal runs here at 0. On a shared machine that alone

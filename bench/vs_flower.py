@@ -83,10 +83,10 @@ def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float]:
 
 def evaluate(params: dict[str, np.ndarray]) -> dict[str, float]:
     from fedrsu.evaluate import evaluate_models
-    from fedrsu.experiment import Experiment
+    from fedrsu.in_process import in_process_experiment
     from workload import workload_config
 
-    exp = Experiment(workload_config())
+    exp = in_process_experiment(workload_config())
     out = evaluate_models(exp.executor, exp.algorithm, exp.plan, params)
     return {k: v for k, v in out.items() if k.startswith("seen/")}
 
@@ -103,7 +103,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=2, help="runs of each harness, alternated")
     args = ap.parse_args()
-    from fedrsu.data.sources import ensure_synthetic_dataset
+    from fedrsu.data.training.sources import ensure_synthetic_dataset
     from workload import workload_config
 
     flower_python = ensure_flower_venv()

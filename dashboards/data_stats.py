@@ -7,10 +7,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fedrsu.catalog import ALL_CLIENT_IDS, VEHICLE_CLIENTS
+from fedrsu import tracking_schema as S
 from fedrsu.config import ExperimentConfig
-from fedrsu.data.catalog import ALL_CLIENT_IDS, VEHICLE_CLIENTS
-from fedrsu.data.sources import ensure_synthetic_dataset, synthetic_root
-from fedrsu.data.statistics import ClientStat, client_stats, plot_data_properties, sample_stats
+from fedrsu.data.training.sources import ensure_synthetic_dataset, synthetic_root
+from fedrsu.data.training.statistics import ClientStat, client_stats, plot_data_properties, sample_stats
 
 from dashboards.runs import TrialRecord
 from dashboards.table_model import Cell, Table
@@ -23,7 +24,7 @@ def sweep_clients(runs: list[TrialRecord]) -> list[str]:
     """Every client of any run (training, its V vehicle clients, unseen), in catalogue order."""
     used = set()
     for r in runs:
-        used.update(r.param_list("data.clients") + r.param_list("data.unseen_clients") + list(VEHICLE_CLIENTS[: r.V]))
+        used.update(r.param_list(S.PARAM_CLIENTS) + r.param_list(S.PARAM_UNSEEN_CLIENTS) + list(VEHICLE_CLIENTS[: r.V]))
     return [c for c in ALL_CLIENT_IDS if c in used]
 
 

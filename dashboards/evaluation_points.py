@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from fedrsu.catalog import client_info
+from fedrsu import tracking_schema as S
 from fedrsu.config import ExperimentConfig
-from fedrsu.data.batching import sample_pair
-from fedrsu.data.catalog import client_info
 from fedrsu.data.pairs import ScenePair
-from fedrsu.data.seeding import stable_seed
-from fedrsu.data.sources import load_client_data
+from fedrsu.data.training.batching import sample_pair
+from fedrsu.data.training.sources import load_client_data
 from fedrsu.metrics import MetricSums, pair_metrics
+from fedrsu.seeding import stable_seed
 
 
 def eval_pairs(cfg: ExperimentConfig, client_id: str) -> list[ScenePair]:
@@ -43,7 +44,7 @@ def zero_flow_metrics(cfg: ExperimentConfig, client_ids: list[str] | tuple[str, 
 
 def zero_flow_reference(cfg: ExperimentConfig) -> dict[str, float]:
     """``{"seen/<metric>": ..., "unseen/<metric>": ...}`` of f = 0, as the runs of ``cfg`` log them."""
-    out = {f"seen/{k}": v for k, v in zero_flow_metrics(cfg, cfg.data.clients).items()}
+    out = {S.eval_metric(S.SEEN, k): v for k, v in zero_flow_metrics(cfg, cfg.data.clients).items()}
     if cfg.data.unseen_clients:
-        out.update({f"unseen/{k}": v for k, v in zero_flow_metrics(cfg, cfg.data.unseen_clients).items()})
+        out.update({S.eval_metric(S.UNSEEN, k): v for k, v in zero_flow_metrics(cfg, cfg.data.unseen_clients).items()})
     return out

@@ -15,12 +15,14 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from mlflow.tracking import MlflowClient
 
-from actors.tracking import metric_history
+from fedrsu import tracking_schema as S
+
 from dashboards.paper_tables import SCALE, Labeller, group_runs
 from dashboards.runs import Sweep
+from dashboards.store import metric_history
 
-CURVES = (("train/loss", "training loss", 1.0), ("seen/epe3d", "seen clients epe3d (cm)", SCALE),
-          ("unseen/epe3d", "unseen clients epe3d (cm)", SCALE), ("pfl/epe3d_mean", "per-client mean epe3d (cm)", SCALE))
+CURVES = ((S.TRAIN_LOSS, "training loss", 1.0), (S.SEEN_EPE3D, "seen clients epe3d (cm)", SCALE),
+          (S.UNSEEN_EPE3D, "unseen clients epe3d (cm)", SCALE), (S.pfl_mean("epe3d"), "per-client mean epe3d (cm)", SCALE))
 
 
 def _figure(width: float, height: float, ncols: int = 1):

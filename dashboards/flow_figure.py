@@ -9,7 +9,6 @@ truth; its points are the ones the evaluation scored (:mod:`dashboards.evaluatio
 """
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -18,15 +17,16 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mlflow.tracking import MlflowClient
 
-from actors.tracking import model_artifact
 from fedrsu import params as P
+from fedrsu import tracking_schema as S
 from fedrsu.backbones import build_backbone
 from fedrsu.config import ExperimentConfig
-from fedrsu.data.catalog import client_info
+from fedrsu.catalog import client_info
 
 from dashboards.evaluation_points import eval_pairs, eval_sample
 from dashboards.paper_tables import Labeller
 from dashboards.runs import Sweep, TrialRecord, run_config
+from dashboards.store import load_model
 
 EPE_OK = 0.3  # m: "correct" predicted point (paper Fig. 7)
 PANEL_ORDER = ("central", "fedavg", "local")
@@ -34,7 +34,7 @@ DYNAMIC = 0.05  # m per frame
 
 
 def _models(run: TrialRecord) -> list[str]:
-    return [m for m in run.tags.get("fedrsu.models", "").split(",") if m]
+    return run.models()
 
 
 def pick_runs(sweep: Sweep, limit: int = 3) -> list[TrialRecord]:
@@ -50,10 +50,7 @@ def pick_runs(sweep: Sweep, limit: int = 3) -> list[TrialRecord]:
 
 
 def load_params(client: MlflowClient, run: TrialRecord, name: str) -> P.Params:
-    with tempfile.TemporaryDirectory() as tmp:
-        path = client.download_artifacts(run.run_id, model_artifact(name), tmp)
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
+    return load_model(client, run.run_id, name)
 
 
 def figure_client(cfg: ExperimentConfig) -> str:
@@ -97,7 +94,7 @@ def flow_figure(tracking_uri: str, sweep: Sweep, path: Path) -> tuple[Path, list
     panels = []
     for ax, run in zip(axes, runs):
         cfg = run_config(client, run)
-        name = "global" if "global" in _models(run) else f"client/{cid}"
+        name = S.GLOBAL_MODEL if S.GLOBAL_MODEL in _models(run) else S.client_model(cid)
         if name not in _models(run):
             ax.set_title(f"{label(run)}: no model of {cid}")
             continue

@@ -11,7 +11,8 @@
 Every cell is mean ± sample std over the seeds of the runs it summarises; epe3d is in cm and
 accs, accr and ratios in %, as in the paper. A row is a method; the setting dimensions that
 vary within the sweep (multi-modal M, backbone, vehicles V, hyperparameters, scale preset)
-are added to its label, the ones a table pivots on become its columns.
+are added to its label, the ones a table pivots on become its columns. Methods are named and
+ordered as the algorithm registry says (``register_algorithm(display=..., order=...)``).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from collections import defaultdict
 from functools import lru_cache
 from typing import Callable
 
+from fedrsu import tracking_schema as S
 from fedrsu.evaluate import improved_ratio
 from fedrsu.metrics import personalized_summary
 
@@ -27,23 +29,40 @@ from dashboards.table_model import Cell, Table
 
 METRICS = (("epe3d", "epe3d (cm) ↓"), ("accs", "accs (%) ↑"), ("accr", "accr (%) ↑"))
 SCALE = 100.0  # m -> cm; fractions -> %
-ALGORITHM_ORDER = ("central", "local", "fedavg", "fedavgm", "fedprox", "scaffold", "fednova", "fedadam", "fedadagrad",
-                   "fedyogi", "feddyn", "fedavg_ft", "fedprox_ft", "ditto", "fedper", "fedrep", "pfedme", "pfedgraph")
-NAMES = {"fedavg": "FedAvg", "fedavgm": "FedAvgM", "fedprox": "FedProx", "scaffold": "SCAFFOLD", "fednova": "FedNova",
-         "fedadam": "FedAdam", "fedadagrad": "FedAdagrad", "fedyogi": "FedYogi", "feddyn": "FedDyn",
-         "fedavg_ft": "FedAvg+FT", "fedprox_ft": "FedProx+FT", "ditto": "Ditto", "fedper": "FedPer", "fedrep": "FedRep",
-         "pfedme": "pFedMe", "pfedgraph": "pFedGraph"}
 BACKBONES = {"flowstep3d": "FlowStep3D", "pointpwc": "PointPWC-Net", "flownet3d": "FlowNet3D"}
 SEEDS_NOTE = "Cells: mean ± sample std over seeds (one value: one seed)."
 REPEAT_NOTE = ("† participation does not apply to this method (pooled data, or no communication): its full-participation "
                "value is repeated, as in the paper.")
-PER_CLIENT = "pfl/{}_mean"
+
+
+@lru_cache(maxsize=None)
+def _entry(algorithm: str):
+    """The registry entry of ``algorithm``; None for a name this checkout does not register."""
+    from fedrsu.algorithms import algorithm_entry
+    from fedrsu.configtools import ConfigError
+
+    try:
+        return algorithm_entry(algorithm)
+    except ConfigError:
+        return None
+
+
+def display_name(algorithm: str) -> str:
+    """The paper's name of a method (the registry's ``display``; the name itself if unregistered)."""
+    entry = _entry(algorithm)
+    return entry.display if entry is not None and entry.display else algorithm
+
+
+def method_order(algorithm: str) -> tuple[int, int]:
+    """Sort key of the paper's table order (the registry's ``order``); unregistered names go last."""
+    entry = _entry(algorithm)
+    return (0, entry.order) if entry is not None else (1, 0)
 
 
 @lru_cache(maxsize=None)
 def participation_free(algorithm: str) -> bool:
     """Central (one pooled client) and Local (no communication) do not depend on participation."""
-    from fedrsu.algorithm import build_algorithm
+    from fedrsu.algorithms import build_algorithm
 
     try:
         alg = build_algorithm(algorithm, {})
@@ -53,18 +72,16 @@ def participation_free(algorithm: str) -> bool:
 
 
 def method_name(algorithm: str, mm: str = "") -> str:
-    """Paper row names: 'Central Learning', 'Local Learning + M.M.', 'FedRSU (FedAvg + M.M.)'."""
-    if algorithm == "central":
-        return "Central Learning" + (f" + {mm}" if mm else "")
-    if algorithm == "local":
-        return "Local Learning" + (f" + {mm}" if mm else "")
-    return f"FedRSU ({NAMES.get(algorithm, algorithm)}{' + ' + mm if mm else ''})"
+    """Paper row names: 'Central Learning', 'Local Learning + M.M.', 'FedRSU (FedAvg + M.M.)' (baselines
+    by their display name, federated methods inside 'FedRSU (...)')."""
+    entry = _entry(algorithm)
+    name = display_name(algorithm) + (f" + {mm}" if mm else "")
+    return name if entry is not None and entry.kind == "baseline" else f"FedRSU ({name})"
 
 
 def _sort_key(r: TrialRecord) -> tuple:
     a = r.algorithm
-    return (ALGORITHM_ORDER.index(a) if a in ALGORITHM_ORDER else len(ALGORITHM_ORDER), a, r.M, r.backbone, r.V,
-            r.hparams(), r.preset, -r.participation)
+    return (method_order(a), a, r.M, r.backbone, r.V, r.hparams(), r.preset, -r.participation)
 
 
 class Labeller:
@@ -133,12 +150,12 @@ def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None
 
     ``reference`` (``seen/<metric>``, ``unseen/<metric>``, e.g. the zero-flow answer) adds a
     last row, repeated across participation columns and never highlighted."""
-    runs = [r for r in sweep.runs if "seen/epe3d" in r.metrics]
+    runs = [r for r in sweep.runs if S.SEEN_EPE3D in r.metrics]
     if not runs:
         return None
-    evals = [("seen", "On Seen Clients")]
-    if any("unseen/epe3d" in r.metrics for r in runs):
-        evals.append(("unseen", "On Unseen Clients"))
+    evals = [(S.SEEN, "On Seen Clients")]
+    if any(S.UNSEEN_EPE3D in r.metrics for r in runs):
+        evals.append((S.UNSEEN, "On Unseen Clients"))
     fracs = sorted({r.participation for r in runs}, reverse=True)
     partials = [f for f in fracs if f < 1]
     columns = [(title, _part_name(f, partials), label) for _, title in evals for f in fracs for _, label in METRICS]
@@ -158,10 +175,10 @@ def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None
                 if not at and participation_free(group[0].algorithm) and by_frac:
                     at, note = by_frac[max(by_frac)], "†"
                     repeated = True
-                cells += [_metric(at, f"{ev}/{m}", note) for m, _ in METRICS]
+                cells += [_metric(at, S.eval_metric(ev, m), note) for m, _ in METRICS]
         table.rows.append((name, cells))
     if reference:
-        table.rows.append((REFERENCE_ROW, [_cell([SCALE * reference[f"{ev}/{m}"]] if f"{ev}/{m}" in reference else [])
+        table.rows.append((REFERENCE_ROW, [_cell([SCALE * reference[k]] if (k := S.eval_metric(ev, m)) in reference else [])
                                            for ev, _ in evals for _ in fracs for m, _ in METRICS]))
     table.bold_min = [j for j, c in enumerate(columns) if c[2].startswith("epe3d")]
     table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")} | {REFERENCE_ROW}
@@ -175,7 +192,7 @@ def local_baseline(run: TrialRecord, runs: list[TrialRecord]) -> TrialRecord | N
     """The Local run the improved ratio compares ``run`` with: same seed, backbone, V, preset and
     clients; single-modal (M = 0) when there is one, else the same M."""
     same = [r for r in runs if r.algorithm == "local" and r.seed == run.seed and r.backbone == run.backbone
-            and r.V == run.V and r.preset == run.preset and r.param_list("data.clients") == run.param_list("data.clients")]
+            and r.V == run.V and r.preset == run.preset and r.param_list(S.PARAM_CLIENTS) == run.param_list(S.PARAM_CLIENTS)]
     return next((r for r in same if r.M == 0), None) or next((r for r in same if r.M == run.M), None)
 
 
@@ -208,8 +225,8 @@ def personalization_table(sweep: Sweep) -> Table | None:
 
 
 def _client_mean(r: TrialRecord, metric: str) -> float | None:
-    if PER_CLIENT.format(metric) in r.metrics:
-        return r.metrics[PER_CLIENT.format(metric)]
+    if S.pfl_mean(metric) in r.metrics:
+        return r.metrics[S.pfl_mean(metric)]
     s = personalized_summary(r.clients())
     return s.get(f"{metric}_mean")
 

@@ -19,14 +19,16 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
+from fedrsu import tracking_schema as S
+
 from dashboards.figures import convergence_figure, per_client_figure
 from dashboards.page import FigureRef, Section, html_page, markdown_page
 from dashboards.paper_tables import paper_tables
 from dashboards.runs import Sweep, load_sweeps, run_config
 from dashboards.table_model import Table
 
-RUN_COLUMNS = ("seen/epe3d", "seen/accs", "seen/accr", "unseen/epe3d", "unseen/accs", "unseen/accr",
-               "pfl/epe3d_mean", "pfl/epe3d_std", "train/loss", "summary/best_seen_epe3d", "summary/train_time_s")
+RUN_COLUMNS = (*(S.eval_metric(scope, m) for scope in S.EVAL_SCOPES for m in ("epe3d", "accs", "accr")),
+               S.pfl_mean("epe3d"), S.pfl_std("epe3d"), S.TRAIN_LOSS, S.SUMMARY_BEST_SEEN_EPE3D, S.SUMMARY_TRAIN_TIME_S)
 
 
 @dataclass
@@ -48,8 +50,8 @@ def _meta(sweep: Sweep) -> list[str]:
     statuses: dict[str, int] = {}
     for r in sweep.runs:
         statuses[r.status] = statuses.get(r.status, 0) + 1
-    lines = [f"MLflow experiment '{sweep.experiment}', sweep run(s) {', '.join(sweep.sweep_ids)}; grid '{sweep.tags.get('grid', '?')}', "
-             f"preset '{sweep.tags.get('preset', '?')}'; {len(sweep.runs)} trial runs in the tables "
+    lines = [f"MLflow experiment '{sweep.experiment}', sweep run(s) {', '.join(sweep.sweep_ids)}; grid '{sweep.tags.get(S.TAG_GRID, '?')}', "
+             f"preset '{sweep.tags.get(S.TAG_PRESET, '?')}'; {len(sweep.runs)} trial runs in the tables "
              f"({', '.join(f'{n} {s}' for s, n in sorted(statuses.items())) or 'none'})."]
     if sweep.skipped:
         lines.append(f"{sweep.skipped} unfinished trial run(s) left out (--include-unfinished shows them).")
@@ -165,9 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from actors.tracking import default_tracking_uri
-
-    uri = args.tracking_uri or default_tracking_uri(Path.cwd())
+    uri = args.tracking_uri or S.default_tracking_uri(Path.cwd())
     try:
         report = build_report(uri, args.experiment, args.out, sweep=args.sweep, flow=not args.no_flow,
                               data_stats=not args.no_data_stats, include_unfinished=args.include_unfinished)

@@ -11,15 +11,17 @@ import ast
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import yaml
 from mlflow.tracking import MlflowClient
 
+from fedrsu import tracking_schema as S
 from fedrsu.config import ExperimentConfig, config_from_dict
-from fedrsu.evaluate import client_metrics
 
-SWEEP_FILTER = "tags.`fedrsu.kind` = 'sweep'"
+from dashboards.store import child_runs, search_all
+
+SWEEP_FILTER = S.tag_filter(S.TAG_KIND, S.KIND_SWEEP)
 
 
 @dataclass
@@ -36,37 +38,46 @@ class TrialRecord:
     metrics: dict[str, float]
     start_time: int = 0
 
+    def setting(self, tag: str, default: str) -> str:
+        """A setting tag, else the config param it mirrors (``fedrsu.tracking_schema.TAG_PARAMS``)."""
+        return self.tags.get(tag) or self.params.get(S.TAG_PARAMS[tag], default)
+
     @property
     def algorithm(self) -> str:
-        return self.tags.get("algorithm") or self.params.get("fl.algorithm", "?")
+        return self.setting(S.TAG_ALGORITHM, "?")
 
     @property
     def backbone(self) -> str:
-        return self.tags.get("backbone") or self.params.get("model.backbone", "?")
+        return self.setting(S.TAG_BACKBONE, "?")
 
     @property
     def participation(self) -> float:
-        return float(self.tags.get("participation_fraction") or self.params.get("fl.participation", "1"))
+        return float(self.setting(S.TAG_PARTICIPATION_FRACTION, "1"))
 
     @property
     def M(self) -> int:  # noqa: N802 - the paper's symbol
-        return int(self.tags.get("M") or self.params.get("loss.multimodal_clients", "0"))
+        return int(self.setting(S.TAG_M, "0"))
 
     @property
     def V(self) -> int:  # noqa: N802
-        return int(self.tags.get("V") or self.params.get("data.vehicle_clients", "0"))
+        return int(self.setting(S.TAG_V, "0"))
 
     @property
     def seed(self) -> int:
-        return int(self.tags.get("seed") or self.params.get("seed", "0"))
+        return int(self.setting(S.TAG_SEED, "0"))
 
     @property
     def preset(self) -> str:
-        return self.tags.get("preset") or self.params.get("model.preset", "?")
+        return self.setting(S.TAG_PRESET, "?")
 
     def hparams(self) -> tuple[tuple[str, str], ...]:
         """The algorithm's hyperparameters as logged (``fl.hparams.<name>`` params)."""
-        return tuple(sorted((k[len("fl.hparams."):], v) for k, v in self.params.items() if k.startswith("fl.hparams.")))
+        prefix = S.PARAM_HPARAMS_PREFIX
+        return tuple(sorted((k[len(prefix):], v) for k, v in self.params.items() if k.startswith(prefix)))
+
+    def models(self) -> list[str]:
+        """The final models the trial logged (``global``, ``client/<id>``)."""
+        return S.parse_models_tag(self.tags.get(S.TAG_MODELS))
 
     def param_list(self, key: str) -> list[str]:
         raw = self.params.get(key, "[]")
@@ -78,7 +89,7 @@ class TrialRecord:
 
     def clients(self) -> dict[str, dict[str, float]]:
         """Final per-client metrics (``client/<id>/<metric>``) as ``{id: {metric: value}}``."""
-        return client_metrics(self.metrics)
+        return S.client_metrics(self.metrics)
 
     def config_dict(self) -> dict[str, Any]:
         """The trial's config rebuilt from its flattened params (values parsed as Python literals)."""
@@ -106,24 +117,14 @@ class Sweep:
     skipped: int = 0  # runs left out because they did not finish
 
 
-def _pages(client: MlflowClient, exp_ids: list[str], filter_string: str, order_by: list[str] | None = None) -> Iterable:
-    token = None
-    while True:
-        page = client.search_runs(exp_ids, filter_string, max_results=1000, page_token=token, order_by=order_by)
-        yield from page
-        token = page.token
-        if not token:
-            return
-
-
 def _record(run, experiment: str) -> TrialRecord:
     return TrialRecord(run.info.run_id, run.info.run_name or run.info.run_id, run.info.status, experiment,
-                       run.data.tags.get("mlflow.parentRunId", ""), dict(run.data.tags), dict(run.data.params),
+                       run.data.tags.get(S.TAG_PARENT_RUN, ""), dict(run.data.tags), dict(run.data.params),
                        dict(run.data.metrics), run.info.start_time or 0)
 
 
 def trial_records(client: MlflowClient, exp_id: str, experiment: str, parent_run_id: str) -> list[TrialRecord]:
-    runs = _pages(client, [exp_id], f"tags.`mlflow.parentRunId` = '{parent_run_id}'", ["attributes.start_time ASC"])
+    runs = child_runs(client, exp_id, parent_run_id, ["attributes.start_time ASC"])
     return [_record(r, experiment) for r in runs]
 
 
@@ -137,7 +138,7 @@ def load_sweeps(tracking_uri: str, experiments: list[str], sweep: str = "latest"
         if exp is None:
             known = ", ".join(e.name for e in client.search_experiments()) or "none"
             raise LookupError(f"no MLflow experiment '{name}' in {tracking_uri}; experiments: {known}")
-        parents = list(_pages(client, [exp.experiment_id], SWEEP_FILTER, ["attributes.start_time DESC"]))
+        parents = list(search_all(client, [exp.experiment_id], SWEEP_FILTER, ["attributes.start_time DESC"]))
         if sweep not in ("latest", "all"):
             parents = [p for p in parents if p.info.run_id == sweep]
         elif sweep == "latest":
@@ -147,7 +148,7 @@ def load_sweeps(tracking_uri: str, experiments: list[str], sweep: str = "latest"
         runs = [r for p in parents for r in trial_records(client, exp.experiment_id, name, p.info.run_id)]
         kept = [r for r in runs if include_unfinished or r.status == "FINISHED"]
         tags = dict(parents[0].data.tags)
-        title = tags.get("grid", name) if len(parents) == 1 else f"{name} ({len(parents)} sweeps)"
+        title = tags.get(S.TAG_GRID, name) if len(parents) == 1 else f"{name} ({len(parents)} sweeps)"
         out.append(Sweep(name, title, kept, [p.info.run_id for p in parents], tags, len(runs) - len(kept)))
     return out
 
@@ -156,7 +157,7 @@ def run_config(client: MlflowClient, run: TrialRecord) -> ExperimentConfig:
     """The trial's exact config (its ``config.yaml`` artifact; rebuilt from params if missing)."""
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            path = client.download_artifacts(run.run_id, "config.yaml", tmp)
+            path = client.download_artifacts(run.run_id, S.CONFIG_ARTIFACT, tmp)
         except Exception:  # noqa: BLE001 - no artifact (older run or other store): rebuild from the params
             return config_from_dict(run.config_dict())
         return config_from_dict(yaml.safe_load(Path(path).read_text()))

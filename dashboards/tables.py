@@ -3,23 +3,17 @@ from __future__ import annotations
 
 from mlflow.tracking import MlflowClient
 
-COLUMNS = (
-    ("seen/epe3d", "seen epe3d"), ("seen/accs", "seen accs"), ("seen/accr", "seen accr"),
-    ("unseen/epe3d", "unseen epe3d"), ("unseen/accs", "unseen accs"), ("unseen/accr", "unseen accr"),
-)
+from fedrsu import tracking_schema as S
+
+from dashboards import store
+
+COLUMNS = tuple((S.eval_metric(scope, m), f"{scope} {m}") for scope in S.EVAL_SCOPES for m in ("epe3d", "accs", "accr"))
 
 
 def child_runs(tracking_uri: str, parent_run_id: str):
     client = MlflowClient(tracking_uri)
     parent = client.get_run(parent_run_id)
-    runs, token = [], None
-    while True:
-        page = client.search_runs([parent.info.experiment_id], f"tags.mlflow.parentRunId = '{parent_run_id}'",
-                                  max_results=1000, page_token=token)
-        runs.extend(page)
-        token = page.token
-        if not token:
-            return runs
+    return store.child_runs(client, parent.info.experiment_id, parent_run_id)
 
 
 def format_table(header: list[str], rows: list[list[str]]) -> str:
@@ -33,12 +27,12 @@ def comparison_table(tracking_uri: str, parent_run_id: str) -> str:
     rows = []
     for run in child_runs(tracking_uri, parent_run_id):
         t, m = run.data.tags, run.data.metrics
-        cells = [t.get("algorithm", "?"), t.get("backbone", "?"), t.get("participation", "?")]
+        cells = [t.get(S.TAG_ALGORITHM, "?"), t.get(S.TAG_BACKBONE, "?"), t.get(S.TAG_PARTICIPATION, "?")]
         for key, _ in COLUMNS:
             v = m.get(key)
             cells.append("-" if v is None else (f"{v:.4f}" if key.endswith("epe3d") else f"{100 * v:.2f}"))
         cells.append(run.info.status)
-        rows.append((m.get("seen/epe3d", float("inf")), cells))
+        rows.append((m.get(S.SEEN_EPE3D, float("inf")), cells))
     rows.sort(key=lambda r: r[0])
     header = ["algorithm", "backbone", "participation", *(label for _, label in COLUMNS), "status"]
     return format_table(header, [c for _, c in rows])

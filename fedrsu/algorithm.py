@@ -9,16 +9,13 @@ Algorithms register a builder under a name with documented hyperparameters.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 import torch
 
 from fedrsu import params as P
-from fedrsu.configtools import ConfigError
-
-if TYPE_CHECKING:
-    from fedrsu.execution import ClientUpdate
+from fedrsu.wire import ClientUpdate, Distribution
 
 
 # --------------------------------------------------------------------------- client side
@@ -125,24 +122,12 @@ class ClientPhase:
 
 
 # --------------------------------------------------------------------------- server side
-@dataclass(frozen=True)
-class Distribution:
-    """What goes down: weights shared by all (one ``ray.put``) and/or per-client weights."""
-
-    shared: P.Params | None
-    per_client: Mapping[str, P.Params] = field(default_factory=dict)
-    extras: Mapping[str, P.Params] = field(default_factory=dict)  # shared, small
-
-    def params_for(self, client_id: str) -> P.Params:
-        return self.per_client.get(client_id, self.shared)  # type: ignore[return-value]
-
-
 @dataclass
 class ServerContext:
     round: int
     old_params: P.Params
     new_params: P.Params  # hooks may replace entries
-    updates: list["ClientUpdate"]
+    updates: list[ClientUpdate]
     state: dict[str, Any]  # server hook state (checkpointed)
     broadcast: dict[str, P.Params]  # extras sent with the next round's weights
     population: int  # number of training clients
@@ -187,21 +172,21 @@ class ServerOptSpec:
         return self.name == "sgd" and self.lr == 1.0 and self.momentum == 0.0
 
 
-Aggregator = Callable[[list["ClientUpdate"], P.Params, frozenset[str]], P.Params]  # (updates, old, trainable keys)
+Aggregator = Callable[[list[ClientUpdate], P.Params, frozenset[str]], P.Params]  # (updates, old, trainable keys)
 Distributor = Callable[[P.Params, list[str], dict[str, Any], Mapping[str, P.Params]], Distribution]
 
 
-def _with_params(updates: list["ClientUpdate"]) -> list["ClientUpdate"]:
+def _with_params(updates: list[ClientUpdate]) -> list[ClientUpdate]:
     return [u for u in updates if u.params is not None]
 
 
-def sample_weighted_mean(updates: list["ClientUpdate"], global_params: P.Params, trainable: frozenset[str] = frozenset()) -> P.Params:
+def sample_weighted_mean(updates: list[ClientUpdate], global_params: P.Params, trainable: frozenset[str] = frozenset()) -> P.Params:
     """FedAvg aggregation (paper Eq. (6)): mean of uploaded weights weighted by sample count."""
     ups = _with_params(updates)
     return P.weighted_average([u.params for u in ups], [float(u.num_samples) for u in ups])
 
 
-def uniform_mean(updates: list["ClientUpdate"], global_params: P.Params, trainable: frozenset[str] = frozenset()) -> P.Params:
+def uniform_mean(updates: list[ClientUpdate], global_params: P.Params, trainable: frozenset[str] = frozenset()) -> P.Params:
     """Unweighted mean over the participants (FedDyn's and SCAFFOLD's server average)."""
     ups = _with_params(updates)
     return P.weighted_average([u.params for u in ups], [1.0] * len(ups))
@@ -257,52 +242,31 @@ class AlgorithmEntry:
     hparams: tuple[HParam, ...]
     paper: str
     kind: str  # "gfl" | "pfl" | "baseline"
+    display: str = ""  # the paper's name for it ("FedAvg", "FedProx+FT", "Central Learning")
+    order: int = 0  # its place in the paper's tables (ascending)
+    summary: str = ""  # what differs from FedAvg, in a few words (docs/ALGORITHMS.md)
 
 
 _REGISTRY: dict[str, AlgorithmEntry] = {}
+KINDS = ("baseline", "gfl", "pfl")
 
 
-def register_algorithm(name: str, *, paper: str, kind: str, hparams: tuple[HParam, ...] = ()) -> Callable:
+def register_algorithm(name: str, *, paper: str, kind: str, display: str, order: int, summary: str = "",
+                       hparams: tuple[HParam, ...] = ()) -> Callable:
+    """Register ``builder(**hparams) -> Algorithm`` under ``name``; ``display`` and ``order`` are the
+    name and place the report's tables give it, ``summary`` the docs table's one-liner."""
+    if kind not in KINDS:
+        raise ValueError(f"algorithm '{name}': kind must be one of {KINDS}, got {kind!r}")
+
     def deco(builder: Callable[..., Algorithm]) -> Callable[..., Algorithm]:
         if name in _REGISTRY:
             raise ValueError(f"algorithm '{name}' is registered twice")
-        _REGISTRY[name] = AlgorithmEntry(name, builder, hparams, paper, kind)
+        _REGISTRY[name] = AlgorithmEntry(name, builder, hparams, paper, kind, display, order, summary)
         return builder
 
     return deco
 
 
-def algorithm_names() -> list[str]:
-    import fedrsu.algorithms  # noqa: F401  (registers)
-
-    return sorted(_REGISTRY)
-
-
-def algorithm_entry(name: str) -> AlgorithmEntry:
-    import fedrsu.algorithms  # noqa: F401
-
-    if name not in _REGISTRY:
-        raise ConfigError("fl.algorithm", f"unknown algorithm '{name}'; registered: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name]
-
-
-def build_algorithm(name: str, hparams: Mapping[str, Any] | None = None) -> Algorithm:
-    """Build a registered algorithm; unknown hyperparameters raise ConfigError naming the key."""
-    entry = algorithm_entry(name)
-    given = dict(hparams or {})
-    known = {h.name: h for h in entry.hparams}
-    for k, v in given.items():
-        if k not in known:
-            raise ConfigError(f"fl.hparams.{k}", f"algorithm '{name}' has no hyperparameter '{k}'; it has: {', '.join(known) or 'none'}")
-        default = known[k].default
-        if isinstance(default, (int, float)) and not isinstance(default, bool):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                raise ConfigError(f"fl.hparams.{k}", f"expected a finite number, got {v!r}")
-            if isinstance(default, int) and not isinstance(v, int):
-                raise ConfigError(f"fl.hparams.{k}", f"expected an integer, got {v!r}")
-    values = {h.name: given.get(h.name, h.default) for h in entry.hparams}
-    try:
-        algo = entry.builder(**values)
-    except ValueError as exc:
-        raise ConfigError("fl.hparams", f"algorithm '{name}': {exc}") from exc
-    return algo
+def registered() -> Mapping[str, AlgorithmEntry]:
+    """The entries registered so far (``fedrsu.algorithms`` registers every algorithm on import)."""
+    return dict(_REGISTRY)

@@ -13,7 +13,7 @@ from typing import Any, Literal, Mapping, get_args, get_type_hints
 import yaml
 
 from fedrsu.configtools import ConfigError, deep_merge, from_dict, set_dotted, to_dict
-from fedrsu.data.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_ids
+from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_ids
 from fedrsu.stragglers import StragglerConfig
 
 __all__ = [

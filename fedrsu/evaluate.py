@@ -16,8 +16,10 @@ from typing import Mapping
 import numpy as np
 
 from fedrsu import params as P
+from fedrsu import tracking_schema as S
 from fedrsu.algorithm import Algorithm
-from fedrsu.execution import ClientExecutor, EvalResult
+from fedrsu.execution import ClientExecutor
+from fedrsu.wire import EvalResult
 from fedrsu.metrics import personalized_summary, union
 from fedrsu.plan import ClientPlan
 
@@ -26,8 +28,8 @@ def _ok(results: dict) -> dict[str, EvalResult]:
     return {c: r for c, r in results.items() if isinstance(r, EvalResult)}
 
 
-def _prefixed(prefix: str, values: dict[str, float]) -> dict[str, float]:
-    return {f"{prefix}/{k}": v for k, v in values.items()}
+def _scoped(scope: str, values: dict[str, float]) -> dict[str, float]:
+    return {S.eval_metric(scope, k): v for k, v in values.items()}
 
 
 def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: ClientPlan, global_params: P.Params) -> dict[str, float]:
@@ -35,7 +37,7 @@ def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: Client
     seen, unseen = list(plan.seen), list(plan.unseen)
     if algorithm.upload == "none":
         per_client = _ok(executor.evaluate(seen, None, personal=True))
-        out.update(_prefixed("seen", union([r.sums for r in per_client.values()]).means()))
+        out.update(_scoped(S.SEEN, union([r.sums for r in per_client.values()]).means()))
         if unseen:
             model_means = []
             for _, p in sorted(executor.personal_params(list(plan.population)).items()):
@@ -44,30 +46,22 @@ def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: Client
                     model_means.append(union([r.sums for r in res.values()]).means())
             if model_means:
                 keys = set.intersection(*(set(m) for m in model_means))
-                out.update({f"unseen/{k}": float(np.mean([m[k] for m in model_means])) for k in sorted(keys)})
+                out.update(_scoped(S.UNSEEN, {k: float(np.mean([m[k] for m in model_means])) for k in sorted(keys)}))
     else:
         results = _ok(executor.evaluate(seen + unseen, global_params, personal=False))
-        out.update(_prefixed("seen", union([results[c].sums for c in seen if c in results]).means()))
+        out.update(_scoped(S.SEEN, union([results[c].sums for c in seen if c in results]).means()))
         if unseen:
-            out.update(_prefixed("unseen", union([results[c].sums for c in unseen if c in results]).means()))
+            out.update(_scoped(S.UNSEEN, union([results[c].sums for c in unseen if c in results]).means()))
         per_client = _ok(executor.evaluate(seen, global_params, personal=True)) if algorithm.personalizes else {
             c: results[c] for c in seen if c in results}
     client_means = {c: r.sums.means() for c, r in per_client.items() if r.sums.num_pairs}
     for c, m in client_means.items():
-        out.update(_prefixed(f"client/{c}", m))
-    out.update(_prefixed("pfl", personalized_summary(client_means)))
+        out.update({S.client_metric(c, k): v for k, v in m.items()})
+    out.update({S.pfl_metric(k): v for k, v in personalized_summary(client_means).items()})
     return out
 
 
-
-def client_metrics(flat: Mapping[str, float]) -> dict[str, dict[str, float]]:
-    """``{"client/<id>/<metric>": v}`` (one round's logged metrics) -> ``{id: {metric: v}}``."""
-    out: dict[str, dict[str, float]] = {}
-    for key, value in flat.items():
-        if key.startswith("client/") and key.count("/") >= 2:
-            cid, metric = key[len("client/"):].rsplit("/", 1)
-            out.setdefault(cid, {})[metric] = float(value)
-    return out
+client_metrics = S.client_metrics  # ``{"client/<id>/<metric>": v}`` -> ``{id: {metric: v}}`` (the schema's parser)
 
 
 def improved_ratio(run: Mapping[str, float], local: Mapping[str, float]) -> dict[str, float]:

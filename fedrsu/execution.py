@@ -5,43 +5,10 @@ The round loop talks only to this protocol, so the same loop runs clients in thi
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Mapping, Protocol
 
 from fedrsu import params as P
-from fedrsu.algorithm import Distribution
-from fedrsu.metrics import MetricSums
-
-
-@dataclass
-class ClientUpdate:
-    """What a client uploads after local training: weights and numbers, never points."""
-
-    client_id: str
-    params: P.Params | None
-    num_samples: int  # size of the local training set (FedAvg weight N_k)
-    steps: int  # optimizer steps taken this round, all phases (FedNova's tau_k)
-    loss: float
-    chamfer: float = 0.0
-    smoothness: float = 0.0
-    extras: dict[str, P.Params] = field(default_factory=dict)
-    train_time_s: float = 0.0
-
-    @property
-    def nbytes(self) -> int:
-        return P.nbytes(self.params) + sum(P.nbytes(v) for v in self.extras.values())
-
-
-@dataclass
-class ClientFailure:
-    client_id: str
-    reason: str
-
-
-@dataclass
-class EvalResult:
-    client_id: str
-    sums: MetricSums
+from fedrsu.wire import ClientFailure, ClientUpdate, Distribution, EvalResult
 
 
 class ClientExecutor(Protocol):
@@ -71,10 +38,6 @@ class InProcessExecutor:
 
     def __init__(self, clients: Mapping[str, Any]):
         self._clients = dict(clients)
-
-    @classmethod
-    def from_specs(cls, specs, config, make_client: Callable) -> "InProcessExecutor":
-        return cls({s.client_id: make_client(s, config) for s in specs})
 
     def client_ids(self) -> list[str]:
         return list(self._clients)

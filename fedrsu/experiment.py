@@ -2,26 +2,27 @@
 
 ``Experiment`` owns the global weights, the server optimizer and hook state, runs the
 round loop and the evaluation protocol, and checkpoints all of it (plus every client's
-personal state). The Ray server actor wraps one; tests run one in-process.
+personal state). Where the clients run is the ``executor_factory``'s business: the Ray
+server actor passes a Ray executor, :func:`fedrsu.in_process.in_process_experiment` runs
+the RSU clients in this process. The server side never imports the client side.
 """
 from __future__ import annotations
 
 import copy
-import random
 import time
 from typing import Any, Callable, Iterator
 
-import numpy as np
-import torch
-
-from fedrsu.algorithm import Algorithm, build_algorithm
-from fedrsu.client import RSUClient, build_model, initial_params
+from fedrsu import tracking_schema as S
+from fedrsu.algorithm import Algorithm
+from fedrsu.algorithms import build_algorithm
 from fedrsu.config import ExperimentConfig
 from fedrsu.evaluate import evaluate_models
-from fedrsu.execution import ClientExecutor, InProcessExecutor
+from fedrsu.execution import ClientExecutor
+from fedrsu.model import build_model, initial_params
 from fedrsu.params import trainable_keys
 from fedrsu.plan import ClientPlan, plan_clients
 from fedrsu.round import RoundRecord, ServerState, run_round
+from fedrsu.rng_state import rng_state, set_rng_state
 from fedrsu.server_opt import ServerOptimizer
 
 ExecutorFactory = Callable[[ClientPlan, ExperimentConfig], ClientExecutor]
@@ -31,17 +32,6 @@ RESUMABLE_CHANGES = ("name", "runtime", "fl.rounds", "eval.")  # may differ betw
 
 class CheckpointError(ValueError):
     """A checkpoint does not belong to this experiment (other config, other format)."""
-
-
-def rng_state() -> dict[str, Any]:
-    """This process's global RNG states (torch, numpy, python)."""
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-
-
-def set_rng_state(st: dict[str, Any]) -> None:
-    torch.set_rng_state(st["torch"])
-    np.random.set_state(st["numpy"])
-    random.setstate(st["python"])
 
 
 def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
@@ -54,13 +44,8 @@ def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     return [k for k in keys if not any(k == r or k.startswith(r if r.endswith(".") else r + ".") for r in RESUMABLE_CHANGES)]
 
 
-def in_process_executor(plan: ClientPlan, cfg: ExperimentConfig) -> InProcessExecutor:
-    algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
-    return InProcessExecutor({s.client_id: RSUClient(s, cfg, algorithm) for s in plan.specs})
-
-
 class Experiment:
-    def __init__(self, cfg: ExperimentConfig, executor_factory: ExecutorFactory = in_process_executor):
+    def __init__(self, cfg: ExperimentConfig, executor_factory: ExecutorFactory):
         self.cfg = cfg
         self.algorithm: Algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
         self.plan = plan_clients(cfg, self.algorithm)
@@ -83,11 +68,11 @@ class Experiment:
                            seed=self.cfg.seed, participation=self.cfg.fl.participation,
                            stragglers=self.cfg.fl.stragglers)
         self.last_record = record
-        metrics: dict[str, Any] = {"round": record.round, **record.metrics()}
+        metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:
             t0 = time.perf_counter()
             metrics.update(evaluate_models(self.executor, self.algorithm, self.plan, self.state.params))
-            metrics["time/eval_s"] = time.perf_counter() - t0
+            metrics[S.TIME_EVAL_S] = time.perf_counter() - t0
         self.history.append(metrics)
         return metrics
 

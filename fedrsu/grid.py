@@ -24,6 +24,7 @@ hours later in a worker.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -67,9 +68,12 @@ class GridSpec:
     preset: Preset | None = None
     exclude: tuple[dict[str, Any], ...] = ()
     overrides: tuple[str, ...] = ()
+    expanded: tuple[Trial, ...] = field(default=(), repr=False, compare=False)  # set by load_grid
+
 
     def trials(self) -> list[Trial]:
-        return expand(self)
+        """The validated trials; :func:`load_grid` expands and validates them once."""
+        return list(self.expanded) if self.expanded else expand(self)
 
 
 def preset_path(name: str, grid_dir: str | Path) -> Path:
@@ -174,9 +178,10 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
     spec = GridSpec(name=name, experiment=str(data.get("experiment") or f"fedrsu-{name}"), base=base, axes=axes,
                     description=str(data.get("description") or ""), tags=tags, path=str(path), preset=spec_preset,
                     exclude=exclude, overrides=tuple(overrides))
-    if not expand(spec):  # validate every trial now
+    trials = expand(spec)  # validate every trial now, once
+    if not trials:
         raise ConfigError("exclude", f"{path}: every trial of the grid is excluded")
-    return spec
+    return dataclasses.replace(spec, expanded=tuple(trials))
 
 
 def trial_config(base: Mapping[str, Any], axes: Mapping[str, Any]) -> ExperimentConfig:
@@ -188,7 +193,7 @@ def trial_config(base: Mapping[str, Any], axes: Mapping[str, Any]) -> Experiment
 
 def check_names(cfg: ExperimentConfig) -> None:
     """Registry lookups a config implies: algorithm and its hyperparameters, backbone and preset."""
-    from fedrsu.algorithm import build_algorithm
+    from fedrsu.algorithms import build_algorithm
     from fedrsu.backbones import backbone_spec
 
     build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)

@@ -3,12 +3,13 @@
 Algorithms change its behaviour only through client hooks (extra loss terms, gradient
 corrections, post-step updates) and the phase settings (which parameters train, how long,
 how many optimizer steps per mini-batch). What is trained on is a ``LocalTask``: the
-self-supervised scene-flow objective (paper Eq. (1)-(3)) for RSU clients, or any other
-differentiable objective (e.g. the quadratic problems of :mod:`fedrsu.quadratic`).
+self-supervised scene-flow objective (paper Eq. (1)-(3), :mod:`fedrsu.rsu.task`) for RSU
+clients, or any other differentiable objective (e.g. the quadratic problems of
+:mod:`fedrsu.quadratic`). The loop knows no task: a task's ``loss`` returns the loss and
+its named parts, which travel up as ``ClientUpdate.loss_parts``.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, Protocol
 
@@ -16,11 +17,8 @@ import numpy as np
 import torch
 
 from fedrsu.algorithm import ClientContext, ClientHook
-from fedrsu.config import LossConfig, TrainConfig
-from fedrsu.data.batching import iterate_batches
-from fedrsu.data.pairs import ScenePair
-from fedrsu.losses import self_supervised_loss
-from fedrsu.optim import SGD, Adam, LocalOptimizer
+from fedrsu.config import TrainConfig
+from fedrsu.tuning.optim import SGD, Adam, LocalOptimizer
 
 
 class LocalTrainingError(RuntimeError):
@@ -44,29 +42,6 @@ class LocalTask(Protocol):
 
 
 @dataclass
-class SceneFlowTask:
-    """Self-supervised scene flow on a client's training pairs (paper Sec. III-B)."""
-
-    pairs: list[ScenePair]
-    n_points: int
-    loss_cfg: LossConfig
-
-    @property
-    def num_samples(self) -> int:
-        return len(self.pairs)
-
-    def batches_per_epoch(self, batch_size: int) -> int:
-        return math.ceil(len(self.pairs) / batch_size)
-
-    def epoch(self, batch_size: int, rng: np.random.Generator) -> Iterator[Any]:
-        return iterate_batches(self.pairs, batch_size, self.n_points, rng)
-
-    def loss(self, model: torch.nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
-        flows = model(batch.pc1, batch.pc2)
-        return self_supervised_loss(batch.pc1, batch.pc2, flows, self.loss_cfg, batch.static_prob)
-
-
-@dataclass
 class LocalResult:
     steps: int  # mini-batches processed (each with ``inner_steps`` optimizer steps)
     samples: int  # samples seen (with repetition over epochs)
@@ -75,7 +50,7 @@ class LocalResult:
 
 
 def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> LocalOptimizer:
-    """A fresh local optimizer per phase (``torch.optim``'s rules; see :mod:`fedrsu.optim` for why not it)."""
+    """A fresh local optimizer per phase (``torch.optim``'s rules; see :mod:`fedrsu.tuning.optim` for why not it)."""
     if cfg.optimizer == "adam":
         return Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     return SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)

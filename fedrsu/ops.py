@@ -3,7 +3,9 @@
 Indices come from open3d's KD-tree search (``open3d.core.nns``) on CPU tensors, or from
 a dense torch search on CUDA tensors, always without gradient. Distances and features
 are then gathered in torch, so gradients are exact: a min / top-k back-propagates only
-through the selected neighbour, exactly as through a dense distance matrix.
+through the selected neighbour, exactly as through a dense distance matrix. open3d is
+imported by the first CPU search (:func:`fedrsu.tuning.o3d.load_open3d`), not with this
+module, so importing the models and losses loads none of it.
 
 The semantics follow the CUDA ops of the reference code (PointNet++ as used by
 FlowNet3D, Liu et al. CVPR 2019, FlowStep3D, Kittenplon et al. CVPR 2021, and FedRSU):
@@ -26,9 +28,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from fedrsu.o3d import open3d
-
-o3c = open3d.core
+from fedrsu.tuning.o3d import load_open3d
 
 SAMPLING_METHODS = ("fps", "random")
 _DENSE_CHUNK = 1 << 24  # query x reference entries per chunk of the dense search
@@ -77,6 +77,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
         raise ValueError(f"knn: k={k} must be in 1..{N} (the number of reference points)")
     if query.is_cuda:
         return knn_dense(query, ref, k)
+    o3c = load_open3d().core
     out = np.empty((B, M, k), dtype=np.int64)
     for b in range(B):
         nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(_as_numpy(ref[b])))
@@ -136,6 +137,7 @@ def ball_query(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) ->
     B, M, _ = query.shape
     N = ref.shape[1]
     r2 = np.float32(radius) * np.float32(radius)
+    o3c = load_open3d().core
     out = np.empty((B, M, k), dtype=np.int64)
     for b in range(B):
         q, r = _as_numpy(query[b]), _as_numpy(ref[b])

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from fedrsu.algorithm import Algorithm
 from fedrsu.config import ExperimentConfig
-from fedrsu.data.catalog import VEHICLE_CLIENTS, client_info
+from fedrsu.catalog import VEHICLE_CLIENTS, client_info
 
 CENTRAL_ID = "central"
 

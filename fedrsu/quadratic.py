@@ -19,7 +19,7 @@ from torch import nn
 
 from fedrsu import params as P
 from fedrsu.algorithm import Algorithm
-from fedrsu.client import FLClient
+from fedrsu.fl_client import FLClient
 from fedrsu.config import TrainConfig
 from fedrsu.execution import InProcessExecutor
 from fedrsu.round import RoundRecord, ServerState, run_round

@@ -10,11 +10,13 @@ from typing import Any
 import numpy as np
 
 from fedrsu import params as P
+from fedrsu import tracking_schema as S
 from fedrsu.algorithm import Algorithm, ServerContext
-from fedrsu.execution import ClientExecutor, ClientFailure, ClientUpdate
+from fedrsu.execution import ClientExecutor
 from fedrsu.participation import clients_per_round, sample_clients
 from fedrsu.server_opt import ServerOptimizer
 from fedrsu.stragglers import StragglerConfig, plan_round
+from fedrsu.wire import ClientFailure, ClientUpdate
 
 
 class AllClientsFailed(RuntimeError):
@@ -41,8 +43,7 @@ class RoundRecord:
     arrived: list[str]
     dropped: dict[str, str]  # client -> reason (unavailable, late, over-selected, failed)
     loss: float
-    chamfer: float
-    smoothness: float
+    loss_parts: dict[str, float]  # mean of each named loss term over the arrived clients
     bytes_down: int
     bytes_up: int
     client_steps: dict[str, int]
@@ -55,19 +56,24 @@ class RoundRecord:
     client_bytes_up: dict[str, int] = field(default_factory=dict)  # per arrived client: its upload
 
     def metrics(self) -> dict[str, float]:
-        per_client = {f"comm/client/{c}/bytes_{way}": float(n) for way, d in
+        per_client = {S.comm_client_bytes(c, way): float(n) for way, d in
                       (("down", self.client_bytes_down), ("up", self.client_bytes_up)) for c, n in d.items()}
         return {**per_client,
-            "train/loss": self.loss, "train/chamfer": self.chamfer, "train/smoothness": self.smoothness,
-            "participation/sampled": len(self.sampled), "participation/arrived": len(self.arrived),
-            "participation/dropped": len(self.dropped), "participation/partial": len(self.partial),
-            "comm/bytes_down": self.bytes_down, "comm/bytes_up": self.bytes_up, "time/round_s": self.duration_s,
-            "time/sim_round_s": self.sim_duration_s, "time/sim_clock_s": self.sim_clock_s,
+            S.TRAIN_LOSS: self.loss, **{S.train_part(k): v for k, v in self.loss_parts.items()},
+            S.PARTICIPATION_SAMPLED: len(self.sampled), S.PARTICIPATION_ARRIVED: len(self.arrived),
+            S.PARTICIPATION_DROPPED: len(self.dropped), S.PARTICIPATION_PARTIAL: len(self.partial),
+            S.COMM_BYTES_DOWN: self.bytes_down, S.COMM_BYTES_UP: self.bytes_up, S.TIME_ROUND_S: self.duration_s,
+            S.TIME_SIM_ROUND_S: self.sim_duration_s, S.TIME_SIM_CLOCK_S: self.sim_clock_s,
         }
 
 
 def _mean(values: list[float]) -> float:
     return float(np.mean(values)) if values else float("nan")
+
+
+def _mean_parts(updates: list[ClientUpdate]) -> dict[str, float]:
+    names = sorted({k for u in updates for k in u.loss_parts})
+    return {k: _mean([u.loss_parts[k] for u in updates if k in u.loss_parts]) for k in names}
 
 
 def run_round(
@@ -115,8 +121,7 @@ def run_round(
     arrived = [u.client_id for u in updates]
     return RoundRecord(
         round=r, sampled=list(sampled), arrived=arrived, dropped=dropped,
-        loss=_mean([u.loss for u in updates]), chamfer=_mean([u.chamfer for u in updates]),
-        smoothness=_mean([u.smoothness for u in updates]), bytes_down=sum(down[c] for c in training),
+        loss=_mean([u.loss for u in updates]), loss_parts=_mean_parts(updates), bytes_down=sum(down[c] for c in training),
         bytes_up=sum(u.nbytes for u in updates), client_steps={u.client_id: u.steps for u in updates},
         duration_s=time.perf_counter() - t0, partial=plan.partial,
         arrival_s={c: t for c, t in plan.arrival_s.items() if c in arrived},

@@ -30,8 +30,8 @@ from typing import Literal, Mapping
 import numpy as np
 
 from fedrsu.configtools import ConfigError
-from fedrsu.data.catalog import check_client_ids
-from fedrsu.data.synthetic import stable_seed
+from fedrsu.catalog import check_client_ids
+from fedrsu.seeding import stable_seed
 
 
 @dataclass(frozen=True)

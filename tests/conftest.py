@@ -2,12 +2,18 @@
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 from typing import Any
 
 import pytest
 
 from fedrsu.config import ExperimentConfig, config_from_dict
 from fedrsu.configtools import deep_merge
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # test support shared with the benches: ``bench.tools`` (e.g. actor_reuse)
+    sys.path.append(str(REPO))
 
 TINY_CLIENTS = ["dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "ips300/PC1"]
 TINY_UNSEEN = ["campus/rsu1"]

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.algorithm import algorithm_entry, algorithm_names, build_algorithm
-from fedrsu.client import build_model, initial_params
+from fedrsu.algorithms import algorithm_entry, algorithm_names, build_algorithm
+from fedrsu.model import build_model, initial_params
 from fedrsu.config import ConfigError, config_from_dict
-from fedrsu.experiment import Experiment
+from fedrsu.in_process import in_process_experiment
 
 TIMING = ("time/",)
 
@@ -31,14 +31,14 @@ def comparable(metrics: dict) -> dict:
 @pytest.mark.parametrize("name", algorithm_names())
 def test_two_rounds_finite_and_checkpoint_round_trips(name):
     cfg = tiny(name)
-    exp = Experiment(cfg)
+    exp = in_process_experiment(cfg)
     exp.step()
     ckpt = exp.checkpoint()
     last = exp.step()
     numbers = {k: v for k, v in last.items() if isinstance(v, float)}
     assert numbers and all(math.isfinite(v) for v in numbers.values()), {k: v for k, v in numbers.items() if not math.isfinite(v)}
     assert "seen/epe3d" in last and "unseen/epe3d" in last and "pfl/epe3d_mean" in last
-    resumed = Experiment(cfg)
+    resumed = in_process_experiment(cfg)
     resumed.restore(ckpt)
     again = resumed.step()
     assert comparable(again) == comparable(last)
@@ -48,7 +48,7 @@ def test_two_rounds_finite_and_checkpoint_round_trips(name):
 
 
 def final_params(name, hparams=None):
-    exp = Experiment(tiny(name, hparams))
+    exp = in_process_experiment(tiny(name, hparams))
     exp.run()
     return exp
 
@@ -76,10 +76,10 @@ def test_ditto_with_lambda_zero_personal_models_are_local_models():
 
 def test_fedadam_server_step_is_torch_adam_on_the_pseudo_gradient():
     cfg = tiny("fedavg", rounds=1)
-    exp0 = Experiment(cfg)  # round 0 of FedAvg: the same client work as FedAdam's round 0
+    exp0 = in_process_experiment(cfg)  # round 0 of FedAvg: the same client work as FedAdam's round 0
     exp0.step()
     w0, mean = initial_params(cfg), exp0.state.params
-    adam = Experiment(tiny("fedadam", rounds=1))
+    adam = in_process_experiment(tiny("fedadam", rounds=1))
     adam.step()
     hp = {h.name: h.default for h in algorithm_entry("fedadam").hparams}
     trainable = {n for n, _ in build_model(cfg).named_parameters()}

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.algorithm import build_algorithm
+from fedrsu.algorithms import build_algorithm
 from fedrsu.algorithms.pfedgraph import graph_weights, project_to_simplex
 from fedrsu.config import TrainConfig
 from fedrsu.quadratic import QuadraticFederation, QuadraticTask, global_optimum

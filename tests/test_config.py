@@ -1,7 +1,7 @@
 """Config loading: unknown keys and bad values fail naming the key."""
 import pytest
 
-from fedrsu.algorithm import build_algorithm
+from fedrsu.algorithms import build_algorithm
 from fedrsu.backbones import build_backbone
 from fedrsu.config import ConfigError, ExperimentConfig, config_from_dict, load_config, parse_override
 

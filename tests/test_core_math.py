@@ -7,7 +7,7 @@ from fedrsu import params as P
 from fedrsu.algorithm import ServerOptSpec, sample_weighted_mean
 from fedrsu.backbones import build_backbone
 from fedrsu.config import LossConfig, TrainConfig
-from fedrsu.execution import ClientUpdate
+from fedrsu.wire import ClientUpdate
 from fedrsu.losses import self_supervised_loss
 from fedrsu.metrics import MetricSums, pair_metrics, point_metrics, union
 from fedrsu.server_opt import ServerOptimizer

@@ -2,15 +2,15 @@
 import numpy as np
 import pytest
 
-from fedrsu.data import lidar
-from fedrsu.data.camera import camera_for, render
-from fedrsu.data.geometry import apply, box_mesh, inverse, rot_y, se3
-from fedrsu.data.optical_flow import dis_flow, point_static_probability, static_probability
-from fedrsu.data.profiles import sensor_profile
-from fedrsu.data.scene import ActorMeshes, build_frame_scene
-from fedrsu.data.synthetic import BOX_MARGIN
-from fedrsu.data.traffic import Track
-from fedrsu.data.world import BUILDING, CAR, World
+from fedrsu.data.optical_flow import dis_flow, static_probability
+from fedrsu.data.sim import lidar
+from fedrsu.data.sim.camera import camera_for, point_static_probability, render
+from fedrsu.data.sim.geometry import apply, box_mesh, inverse, rot_y, se3
+from fedrsu.data.sim.profiles import sensor_profile
+from fedrsu.data.sim.scene import ActorMeshes, build_frame_scene
+from fedrsu.data.sim.synthetic import BOX_MARGIN
+from fedrsu.data.sim.traffic import Track
+from fedrsu.data.sim.world import BUILDING, CAR, World
 
 CLIENT = "dair_v2x/yizhuang02"
 

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedrsu.data import convert as convert_mod
 from fedrsu.data.__main__ import main
-from fedrsu.data.convert import REPORT_NAME, convert
-from fedrsu.data.rsusf_layout import dataset_of, discover
+from fedrsu.data.rsusf import convert as convert_mod
+from fedrsu.data.rsusf.convert import REPORT_NAME, convert
+from fedrsu.data.rsusf.layout import dataset_of, discover
 from fedrsu.data.shards import read_shard
 
 REAL_SAMPLE = Path("/work/shared/realdata/fedrsu_example/000000.npy")

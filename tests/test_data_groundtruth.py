@@ -2,13 +2,13 @@
 import numpy as np
 import pytest
 
-from fedrsu.data import lidar
-from fedrsu.data.geometry import Box, apply, box_mesh, inverse, points_in_boxes, rot_z, se3
-from fedrsu.data.profiles import HDL64, Mount
-from fedrsu.data.scene import ActorMeshes, build_frame_scene
-from fedrsu.data.synthetic import BOX_MARGIN, LabelledBox, box_flow
-from fedrsu.data.traffic import Track
-from fedrsu.data.world import BUILDING, CAR, World
+from fedrsu.data.sim import lidar
+from fedrsu.data.sim.geometry import Box, apply, box_mesh, inverse, points_in_boxes, rot_z, se3
+from fedrsu.data.sim.profiles import HDL64, Mount
+from fedrsu.data.sim.scene import ActorMeshes, build_frame_scene
+from fedrsu.data.sim.synthetic import BOX_MARGIN, LabelledBox, box_flow
+from fedrsu.data.sim.traffic import Track
+from fedrsu.data.sim.world import BUILDING, CAR, World
 
 
 def _world() -> World:

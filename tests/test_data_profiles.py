@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from fedrsu.data.catalog import ALL_CLIENT_IDS, CLIENTS, client_info
-from fedrsu.data.geometry import apply, inverse
-from fedrsu.data.lidar import GROUND_THRESHOLD, stored_from_sensor
-from fedrsu.data.profiles import sensor_profile
-from fedrsu.data.synthetic import synthesize_pairs
+from fedrsu.catalog import ALL_CLIENT_IDS, CLIENTS, client_info
+from fedrsu.data.sim.geometry import apply, inverse
+from fedrsu.data.sim.lidar import GROUND_THRESHOLD, stored_from_sensor
+from fedrsu.data.sim.profiles import sensor_profile
+from fedrsu.data.sim.synthetic import synthesize_pairs
 
 TABLE1 = {  # (device keyword, channels, horizontal FOV, vertical FOV, range m, accuracy cm, height ~m, angle deg)
     "dair_v2x": ("Jaguar", 300, 100, 40, 280, 3, 6.0, 30),

@@ -7,7 +7,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from fedrsu.data.safe_npy import UnsafeFileError, load_sample_dict
+from fedrsu.data.rsusf.safe_npy import UnsafeFileError, load_sample_dict
 
 
 class _Call:

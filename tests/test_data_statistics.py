@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from fedrsu.data.__main__ import main
-from fedrsu.data.generate import jobs_for, run_job
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.shards import write_shard
-from fedrsu.data.statistics import DYNAMIC_THRESHOLD, client_stats, sample_stats, write_statistics
+from fedrsu.data.sim.generate import jobs_for, run_job
+from fedrsu.data.training.statistics import DYNAMIC_THRESHOLD, client_stats, sample_stats, write_statistics
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
+from fedrsu.catalog import ALL_CLIENT_IDS, client_info
 from fedrsu.config import DataConfig
-from fedrsu.data import sources
-from fedrsu.data.catalog import ALL_CLIENT_IDS, client_info
-from fedrsu.data.generate import GENERATOR_VERSION, generate_many, jobs_for, run_job
 from fedrsu.data.shards import read_shard
-from fedrsu.data.synthetic import CLASS_NAMES, SIZES, splits_for, synthesize_pairs
+from fedrsu.data.sim.generate import GENERATOR_VERSION, generate_many, jobs_for, run_job
+from fedrsu.data.sim.synthetic import CLASS_NAMES, SIZES, splits_for, synthesize_pairs
+from fedrsu.data.training import sources
 
 
 def test_sizes_and_splits():

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from fedrsu.data import lidar, visibility
-from fedrsu.data.camera import render, shade
-from fedrsu.data.scene import ActorMeshes, build_frame_scene
-from fedrsu.data.synthetic import SIZES, _Sequence
+from fedrsu.data.sim import lidar, visibility
+from fedrsu.data.sim.camera import render, shade
+from fedrsu.data.sim.scene import ActorMeshes, build_frame_scene
+from fedrsu.data.sim.synthetic import SIZES, _Sequence
 
 
 @pytest.mark.parametrize("client_id", ["dair_v2x/yizhuang08", "lumpi/client1", "campus/rsu2"])

@@ -5,7 +5,7 @@ import pytest
 
 from fedrsu.config import config_from_dict
 from fedrsu.evaluate import client_metrics, improved_ratio
-from fedrsu.experiment import Experiment
+from fedrsu.in_process import in_process_experiment
 
 SEEN = ["dair_v2x/yizhuang02", "ips300/PC1"]
 
@@ -16,7 +16,7 @@ def last_metrics(algorithm, unseen=("campus/rsu1",), hparams=None):
         "train": {"max_local_steps": 1, "batch_size": 2}, "eval": {"max_pairs": 1, "batch_size": 1},
         "fl": {"algorithm": algorithm, "rounds": 1, "hparams": hparams or {}},
     })
-    return Experiment(cfg).run()[-1]
+    return in_process_experiment(cfg).run()[-1]
 
 
 def test_client_metrics_parses_ids_with_slashes():

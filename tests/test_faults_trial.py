@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from fedrsu.experiment import Experiment
+from fedrsu.in_process import in_process_experiment
 from fedrsu.grid import trial_config
 
 from conftest import tiny_config_dict
@@ -36,7 +36,7 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
     from actors.checkpoint_store import load_checkpoint
     from actors.launch import node_cpus, trial_resources
     from actors.tracking import prepare_experiment, start_parent_run
-    from actors.trial import SWEEP_KEY, fedrsu_trial
+    from actors.trial import SWEEP_KEY, TRIAL_KEY, PlannedTrial, fedrsu_trial
 
     base = tiny_config_dict(data={"clients": ["dair_v2x/yizhuang02", SLOW], "unseen_clients": [], "num_points": 64},
                             train={"max_local_steps": 2, "batch_size": 2}, eval={"max_pairs": 1, "batch_size": 1},
@@ -46,15 +46,14 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     exp_id = prepare_experiment(uri, "faults", artifact_root=tmp_path / "artifacts")
     parent = start_parent_run(uri, exp_id, "sweep-faults", tags={}, params={})
-    sweep = {"axes": [], "base": base, "grid": "faults", "tracking_uri": uri, "experiment_id": exp_id,
-             "parent_run_id": parent, "node_cpus": node_cpus()}
-    res = trial_resources(cfg)
+    sweep = {"grid": "faults", "tracking_uri": uri, "experiment_id": exp_id, "parent_run_id": parent}
+    res = trial_resources(cfg, node_cpus())
     killed: list[str] = []
     killer = threading.Thread(target=kill_server_after_first_checkpoint, args=(ray, tmp_path / "results", killed), daemon=True)
     killer.start()
     tuner = tune.Tuner(
         tune.with_resources(fedrsu_trial, tune.PlacementGroupFactory(res.bundles, strategy=res.strategy)),
-        param_space={SWEEP_KEY: sweep},
+        param_space={SWEEP_KEY: sweep, TRIAL_KEY: PlannedTrial(cfg, res)},
         run_config=tune.RunConfig(name="faults", storage_path=str(tmp_path / "results"), verbose=0,
                                   failure_config=tune.FailureConfig(max_failures=1)),
     )
@@ -73,7 +72,7 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
 
     final = load_checkpoint(result.checkpoint.path)
     assert final.meta["mlflow_run_id"] == run_id and final.state["round"] == 2
-    reference = Experiment(cfg)
+    reference = in_process_experiment(cfg)
     reference.run()
     for k, v in reference.state.params.items():
         assert np.allclose(final.state["params"][k], v, rtol=1e-5, atol=1e-7), k

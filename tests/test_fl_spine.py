@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from fedrsu.data.sources import load_client_data
-from fedrsu.experiment import Experiment
+from fedrsu.data.training.sources import load_client_data
+from fedrsu.in_process import in_process_experiment
 from fedrsu.participation import clients_per_round, sample_clients
 from fedrsu.plan import CENTRAL_ID
 
@@ -24,7 +24,7 @@ def test_every_algorithm_sees_the_same_clients_per_round():
     sampled = {}
     for algo in ("fedavg", "local"):
         cfg = tiny_config(fl={"algorithm": algo, "rounds": 3, "participation": 0.67, "eval_every": 3})
-        exp = Experiment(cfg)
+        exp = in_process_experiment(cfg)
         rounds = []
         while not exp.done:
             exp.step()
@@ -36,7 +36,7 @@ def test_every_algorithm_sees_the_same_clients_per_round():
 
 
 def test_fedavg_trains_and_reports_the_protocol_metrics():
-    exp = Experiment(tiny_config(fl={"algorithm": "fedavg", "rounds": 2}))
+    exp = in_process_experiment(tiny_config(fl={"algorithm": "fedavg", "rounds": 2}))
     hist = exp.run()
     last = hist[-1]
     for key in ("seen/epe3d", "seen/accs", "seen/accr", "unseen/epe3d", "pfl/epe3d_mean", "pfl/epe3d_std", "train/loss"):
@@ -47,7 +47,7 @@ def test_fedavg_trains_and_reports_the_protocol_metrics():
 
 
 def test_local_never_uploads_and_keeps_personal_models():
-    exp = Experiment(tiny_config(fl={"algorithm": "local", "rounds": 2}))
+    exp = in_process_experiment(tiny_config(fl={"algorithm": "local", "rounds": 2}))
     init = {k: v.copy() for k, v in exp.state.params.items()}
     hist = exp.run()
     assert hist[-1]["comm/bytes_up"] == 0
@@ -58,7 +58,7 @@ def test_local_never_uploads_and_keeps_personal_models():
 
 
 def test_central_pools_all_training_data_in_one_client():
-    exp = Experiment(tiny_config(fl={"algorithm": "central", "rounds": 1, "participation": 0.5}))
+    exp = in_process_experiment(tiny_config(fl={"algorithm": "central", "rounds": 1, "participation": 0.5}))
     assert exp.plan.population == (CENTRAL_ID,)
     pooled = exp.executor._clients[CENTRAL_ID]
     cfg = exp.cfg
@@ -70,11 +70,11 @@ def test_central_pools_all_training_data_in_one_client():
 
 def test_checkpoint_restore_reproduces_the_next_round():
     cfg = tiny_config(fl={"algorithm": "fedavg", "rounds": 2})
-    a = Experiment(cfg)
+    a = in_process_experiment(cfg)
     a.step()
     ckpt = a.checkpoint()
     second = a.step()
-    b = Experiment(cfg)
+    b = in_process_experiment(cfg)
     b.restore(ckpt)
     again = b.step()
     assert again["round"] == 1

@@ -5,7 +5,7 @@ import pytest
 import yaml
 
 from fedrsu.config import ConfigError
-from fedrsu.data.catalog import DAIR_CLIENTS, SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
+from fedrsu.catalog import DAIR_CLIENTS, SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
 from fedrsu.grid import available_presets, fingerprint, load_grid
 
 REPO = Path(__file__).resolve().parents[1]

@@ -5,7 +5,7 @@ import sys
 import pytest
 import torch
 
-from fedrsu.optim import SGD, Adam
+from fedrsu.tuning.optim import SGD, Adam
 
 
 def _problem(seed: int):

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from fedrsu.algorithm import build_algorithm
+from fedrsu.algorithms import build_algorithm
 from fedrsu.config import TrainConfig
 from fedrsu.participation import clients_per_round, sample_clients
 from fedrsu.quadratic import QuadraticFederation, QuadraticTask

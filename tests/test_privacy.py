@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.client import build_model
-from fedrsu.data.sources import load_client_data
-from fedrsu.execution import ClientFailure, ClientUpdate, EvalResult
+from fedrsu.model import build_model
+from fedrsu.data.training.sources import load_client_data
 from fedrsu.metrics import MetricSums
+from fedrsu.wire import ClientFailure, ClientUpdate, EvalResult
 
 from conftest import tiny_config
 

@@ -1,13 +1,13 @@
 """Every registered algorithm runs through the Ray executor (client actors) and gives, for one
 seed, the metrics of the in-process executor; the simulated straggler clock drops the same
-clients on both. One set of client actors serves every algorithm (actor reuse: each run
-reconfigures them), so the test pays the actors' start-up once."""
+clients on both. One set of client actors serves every algorithm (actor reuse, a test tool in
+``bench/tools/actor_reuse.py``: each run reconfigures them), so the test pays the actors' start-up once."""
 import math
 
 import pytest
 
-from fedrsu.algorithm import algorithm_names, build_algorithm
-from fedrsu.experiment import Experiment
+from fedrsu.algorithms import algorithm_names, build_algorithm
+from fedrsu.in_process import in_process_experiment
 from fedrsu.plan import plan_clients
 
 from conftest import tiny_config
@@ -29,12 +29,13 @@ def actors(ray_local):
     from ray.util.placement_group import remove_placement_group
 
     from actors.launch import create_placement, trial_resources
-    from actors.ray_executor import RayExecutor
+    from bench.tools.actor_reuse import ReusableActorsExecutor
 
     cfg = small("central")
     res = trial_resources(cfg)
     placement = create_placement(res)
-    executor = RayExecutor(plan_clients(cfg, build_algorithm("central")), cfg, res.client_cpus, res.torch_threads, placement)
+    executor = ReusableActorsExecutor(plan_clients(cfg, build_algorithm("central")), cfg, res.client_cpus,
+                                      res.torch_threads, placement)
     yield list(executor.actors.values())
     executor.close()
     remove_placement_group(placement.group)
@@ -54,11 +55,11 @@ def assert_same_metrics(local: list[dict], remote: list[dict]) -> None:
 
 @pytest.mark.parametrize("name", algorithm_names())
 def test_algorithm_on_ray_equals_in_process(actors, name):
-    from actors.launch import local_server
+    from bench.tools.actor_reuse import reusing_local_server
 
     cfg = small(name)
-    local = Experiment(cfg).run()
-    with local_server(cfg, actors=actors) as exp:
+    local = in_process_experiment(cfg).run()
+    with reusing_local_server(cfg, actors) as exp:
         remote = exp.run()
         assert len(exp.executor.info) == len(exp.plan.specs)  # one actor per client spec
     assert_same_metrics(local, remote)
@@ -66,12 +67,12 @@ def test_algorithm_on_ray_equals_in_process(actors, name):
 
 
 def test_simulated_stragglers_drop_the_same_clients_on_ray(actors):
-    from actors.launch import local_server
+    from bench.tools.actor_reuse import reusing_local_server
 
     stragglers = {"policy": "deadline", "deadline_s": 1.5, "assign": {"ips300/PC1": "rural"}}
     cfg = small("fedavg", stragglers=stragglers)
-    local = Experiment(cfg)
+    local = in_process_experiment(cfg)
     hist = local.run()
-    with local_server(cfg, actors=actors) as exp:
+    with reusing_local_server(cfg, actors) as exp:
         assert_same_metrics(hist, exp.run())
     assert all(h["participation/dropped"] == 1 for h in hist)  # the rural RSU (2 s per step) misses 1.5 s

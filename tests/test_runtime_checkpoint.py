@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from fedrsu.config import ConfigError
-from fedrsu.experiment import CheckpointError, Experiment
+from fedrsu.experiment import CheckpointError
+from fedrsu.in_process import in_process_experiment
 
 from conftest import tiny_config
 
@@ -23,16 +24,16 @@ def test_checkpoint_on_disk_resumes_exactly_and_restores_rng(tmp_path):
     from actors.checkpoint_store import load_checkpoint, save_checkpoint
 
     cfg = small()
-    full = Experiment(cfg)
+    full = in_process_experiment(cfg)
     full.run()
-    exp = Experiment(cfg)
+    exp = in_process_experiment(cfg)
     exp.step()
     state = exp.checkpoint()
     save_checkpoint(tmp_path, state, {"mlflow_run_id": "abc"})
     assert json.loads((tmp_path / "meta.json").read_text()) == {"mlflow_run_id": "abc", "round": 1}
     torch.manual_seed(123)  # the restore must bring the checkpoint's RNG state back
     stored = load_checkpoint(tmp_path)
-    resumed = Experiment(cfg)
+    resumed = in_process_experiment(cfg)
     resumed.restore(stored.state)
     assert torch.equal(torch.get_rng_state(), state["rng"]["torch"])
     assert stored.state["broadcast"] and all(st["state"] for st in stored.state["clients"].values())  # SCAFFOLD c, c_i
@@ -45,13 +46,13 @@ def test_checkpoint_on_disk_resumes_exactly_and_restores_rng(tmp_path):
 def test_a_checkpoint_of_another_config_is_refused_naming_the_keys(tmp_path):
     from actors.checkpoint_store import load_checkpoint, save_checkpoint
 
-    exp = Experiment(small())
+    exp = in_process_experiment(small())
     exp.step()
     state = exp.checkpoint()
     with pytest.raises(CheckpointError, match="differing keys: fl.algorithm, fl.hparams.mu"):
-        Experiment(small(algorithm="fedprox", hparams={"mu": 0.1})).restore(state)
-    Experiment(small(rounds=5)).restore(state)  # more rounds, other runtime settings: a resume
-    Experiment(tiny_config(**{**{"runtime": {"round_timeout_s": 9.0}}}).with_overrides(
+        in_process_experiment(small(algorithm="fedprox", hparams={"mu": 0.1})).restore(state)
+    in_process_experiment(small(rounds=5)).restore(state)  # more rounds, other runtime settings: a resume
+    in_process_experiment(tiny_config(**{**{"runtime": {"round_timeout_s": 9.0}}}).with_overrides(
         {"data.clients": CLIENTS, "data.unseen_clients": [], "data.num_points": 64, "train.max_local_steps": 1,
          "eval.max_pairs": 1, "eval.batch_size": 1, "fl.algorithm": "scaffold", "fl.rounds": 3})).restore(state)
     with pytest.raises(CheckpointError, match="state.pkl: missing"):
@@ -78,7 +79,7 @@ def test_resources_that_can_never_be_placed_are_errors_before_anything_starts():
 
 
 def test_round_record_logs_bytes_per_client():
-    exp = Experiment(small(algorithm="fedavg", rounds=1))
+    exp = in_process_experiment(small(algorithm="fedavg", rounds=1))
     m = exp.step()
     rec = exp.last_record
     assert set(rec.client_bytes_down) == set(rec.client_bytes_up) == set(CLIENTS)

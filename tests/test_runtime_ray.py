@@ -2,13 +2,13 @@
 import numpy as np
 import pytest
 
-from fedrsu.algorithm import Distribution
-from fedrsu.client import build_model, initial_params
+from fedrsu.wire import Distribution
+from fedrsu.model import build_model, initial_params
 from fedrsu.config import ConfigError
-from fedrsu.execution import ClientUpdate
-from fedrsu.experiment import Experiment
+from fedrsu.wire import ClientUpdate
+from fedrsu.in_process import in_process_experiment
 from fedrsu.plan import plan_clients
-from fedrsu.algorithm import build_algorithm
+from fedrsu.algorithms import build_algorithm
 
 from conftest import tiny_config
 
@@ -36,7 +36,7 @@ def _run_on_ray(cfg):
 
 def test_ray_run_equals_in_process_run_for_one_seed(ray_local):
     cfg = tiny_config(fl={"algorithm": "fedavg", "rounds": 2, "participation": 0.67})
-    local_hist = Experiment(cfg).run()
+    local_hist = in_process_experiment(cfg).run()
     ray_hist, info, puts, records = _run_on_ray(cfg)
     assert len(ray_hist) == len(local_hist) == 2
     for a, b in zip(local_hist, ray_hist):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from fedrsu.config import config_from_dict
-from fedrsu.data.batching import sample_pair, split_indices
 from fedrsu.data.pairs import ScenePair
+from fedrsu.data.training.batching import sample_pair, split_indices
 
 
 def pair(n1: int, tracked1: int, n2: int, tracked2: int) -> ScenePair:
@@ -54,7 +54,7 @@ def test_tracked_share_out_of_range_names_the_option(bad):
 
 
 def test_ray_consistent_sampling_keeps_the_same_rays_in_both_clouds():
-    from fedrsu.data.batching import ray_consistent_indices
+    from fedrsu.data.training.batching import ray_consistent_indices
 
     rng = np.random.default_rng(5)
     shared = rng.choice(100_000, 3000, replace=False)

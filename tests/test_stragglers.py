@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from fedrsu.algorithm import build_algorithm
+from fedrsu.algorithms import build_algorithm
 from fedrsu.config import ConfigError, TrainConfig, config_from_dict
 from fedrsu.quadratic import QuadraticFederation, QuadraticTask
 from fedrsu.stragglers import LatencyProfile, StragglerConfig, client_timing, plan_round

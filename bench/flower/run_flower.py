@@ -44,7 +44,7 @@ _SHAPES: dict[str, tuple] = {}
 def from_record(record: ArrayRecord) -> dict[str, np.ndarray]:
     """Back to named arrays in the model's shapes (Flower's Array turns 0-d buffers into shape (1,))."""
     if not _SHAPES:
-        from fedrsu.client import initial_params
+        from fedrsu.model import initial_params
 
         _SHAPES.update({k: v.shape for k, v in initial_params(workload_config()).items()})
     return {k: a.numpy().reshape(_SHAPES[k]) for k, a in record.items()}
@@ -54,9 +54,9 @@ def rsu_client(pid: int):
     if pid not in _CLIENTS:
         import torch
 
-        from fedrsu.algorithm import build_algorithm
-        from fedrsu.client import RSUClient
-        from fedrsu.memory import reuse_freed_memory
+        from fedrsu.algorithms import build_algorithm
+        from fedrsu.rsu.client import RSUClient
+        from fedrsu.tuning.memory import reuse_freed_memory
         from fedrsu.plan import plan_clients
 
         torch.set_num_threads(1)
@@ -118,7 +118,7 @@ STATE: dict = {}
 
 @server_app.main()
 def main_server(grid: Grid, context: Context) -> None:
-    from fedrsu.client import initial_params
+    from fedrsu.model import initial_params
 
     n = len(workload_config().data.clients)
     strategy = TimedFedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=n, min_available_nodes=n)

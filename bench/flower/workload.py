@@ -17,7 +17,7 @@ ROUNDS = 5
 
 def workload_config():
     from fedrsu.config import config_from_dict
-    from fedrsu.data.catalog import RSU_CLIENTS
+    from fedrsu.catalog import RSU_CLIENTS
 
     return config_from_dict({
         "data": {"clients": list(RSU_CLIENTS), "unseen_clients": [], "num_points": 512},

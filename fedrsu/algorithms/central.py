@@ -4,6 +4,7 @@ FL is meant to approach without moving raw points)."""
 from fedrsu.algorithm import Algorithm, register_algorithm
 
 
-@register_algorithm("central", paper="FedRSU (Wang et al.), central-learning baseline", kind="baseline")
+@register_algorithm("central", paper="FedRSU (Wang et al.), central-learning baseline", kind="baseline",
+                    display="Central Learning", order=10, summary="one client holding every training client's data")
 def central() -> Algorithm:
     return Algorithm(name="central", pooled_data=True)

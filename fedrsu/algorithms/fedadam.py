@@ -17,16 +17,22 @@ def _fedopt(name: str, rule: str, server_lr: float, beta1: float, beta2: float, 
     return Algorithm(name=name, server_opt=ServerOptSpec(rule, lr=server_lr, betas=(beta1, beta2), tau=tau))
 
 
-@register_algorithm("fedadam", paper="Reddi et al., ICLR 2021 (FedAdam)", kind="gfl", hparams=_hparams(0.05, 0.9, 0.99, 0.01))
+@register_algorithm("fedadam", paper="Reddi et al., ICLR 2021 (FedAdam)", kind="gfl",
+                    display="FedAdam", order=80, summary="server Adam on the pseudo-gradient",
+                    hparams=_hparams(0.05, 0.9, 0.99, 0.01))
 def fedadam(server_lr: float, beta1: float, beta2: float, tau: float) -> Algorithm:
     return _fedopt("fedadam", "adam", server_lr, beta1, beta2, tau)
 
 
-@register_algorithm("fedadagrad", paper="Reddi et al., ICLR 2021 (FedAdagrad)", kind="gfl", hparams=_hparams(0.1, 0.9, 0.99, 0.1))
+@register_algorithm("fedadagrad", paper="Reddi et al., ICLR 2021 (FedAdagrad)", kind="gfl",
+                    display="FedAdagrad", order=90, summary="server Adagrad (Algorithm 2)",
+                    hparams=_hparams(0.1, 0.9, 0.99, 0.1))
 def fedadagrad(server_lr: float, beta1: float, beta2: float, tau: float) -> Algorithm:
     return _fedopt("fedadagrad", "adagrad", server_lr, beta1, beta2, tau)
 
 
-@register_algorithm("fedyogi", paper="Reddi et al., ICLR 2021 (FedYogi)", kind="gfl", hparams=_hparams(0.05, 0.9, 0.99, 0.01))
+@register_algorithm("fedyogi", paper="Reddi et al., ICLR 2021 (FedYogi)", kind="gfl",
+                    display="FedYogi", order=100, summary="server Yogi (Algorithm 2)",
+                    hparams=_hparams(0.05, 0.9, 0.99, 0.01))
 def fedyogi(server_lr: float, beta1: float, beta2: float, tau: float) -> Algorithm:
     return _fedopt("fedyogi", "yogi", server_lr, beta1, beta2, tau)

@@ -4,6 +4,7 @@ sample-weighted mean of the uploaded weights (FedRSU paper Eq. (6))."""
 from fedrsu.algorithm import Algorithm, register_algorithm
 
 
-@register_algorithm("fedavg", paper="McMahan et al., AISTATS 2017", kind="gfl")
+@register_algorithm("fedavg", paper="McMahan et al., AISTATS 2017", kind="gfl",
+                    display="FedAvg", order=30, summary="sample-weighted mean (paper Eq. (6))")
 def fedavg() -> Algorithm:
     return Algorithm(name="fedavg")

@@ -7,7 +7,8 @@ The reference divides v by (1 + beta) after round 0; the paper does not (docs/AL
 from fedrsu.algorithm import Algorithm, HParam, ServerOptSpec, register_algorithm
 
 
-@register_algorithm("fedavgm", paper="Hsu et al., arXiv:1909.06335", kind="gfl", hparams=(
+@register_algorithm("fedavgm", paper="Hsu et al., arXiv:1909.06335", kind="gfl",
+                    display="FedAvgM", order=40, summary="server SGD with momentum on `w - avg`", hparams=(
     HParam("momentum", 0.9, "server momentum beta"),
     HParam("server_lr", 1.0, "server learning rate"),
 ))

@@ -58,7 +58,8 @@ class DynamicServerState(ServerHook):
             ctx.new_params[k] = (ctx.new_params[k] - h[k] / self.alpha).astype(ctx.old_params[k].dtype)
 
 
-@register_algorithm("feddyn", paper="Acar et al., ICLR 2021", kind="gfl", hparams=(
+@register_algorithm("feddyn", paper="Acar et al., ICLR 2021", kind="gfl",
+                    display="FedDyn", order=110, summary="linear + quadratic local term; server state h", hparams=(
     HParam("alpha", 0.01, "dynamic regularisation weight alpha"),
 ))
 def feddyn(alpha: float) -> Algorithm:

@@ -51,6 +51,7 @@ def normalized_average(updates, global_params: P.Params, trainable: frozenset[st
     return out
 
 
-@register_algorithm("fednova", paper="Wang et al., NeurIPS 2020", kind="gfl")
+@register_algorithm("fednova", paper="Wang et al., NeurIPS 2020", kind="gfl",
+                    display="FedNova", order=70, summary="normalised average over local steps")
 def fednova() -> Algorithm:
     return Algorithm(name="fednova", phases=(ClientPhase(hooks=(ReportSolverNorm(),)),), aggregate=normalized_average)

@@ -7,6 +7,7 @@ from fedrsu.algorithm import Algorithm, ClientPhase, register_algorithm
 from fedrsu.algorithms._common import PersonalHead
 
 
-@register_algorithm("fedper", paper="Arivazhagan et al., arXiv:1912.00818", kind="pfl")
+@register_algorithm("fedper", paper="Arivazhagan et al., arXiv:1912.00818", kind="pfl",
+                    display="FedPer", order=150, summary="the backbone's head stays on the client")
 def fedper() -> Algorithm:
     return Algorithm(name="fedper", phases=(ClientPhase(hooks=(PersonalHead(),)),))

@@ -13,6 +13,7 @@ def fedprox_phase(mu: float) -> ClientPhase:
     return ClientPhase(hooks=(ProximalTerm(mu),))
 
 
-@register_algorithm("fedprox", paper="Li et al., MLSys 2020", kind="gfl", hparams=(MU,))
+@register_algorithm("fedprox", paper="Li et al., MLSys 2020", kind="gfl",
+                    display="FedProx", order=50, summary="`+ mu/2 ||w - w_t||^2`", hparams=(MU,))
 def fedprox(mu: float) -> Algorithm:
     return Algorithm(name="fedprox", phases=(fedprox_phase(mu),))

@@ -8,7 +8,9 @@ from fedrsu.algorithm import Algorithm, ClientPhase, HParam, register_algorithm
 from fedrsu.algorithms._common import PersonalHead
 
 
-@register_algorithm("fedrep", paper="Collins et al., ICML 2021", kind="pfl", hparams=(
+@register_algorithm("fedrep", paper="Collins et al., ICML 2021", kind="pfl",
+                    display="FedRep", order=160, summary="head epochs (body frozen), then body epochs (head frozen)",
+                    hparams=(
     HParam("head_epochs", 1.0, "epochs training the personal head, body frozen"),
     HParam("body_epochs", 1.0, "epochs training the shared body, head frozen"),
 ))

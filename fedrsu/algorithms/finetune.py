@@ -12,11 +12,15 @@ def _finetune(ft_epochs: float) -> ClientPhase:
     return ClientPhase(epochs=ft_epochs)
 
 
-@register_algorithm("fedavg_ft", paper="McMahan et al., AISTATS 2017 + local fine-tuning", kind="pfl", hparams=(FT_EPOCHS,))
+@register_algorithm("fedavg_ft", paper="McMahan et al., AISTATS 2017 + local fine-tuning", kind="pfl",
+                    display="FedAvg+FT", order=120, summary="global model fine-tuned locally before pFL evaluation",
+                    hparams=(FT_EPOCHS,))
 def fedavg_ft(ft_epochs: float) -> Algorithm:
     return Algorithm(name="fedavg_ft", finetune=_finetune(ft_epochs))
 
 
-@register_algorithm("fedprox_ft", paper="Li et al., MLSys 2020 + local fine-tuning", kind="pfl", hparams=(MU, FT_EPOCHS))
+@register_algorithm("fedprox_ft", paper="Li et al., MLSys 2020 + local fine-tuning", kind="pfl",
+                    display="FedProx+FT", order=130, summary="FedProx's global model fine-tuned locally before pFL evaluation",
+                    hparams=(MU, FT_EPOCHS))
 def fedprox_ft(mu: float, ft_epochs: float) -> Algorithm:
     return Algorithm(name="fedprox_ft", phases=(fedprox_phase(mu),), finetune=_finetune(ft_epochs))

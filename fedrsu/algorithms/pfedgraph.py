@@ -19,8 +19,9 @@ import numpy as np
 import torch
 
 from fedrsu import params as P
-from fedrsu.algorithm import (Algorithm, ClientContext, ClientHook, ClientPhase, Distribution, HParam, ServerContext,
+from fedrsu.algorithm import (Algorithm, ClientContext, ClientHook, ClientPhase, HParam, ServerContext,
                               ServerHook, register_algorithm, trainable_params)
+from fedrsu.wire import Distribution
 
 KEY = "pfedgraph"
 
@@ -82,7 +83,9 @@ def personalised_distribution(global_params: P.Params, client_ids: list[str], se
     return Distribution(shared=global_params, per_client={c: models[c] for c in client_ids if c in models}, extras=dict(extras))
 
 
-@register_algorithm("pfedgraph", paper="Ye et al., ICML 2023", kind="pfl", hparams=(
+@register_algorithm("pfedgraph", paper="Ye et al., ICML 2023", kind="pfl",
+                    display="pFedGraph", order=180, summary="per-client aggregation weights from a similarity graph",
+                    hparams=(
     HParam("lam", 0.1, "graph regulariser lambda pulling each row towards the sample shares p"),
     HParam("alpha", 0.1, "weight of the local cosine regulariser to the personalised aggregate"),
 ))

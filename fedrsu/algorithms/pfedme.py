@@ -47,7 +47,8 @@ class MoreauEnvelope(ClientHook):
         ctx.upload = {**theta, **{k: v.numpy().copy() for k, v in ctx.scratch[LOCAL].items()}}
 
 
-@register_algorithm("pfedme", paper="Dinh et al., NeurIPS 2020", kind="pfl", hparams=(
+@register_algorithm("pfedme", paper="Dinh et al., NeurIPS 2020", kind="pfl",
+                    display="pFedMe", order=170, summary="Moreau-envelope personal model, K inner steps", hparams=(
     HParam("lam", 1.0, "Moreau-envelope weight lambda"),
     HParam("eta", 0.01, "step of the local model towards the personalised model"),
     HParam("beta", 0.5, "server mixing: w = (1 - beta) w + beta mean(w_i)"),

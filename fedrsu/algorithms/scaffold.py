@@ -60,7 +60,9 @@ class ServerControlVariate(ServerHook):
         ctx.broadcast[C] = P.add(c, total, len(dcs) / ctx.population)
 
 
-@register_algorithm("scaffold", paper="Karimireddy et al., ICML 2020", kind="gfl", hparams=(
+@register_algorithm("scaffold", paper="Karimireddy et al., ICML 2020", kind="gfl",
+                    display="SCAFFOLD", order=60, summary="gradient `+ c - c_i`; control variates (option II)",
+                    hparams=(
     HParam("server_lr", 1.0, "global step size eta_g on the averaged update"),
 ))
 def scaffold(server_lr: float) -> Algorithm:

@@ -5,15 +5,28 @@ convolution of the published networks is a :class:`Dense` layer (a ``Linear`` ov
 channel axis, then optional BatchNorm over every point / neighbour, then activation), so
 parameter counts and the function computed match the Conv1d/Conv2d originals.
 
-:class:`NeighbourhoodMLP` evaluates the first layer of a grouped MLP per *point* and
-gathers the result: for input ``[xyz_j - c_i, f_j, g_i]`` the first linear map equals
-``W_s [xyz_j, f_j] + (b + W_g g_i - W_x c_i)``. This is exact (the layer is linear and
-BatchNorm sees the same values) and costs N instead of M*k rows. :func:`use_published_first_layers`
-switches a model back to the published evaluation on the grouped input (same function, the
-published network's FLOPs), which is what throughput is measured against.
+:class:`NeighbourhoodMLP` has two paths computing the same function with the same parameters
+(the state dicts are interchangeable), chosen by its ``fused`` attribute:
+
+- textbook (``fused=False``, :meth:`NeighbourhoodMLP.textbook`): group ``[xyz_j - c_i, f_j, g_i]``,
+  then per neighbour Linear, ``nn.BatchNorm1d`` and the activation, then ``max`` over neighbours,
+  as the published networks do. It is the specification the fused path is tested against
+  (``tests/test_layers.py``) and what the published network's FLOPs are counted on;
+- fused (the default): two autograd kernels. The first layer is evaluated per *point* and
+  gathered (:class:`_GatherShift`): for input ``[xyz_j - c_i, f_j, g_i]`` the first linear map
+  equals ``W_s [xyz_j, f_j] + (b + W_g g_i - W_x c_i)``, exact and N instead of M*k rows; the
+  last layer's BatchNorm + ReLU + max-pool normalises only the pooled values
+  (:class:`_NormActMax`), with ATen's one-pass batch statistics (a FlowStep3D ``paper`` step at
+  4096 points 2.4 -> 1.95 s, ``docs/ARCHITECTURE.md``).
+
+The switch: the backbone option ``fused`` (``build_backbone(..., fused=False)``, or
+``model.options: {fused: false}`` in a config), :func:`use_fused_kernels` on a built model, or
+``FEDRSU_FUSED=0`` in a process's environment (the default of every layer built there). The
+fused kernels can go if the textbook path becomes as fast (compare both with ``bench/backbones.py``).
 """
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import torch
@@ -23,6 +36,12 @@ from torch import nn
 from fedrsu import ops
 
 LEAKY_SLOPE = 0.1  # PointPWC-Net's LeakyReLU rate
+FUSED_ENV = "FEDRSU_FUSED"  # "0" (or false/no/off): layers built in this process take the textbook path
+
+
+def fused_default() -> bool:
+    """Whether new :class:`NeighbourhoodMLP` layers use the fused kernels (``FEDRSU_FUSED``, default on)."""
+    return os.environ.get(FUSED_ENV, "1").strip().lower() not in ("0", "false", "no", "off")
 
 
 def _activate(x: torch.Tensor, act: str | None) -> torch.Tensor:
@@ -205,18 +224,16 @@ class NeighbourhoodMLP(nn.Module):
     """
 
     def __init__(self, nbr_ch: int, widths: Sequence[int], ctr_ch: int = 0, bias: bool = False, norm: bool = True,
-                 act: str | None = "relu", last_act: bool = True, pool: str | None = "max"):
+                 act: str | None = "relu", last_act: bool = True, pool: str | None = "max", fused: bool | None = None):
         super().__init__()
         self.nbr_ch, self.ctr_ch, self.pool = nbr_ch, ctr_ch, pool
-        self.per_point_first = True  # False: first layer on the grouped input, as the published Conv2d
+        self.fused = fused_default() if fused is None else bool(fused)  # False: :meth:`textbook`
         self.mlp = MLP(3 + nbr_ch + ctr_ch, widths, bias=bias, norm=norm, act=act, last_act=last_act)
         self.out_ch = self.mlp.out_ch
 
     def _first_linear(self, first: Dense, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor,
                       idx: torch.Tensor, centre_feat: torch.Tensor | None) -> torch.Tensor:
         """The first layer's linear map of every neighbourhood, evaluated per point and gathered."""
-        if not self.per_point_first:
-            return first.linear(self._grouped(xyz, feat, centres, idx, centre_feat))
         w = first.linear.weight
         w_x, w_c = w[:, :3], w[:, 3 + self.nbr_ch:]
         src = xyz if feat is None else torch.cat([xyz, feat], -1)
@@ -237,8 +254,28 @@ class NeighbourhoodMLP(nn.Module):
             return x
         return torch.cat([x, centre_feat.unsqueeze(2).expand(-1, -1, idx.shape[-1], -1)], -1)
 
+    def textbook(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor, idx: torch.Tensor,
+                 centre_feat: torch.Tensor | None = None) -> torch.Tensor:
+        """The layer as the published networks compute it: group, concatenate, then per neighbour
+        Linear, ``nn.BatchNorm1d`` (over every neighbour of the batch) and activation; max-pool."""
+        x = self._grouped(xyz, feat, centres, idx, centre_feat)
+        for layer in self.mlp:
+            y = layer.linear(x)
+            if layer.norm is not None:
+                y = layer.norm(y.reshape(-1, y.shape[-1])).view(y.shape)
+            if layer.act == "relu":
+                y = F.relu(y)
+            elif layer.act == "leaky":
+                y = F.leaky_relu(y, LEAKY_SLOPE)
+            elif layer.act is not None:
+                raise ValueError(f"unknown activation '{layer.act}'")
+            x = y
+        return x.max(2).values if self.pool == "max" else x
+
     def forward(self, xyz: torch.Tensor, feat: torch.Tensor | None, centres: torch.Tensor, idx: torch.Tensor,
                 centre_feat: torch.Tensor | None = None) -> torch.Tensor:
+        if not self.fused:
+            return self.textbook(xyz, feat, centres, idx, centre_feat)
         layers = list(self.mlp)
         if not layers:
             x = self._grouped(xyz, feat, centres, idx, centre_feat)
@@ -250,12 +287,13 @@ class NeighbourhoodMLP(nn.Module):
         return max_over_neighbours(x) if self.pool == "max" else x
 
 
-def use_published_first_layers(model: nn.Module, published: bool = True) -> nn.Module:
-    """Evaluate every :class:`NeighbourhoodMLP`'s first layer on the grouped input (``published``)
-    or per point and gathered (the default). The function is the same; only the work differs."""
+def use_fused_kernels(model: nn.Module, fused: bool = True) -> nn.Module:
+    """Switch every :class:`NeighbourhoodMLP` of ``model`` to the fused kernels or to the textbook
+    path (``fused=False``: the published network's computation and FLOPs). The function and the
+    parameters are the same; only the work differs."""
     for m in model.modules():
         if isinstance(m, NeighbourhoodMLP):
-            m.per_point_first = not published
+            m.fused = bool(fused)
     return model
 
 

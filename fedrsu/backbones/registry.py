@@ -6,6 +6,7 @@ from typing import Any, Callable
 
 from torch import nn
 
+from fedrsu.backbones.layers import use_fused_kernels
 from fedrsu.configtools import ConfigError
 
 
@@ -44,16 +45,25 @@ def backbone_spec(name: str) -> BackboneSpec:
     return _REGISTRY[name]
 
 
-def build_backbone(name: str, preset: str = "tiny", **options: Any) -> nn.Module:
-    """Instantiate backbone ``name`` with preset ``preset`` and keyword overrides."""
+def build_backbone(name: str, preset: str = "tiny", fused: bool | None = None, **options: Any) -> nn.Module:
+    """Instantiate backbone ``name`` with preset ``preset`` and keyword overrides.
+
+    ``fused`` (any backbone): the fused layer kernels (True) or the textbook computation (False)
+    of :mod:`fedrsu.backbones.layers`, same function and parameters; None: ``FEDRSU_FUSED``'s default.
+    """
     spec = backbone_spec(name)
     if preset not in spec.presets:
         raise ConfigError("model.preset", f"backbone '{name}' has no preset '{preset}'; presets: {', '.join(spec.presets)}")
+    if fused is not None and not isinstance(fused, bool):
+        raise ConfigError("model.options", f"backbone '{name}': fused must be true or false, got {fused!r}")
     kwargs = {**spec.presets[preset], **options}
     try:
-        return spec.builder(**kwargs)
+        model = spec.builder(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ConfigError("model.options", f"backbone '{name}' (preset '{preset}'): {exc}") from exc
+    if fused is not None:
+        use_fused_kernels(model, fused)
+    return model
 
 
 def count_parameters(model: nn.Module) -> int:

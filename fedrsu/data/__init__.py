@@ -1,5 +1,11 @@
-"""RSU-SF data: the 21-client catalogue, Parquet shards, the released-layout converter and the
-synthetic RSU-SF (Table 1 sensor profiles, ray-cast LiDAR, camera optical flow, box ground truth).
+"""RSU-SF data, split by job: ``sim/`` simulates a roadside sensor world (the synthetic RSU-SF:
+Table 1 sensor profiles, ray-cast LiDAR, rendered camera frames, box ground truth), ``rsusf/``
+converts the released RSU-SF tree into shards, and ``training/`` serves a client's pairs at
+training time (reading its shards or generating its synthetic shard on first use, sampling and
+batching points, dataset statistics). The three share ``pairs`` (``ScenePair``, the in-memory
+pair all of them speak), ``shards`` (the Parquet shard format both producers write and training
+reads), ``optical_flow`` (optical flow -> the paper's static probability) and ``progress``
+(console progress of the long synth and convert jobs).
 
 Entry point: ``python -m fedrsu.data {convert,synth,stats}``.
 """

@@ -12,9 +12,9 @@ import sys
 import time
 from pathlib import Path
 
-from fedrsu.data.catalog import ALL_CLIENT_IDS, client_info
+from fedrsu.catalog import ALL_CLIENT_IDS, client_info
 from fedrsu.data.optical_flow import DEFAULT_ALPHA
-from fedrsu.data.synthetic import SIZES
+from fedrsu.data.sim.synthetic import SIZES
 
 
 def _clients(text: str | None) -> list[str]:
@@ -27,7 +27,7 @@ def _clients(text: str | None) -> list[str]:
 
 
 def _print_stats(root: Path, out: Path) -> None:
-    from fedrsu.data.statistics import write_statistics
+    from fedrsu.data.training.statistics import write_statistics
 
     paths = write_statistics(root, out)
     print(paths["table"].read_text())
@@ -35,7 +35,7 @@ def _print_stats(root: Path, out: Path) -> None:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from fedrsu.data.convert import convert, format_report
+    from fedrsu.data.rsusf.convert import convert, format_report
 
     report = convert(args.src, args.dst, dataset=args.dataset, camera=args.camera, alpha=args.alpha,
                      progress=not args.quiet)
@@ -47,7 +47,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from fedrsu.data.generate import generate_many, jobs_for
+    from fedrsu.data.sim.generate import generate_many, jobs_for
     from fedrsu.data.progress import Progress
 
     out = Path(args.out) if args.out else _cache_root(args.profile, args.seed)
@@ -67,7 +67,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def _cache_root(size: str, seed: int) -> Path:
     from fedrsu.config import DataConfig
-    from fedrsu.data.sources import synthetic_root
+    from fedrsu.data.training.sources import synthetic_root
 
     return synthetic_root(DataConfig(synthetic_size=size, seed=seed))
 

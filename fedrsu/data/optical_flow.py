@@ -6,15 +6,16 @@ reads the optical flow f_opt from frame t-1 to t at that pixel and sets
 RAFT; here the flow is OpenCV's DIS (dense inverse search), which runs on the CPU in tens of
 milliseconds and needs no weights. ``alpha`` defaults to the reference implementation's 2.0
 per pixel of the full-resolution image; flow computed on a down-scaled image is rescaled to
-full-resolution pixels first. A point's probability is valid only when it projects inside the
-image, in front of the camera and is not occluded there (its depth agrees with the rendered
-depth).
+full-resolution pixels first.
+
+Shared preprocessing: the converter (:mod:`fedrsu.data.rsusf.sample`) turns the released
+per-point optical flow into ``s`` and the simulator computes the flow itself
+(:func:`fedrsu.data.sim.camera.point_static_probability` projects its points into the rendered
+frames), so this module knows no camera model.
 """
 from __future__ import annotations
 
 import numpy as np
-
-from fedrsu.data.camera import PinholeCamera
 
 DEFAULT_ALPHA = 2.0
 DIS_PRESETS = {"ultrafast": "DISOPTICAL_FLOW_PRESET_ULTRAFAST", "fast": "DISOPTICAL_FLOW_PRESET_FAST",
@@ -36,20 +37,3 @@ def static_probability(flow_px: np.ndarray, alpha: float = DEFAULT_ALPHA) -> np.
     """s = exp(-alpha * ||f_opt||) per row of (n, 2) pixel flows (paper Sec. III-B)."""
     return np.exp(-alpha * np.linalg.norm(flow_px, axis=-1)).astype(np.float32)
 
-
-def point_static_probability(camera: PinholeCamera, points: np.ndarray, flow: np.ndarray, depth: np.ndarray,
-                             full_width: int, alpha: float = DEFAULT_ALPHA) -> tuple[np.ndarray, np.ndarray]:
-    """(s, valid) for stored-frame ``points`` of frame 1, from ``flow``/``depth`` at ``camera``'s resolution.
-
-    ``full_width`` is the camera's native width: flow is rescaled to full-resolution pixels.
-    """
-    pix, z, inside = camera.pixels(points)
-    col, row = pix[:, 0], pix[:, 1]
-    valid = inside.copy()
-    seen = depth[row[inside], col[inside]]
-    valid[inside] = np.abs(seen - z[inside]) <= np.maximum(0.5, 0.05 * z[inside])
-    f = np.zeros((len(points), 2), np.float32)
-    f[valid] = flow[row[valid], col[valid]] * (full_width / camera.width)
-    s = static_probability(f, alpha)
-    s[~valid] = 1.0
-    return s, valid

@@ -16,10 +16,10 @@ class ScenePair:
     (the reference's ``mask{1,2}_tracks_flow`` as boolean masks). ``static_prob`` is the
     paper's per-point static probability s = exp(-alpha |f_opt|) from camera optical flow,
     meaningful where ``static_valid`` is true. ``labels1`` is an optional per-point class id
-    of pc1 (see :data:`fedrsu.data.synthetic.CLASS_NAMES`). ``ray1``/``ray2`` optionally give
+    of pc1 (see :data:`fedrsu.data.sim.synthetic.CLASS_NAMES`). ``ray1``/``ray2`` optionally give
     each point's beam index, numbered alike in both frames (a fixed sensor's consecutive sweeps
     fire the same rays): sampling then keeps the same rays in both clouds
-    (:func:`fedrsu.data.batching.sample_pair`).
+    (:func:`fedrsu.data.training.batching.sample_pair`).
     """
 
     pair_id: str

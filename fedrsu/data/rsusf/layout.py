@@ -3,7 +3,7 @@
 The release holds one directory per base dataset (``Dair-V2X``, ``LUMPI``, ``IPS300+``,
 ``Campus``; the vehicle clients in their own directory) with ``<client>/<split>/*.npy`` under
 each (reference README and ``datasets/scene_flow.py``). Clients and their order are those of
-:mod:`fedrsu.data.catalog`. Splits: ``train``, ``val``, ``test``, and ``train_cam`` (training
+:mod:`fedrsu.catalog`. Splits: ``train``, ``val``, ``test``, and ``train_cam`` (training
 samples with camera data), which supersedes ``train`` unless cameras are ignored. ``val_cam`` /
 ``test_cam`` are not used (the reference never loads them correctly) and are reported.
 Everything that is not used is returned as a skip with its reason.
@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fedrsu.data.catalog import CLIENTS
+from fedrsu.catalog import CLIENTS
 
 DATASET_ALIASES = {
     "dairv2x": "dair_v2x", "dair": "dair_v2x",

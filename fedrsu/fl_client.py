@@ -1,9 +1,12 @@
-"""FL clients: the generic ``FLClient`` (phases, hooks, personal state) and ``RSUClient``.
+"""The generic FL client: a model, a local task, an algorithm's phases and personal state.
 
-``FLClient`` runs an algorithm's client phases through the one local loop on any
-``LocalTask``; ``RSUClient`` adds what an RSU holds: its shard(s) and its test split.
-A Ray actor (``actors.client_actor``) wraps exactly ``RSUClient``; the in-process executor
-uses it directly. Only weights and numbers leave a client (``ClientUpdate``, ``EvalResult``).
+``FLClient`` runs an algorithm's client phases (:class:`fedrsu.algorithm.ClientPhase`)
+through the one local loop (:func:`fedrsu.local.train_local`) on any ``LocalTask`` and
+keeps the state its hooks persist (Ditto's personal model, SCAFFOLD's c_i, FedPer's head).
+It knows nothing about scene flow: the RSU client (:mod:`fedrsu.rsu.client`) gives it a
+backbone and the self-supervised scene-flow task, the known-answer problems of
+:mod:`fedrsu.quadratic` a quadratic model and task. Only weights and numbers leave a
+client (:class:`fedrsu.wire.ClientUpdate`).
 """
 from __future__ import annotations
 
@@ -15,30 +18,14 @@ import numpy as np
 import torch
 
 from fedrsu import params as P
-from fedrsu.algorithm import Algorithm, ClientContext, ClientPhase, build_algorithm
-from fedrsu.backbones import build_backbone
-from fedrsu.config import ExperimentConfig, TrainConfig
-from fedrsu.data.batching import collate, sample_pair
-from fedrsu.data.pairs import ScenePair
-from fedrsu.data.sources import load_client_data
-from fedrsu.data.synthetic import stable_seed
-from fedrsu.execution import ClientUpdate, EvalResult
-from fedrsu.local import LocalTask, SceneFlowTask, planned_steps, train_local
-from fedrsu.metrics import MetricSums, pair_metrics
-from fedrsu.plan import ClientSpec
+from fedrsu.algorithm import Algorithm, ClientContext, ClientPhase
+from fedrsu.config import TrainConfig
+from fedrsu.local import LocalTask, planned_steps, train_local
+from fedrsu.seeding import stable_seed
+from fedrsu.wire import ClientUpdate
 
 
-def build_model(cfg: ExperimentConfig) -> torch.nn.Module:
-    return build_backbone(cfg.model.backbone, cfg.model.preset, **cfg.model.options)
-
-
-def initial_params(cfg: ExperimentConfig) -> P.Params:
-    """The global model's initial weights: a function of the experiment seed only."""
-    torch.manual_seed(stable_seed("init", cfg.seed) % (2**63))
-    return P.get_params(build_model(cfg))
-
-
-def _phase_rng(*parts: object) -> np.random.Generator:
+def phase_rng(*parts: object) -> np.random.Generator:
     """One stream per (run seed, client, round, phase): Ditto's personal phase draws the
     same batches as Local's only phase, so ditto(lambda=0)'s personal model is Local's."""
     seed = stable_seed(*parts)
@@ -117,7 +104,7 @@ class FLClient:
                 break
             for hook in phase.hooks:
                 hook.on_round_start(ctx)
-            rng = _phase_rng("fit", self.seed, self.client_id, round_idx, phase.model, phase.trainable)
+            rng = phase_rng("fit", self.seed, self.client_id, round_idx, phase.model, phase.trainable)
             res = train_local(module, self.task, ctx=ctx, hooks=phase.hooks, train_cfg=self.train_cfg, rng=rng,
                               epochs=self._epochs(phase), trainable=phase.trainable, inner_steps=phase.inner_steps,
                               max_steps=budget, should_stop=should_stop)
@@ -138,7 +125,7 @@ class FLClient:
         mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
         return ClientUpdate(
             client_id=self.client_id, params=upload, num_samples=self.num_train, steps=ctx.steps,
-            loss=mean(losses), chamfer=mean(parts.get("chamfer", [])), smoothness=mean(parts.get("smoothness", [])),
+            loss=mean(losses), loss_parts={k: mean(v) for k, v in parts.items()},
             extras=dict(ctx.extras), train_time_s=time.perf_counter() - t0,
         )
 
@@ -157,7 +144,7 @@ class FLClient:
             hook.personalize(ctx)
         ft = self.algorithm.finetune
         if ft is not None and self.num_train:
-            rng = _phase_rng("finetune", self.seed, self.client_id)
+            rng = phase_rng("finetune", self.seed, self.client_id)
             train_local(ctx.model, self.task, ctx=ctx, hooks=ft.hooks, train_cfg=self.train_cfg, rng=rng,
                         epochs=self._epochs(ft), trainable=ft.trainable, inner_steps=ft.inner_steps)
         return ctx.model
@@ -173,53 +160,3 @@ class FLClient:
         self.state = copy.deepcopy(dict(st["state"]))
         self.last_global = st.get("last_global")
         self._personal_module = None
-
-
-class RSUClient(FLClient):
-    """An RSU: its shard(s) as a scene-flow task, its test split, a backbone."""
-
-    def __init__(self, spec: ClientSpec, cfg: ExperimentConfig, algorithm: Algorithm | None = None):
-        if cfg.runtime.torch_threads:
-            torch.set_num_threads(cfg.runtime.torch_threads)
-        self.spec = spec
-        self.cfg = cfg
-        train_pairs: list[ScenePair] = []
-        for source in spec.train_sources:
-            data = load_client_data(cfg.data, source)
-            for pair in data.train:
-                if source not in spec.multimodal_sources:
-                    pair.static_prob = pair.static_valid = None
-                train_pairs.append(pair)
-        self.train_pairs = train_pairs
-        self.test_pairs: list[ScenePair] = load_client_data(cfg.data, spec.eval_source, need_train=False).test if spec.eval_source else []
-        if cfg.eval.max_pairs is not None:
-            self.test_pairs = self.test_pairs[: cfg.eval.max_pairs]
-        task = SceneFlowTask(train_pairs, cfg.data.num_points, cfg.loss) if train_pairs else None
-        super().__init__(spec.client_id, build_model(cfg), task, algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams),
-                         cfg.train, cfg.seed)
-
-    @torch.no_grad()
-    def evaluate(self, params: P.Params | None, personal: bool = False) -> EvalResult:
-        """Metrics of the global (or personalised) model on this client's test split.
-
-        Test points are sampled once per pair from a seed of (data seed, client, pair),
-        so every round, algorithm and backbone is scored on the same points.
-        """
-        sums = MetricSums()
-        if not self.test_pairs:
-            return EvalResult(self.client_id, sums)
-        with torch.enable_grad():  # fine-tuning (FedAvg+FT) trains before evaluation
-            module = self.eval_module(params, personal)
-        module.eval()
-        n = self.cfg.data.num_points
-        bs = self.cfg.eval.batch_size
-        for start in range(0, len(self.test_pairs), bs):
-            samples = []
-            for i in range(start, min(start + bs, len(self.test_pairs))):
-                rng = np.random.default_rng(stable_seed("eval", self.cfg.data.seed, self.spec.eval_source, i))
-                samples.append(sample_pair(self.test_pairs[i], n, rng, self.cfg.eval.tracked_share))
-            batch = collate(samples)
-            pred = module(batch.pc1, batch.pc2)[-1].numpy()
-            for b in range(batch.size):
-                sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
-        return EvalResult(self.client_id, sums)

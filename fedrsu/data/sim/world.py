@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fedrsu.data.geometry import Box, Mesh, box_mesh, merge_meshes, prism_mesh, rot_z, se3, transform_mesh
-from fedrsu.data.seeding import rng_for
+from fedrsu.data.sim.geometry import Box, Mesh, box_mesh, merge_meshes, prism_mesh, rot_z, se3, transform_mesh
+from fedrsu.seeding import rng_for
 
 LANE_WIDTH = 3.5
 SIDEWALK = 3.0
@@ -29,7 +29,7 @@ EXTENT = 150.0  # half length of every road (m)
 # material ids of static triangles (camera albedo and texture scale, see camera.py)
 GROUND, BUILDING, POLE, VEGETATION, VEHICLE = 0, 1, 2, 3, 4
 
-# class ids shared with labels (fedrsu.data.synthetic.CLASS_NAMES)
+# class ids shared with labels (fedrsu.data.sim.synthetic.CLASS_NAMES)
 CAR, CYCLIST, PEDESTRIAN = 1, 2, 3
 
 

@@ -4,9 +4,9 @@ Per client: its scenario's static world (``world.py``) and sensor pole, traffic 
 boxes over 10 Hz frames (``traffic.py``), LiDAR sweeps by ray casting with the client's
 Table 1 profile (``lidar.py``), and on image clients two rendered camera frames per pair with
 DIS optical flow turned into the paper's static probability (``camera.py``,
-``optical_flow.py``). Pairs are consecutive frames of short sequences (one traffic draw per
-sequence, ``PAIRS_PER_SEQUENCE`` pairs each), so like RSU-SF a frame is pc2 of one pair and pc1
-of the next.
+:mod:`fedrsu.data.optical_flow`). Pairs are consecutive frames of short sequences (one traffic
+draw per sequence, ``PAIRS_PER_SEQUENCE`` pairs each), so like RSU-SF a frame is pc2 of one
+pair and pc1 of the next.
 
 Ground truth follows RSU-SF's label generation (paper Sec. IV-A; reference
 ``data_prepare/data_utils.py``): every pc1 point inside a tracked box enlarged by 20 % moves
@@ -24,17 +24,17 @@ from typing import Any, Callable
 
 import numpy as np
 
-from fedrsu.data import lidar, visibility
-from fedrsu.data.camera import PinholeCamera, camera_for, render, shade
-from fedrsu.data.catalog import client_info
-from fedrsu.data.geometry import Box, apply, inverse, points_in_boxes
-from fedrsu.data.optical_flow import DEFAULT_ALPHA, dis_flow, point_static_probability
+from fedrsu.catalog import client_info
+from fedrsu.data.optical_flow import DEFAULT_ALPHA, dis_flow
 from fedrsu.data.pairs import ScenePair
-from fedrsu.data.profiles import SensorProfile, sensor_profile
-from fedrsu.data.scene import ActorMeshes, FrameScene, build_frame_scene
-from fedrsu.data.seeding import rng_for, stable_seed
-from fedrsu.data.traffic import DT, Region, Track, ego_footprint, ego_trajectory, simulate_traffic
-from fedrsu.data.world import CAR, World, build_world, site_index, world_key
+from fedrsu.data.sim import lidar, visibility
+from fedrsu.data.sim.camera import PinholeCamera, camera_for, point_static_probability, render, shade
+from fedrsu.data.sim.geometry import Box, apply, inverse, points_in_boxes
+from fedrsu.data.sim.profiles import SensorProfile, sensor_profile
+from fedrsu.data.sim.scene import ActorMeshes, FrameScene, build_frame_scene
+from fedrsu.data.sim.traffic import DT, Region, Track, ego_footprint, ego_trajectory, simulate_traffic
+from fedrsu.data.sim.world import CAR, World, build_world, site_index, world_key
+from fedrsu.seeding import rng_for, stable_seed
 
 __all__ = ["CLASS_NAMES", "DT", "SIZES", "SizePreset", "box_flow", "splits_for", "stable_seed", "synthesize_pairs"]
 

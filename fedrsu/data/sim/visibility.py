@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from fedrsu.data.camera import PinholeCamera
-from fedrsu.data.geometry import apply, inverse
-from fedrsu.data.profiles import LidarSpec
-from fedrsu.data.traffic import Track
+from fedrsu.data.sim.camera import PinholeCamera
+from fedrsu.data.sim.geometry import apply, inverse
+from fedrsu.data.sim.profiles import LidarSpec
+from fedrsu.data.sim.traffic import Track
 
 
 _UNIT_CORNERS = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])

@@ -23,7 +23,7 @@ import numpy as np
 
 from fedrsu.data.optical_flow import DEFAULT_ALPHA, static_probability
 from fedrsu.data.pairs import ScenePair
-from fedrsu.data.safe_npy import load_sample_dict
+from fedrsu.data.rsusf.safe_npy import load_sample_dict
 
 CAMERA_KEYS = ("lidar_to_next_cam", "cam_mask", "cam_coords")
 INTRINSICS_KEYS = ("next_cam_intrinstic", "next_cam_intrinsic")

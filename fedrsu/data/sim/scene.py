@@ -11,11 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from fedrsu.o3d import open3d as o3d
+from fedrsu.tuning.o3d import open3d as o3d
 
-from fedrsu.data.geometry import rot_z
-from fedrsu.data.traffic import Track
-from fedrsu.data.world import ACTOR_MESHES, GROUND, VEHICLE, World
+from fedrsu.data.sim.geometry import rot_z
+from fedrsu.data.sim.traffic import Track
+from fedrsu.data.sim.world import ACTOR_MESHES, GROUND, VEHICLE, World
 
 _INVALID = np.uint32(0xFFFFFFFF)
 

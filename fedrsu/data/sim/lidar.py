@@ -19,9 +19,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from fedrsu.data.geometry import rot_y, rot_z, rotate, se3
-from fedrsu.data.profiles import LidarSpec, Mount
-from fedrsu.data.scene import FrameScene
+from fedrsu.data.sim.geometry import rot_y, rot_z, rotate, se3
+from fedrsu.data.sim.profiles import LidarSpec, Mount
+from fedrsu.data.sim.scene import FrameScene
 
 GROUND_THRESHOLD = 0.3  # m above the ground plane; lower returns count as ground and are removed
 
@@ -58,7 +58,7 @@ def object_distances(scene: FrameScene, rays: np.ndarray, threads: int = 1, base
     """(n,) distance to each ray's first non-ground hit, inf where the ground or nothing comes first.
 
     With ``base`` (the same rays' distances in the static world alone) only the ``candidates``
-    (every ray that can reach an actor, :mod:`fedrsu.data.visibility`) are cast again.
+    (every ray that can reach an actor, :mod:`fedrsu.data.sim.visibility`) are cast again.
     """
     if base is None:
         idx, t, _ = scene.cast_objects(rays, threads)

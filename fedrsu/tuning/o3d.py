@@ -9,8 +9,10 @@ proxy before open3d is imported; its three functions load the real module on fir
 
 It also makes open3d's thread pool honour ``OMP_NUM_THREADS`` (see :func:`_import_open3d`).
 
-Import open3d through here (``from fedrsu.o3d import open3d``); if open3d was already imported
-elsewhere, this changes nothing.
+Nothing is imported until it is asked for: :func:`load_open3d` imports open3d on its first call
+and returns the module (the math in :mod:`fedrsu.ops` calls it inside the CPU neighbour searches,
+so importing the models and losses loads no open3d); ``from fedrsu.tuning.o3d import open3d``
+imports it at once. If open3d was already imported elsewhere, this changes nothing.
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ def _forwarder(name: str):
         return getattr(_load_viewer(), name)(*args, **kwargs)
 
     call.__name__ = name
-    call.__doc__ = f"open3d.visualization.{name}, loaded on first use (see fedrsu.o3d)."
+    call.__doc__ = f"open3d.visualization.{name}, loaded on first use (see fedrsu.tuning.o3d)."
     return call
 
 
@@ -60,7 +62,7 @@ def _other_attribute(attr: str):
 def _install_proxy() -> None:
     if "open3d" in sys.modules or VIEWER in sys.modules:
         return
-    proxy = types.ModuleType(VIEWER, "Proxy of open3d's Plotly viewer; loads it on first use (fedrsu.o3d).")
+    proxy = types.ModuleType(VIEWER, "Proxy of open3d's Plotly viewer; loads it on first use (fedrsu.tuning.o3d).")
     proxy.__fedrsu_proxy__ = True
     for name in VIEWER_FUNCTIONS:
         setattr(proxy, name, _forwarder(name))
@@ -104,6 +106,22 @@ def _import_open3d() -> types.ModuleType:
 
 
 _install_proxy()
-open3d = _import_open3d()
+_LOADED: list[types.ModuleType] = []
 
-__all__ = ["open3d"]
+
+def load_open3d() -> types.ModuleType:
+    """The open3d module, imported on the first call (viewer deferred, pool sized to the budget)."""
+    if not _LOADED:
+        _install_proxy()
+        _LOADED.append(_import_open3d())
+    return _LOADED[0]
+
+
+def __getattr__(name: str):
+    """``fedrsu.tuning.o3d.open3d`` (and ``from ... import open3d``): the module, loaded now."""
+    if name == "open3d":
+        return load_open3d()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["load_open3d", "open3d"]

@@ -1,7 +1,7 @@
 """Converting a released RSU-SF tree into fedrsu shards (``python -m fedrsu.data convert``).
 
 For each client and split (catalogue order) the sample files are parsed with the restricted
-unpickler and validated (:mod:`fedrsu.data.rsusf_sample`); valid pairs go to
+unpickler and validated (:mod:`fedrsu.data.rsusf.sample`); valid pairs go to
 ``<dst>/<dataset>/<client>/<split>.parquet``, every other file to the report with its reason.
 
 Resumable: files are converted in chunks of :data:`CHUNK` into ``<dst>/.staging/...``; a chunk
@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any
 
 from fedrsu.data.optical_flow import DEFAULT_ALPHA
+from fedrsu.data.rsusf.layout import SplitSource, discover
 from fedrsu.data.progress import Progress
-from fedrsu.data.rsusf_layout import SplitSource, discover
-from fedrsu.data.rsusf_sample import SampleError, parse_sample
-from fedrsu.data.safe_npy import UnsafeFileError
+from fedrsu.data.rsusf.safe_npy import UnsafeFileError
+from fedrsu.data.rsusf.sample import SampleError, parse_sample
 from fedrsu.data.shards import merge_shards, read_shard_schema, shard_path, write_shard
 
 CHUNK = 64

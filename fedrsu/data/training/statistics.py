@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fedrsu.data.catalog import CLIENTS
+from fedrsu.catalog import CLIENTS
 from fedrsu.data.shards import SPLITS, read_shard, shard_path
 
 DYNAMIC_THRESHOLD = 0.05  # m per frame (0.5 m/s at 10 Hz): a point moving more counts as dynamic

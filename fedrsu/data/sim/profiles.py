@@ -17,8 +17,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fedrsu.data.catalog import CLIENTS, client_info
-from fedrsu.data.seeding import rng_for
+from fedrsu.catalog import CLIENTS, client_info
+from fedrsu.seeding import rng_for
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,8 @@ centres sit at integer coordinates (OpenCV convention), so a point projects to p
 Frames are rendered by casting one ray per pixel into the same mesh the LiDAR sees. Every
 surface carries a tileable multi-octave noise texture in its own object frame, so texture moves
 rigidly with its actor and stays fixed on static structure, which is what optical flow needs.
+``point_static_probability`` reads the optical flow of two rendered frames at each LiDAR point
+and turns it into the paper's static probability (Sec. III-B, :mod:`fedrsu.data.optical_flow`).
 """
 from __future__ import annotations
 
@@ -17,11 +19,12 @@ from functools import lru_cache
 
 import numpy as np
 
-from fedrsu.data.geometry import apply, inverse, rotate, se3
-from fedrsu.data.lidar import stored_from_sensor
-from fedrsu.data.profiles import SensorProfile
-from fedrsu.data.scene import FrameScene
-from fedrsu.data.world import BUILDING, GROUND, POLE, VEGETATION, VEHICLE
+from fedrsu.data.optical_flow import DEFAULT_ALPHA, static_probability
+from fedrsu.data.sim.geometry import apply, inverse, rotate, se3
+from fedrsu.data.sim.lidar import stored_from_sensor
+from fedrsu.data.sim.profiles import SensorProfile
+from fedrsu.data.sim.scene import FrameScene
+from fedrsu.data.sim.world import BUILDING, GROUND, POLE, VEGETATION, VEHICLE
 
 # OpenCV camera axes (x right, y down, z forward) expressed in the sensor frame (x forward, y left, z up)
 CAM_FROM_SENSOR_ROT = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -162,7 +165,7 @@ def render(scene: FrameScene, camera: PinholeCamera, rays: np.ndarray, rng: np.r
 
     ``rays`` are ``camera.rays(world_from_stored).reshape(-1, 6)`` (reusable for a fixed camera).
     With ``base`` (:func:`shade` of the static world alone) only ``pixels`` (every pixel an actor
-    can cover, :mod:`fedrsu.data.visibility`) are cast and shaded again. Sensor noise of
+    can cover, :mod:`fedrsu.data.sim.visibility`) are cast and shaded again. Sensor noise of
     ``noise`` grey levels is added.
     """
     if base is None:
@@ -174,3 +177,23 @@ def render(scene: FrameScene, camera: PinholeCamera, rays: np.ndarray, rng: np.r
     value += rng.normal(0.0, noise / 255.0, len(value)).astype(np.float32)
     image = np.clip(value * 255.0, 0, 255).astype(np.uint8).reshape(camera.height, camera.width)
     return image, depth.reshape(camera.height, camera.width)
+
+
+def point_static_probability(camera: PinholeCamera, points: np.ndarray, flow: np.ndarray, depth: np.ndarray,
+                             full_width: int, alpha: float = DEFAULT_ALPHA) -> tuple[np.ndarray, np.ndarray]:
+    """(s, valid) for stored-frame ``points`` of frame 1, from ``flow``/``depth`` at ``camera``'s resolution.
+
+    ``full_width`` is the camera's native width: flow is rescaled to full-resolution pixels. A
+    point's probability is valid only when it projects inside the image, in front of the camera
+    and is not occluded there (its depth agrees with the rendered depth); elsewhere s = 1.
+    """
+    pix, z, inside = camera.pixels(points)
+    col, row = pix[:, 0], pix[:, 1]
+    valid = inside.copy()
+    seen = depth[row[inside], col[inside]]
+    valid[inside] = np.abs(seen - z[inside]) <= np.maximum(0.5, 0.05 * z[inside])
+    f = np.zeros((len(points), 2), np.float32)
+    f[valid] = flow[row[valid], col[valid]] * (full_width / camera.width)
+    s = static_probability(f, alpha)
+    s[~valid] = 1.0
+    return s, valid

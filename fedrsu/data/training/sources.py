@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fedrsu.config import DataConfig
-from fedrsu.data import synthetic
-from fedrsu.data.generate import GENERATOR_VERSION, Job, generate_many, jobs_for, run_job
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.shards import ShardError, read_shard, shard_path
+from fedrsu.data.sim import synthetic
+from fedrsu.data.sim.generate import GENERATOR_VERSION, Job, generate_many, jobs_for, run_job
 
 __all__ = ["GENERATOR_VERSION", "ClientData", "client_shard_paths", "ensure_synthetic_dataset", "ensure_synthetic_shards",
            "load_client_data", "load_pooled_data", "synthetic_root"]

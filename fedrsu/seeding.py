@@ -1,4 +1,4 @@
-"""Process-independent seeds: every random draw of the synthetic RSU-SF derives from these."""
+"""Process-independent seeds: every seeded draw of a run and of the synthetic RSU-SF derives from these."""
 from __future__ import annotations
 
 import hashlib
@@ -14,3 +14,4 @@ def stable_seed(*parts: object) -> int:
 
 def rng_for(*parts: object) -> np.random.Generator:
     return np.random.default_rng(stable_seed(*parts))
+

@@ -1,0 +1,118 @@
+"""Client actors reused across runs: a test and bench tool, not a production executor mode.
+
+Starting a client actor costs a worker process and its imports (seconds each on a 2-core
+machine). The algorithm tests (``tests/test_runtime_algorithms.py``, one run per registered
+algorithm) and ``bench/runtime.py`` (start-up vs reuse, window vs all-at-once) pay that once:
+they start *reconfigurable* client actors, then run further experiments on the same processes,
+each actor reconfigured in place as a fresh client of the new run.
+
+- :data:`ReconfigurableClientActor`: the production client actor plus :meth:`reconfigure`;
+- :class:`ReusableActorsExecutor`: :class:`~actors.ray_executor.RayExecutor` starting those;
+- :class:`ReusingExecutor`: a RayExecutor on given running actors, which it reconfigures for
+  its run (again after an actor's restart: a restarted actor comes back as the client it was
+  created as) and leaves running on :meth:`~ReusingExecutor.close`;
+- :func:`reusable_local_server` / :func:`reusing_local_server`: ``actors.launch.local_server``
+  with either executor.
+
+Tests import it as ``bench.tools.actor_reuse`` (``tests/conftest.py`` puts the repository root on
+``sys.path``), bench scripts as ``tools.actor_reuse`` (their folder is on the path, as for
+``tools.proctree``). Ray ships this module's classes to the workers by value, so the workers
+need not import it under either name.
+"""
+from __future__ import annotations
+
+import sys
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+import ray
+import ray.cloudpickle
+from ray.util.placement_group import remove_placement_group
+
+from fedrsu.config import ExperimentConfig
+from fedrsu.experiment import Experiment
+from fedrsu.plan import ClientPlan, ClientSpec
+
+from actors.client_actor import RSUClientProcess
+from actors.launch import create_placement, trial_resources
+from actors.placement import Placement
+from actors.ray_executor import RayExecutor
+from actors.resources import TrialResources
+
+ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+
+class ReconfigurableClientProcess(RSUClientProcess):
+    def reconfigure(self, spec: ClientSpec, cfg: ExperimentConfig, torch_threads: int) -> None:
+        """Become a fresh client of another run in this same process (no new worker, no imports)."""
+        self._configure(spec, cfg, torch_threads)
+        self.restored = True
+
+
+ReconfigurableClientActor = ray.remote(ReconfigurableClientProcess)
+
+
+class ReusableActorsExecutor(RayExecutor):
+    """A RayExecutor whose actors a :class:`ReusingExecutor` can take over afterwards."""
+
+    actor_class = ReconfigurableClientActor
+
+
+class ReusingExecutor(RayExecutor):
+    """A RayExecutor on running :data:`ReconfigurableClientActor` actors (the first
+    ``len(plan.specs)`` of ``actors``), reconfigured for this run; :meth:`close` leaves them running."""
+
+    def __init__(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
+                 actors: list[ray.actor.ActorHandle]):
+        self._pool = list(actors)
+        super().__init__(plan, cfg, client_cpus, torch_threads, placement=None)
+
+    def _start_actors(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
+                      placement: Placement | None) -> dict[str, ray.actor.ActorHandle]:
+        if len(self._pool) < len(plan.specs):
+            raise ValueError(f"{len(self._pool)} actors to reuse for {len(plan.specs)} client specs")
+        self._configs = {s.client_id: (s, cfg, torch_threads) for s in plan.specs}
+        actors = {s.client_id: a for s, a in zip(plan.specs, self._pool)}
+        ray.get([a.reconfigure.remote(*self._configs[c]) for c, a in actors.items()])  # fresh clients of this run
+        return actors
+
+    def _restore(self, client_id: str, state: Any) -> ray.ObjectRef:
+        self.actors[client_id].reconfigure.remote(*self._configs[client_id])  # a restart undid it
+        return super()._restore(client_id, state)
+
+    def close(self) -> None:
+        """Forget the actors; they keep running for the next run (their owner kills them)."""
+        self.actors.clear()
+
+
+@contextmanager
+def reusable_local_server(cfg: ExperimentConfig, res: TrialResources | None = None,
+                          ready_timeout_s: float = 60.0) -> Iterator[Experiment]:
+    """``actors.launch.local_server`` whose client actors are reconfigurable: pass
+    ``list(exp.executor.actors.values())`` to :func:`reusing_local_server` before leaving it."""
+    res = res or trial_resources(cfg)
+    placement = create_placement(res, ready_timeout_s)
+    exp = None
+    try:
+        exp = Experiment(cfg, lambda plan, c: ReusableActorsExecutor(plan, c, res.client_cpus, res.torch_threads,
+                                                                     placement))
+        yield exp
+    finally:
+        if exp is not None:
+            exp.close()
+        remove_placement_group(placement.group)
+
+
+@contextmanager
+def reusing_local_server(cfg: ExperimentConfig, actors: list[ray.actor.ActorHandle],
+                         res: TrialResources | None = None) -> Iterator[Experiment]:
+    """An :class:`Experiment` in this process on running reconfigurable client ``actors``
+    (they stay where they are placed, and keep running on exit)."""
+    res = res or trial_resources(cfg)
+    exp = None
+    try:
+        exp = Experiment(cfg, lambda plan, c: ReusingExecutor(plan, c, res.client_cpus, res.torch_threads, actors))
+        yield exp
+    finally:
+        if exp is not None:
+            exp.close()

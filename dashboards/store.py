@@ -1,0 +1,59 @@
+"""Reading an MLflow store: paged run searches, metric histories and logged artifacts.
+
+The reading side of what ``actors.tracking`` writes, without importing ``actors`` (or Ray):
+the names come from :mod:`fedrsu.tracking_schema`, the store is read with ``MlflowClient``.
+"""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+from mlflow.tracking import MlflowClient
+
+from fedrsu import tracking_schema as S
+
+
+def search_all(client: MlflowClient, exp_ids: list[str], filter_string: str, order_by: list[str] | None = None) -> Iterable:
+    """Every run matching ``filter_string``, page by page."""
+    token = None
+    while True:
+        page = client.search_runs(exp_ids, filter_string, max_results=1000, page_token=token, order_by=order_by)
+        yield from page
+        token = page.token
+        if not token:
+            return
+
+
+def child_runs(client: MlflowClient, exp_id: str, parent_run_id: str, order_by: list[str] | None = None) -> list:
+    """The runs nested under ``parent_run_id`` (a sweep's trial runs)."""
+    return list(search_all(client, [exp_id], S.tag_filter(S.TAG_PARENT_RUN, parent_run_id), order_by))
+
+
+def metric_history(client: MlflowClient, run_id: str, key: str) -> list[tuple[int, float]]:
+    """``[(step, value)]`` sorted by step, one value per step (the latest logged one)."""
+    return S.latest_per_step((m.step, m.timestamp, m.value) for m in client.get_metric_history(run_id, key))
+
+
+def read_text_artifact(client: MlflowClient, run_id: str, path: str) -> str:
+    with tempfile.TemporaryDirectory() as tmp:
+        return Path(client.download_artifacts(run_id, path, tmp)).read_text()
+
+
+def client_table(client: MlflowClient, run_id: str) -> dict[str, dict[str, float]]:
+    """The run's :data:`~fedrsu.tracking_schema.CLIENT_TABLE` as ``{id: {metric: value}}``."""
+    return S.read_client_table(read_text_artifact(client, run_id, S.CLIENT_TABLE))
+
+
+def logged_models(tags: dict[str, str]) -> list[str]:
+    """The model names a trial run logged (``global``, ``client/<id>``), from its tags."""
+    return S.parse_models_tag(tags.get(S.TAG_MODELS))
+
+
+def load_model(client: MlflowClient, run_id: str, name: str) -> dict[str, np.ndarray]:
+    """The weights of a logged model (``model/<name>.npz``)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = client.download_artifacts(run_id, S.model_artifact(name), tmp)
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}

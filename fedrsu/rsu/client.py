@@ -1,0 +1,74 @@
+"""The RSU client: its shard(s) as a scene-flow task, its test split, a backbone.
+
+A Ray actor (``actors.client_actor``) wraps exactly :class:`RSUClient`; the in-process
+executor (:mod:`fedrsu.in_process`) uses it directly.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from fedrsu import params as P
+from fedrsu.algorithm import Algorithm
+from fedrsu.algorithms import build_algorithm
+from fedrsu.config import ExperimentConfig
+from fedrsu.data.pairs import ScenePair
+from fedrsu.data.training.batching import collate, sample_pair
+from fedrsu.data.training.sources import load_client_data
+from fedrsu.fl_client import FLClient
+from fedrsu.metrics import MetricSums, pair_metrics
+from fedrsu.model import build_model
+from fedrsu.plan import ClientSpec
+from fedrsu.rsu.task import SceneFlowTask
+from fedrsu.seeding import stable_seed
+from fedrsu.wire import EvalResult
+
+
+class RSUClient(FLClient):
+    """An RSU: its shard(s) as a scene-flow task, its test split, a backbone."""
+
+    def __init__(self, spec: ClientSpec, cfg: ExperimentConfig, algorithm: Algorithm | None = None):
+        if cfg.runtime.torch_threads:
+            torch.set_num_threads(cfg.runtime.torch_threads)
+        self.spec = spec
+        self.cfg = cfg
+        train_pairs: list[ScenePair] = []
+        for source in spec.train_sources:
+            data = load_client_data(cfg.data, source)
+            for pair in data.train:
+                if source not in spec.multimodal_sources:
+                    pair.static_prob = pair.static_valid = None
+                train_pairs.append(pair)
+        self.train_pairs = train_pairs
+        self.test_pairs: list[ScenePair] = load_client_data(cfg.data, spec.eval_source, need_train=False).test if spec.eval_source else []
+        if cfg.eval.max_pairs is not None:
+            self.test_pairs = self.test_pairs[: cfg.eval.max_pairs]
+        task = SceneFlowTask(train_pairs, cfg.data.num_points, cfg.loss) if train_pairs else None
+        super().__init__(spec.client_id, build_model(cfg), task, algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams),
+                         cfg.train, cfg.seed)
+
+    @torch.no_grad()
+    def evaluate(self, params: P.Params | None, personal: bool = False) -> EvalResult:
+        """Metrics of the global (or personalised) model on this client's test split.
+
+        Test points are sampled once per pair from a seed of (data seed, client, pair),
+        so every round, algorithm and backbone is scored on the same points.
+        """
+        sums = MetricSums()
+        if not self.test_pairs:
+            return EvalResult(self.client_id, sums)
+        with torch.enable_grad():  # fine-tuning (FedAvg+FT) trains before evaluation
+            module = self.eval_module(params, personal)
+        module.eval()
+        n = self.cfg.data.num_points
+        bs = self.cfg.eval.batch_size
+        for start in range(0, len(self.test_pairs), bs):
+            samples = []
+            for i in range(start, min(start + bs, len(self.test_pairs))):
+                rng = np.random.default_rng(stable_seed("eval", self.cfg.data.seed, self.spec.eval_source, i))
+                samples.append(sample_pair(self.test_pairs[i], n, rng, self.cfg.eval.tracked_share))
+            batch = collate(samples)
+            pred = module(batch.pc1, batch.pc2)[-1].numpy()
+            for b in range(batch.size):
+                sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
+        return EvalResult(self.client_id, sums)

@@ -1,0 +1,41 @@
+"""The RSU's local task: self-supervised scene flow on its training pairs (paper Sec. III-B).
+
+The loss is Chamfer + smoothness (paper Eq. (1)-(3)), with Chamfer weighted by the
+per-point static probability from camera optical flow for multi-modal clients (Eq. (4)).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+
+from fedrsu.config import LossConfig
+from fedrsu.data.pairs import ScenePair
+from fedrsu.data.training.batching import iterate_batches
+from fedrsu.losses import self_supervised_loss
+
+
+@dataclass
+class SceneFlowTask:
+    """A :class:`fedrsu.local.LocalTask` over a client's training pairs."""
+
+    pairs: list[ScenePair]
+    n_points: int
+    loss_cfg: LossConfig
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.pairs)
+
+    def batches_per_epoch(self, batch_size: int) -> int:
+        return math.ceil(len(self.pairs) / batch_size)
+
+    def epoch(self, batch_size: int, rng: np.random.Generator) -> Iterator[Any]:
+        return iterate_batches(self.pairs, batch_size, self.n_points, rng)
+
+    def loss(self, model: torch.nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+        flows = model(batch.pc1, batch.pc2)
+        return self_supervised_loss(batch.pc1, batch.pc2, flows, self.loss_cfg, batch.static_prob)

@@ -1,0 +1,59 @@
+"""The tracking schema spells the MLflow names runs have always had (renaming one orphans old runs)."""
+import pytest
+
+from fedrsu import tracking_schema as S
+
+
+def test_metric_keys():
+    assert (S.TRAIN_LOSS, S.train_part("chamfer"), S.SEEN_EPE3D, S.eval_metric(S.UNSEEN, "accr")) == (
+        "train/loss", "train/chamfer", "seen/epe3d", "unseen/accr")
+    assert S.client_metric("dair_v2x/yizhuang02", "epe3d") == "client/dair_v2x/yizhuang02/epe3d"
+    assert (S.pfl_mean("epe3d"), S.pfl_std("accs"), S.pfl_metric("epe3d_improved_ratio")) == (
+        "pfl/epe3d_mean", "pfl/accs_std", "pfl/epe3d_improved_ratio")
+    assert S.comm_client_bytes("ips300/PC1", "up") == "comm/client/ips300/PC1/bytes_up"
+    assert (S.COMM_BYTES_DOWN, S.PARTICIPATION_PARTIAL, S.TIME_SIM_CLOCK_S, S.TIME_STARTUP_S, S.TIME_EVAL_S) == (
+        "comm/bytes_down", "participation/partial", "time/sim_clock_s", "time/startup_s", "time/eval_s")
+    assert S.FAULT_RESUMED_FROM_ROUND == "fault/resumed_from_round"
+    assert dict(S.SUMMARY_TOTALS) == {"comm/bytes_up": "summary/bytes_up", "comm/bytes_down": "summary/bytes_down",
+                                      "time/round_s": "summary/train_time_s", "time/eval_s": "summary/eval_time_s"}
+    with pytest.raises(ValueError):
+        S.eval_metric("client", "epe3d")
+
+
+def test_client_keys_parse_back():
+    cid = "dair_v2x/yizhuang02"
+    assert S.parse_client_metric(S.client_metric(cid, "epe3d")) == (cid, "epe3d")
+    assert S.parse_client_metric(S.comm_client_bytes(cid, "down")) is None
+    assert S.parse_client_metric("client/x") is None and S.parse_client_metric("seen/epe3d") is None
+    flat = {S.client_metric(cid, "epe3d"): 0.5, S.client_metric("a", "accs"): 1, S.SEEN_EPE3D: 0.2}
+    assert S.client_metrics(flat) == {cid: {"epe3d": 0.5}, "a": {"accs": 1.0}}
+    assert S.read_client_table(S.client_table_csv(flat)) == S.client_metrics(flat)
+
+
+def test_tags_and_artifacts():
+    assert (S.TAG_KIND, S.TAG_PARENT_RUN, S.TAG_TRIAL_ID, S.TAG_MODELS, S.TAG_RESUMES) == (
+        "fedrsu.kind", "mlflow.parentRunId", "fedrsu.trial_id", "fedrsu.models", "fedrsu.resumes")
+    assert S.TRIAL_TAGS == ("algorithm", "backbone", "preset", "participation", "participation_fraction", "M", "V",
+                            "seed", "grid", "trial")
+    assert (S.participation_tag(1.0), S.participation_tag(0.5)) == ("full", "partial")
+    assert S.tag_filter(S.TAG_KIND, S.KIND_SWEEP) == "tags.`fedrsu.kind` = 'sweep'"
+    assert S.round_artifact(7) == "rounds/round_0007.json" and S.CONFIG_ARTIFACT == "config.yaml"
+    assert (S.CLIENT_TABLE, S.CLIENT_TABLE_JSON) == ("client_metrics.csv", "client_metrics.json")
+    assert S.model_artifact(S.GLOBAL_MODEL) == "model/global.npz"
+    assert S.model_artifact(S.client_model("ips300/PC1")) == "model/client/ips300/PC1.npz"
+    names = [S.GLOBAL_MODEL, S.client_model("a/b")]
+    assert S.parse_models_tag(S.models_tag(names)) == names and S.parse_models_tag(None) == []
+    assert S.latest_per_step([(1, 5, 2.0), (0, 1, 1.0), (1, 9, 3.0), (1, 2, 9.0)]) == [(0, 1.0), (1, 3.0)]
+
+
+def test_round_record_metrics_keys():
+    from fedrsu.round import RoundRecord
+
+    rec = RoundRecord(round=0, sampled=["a", "b"], arrived=["a"], dropped={"b": "late"}, loss=1.0,
+                      loss_parts={"chamfer": 0.7, "smoothness": 0.3}, bytes_down=10, bytes_up=4, client_steps={"a": 2},
+                      duration_s=0.1, client_bytes_down={"a": 10}, client_bytes_up={"a": 4})
+    assert set(rec.metrics()) == {
+        "comm/client/a/bytes_down", "comm/client/a/bytes_up", "train/loss", "train/chamfer", "train/smoothness",
+        "participation/sampled", "participation/arrived", "participation/dropped", "participation/partial",
+        "comm/bytes_down", "comm/bytes_up", "time/round_s", "time/sim_round_s", "time/sim_clock_s"}
+    assert rec.metrics()["participation/dropped"] == 1 and rec.metrics()["train/chamfer"] == 0.7

@@ -82,15 +82,16 @@ def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
 
 
 @contextmanager
-def local_server(cfg: ExperimentConfig, res: TrialResources | None = None,
-                 ready_timeout_s: float = 60.0) -> Iterator[Experiment]:
+def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0,
+                 executor_class: type[RayExecutor] = RayExecutor) -> Iterator[Experiment]:
     """An :class:`Experiment` in this process whose clients are Ray actors (this process is the
-    server): for benches, tests and notebooks. The actors and the placement group go away on exit."""
+    server): for benches, tests and notebooks. The actors and the placement group go away on exit.
+    ``executor_class``: a :class:`RayExecutor` subclass that starts the actors its own way."""
     res = res or trial_resources(cfg)
     placement = create_placement(res, ready_timeout_s)
     exp = None
     try:
-        exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement))
+        exp = Experiment(cfg, lambda plan, c: executor_class(plan, c, res.client_cpus, res.torch_threads, placement))
         yield exp
     finally:
         if exp is not None:

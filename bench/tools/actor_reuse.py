@@ -27,14 +27,13 @@ from typing import Any, Iterator
 
 import ray
 import ray.cloudpickle
-from ray.util.placement_group import remove_placement_group
 
 from fedrsu.config import ExperimentConfig
 from fedrsu.experiment import Experiment
 from fedrsu.plan import ClientPlan, ClientSpec
 
 from actors.client_actor import RSUClientProcess
-from actors.launch import create_placement, trial_resources
+from actors.launch import local_server, trial_resources
 from actors.placement import Placement
 from actors.ray_executor import RayExecutor
 from actors.resources import TrialResources
@@ -85,22 +84,10 @@ class ReusingExecutor(RayExecutor):
         self.actors.clear()
 
 
-@contextmanager
-def reusable_local_server(cfg: ExperimentConfig, res: TrialResources | None = None,
-                          ready_timeout_s: float = 60.0) -> Iterator[Experiment]:
+def reusable_local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0):
     """``actors.launch.local_server`` whose client actors are reconfigurable: pass
     ``list(exp.executor.actors.values())`` to :func:`reusing_local_server` before leaving it."""
-    res = res or trial_resources(cfg)
-    placement = create_placement(res, ready_timeout_s)
-    exp = None
-    try:
-        exp = Experiment(cfg, lambda plan, c: ReusableActorsExecutor(plan, c, res.client_cpus, res.torch_threads,
-                                                                     placement))
-        yield exp
-    finally:
-        if exp is not None:
-            exp.close()
-        remove_placement_group(placement.group)
+    return local_server(cfg, res, ready_timeout_s, executor_class=ReusableActorsExecutor)
 
 
 @contextmanager

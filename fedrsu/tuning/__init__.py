@@ -3,7 +3,7 @@
 Each module works around a cost of a library or of glibc that a training process (one Ray
 actor per RSU client, so every cost is paid 21 times per run) would otherwise pay. None of
 them changes a result. Each has a guard test (the trick still works) and a *reason* test in
-``tests/test_platform_reasons.py`` that fails, naming the module that can go, once the cost it
+``tests/test_tuning_reasons.py`` that fails, naming the module that can go, once the cost it
 works around has disappeared (e.g. after a torch, open3d or glibc upgrade).
 
 ``optim`` -- Adam and SGD with ``torch.optim``'s CPU update rules, without ``torch.optim``.

@@ -123,6 +123,9 @@ class TrainConfig:
     local_epochs: float = 1.0
     max_local_steps: int | None = None  # cap on optimizer steps per round
     grad_clip: float | None = None
+    # arithmetic of the forward pass: fp32, or bf16 / fp16 autocast (fp16 with a gradient
+    # scaler); weights, optimizer state and the loss stay fp32 (fedrsu.precision)
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
 
     def __post_init__(self) -> None:
         _positive("train.lr", self.lr)
@@ -180,6 +183,14 @@ class RuntimeConfig:
 
     client_cpus: float | None = None
     server_cpus: float = 0.05
+    # where models train: "auto" takes the GPU Ray gave the actor (CUDA), else the CPU;
+    # "cuda" requires one (an error before anything starts otherwise); "cpu" never uses one
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    # GPU share of each client actor (0.25: four clients share one GPU); None: derived from the
+    # cluster's GPUs (none on a CPU cluster or with device "cpu"); 0: no GPU
+    client_gpus: float | None = None
+    server_gpus: float = 0.0  # GPUs of the server actor (it aggregates on the host; Central's pooled client is a client actor)
+    client_memory_gb: float | None = None  # memory reserved per client actor; None: estimated from the model and points
     torch_threads: int | None = None
     placement: Literal["pack", "spread"] = "pack"  # placement-group strategy of a trial's actors
     round_timeout_s: float | None = None
@@ -191,6 +202,14 @@ class RuntimeConfig:
     def __post_init__(self) -> None:
         _positive("runtime.client_cpus", self.client_cpus)
         _positive("runtime.server_cpus", self.server_cpus, allow_zero=True)
+        _positive("runtime.client_gpus", self.client_gpus, allow_zero=True)
+        _positive("runtime.server_gpus", self.server_gpus, allow_zero=True)
+        _positive("runtime.client_memory_gb", self.client_memory_gb)
+        if self.device == "cpu" and self.client_gpus:
+            raise ConfigError("runtime.client_gpus", f"is {self.client_gpus:g} but runtime.device is 'cpu'; "
+                              "set runtime.device to auto or cuda, or client_gpus to 0")
+        if self.client_gpus is not None and self.client_gpus > 1 and self.client_gpus != int(self.client_gpus):
+            raise ConfigError("runtime.client_gpus", f"a share above 1 GPU must be a whole number, got {self.client_gpus:g}")
         _positive("runtime.torch_threads", self.torch_threads)
         _positive("runtime.round_timeout_s", self.round_timeout_s)
         _positive("runtime.max_restarts", self.max_restarts, allow_zero=True)

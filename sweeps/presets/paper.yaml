@@ -10,3 +10,5 @@ config:
   train: {optimizer: adam, lr: 4.0e-4, batch_size: 32, local_epochs: 1}
   fl: {rounds: 50, eval_every: 1}
   eval: {batch_size: 4, tracked_share: 0.8}
+  # a PointPWC-Net paper round checkpoint is ~100 MB of weights; every 5 rounds keeps resume cheap
+  runtime: {checkpoint_every: 5}

@@ -4,14 +4,20 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH_VERSION := 2.13.0
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
-STAMP := $(VENV)/.fedrsu-installed
+STAMP = $(VENV)/.fedrsu-installed-$(TORCH_BUILD)
+# which torch build: auto (CUDA when `nvidia-smi -L` lists a GPU, else CPU), or force cpu / cuda
+TORCH ?= auto
+TORCH_BUILD := $(if $(filter auto,$(TORCH)),$(shell nvidia-smi -L 2>/dev/null | grep -q GPU && echo cuda || echo cpu),$(TORCH))
+CPU_INDEX := https://download.pytorch.org/whl/cpu
 
 .PHONY: setup smoke test test-fast bench clean
 
 setup: $(STAMP)
 
-# open3d needs libusb at import time; torch is pinned to the CPU wheel *before* the project
-# so that no dependency can pull a multi-GB CUDA build.
+# open3d needs libusb at import time. torch is installed *before* the project, in the build
+# chosen above, so that no dependency can pull another one: PyPI's Linux x86_64 torch is the
+# CUDA build; the CPU build (+cpu) comes from a local wheel when pip finds one, else from
+# PyTorch's CPU index (aarch64 wheels on PyPI are CPU builds already).
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
 		echo "installing libusb-1.0-0 (open3d needs it)"; \
@@ -19,7 +25,15 @@ $(STAMP): pyproject.toml
 	fi
 	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "fedrsu needs Python >= 3.11"'
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q torch==$(TORCH_VERSION)
+	@case "$(TORCH_BUILD)" in cpu|cuda) ;; *) echo "error: TORCH must be auto, cpu or cuda, got '$(TORCH)'" >&2; exit 2;; esac
+	@echo "installing torch $(TORCH_VERSION), $(TORCH_BUILD) build (TORCH=$(TORCH); force one with make setup TORCH=cpu|cuda)"
+	@if [ "$(TORCH_BUILD)" = cuda ] || [ "$$(uname -m)" != x86_64 ]; then \
+		$(BIN)/pip install -q torch==$(TORCH_VERSION); \
+	else \
+		$(BIN)/pip install -q "torch==$(TORCH_VERSION)+cpu" 2>/dev/null \
+		|| $(BIN)/pip install -q "torch==$(TORCH_VERSION)+cpu" --extra-index-url $(CPU_INDEX); \
+	fi
+	@echo "$(TORCH_BUILD)" > $(VENV)/.torch-build
 	$(BIN)/pip install -q -e ".[test]"
 	@touch $@
 

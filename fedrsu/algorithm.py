@@ -49,9 +49,14 @@ class ClientContext:
         key = f"anchor:{name}"
         if key not in self.scratch:
             src = self.global_params if name == "global" else self.scratch[name]
-            self.scratch[key] = {k: torch.as_tensor(np.asarray(src[k], dtype=np.float32)) for k, _ in
-                                 trainable_params(self.model) if k in src}
+            self.scratch[key] = self.tensors(src)
         return self.scratch[key]
+
+    def tensors(self, arrays: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Host arrays (or scalars) as float32 tensors on the device of the trained model, keyed
+        like its parameters (those present in ``arrays``): what hooks combine with parameters."""
+        return {k: torch.as_tensor(np.asarray(arrays[k], dtype=np.float32), device=p.device)
+                for k, p in trainable_params(self.model) if k in arrays}
 
 
 def trainable_params(model: torch.nn.Module) -> Iterator[tuple[str, torch.nn.Parameter]]:
@@ -70,7 +75,11 @@ def head_keys(model: torch.nn.Module) -> list[str]:
 def sq_distance(model: torch.nn.Module, anchor: Mapping[str, torch.Tensor]) -> torch.Tensor:
     """||theta - anchor||^2 over the trainable parameters present in ``anchor``."""
     terms = [((p - anchor[k]) ** 2).sum() for k, p in trainable_params(model) if k in anchor]
-    return torch.stack(terms).sum() if terms else torch.zeros(())
+    return torch.stack(terms).sum() if terms else torch.zeros((), device=_device_of(model))
+
+
+def _device_of(model: torch.nn.Module) -> torch.device:
+    return next((p.device for p in model.parameters()), torch.device("cpu"))
 
 
 class ClientHook:

@@ -5,6 +5,9 @@ round loop and the evaluation protocol, and checkpoints all of it (plus every cl
 personal state). Where the clients run is the ``executor_factory``'s business: the Ray
 server actor passes a Ray executor, :func:`fedrsu.in_process.in_process_experiment` runs
 the RSU clients in this process. The server side never imports the client side.
+
+A client that keeps failing fails the run (:class:`fedrsu.round.ClientFailures`); the tally is
+rebuilt from the metric history each round, so it survives a checkpoint and restore.
 """
 from __future__ import annotations
 
@@ -15,19 +18,21 @@ from typing import Any, Callable, Iterator
 from fedrsu import tracking_schema as S
 from fedrsu.algorithm import Algorithm
 from fedrsu.algorithms import build_algorithm
+from fedrsu.checkpoint_weights import expand_weights, pool_weights
 from fedrsu.config import ExperimentConfig
 from fedrsu.evaluate import evaluate_models
 from fedrsu.execution import ClientExecutor
 from fedrsu.model import build_model, initial_params
 from fedrsu.params import trainable_keys
 from fedrsu.plan import ClientPlan, plan_clients
-from fedrsu.round import RoundRecord, ServerState, run_round
+from fedrsu.round import ClientFailures, RoundRecord, ServerState, run_round
 from fedrsu.rng_state import rng_state, set_rng_state
 from fedrsu.server_opt import ServerOptimizer
 
 ExecutorFactory = Callable[[ClientPlan, ExperimentConfig], ClientExecutor]
-CHECKPOINT_FORMAT = 2
-RESUMABLE_CHANGES = ("name", "runtime", "fl.rounds", "eval.")  # may differ between a checkpoint and the run restoring it
+CHECKPOINT_FORMAT = 3  # 3: received weights pooled (fedrsu.checkpoint_weights); 2: one copy per client
+READABLE_FORMATS = (2, 3)
+RESUMABLE_CHANGES = ("name", "runtime", "fl.rounds", "fl.max_client_failure_share", "eval.")  # may differ between a checkpoint and the run restoring it
 
 
 class CheckpointError(ValueError):
@@ -62,13 +67,19 @@ class Experiment:
     def done(self) -> bool:
         return self.state.round >= self.cfg.fl.rounds
 
+    def client_failures(self) -> ClientFailures:
+        """Every client's rounds asked / failed and every drop so far, from the metric history."""
+        return ClientFailures.from_history(self.history, self.cfg.fl.max_client_failure_share, self.cfg.fl.rounds)
+
     def step(self) -> dict[str, Any]:
-        """Run the next round (and evaluation when due); return its flat metrics."""
+        """Run the next round (and evaluation when due); return its flat metrics (and, not a metric, its
+        :data:`~fedrsu.tracking_schema.PARTICIPANTS`). Raises :class:`~fedrsu.round.ClientFailuresError`
+        (the state stays at the round before) when a client has failed too many of its rounds."""
         record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
                            seed=self.cfg.seed, participation=self.cfg.fl.participation,
-                           stragglers=self.cfg.fl.stragglers)
+                           stragglers=self.cfg.fl.stragglers, failures=self.client_failures())
         self.last_record = record
-        metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics()}
+        metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics(), S.PARTICIPANTS: record.participants()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:
             t0 = time.perf_counter()
             metrics.update(evaluate_models(self.executor, self.algorithm, self.plan, self.state.params))
@@ -91,17 +102,18 @@ class Experiment:
         client's personal state, the RNG states, the metric history and the config it belongs
         to. A deep copy, so the running experiment never mutates it."""
         s = self.state
+        clients, pool = pool_weights(self.executor.get_client_states())
         return copy.deepcopy({
             "format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(),
             "round": s.round, "params": s.params, "optimizer": s.optimizer.state_dict(), "hook_state": s.hook_state,
-            "broadcast": s.broadcast, "sim_clock_s": s.sim_clock_s, "clients": self.executor.get_client_states(),
+            "broadcast": s.broadcast, "sim_clock_s": s.sim_clock_s, "clients": clients, "weight_pool": pool,
             "history": self.history, "rng": rng_state(),
         })
 
     def restore(self, ckpt: dict[str, Any]) -> None:
         """Continue from ``ckpt``; raises :class:`CheckpointError` if it is another experiment's."""
-        if ckpt.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
-            raise CheckpointError(f"checkpoint format {ckpt.get('format')} is not {CHECKPOINT_FORMAT}")
+        if ckpt.get("format", CHECKPOINT_FORMAT) not in READABLE_FORMATS:
+            raise CheckpointError(f"checkpoint format {ckpt.get('format')} is not one of {READABLE_FORMATS}")
         if "config" in ckpt:
             diff = config_differences(ckpt["config"], self.cfg.to_dict())
             if diff:
@@ -111,7 +123,7 @@ class Experiment:
         s.round, s.params, s.hook_state, s.broadcast = ckpt["round"], ckpt["params"], ckpt["hook_state"], ckpt["broadcast"]
         s.sim_clock_s = ckpt.get("sim_clock_s", 0.0)
         s.optimizer.load_state_dict(ckpt["optimizer"])
-        self.executor.set_client_states(ckpt["clients"])
+        self.executor.set_client_states(expand_weights(ckpt["clients"], ckpt.get("weight_pool", [])))
         self.history = list(ckpt.get("history", []))
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])

@@ -18,6 +18,7 @@ import torch
 
 from fedrsu.algorithm import ClientContext, ClientHook
 from fedrsu.config import TrainConfig
+from fedrsu.precision import LossScaler, autocast
 from fedrsu.tuning.optim import SGD, Adam, LocalOptimizer
 
 
@@ -49,11 +50,31 @@ class LocalResult:
     parts: dict[str, float] = field(default_factory=dict)  # mean of each loss part
 
 
-def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> LocalOptimizer:
-    """A fresh local optimizer per phase (``torch.optim``'s rules; see :mod:`fedrsu.tuning.optim` for why not it)."""
+def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig, device: torch.device | None = None) -> Any:
+    """A fresh local optimizer per phase with ``torch.optim``'s rules.
+
+    On a GPU it is ``torch.optim`` itself with its fused (Adam) or foreach (SGD) kernels: one
+    launch for all parameters instead of several per tensor. On the CPU it is the equivalent
+    :mod:`fedrsu.tuning.optim` (which says why not ``torch.optim`` there); ``tests/test_optim.py``
+    checks both against the reference trajectories.
+    """
+    if device is not None and device.type == "cuda":
+        return torch_optimizer(params, cfg)
     if cfg.optimizer == "adam":
         return Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     return SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+
+
+def torch_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.optim.Optimizer:
+    """``torch.optim``'s Adam (fused) or SGD (foreach) with the local optimizer's settings."""
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay, foreach=True)
+
+
+def model_device(model: torch.nn.Module) -> torch.device:
+    """The device of ``model``'s parameters (the CPU for a model without any)."""
+    return next((p.device for p in model.parameters()), torch.device("cpu"))
 
 
 def select_trainable(model: torch.nn.Module, which: str) -> list[torch.nn.Parameter]:
@@ -92,11 +113,17 @@ def train_local(
     max_steps: int | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> LocalResult:
-    """Run ``epochs`` passes of ``task`` on ``model``, calling ``hooks`` at every hook point."""
+    """Run ``epochs`` passes of ``task`` on ``model``, calling ``hooks`` at every hook point.
+
+    The loop runs where ``model`` is (its parameters' device); the task's batches must be there
+    too. ``train_cfg.precision`` sets the forward pass's autocast (:mod:`fedrsu.precision`).
+    """
     if task.num_samples == 0:
         raise LocalTrainingError(f"client '{ctx.client_id}' has no training samples")
     params = select_trainable(model, trainable)
-    opt = make_optimizer(params, train_cfg)
+    device = model_device(model)
+    opt = make_optimizer(params, train_cfg, device)
+    scaler = LossScaler(device, train_cfg.precision)
     ctx.lr, ctx.optimizer, ctx.momentum = train_cfg.lr, train_cfg.optimizer, train_cfg.momentum
     limit = planned_steps(task.batches_per_epoch(train_cfg.batch_size), epochs, train_cfg, max_steps)
     model.train()
@@ -109,7 +136,8 @@ def train_local(
                 if should_stop is not None and should_stop():
                     raise Cancelled(f"client '{ctx.client_id}' stopped after {len(losses)} steps")
                 for _ in range(inner_steps):
-                    loss, parts = task.loss(model, batch)
+                    with autocast(device, train_cfg.precision):
+                        loss, parts = task.loss(model, batch)
                     for hook in hooks:
                         extra = hook.extra_loss(ctx, model)
                         if extra is not None:
@@ -119,12 +147,13 @@ def train_local(
                             f"client '{ctx.client_id}' round {ctx.round}: non-finite loss {float(loss)} at step {len(losses)}"
                         )
                     opt.zero_grad(set_to_none=True)
-                    loss.backward()
+                    scaler.backward(loss)
+                    scaler.unscale(opt)  # hooks and clipping see the true gradients
                     for hook in hooks:
                         hook.on_before_optimizer_step(ctx, model)
                     if train_cfg.grad_clip:
                         torch.nn.utils.clip_grad_norm_(params, train_cfg.grad_clip)
-                    opt.step()
+                    scaler.step(opt)
                     for hook in hooks:
                         hook.on_after_optimizer_step(ctx, model)
                     ctx.steps += 1

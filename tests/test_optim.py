@@ -5,6 +5,8 @@ import sys
 import pytest
 import torch
 
+from fedrsu.config import TrainConfig
+from fedrsu.local import torch_optimizer
 from fedrsu.tuning.optim import SGD, Adam
 
 
@@ -42,6 +44,11 @@ CASES = {
     "sgd_momentum_wd": (lambda ps: SGD(ps, lr=0.05, momentum=0.9, weight_decay=0.01),
                         lambda ps: torch.optim.SGD(ps, lr=0.05, momentum=0.9, weight_decay=0.01)),
 }
+# what the local loop uses on a GPU (fedrsu.local.torch_optimizer): torch's fused Adam and
+# foreach SGD, checked on the CPU against the same references
+CASES["adam_fused"] = (lambda ps: Adam(ps, lr=3e-3, weight_decay=0.1), lambda ps: torch_optimizer(ps, TrainConfig(lr=3e-3, weight_decay=0.1)))
+CASES["sgd_foreach"] = (lambda ps: SGD(ps, lr=0.05, momentum=0.9),
+                        lambda ps: torch_optimizer(ps, TrainConfig(optimizer="sgd", lr=0.05, momentum=0.9)))
 
 
 @pytest.mark.parametrize("frozen_last", [False, True])

@@ -27,12 +27,12 @@ class DynamicRegularizer(ClientHook):
 
     def on_round_start(self, ctx: ClientContext) -> None:
         g = ctx.state.get(G, {})
-        ctx.scratch[G] = {k: torch.as_tensor(np.asarray(g[k], np.float32)) for k, _ in trainable_params(ctx.model) if k in g}
+        ctx.scratch[G] = ctx.tensors(g)
 
     def extra_loss(self, ctx: ClientContext, model: torch.nn.Module) -> torch.Tensor:
         g = ctx.scratch[G]
         linear = [(p * g[k]).sum() for k, p in trainable_params(model) if k in g]
-        lin = torch.stack(linear).sum() if linear else torch.zeros(())
+        lin = torch.stack(linear).sum() if linear else torch.zeros((), device=next(model.parameters()).device)
         return 0.5 * self.alpha * sq_distance(model, ctx.anchor()) - lin
 
     def on_round_end(self, ctx: ClientContext) -> None:

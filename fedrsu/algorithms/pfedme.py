@@ -44,7 +44,7 @@ class MoreauEnvelope(ClientHook):
     def on_round_end(self, ctx: ClientContext) -> None:
         theta = P.get_params(ctx.model)
         ctx.state["personal"] = theta
-        ctx.upload = {**theta, **{k: v.numpy().copy() for k, v in ctx.scratch[LOCAL].items()}}
+        ctx.upload = {**theta, **{k: v.detach().cpu().numpy().copy() for k, v in ctx.scratch[LOCAL].items()}}
 
 
 @register_algorithm("pfedme", paper="Dinh et al., NeurIPS 2020", kind="pfl",

@@ -29,8 +29,8 @@ class ControlVariateCorrection(ClientHook):
 
     def on_round_start(self, ctx: ClientContext) -> None:
         c, ci = ctx.broadcast.get(C, {}), ctx.state.get(CI, {})
-        ctx.scratch[DC] = {k: torch.as_tensor(np.asarray(c.get(k, 0.0), np.float32) - np.asarray(ci.get(k, 0.0), np.float32))
-                           for k, _ in trainable_params(ctx.model)}
+        ctx.scratch[DC] = ctx.tensors({k: np.asarray(c.get(k, 0.0), np.float32) - np.asarray(ci.get(k, 0.0), np.float32)
+                                       for k, _ in trainable_params(ctx.model)})
 
     def on_before_optimizer_step(self, ctx: ClientContext, model: torch.nn.Module) -> None:
         corr = ctx.scratch[DC]

@@ -15,10 +15,12 @@ from fedrsu.config import ExperimentConfig
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import collate, sample_pair
 from fedrsu.data.training.sources import load_client_data
+from fedrsu.device import resolve_device
 from fedrsu.fl_client import FLClient
 from fedrsu.metrics import MetricSums, pair_metrics
 from fedrsu.model import build_model
 from fedrsu.plan import ClientSpec
+from fedrsu.precision import autocast
 from fedrsu.rsu.task import SceneFlowTask
 from fedrsu.seeding import stable_seed
 from fedrsu.wire import EvalResult
@@ -43,9 +45,10 @@ class RSUClient(FLClient):
         self.test_pairs: list[ScenePair] = load_client_data(cfg.data, spec.eval_source, need_train=False).test if spec.eval_source else []
         if cfg.eval.max_pairs is not None:
             self.test_pairs = self.test_pairs[: cfg.eval.max_pairs]
-        task = SceneFlowTask(train_pairs, cfg.data.num_points, cfg.loss) if train_pairs else None
-        super().__init__(spec.client_id, build_model(cfg), task, algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams),
-                         cfg.train, cfg.seed)
+        self.device = resolve_device(cfg.runtime.device)
+        task = SceneFlowTask(train_pairs, cfg.data.num_points, cfg.loss, self.device) if train_pairs else None
+        super().__init__(spec.client_id, build_model(cfg).to(self.device), task,
+                         algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams), cfg.train, cfg.seed)
 
     @torch.no_grad()
     def evaluate(self, params: P.Params | None, personal: bool = False) -> EvalResult:
@@ -68,7 +71,10 @@ class RSUClient(FLClient):
                 rng = np.random.default_rng(stable_seed("eval", self.cfg.data.seed, self.spec.eval_source, i))
                 samples.append(sample_pair(self.test_pairs[i], n, rng, self.cfg.eval.tracked_share))
             batch = collate(samples)
-            pred = module(batch.pc1, batch.pc2)[-1].numpy()
+            on_device = batch.to(self.device)
+            with autocast(self.device, self.cfg.train.precision):
+                pred = module(on_device.pc1, on_device.pc2)[-1]
+            pred = pred.float().cpu().numpy()  # to the host only for the metrics
             for b in range(batch.size):
                 sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
         return EvalResult(self.client_id, sums)

@@ -25,6 +25,7 @@ class SceneFlowTask:
     pairs: list[ScenePair]
     n_points: int
     loss_cfg: LossConfig
+    device: torch.device = torch.device("cpu")  # where batches go (the model's device)
 
     @property
     def num_samples(self) -> int:
@@ -34,8 +35,12 @@ class SceneFlowTask:
         return math.ceil(len(self.pairs) / batch_size)
 
     def epoch(self, batch_size: int, rng: np.random.Generator) -> Iterator[Any]:
-        return iterate_batches(self.pairs, batch_size, self.n_points, rng)
+        return (b.to(self.device) for b in iterate_batches(self.pairs, batch_size, self.n_points, rng))
 
     def loss(self, model: torch.nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+        """The self-supervised loss of ``model``'s flows; under a mixed-precision autocast the
+        forward pass runs in half precision and the loss in float32."""
         flows = model(batch.pc1, batch.pc2)
-        return self_supervised_loss(batch.pc1, batch.pc2, flows, self.loss_cfg, batch.static_prob)
+        with torch.autocast(device_type=batch.pc1.device.type, enabled=False):
+            flows = [f.float() for f in flows]
+            return self_supervised_loss(batch.pc1, batch.pc2, flows, self.loss_cfg, batch.static_prob)

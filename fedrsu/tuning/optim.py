@@ -34,6 +34,11 @@ class LocalOptimizer:
     weight_decay: float = 0.0
     state: dict[int, dict[str, torch.Tensor | int]] = field(default_factory=dict)
 
+    @property
+    def param_groups(self) -> list[dict[str, list[torch.nn.Parameter]]]:
+        """One group of all parameters, as ``torch.amp.GradScaler`` expects of an optimizer."""
+        return [{"params": self.params}]
+
     def zero_grad(self, set_to_none: bool = True) -> None:
         for p in self.params:
             if set_to_none:

@@ -25,6 +25,21 @@ class Batch:
     def size(self) -> int:
         return self.pc1.shape[0]
 
+    def to(self, device: torch.device) -> "Batch":
+        """This batch on ``device``. To a GPU the host tensors are pinned first and copied
+        without blocking, so the copy overlaps the previous step's kernels."""
+        if device.type == "cpu":
+            return self
+        gpu = device.type == "cuda"
+
+        def move(t: torch.Tensor | None) -> torch.Tensor | None:
+            if t is None:
+                return None
+            return (t.pin_memory() if gpu else t).to(device, non_blocking=gpu)
+
+        return Batch(pc1=move(self.pc1), pc2=move(self.pc2), flow=move(self.flow), static_prob=move(self.static_prob),
+                     static_valid=move(self.static_valid), tracked=move(self.tracked))
+
 
 def sample_indices(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     """``k`` indices into ``n`` points: without replacement, padded by resampling when n < k."""

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
+import math
+import re
 import types
 import typing
 from typing import Any, Literal, Mapping, Union, get_args, get_origin, get_type_hints
@@ -25,12 +28,120 @@ def _join(prefix: str, name: str) -> str:
     return f"{prefix}.{name}" if prefix else name
 
 
-def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> Any:
-    """Build dataclass ``cls`` from ``data``; unknown keys and bad values raise ConfigError."""
+# --------------------------------------------------------------------------- numeric ranges
+_INTERVAL = re.compile(r"^\s*([\[(])\s*([^,\s]+)\s*,\s*([^,\s]+)\s*([\])])\s*$")
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """A closed, open or half-open interval of allowed numbers; ``inf`` as a bound means unbounded (values stay finite)."""
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+    hi_open: bool = False
+
+    @classmethod
+    def parse(cls, text: str) -> "Range":
+        """``"(0, 10]"``, ``"[1, 1000]"``, ``"[0, inf)"``."""
+        m = _INTERVAL.match(text)
+        if not m:
+            raise ValueError(f"not an interval: {text!r} (write e.g. '(0, 10]')")
+        lo, hi = float(m.group(2)), float(m.group(3))
+        if math.isnan(lo) or math.isnan(hi) or lo > hi:
+            raise ValueError(f"empty interval: {text!r}")
+        return cls(lo, hi, m.group(1) == "(", m.group(4) == ")")
+
+    def __contains__(self, v: float) -> bool:
+        above = v > self.lo if self.lo_open else v >= self.lo
+        below = v < self.hi if self.hi_open else v <= self.hi
+        return above and below
+
+    def __str__(self) -> str:
+        if math.isinf(self.hi):
+            return f"{'>' if self.lo_open else '>='} {_num(self.lo)}"
+        return f"{'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}{')' if self.hi_open else ']'}"
+
+
+def _num(v: float) -> str:
+    """``0.05``, ``1024``, ``4294967295``; powers of ten from 1e7 as ``1e7``."""
+    if v != int(v):
+        return f"{v:g}"
+    exp = math.log10(abs(v)) if v else 0
+    return f"1e{int(exp)}" if exp >= 7 and exp == int(exp) else str(int(v))
+
+
+def ranged(interval: str, default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field whose numbers (the value, or every item of a tuple/dict value) lie in ``interval``."""
+    meta = {"range": Range.parse(interval)}
+    if default_factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def check_number(key: str, value: Any, rng: Range | None, integer: bool) -> int | float:
+    """The one rule for numeric config values: a real (non-bool) number, finite, inside ``rng``."""
+    kind = "an integer" if integer else "a finite number"
+    ok = not isinstance(value, bool) and isinstance(value, int if integer else (int, float))
+    if ok and isinstance(value, float):
+        ok = math.isfinite(value)
+    if ok and rng is not None:
+        ok = value in rng
+    if not ok:
+        raise ConfigError(key, f"must be {kind}{f' in {rng}' if rng else ''}, got {_brief(value)}")
+    return value if integer else float(value)
+
+
+def _brief(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def check_finite(key: str, value: Any) -> None:
+    """Untyped values (``fl.hparams``, ``model.options``): every float inside must be finite."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(key, f"must be a finite number, got {value!r}")
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            check_finite(_join(key, str(k)), v)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            check_finite(f"{key}[{i}]", v)
+
+
+@functools.lru_cache(maxsize=None)
+def _hints(cls: type) -> dict[str, Any]:
+    return get_type_hints(cls)
+
+
+def field_range(f: dataclasses.Field) -> Range | None:
+    return f.metadata.get("range")
+
+
+def check_fields(obj: Any, prefix: str) -> None:
+    """Validate every field of dataclass ``obj`` against its annotation and declared range.
+
+    Called from ``__post_init__``, so a config built in code is held to the same rule as one
+    loaded from YAML; fields that are dataclasses themselves validate in their own ``__post_init__``.
+    """
+    hints = _hints(type(obj))
+    for f in dataclasses.fields(obj):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            continue
+        coerce(tp, getattr(obj, f.name), _join(prefix, f.name), field_range(f))
+
+
+def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "", build: bool = True) -> Any:
+    """Build dataclass ``cls`` from ``data``; unknown keys and bad values raise ConfigError.
+
+    ``build=False`` checks only the keys present (names, types, ranges) and returns them as a
+    dict: for partial configs (a preset, a grid's base, one ``--set``) whose missing keys come later.
+    """
     data = {} if data is None else data
     if not isinstance(data, Mapping):
         raise ConfigError(prefix, f"expected a mapping, got {type(data).__name__}")
-    hints = get_type_hints(cls)
+    hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for key in data:
         if key not in fields:
@@ -40,9 +151,11 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
     kwargs = {}
     for name, field in fields.items():
         if name in data:
-            kwargs[name] = coerce(hints[name], data[name], _join(prefix, name))
-        elif field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING:
+            kwargs[name] = coerce(hints[name], data[name], _join(prefix, name), field_range(field), build)
+        elif build and field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING:
             raise ConfigError(_join(prefix, name), "required key is missing")
+    if not build:
+        return kwargs
     try:
         return cls(**kwargs)
     except ConfigError:
@@ -51,15 +164,17 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
         raise ConfigError(prefix, str(exc)) from exc
 
 
-def coerce(tp: Any, value: Any, key: str) -> Any:
-    """Check/convert ``value`` against type annotation ``tp``."""
+def coerce(tp: Any, value: Any, key: str, rng: Range | None = None, build: bool = True) -> Any:
+    """Check/convert ``value`` against type annotation ``tp``; numbers (also inside tuples and
+    dicts) must be finite and inside ``rng``."""
     origin = get_origin(tp)
     if tp is Any:
+        check_finite(key, value)
         return value
     if dataclasses.is_dataclass(tp):
         if dataclasses.is_dataclass(value) and isinstance(value, tp):
             return value
-        return from_dict(tp, value, key)
+        return from_dict(tp, value, key, build)
     if origin in (Union, types.UnionType):
         args = get_args(tp)
         if value is None:
@@ -71,9 +186,11 @@ def coerce(tp: Any, value: Any, key: str) -> Any:
             if arg is type(None):
                 continue
             try:
-                return coerce(arg, value, key)
+                return coerce(arg, value, key, rng, build)
             except ConfigError as exc:
-                errors.append(str(exc))
+                errors.append(exc)
+        if len(errors) == 1:
+            raise errors[0]
         raise ConfigError(key, f"value {value!r} matches none of {_type_name(tp)}")
     if origin is Literal:
         allowed = get_args(tp)
@@ -85,32 +202,51 @@ def coerce(tp: Any, value: Any, key: str) -> Any:
         if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
             raise ConfigError(key, f"expected a list, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(coerce(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+            return tuple(coerce(args[0], v, f"{key}[{i}]", rng, build) for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(key, f"expected {len(args)} items, got {len(value)}")
-        return tuple(coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(coerce(a, v, f"{key}[{i}]", rng, build) for i, (a, v) in enumerate(zip(args, value)))
     if origin in (dict, Mapping, typing.Mapping) or tp is dict:
         if not isinstance(value, Mapping):
             raise ConfigError(key, f"expected a mapping, got {value!r}")
         args = get_args(tp) or (str, Any)
-        return {str(k): coerce(args[1], v, _join(key, str(k))) for k, v in value.items()}
+        return {str(k): coerce(args[1], v, _join(key, str(k)), rng, build) for k, v in value.items()}
     if tp is bool:
         if isinstance(value, bool):
             return value
         raise ConfigError(key, f"expected true/false, got {value!r}")
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(key, f"expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(key, f"expected a number, got {value!r}")
-        return float(value)
+    if tp is int or tp is float:
+        return check_number(key, value, rng, integer=tp is int)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(key, f"expected a string, got {value!r}")
         return value
     raise ConfigError(key, f"unsupported type {tp!r}")
+
+
+def _numeric_kind(tp: Any) -> str | None:
+    """``int``/``float`` when annotation ``tp`` holds numbers (directly, optional, or as tuple/dict items)."""
+    if tp is int or tp is float:
+        return tp.__name__
+    for arg in get_args(tp):
+        kind = _numeric_kind(arg)
+        if kind:
+            return kind
+    return None
+
+
+def range_table(cls: type, prefix: str = "") -> list[tuple[str, str, str]]:
+    """``(dotted key, int|float, range)`` of every numeric field of ``cls`` and the dataclasses inside it."""
+    rows = []
+    for f in dataclasses.fields(cls):
+        tp, key = _hints(cls)[f.name], _join(prefix, f.name)
+        inner = [a for a in (tp, *get_args(tp)) if dataclasses.is_dataclass(a)]
+        if inner:
+            rows += range_table(inner[0], key + (".<name>" if get_origin(tp) is dict else ""))
+        elif _numeric_kind(tp):
+            rng = field_range(f)
+            rows.append((key, _numeric_kind(tp), str(rng) if rng else "finite (no range declared)"))
+    return rows
 
 
 def _type_name(tp: Any) -> str:

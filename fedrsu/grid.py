@@ -20,7 +20,12 @@ experiment *is* (clients, backbone, loss). A key set in both is an error naming 
 switching ``--preset`` never silently keeps a value from the other scale. Precedence:
 preset < base < axes < ``--set`` overrides. Every trial's config is built and validated
 before anything starts, so a typo in a grid fails in the driver with the key named, not
-hours later in a worker.
+hours later in a worker: each value of the preset, the base, every axis and every ``--set``
+is checked on its own first (the error says where it came from), then every trial as a whole.
+
+A grid file must be a mapping with a non-empty ``grid:``; its ``name`` (default: the file
+name) and every trial's name are safe path components (:data:`SAFE_NAME`), since the Tune
+state directory and the MLflow run names are made from them.
 """
 from __future__ import annotations
 
@@ -28,16 +33,21 @@ import dataclasses
 import hashlib
 import itertools
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 from fedrsu.config import ConfigError, ExperimentConfig, apply_overrides, config_from_dict, load_yaml, parse_override
-from fedrsu.configtools import deep_merge, flatten, set_dotted
+from fedrsu.configtools import deep_merge, flatten, from_dict, set_dotted
 
 GRID_KEYS = {"name", "description", "experiment", "preset", "base", "grid", "exclude", "tags"}
+REQUIRED_GRID_KEYS = ("grid",)
 PRESET_KEYS = {"description", "config"}
 PRESET_DIR = "presets"
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._+=,-]*")  # no '/', no leading '.', no spaces or NUL
+SAFE_CHARS = "letters, digits and . _ + = , - (not first: . + = , -; no '..')"
+MAX_GRID_NAME, MAX_TRIAL_NAME = 64, 150
 
 
 @dataclass(frozen=True)
@@ -76,6 +86,38 @@ class GridSpec:
         return list(self.expanded) if self.expanded else expand(self)
 
 
+def unsafe_name(name: str, limit: int) -> str | None:
+    """Why ``name`` is not a safe path component (None when it is)."""
+    if not name:
+        return "it is empty"
+    if len(name) > limit:
+        return f"it has {len(name)} characters (at most {limit})"
+    if not SAFE_NAME.fullmatch(name) or ".." in name:
+        return f"it may hold only {SAFE_CHARS}"
+    return None
+
+
+def _located(exc: ConfigError, where: str) -> ConfigError:
+    """``exc`` with where its value came from appended, its key kept."""
+    err = ConfigError("", f"{exc} ({where})")
+    err.key = exc.key
+    return err
+
+
+def check_partial(data: Mapping[str, Any], where: str) -> None:
+    """Check the keys present in a partial config (names, types, ranges); ``where`` goes into the error."""
+    try:
+        from_dict(ExperimentConfig, data, build=False)
+    except ConfigError as exc:
+        raise _located(exc, where) from exc
+
+
+def _dotted(key: str, value: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    set_dotted(out, key, value)
+    return out
+
+
 def preset_path(name: str, grid_dir: str | Path) -> Path:
     """``laptop`` -> ``<grid_dir>/presets/laptop.yaml``; a path ending in .yaml is taken as is."""
     if name.endswith((".yaml", ".yml")):
@@ -99,11 +141,7 @@ def load_preset(name: str, grid_dir: str | Path) -> Preset:
     cfg = data.get("config") or {}
     if not isinstance(cfg, Mapping):
         raise ConfigError("config", f"{path}: must be a mapping of config sections")
-    try:
-        config_from_dict(cfg)
-    except ConfigError as exc:
-        err = ConfigError(exc.key, f"in preset {path}: {exc}")
-        raise err from exc
+    check_partial(cfg, f"in preset {path}")
     return Preset(name=path.stem, path=str(path), config=dict(cfg), description=str(data.get("description") or ""))
 
 
@@ -120,12 +158,42 @@ def _load_axes(data: Mapping[str, Any], path: Path) -> dict[str, list[Any]]:
     if not isinstance(axes, Mapping):
         raise ConfigError("grid", f"{path}: must map config keys to lists of values")
     axes = {str(k): (list(v) if isinstance(v, (list, tuple)) else [v]) for k, v in axes.items()}
+    if not axes:
+        raise ConfigError("grid", f"{path}: needs at least one axis (dotted config key -> list of values), "
+                                  "e.g. 'grid: {seed: [0]}' for a single run")
     for k, v in axes.items():
         if not v:
             raise ConfigError(f"grid.{k}", f"{path}: axis has no values")
         if len({json.dumps(x, sort_keys=True, default=str) for x in v}) != len(v):
             raise ConfigError(f"grid.{k}", f"{path}: axis lists a value twice: {v}")
+        for x in v:
+            check_partial(_dotted(k, x), f"grid axis '{k}' in {path}")
     return axes
+
+
+def _load_header(data: Mapping[str, Any], path: Path) -> tuple[str, str, dict[str, str]]:
+    """The grid's ``name``, ``experiment`` and ``tags``, checked."""
+    if not data:
+        raise ConfigError("", f"{path}: empty grid file; a grid maps 'name', 'preset', 'base' and 'grid' "
+                              "(axes: dotted config key -> list of values), e.g. sweeps/smoke.yaml")
+    unknown = set(data) - GRID_KEYS
+    if unknown:
+        raise ConfigError(sorted(unknown)[0], f"unknown grid key in {path}; known: {', '.join(sorted(GRID_KEYS))}")
+    for key in REQUIRED_GRID_KEYS:
+        if key not in data:
+            raise ConfigError(key, f"{path}: required grid key is missing (the axes: dotted config key -> list of values)")
+    for key in ("name", "experiment", "preset", "description"):
+        if key in data and data[key] is not None and not isinstance(data[key], str):
+            raise ConfigError(key, f"{path}: must be a string, got {data[key]!r}")
+    tags = data.get("tags") or {}
+    if not isinstance(tags, Mapping) or any(isinstance(v, (Mapping, list)) for v in tags.values()):
+        raise ConfigError("tags", f"{path}: must map tag names to strings")
+    name = data.get("name") or path.stem
+    why = unsafe_name(name, MAX_GRID_NAME)
+    if why:
+        origin = "" if data.get("name") else " (the grid has no 'name:', so its file name is used)"
+        raise ConfigError("name", f"{path}: {name!r} is not a safe directory name: {why}{origin}")
+    return name, str(data.get("experiment") or f"fedrsu-{name}"), {str(k): str(v) for k, v in tags.items()}
 
 
 def _load_exclude(data: Mapping[str, Any], axes: Mapping[str, list[Any]], path: Path) -> tuple[dict[str, Any], ...]:
@@ -151,15 +219,13 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
     """
     path = Path(path)
     data = load_yaml(path)
-    unknown = set(data) - GRID_KEYS
-    if unknown:
-        raise ConfigError(sorted(unknown)[0], f"unknown grid key in {path}; known: {', '.join(sorted(GRID_KEYS))}")
-    name = str(data.get("name") or path.stem)
+    name, experiment, tags = _load_header(data, path)
     axes = _load_axes(data, path)
     exclude = _load_exclude(data, axes, path)
     base = data.get("base") or {}
     if not isinstance(base, Mapping):
         raise ConfigError("base", f"{path}: must be a mapping of config sections")
+    check_partial(base, f"in the base of {path}")
     preset_name = preset or data.get("preset")
     spec_preset = None
     if preset_name:
@@ -169,13 +235,13 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
     base_over = []
     for text in overrides:
         key, value = parse_override(text)
+        check_partial(_dotted(key, value), f"--set {text}")
         if key in axes:
             axes[key] = [value]
         else:
             base_over.append(text)
     base = apply_overrides(base, base_over)
-    tags = {str(k): str(v) for k, v in (data.get("tags") or {}).items()}
-    spec = GridSpec(name=name, experiment=str(data.get("experiment") or f"fedrsu-{name}"), base=base, axes=axes,
+    spec = GridSpec(name=name, experiment=experiment, base=base, axes=axes,
                     description=str(data.get("description") or ""), tags=tags, path=str(path), preset=spec_preset,
                     exclude=exclude, overrides=tuple(overrides))
     trials = expand(spec)  # validate every trial now, once
@@ -232,9 +298,30 @@ def expand(spec: GridSpec) -> list[Trial]:
             err = ConfigError("", f"grid '{spec.name}' trial {i} ({where}): {exc}")
             err.key = exc.key
             raise err from exc
-        name = "_".join(f"{k.split('.')[-1]}={_short(v)}" for k, v in axes.items()) or "base"
+        name = _trial_name(spec, axes)
+        twin = next((t for t in trials if t.name == name), None)
+        if twin is not None:
+            raise ConfigError("grid", f"{spec.path}: trials {twin.index} and {i} are both named {name!r}; "
+                                      "make the axis values differ in their short form (1 and 1.0 read alike)")
         trials.append(Trial(index=i, name=name, axes=axes, config=cfg))
     return trials
+
+
+def _trial_name(spec: GridSpec, axes: Mapping[str, Any]) -> str:
+    """``algorithm=fedavg_seed=0``: a safe path component, or an error naming the axis."""
+    parts = []
+    for k, v in axes.items():
+        part = f"{k.split('.')[-1]}={_short(v)}"
+        why = unsafe_name(part, MAX_TRIAL_NAME)
+        if why:
+            raise ConfigError(f"grid.{k}", f"{spec.path}: value {v!r} makes the trial name part {part!r}, "
+                                           f"not a safe path component: {why}")
+        parts.append(part)
+    name = "_".join(parts) or "base"
+    if len(name) > MAX_TRIAL_NAME:
+        raise ConfigError("grid", f"{spec.path}: trial name {name[:40]!r}... has {len(name)} characters "
+                                  f"(at most {MAX_TRIAL_NAME}); use fewer or shorter axes")
+    return name
 
 
 def fingerprint(trials: list[Trial]) -> str:

@@ -29,7 +29,7 @@ from typing import Literal, Mapping
 
 import numpy as np
 
-from fedrsu.configtools import ConfigError
+from fedrsu.configtools import ConfigError, check_fields, ranged
 from fedrsu.catalog import check_client_ids
 from fedrsu.seeding import stable_seed
 
@@ -38,20 +38,15 @@ from fedrsu.seeding import stable_seed
 class LatencyProfile:
     """One class of client on the simulated clock."""
 
-    step_s: float = 1.0  # simulated seconds per local mini-batch (compute speed)
-    down_mbps: float = 100.0  # download bandwidth
-    up_mbps: float = 50.0  # upload bandwidth
-    availability: float = 1.0  # probability of being reachable in a round
-    jitter: float = 0.0  # sigma of a per-round log-normal factor on compute time
+    step_s: float = ranged("(0, 1e6]", 1.0)  # simulated seconds per local mini-batch (compute speed)
+    down_mbps: float = ranged("(0, 1e6]", 100.0)  # download bandwidth
+    up_mbps: float = ranged("(0, 1e6]", 50.0)  # upload bandwidth
+    availability: float = ranged("[0, 1]", 1.0)  # probability of being reachable in a round
+    jitter: float = ranged("[0, 5]", 0.0)  # sigma of a per-round log-normal factor on compute time
 
     def check(self, key: str) -> None:
-        for name in ("step_s", "down_mbps", "up_mbps"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{key}.{name}", f"must be > 0, got {getattr(self, name)!r}")
-        if not 0 <= self.availability <= 1:
-            raise ConfigError(f"{key}.availability", f"must be in [0, 1], got {self.availability!r}")
-        if self.jitter < 0:
-            raise ConfigError(f"{key}.jitter", f"must be >= 0, got {self.jitter!r}")
+        """Validate under the config key ``key`` (a profile's name is known only to its StragglerConfig)."""
+        check_fields(self, key)
 
 
 PRESET_PROFILES: dict[str, LatencyProfile] = {
@@ -66,14 +61,15 @@ class StragglerConfig:
     """``fl.stragglers``: latency profiles per client and the straggler policy."""
 
     policy: Literal["none", "deadline", "overselect", "partial"] = "none"
-    deadline_s: float | None = None  # simulated seconds per round (deadline / partial; optional for overselect)
-    overselect: float = 1.3  # sampling factor of the overselect policy (FedScale's default)
-    min_steps: int = 1  # partial: fewer mini-batches than this before the deadline is a drop
+    deadline_s: float | None = ranged("(0, 1e9]", None)  # simulated seconds per round (deadline / partial; optional for overselect)
+    overselect: float = ranged("[1, 10]", 1.3)  # sampling factor of the overselect policy (FedScale's default)
+    min_steps: int = ranged("[1, 1000000]", 1)  # partial: fewer mini-batches than this before the deadline is a drop
     profiles: dict[str, LatencyProfile] = field(default_factory=dict)  # added to / overriding the presets
     assign: dict[str, str] = field(default_factory=dict)  # client id -> profile name
     default_profile: str = "uniform"
 
     def __post_init__(self) -> None:
+        check_fields(self, "fl.stragglers")
         for name, prof in self.profiles.items():
             prof.check(f"fl.stragglers.profiles.{name}")
         known = set(PRESET_PROFILES) | set(self.profiles)
@@ -85,12 +81,6 @@ class StragglerConfig:
                 raise ConfigError(f"fl.stragglers.assign.{cid}", f"unknown profile '{name}'; known: {', '.join(sorted(known))}")
         if self.policy in ("deadline", "partial") and self.deadline_s is None:
             raise ConfigError("fl.stragglers.deadline_s", f"required by policy '{self.policy}'")
-        if self.deadline_s is not None and not self.deadline_s > 0:
-            raise ConfigError("fl.stragglers.deadline_s", f"must be > 0, got {self.deadline_s!r}")
-        if self.overselect < 1:
-            raise ConfigError("fl.stragglers.overselect", f"must be >= 1, got {self.overselect!r}")
-        if self.min_steps < 1:
-            raise ConfigError("fl.stragglers.min_steps", f"must be >= 1, got {self.min_steps!r}")
 
     @property
     def sampling_factor(self) -> float:

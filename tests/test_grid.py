@@ -159,3 +159,91 @@ def test_copies_that_fit_packs_bundles_into_nodes():
     assert copies_that_fit([{"CPU": 3.0}, {"CPU": 3.0}], [4.0, 4.0]) == 1  # 3 + 3 never share a 4-CPU node
     assert copies_that_fit([{"CPU": 0.05}] + [{"CPU": 0.11}] * 17, [2.0]) == 1
     assert copies_that_fit([{"CPU": 5.0}], [4.0]) == 0
+
+
+@pytest.mark.parametrize("name", GRIDS)
+@pytest.mark.parametrize("preset", available_presets(SWEEPS))
+def test_every_shipped_grid_loads_with_every_preset(name, preset):
+    trials = load_grid(SWEEPS / f"{name}.yaml", preset=preset).trials()
+    assert trials and all(len(t.name) <= 150 and "/" not in t.name for t in trials)
+
+
+def _raw(tmp_path: Path, text: str, name: str = "g.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _grid_error(path: Path) -> ConfigError:
+    with pytest.raises(ConfigError) as exc:
+        load_grid(path)
+    assert str(path) in str(exc.value)  # every grid-file error names the file
+    return exc.value
+
+
+def test_an_empty_or_shapeless_grid_file_is_an_error_naming_the_file(tmp_path, capsys):
+    from fedrsu.sweep import main
+
+    for text in ("", "# only a comment\n", "---\n"):
+        assert "empty grid file" in str(_grid_error(_raw(tmp_path, text)))
+    assert "top level must be a mapping" in str(_grid_error(_raw(tmp_path, "- 1\n- 2\n")))
+    assert "top level must be a mapping" in str(_grid_error(_raw(tmp_path, "just words\n")))
+    assert _grid_error(_write(tmp_path, {"name": "g", "base": BASE})).key == "grid"  # no axes: not an all-defaults run
+    assert _grid_error(_write(tmp_path, {"name": "g", "base": BASE, "grid": {}})).key == "grid"
+    assert _grid_error(_write(tmp_path, {"name": "g", "base": BASE, "grid": ["seed"]})).key == "grid"
+    assert _grid_error(_write(tmp_path, {"name": "g", "base": [1], "grid": {"seed": [0]}})).key == "base"
+    assert _grid_error(_write(tmp_path, {"name": "g", "base": BASE, "grid": {"seed": [0]}, "tags": ["a"]})).key == "tags"
+    assert _grid_error(_write(tmp_path, {"name": 5, "base": BASE, "grid": {"seed": [0]}})).key == "name"
+    assert _grid_error(_write(tmp_path, {"nmae": "g", "base": BASE, "grid": {"seed": [0]}})).key == "nmae"
+    empty = _raw(tmp_path, "")
+    assert main(["--grid", str(empty), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and str(empty) in err
+
+
+@pytest.mark.parametrize("name", ["../../x", "a/b", "..", ".hidden", "a\x00b", "a b", "x" * 65, "-flag", "a..b", "é"])
+def test_grid_names_must_be_safe_directory_names(tmp_path, name):
+    err = _grid_error(_write(tmp_path, {"name": name, "base": BASE, "grid": {"seed": [0]}}))
+    assert err.key == "name" and "not a safe directory name" in str(err)
+
+
+def test_a_traversing_grid_name_stops_the_cli_before_anything_is_written(tmp_path, capsys):
+    from fedrsu.sweep import main
+
+    grid = _write(tmp_path, {"name": "../../x", "base": BASE, "grid": {"seed": [0]}})
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main(["--grid", str(grid), "--storage", str(tmp_path / "store"), "--project-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: config key 'name': ") and "'../../x'" in err and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert not (tmp_path.parent.parent / "x").exists()
+
+
+def test_the_file_name_stands_in_for_a_missing_name_and_is_checked_too(tmp_path):
+    ok = _raw(tmp_path, yaml.safe_dump({"base": BASE, "grid": {"seed": [0]}}), "my_grid.yaml")
+    assert load_grid(ok).name == "my_grid"
+    bad = _raw(tmp_path, yaml.safe_dump({"base": BASE, "grid": {"seed": [0]}}), "my grid.yaml")
+    err = _grid_error(bad)
+    assert err.key == "name" and "file name is used" in str(err)
+
+
+def test_trial_names_are_safe_and_distinct(tmp_path):
+    for value in ("a b", "..", "x" * 151):
+        err = _grid_error(_write(tmp_path, {"base": BASE, "grid": {"name": ["ok", value]}}))
+        assert err.key == "grid.name" and "safe path component" in str(err)
+    twins = _grid_error(_write(tmp_path, {"base": BASE, "grid": {"train.lr": [1, 1.0]}}))
+    assert twins.key == "grid" and "both named 'lr=1'" in str(twins)
+    names = [t.name for t in load_grid(_write(tmp_path, {"base": BASE, "grid": {"data.clients": [[DAIR_CLIENTS[0]]]}})).trials()]
+    assert names == [f"clients={DAIR_CLIENTS[0].replace('/', '-')}"]
+
+
+def test_each_value_is_checked_where_it_comes_from(tmp_path):
+    axis = _grid_error(_write(tmp_path, {"base": BASE, "grid": {"train.lr": [0.1, float("nan")]}}))
+    assert axis.key == "train.lr" and str(axis).startswith("config key 'train.lr': must be a finite number")
+    assert "grid axis 'train.lr'" in str(axis)
+    base = _grid_error(_write(tmp_path, {"base": {**BASE, "train": {"lr": float("inf")}}, "grid": {"seed": [0]}}))
+    assert base.key == "train.lr" and "in the base of" in str(base)
+    _write(tmp_path, {}, {"bad": {"config": {"runtime": {"client_cpus": 0.0001}}}})
+    with pytest.raises(ConfigError, match=r"\[0.05, 1024\], got 0.0001 \(in preset .*bad.yaml\)") as exc:
+        load_grid(_write(tmp_path, {"preset": "bad", "base": BASE, "grid": {"seed": [0]}}))
+    assert exc.value.key == "runtime.client_cpus"

@@ -3,9 +3,11 @@
 Layout: ``<dir>/<dataset>/<client>/<split>.parquet``; each row is one pair. Columns are
 lists per row (``pc1``: list of xyz triples, ``tracked1``: list of bools, ...). The file's
 schema metadata carries ``fedrsu.schema_version``, the client id and the split.
-:func:`read_shard` validates the schema version, column types, per-row lengths, that
-clouds are non-empty, and that every value is finite, and names the file, row and column
-of the first problem it finds.
+:func:`read_shard` validates the schema version, column types, that no value is null at any
+level (a null row of a required column, a null point, a null coordinate, a null mask entry),
+per-row lengths, that clouds are non-empty, and that every value is finite, and names the file,
+row and column of the first problem it finds, with the offending value and its position.
+:func:`write_shard` refuses the same things before it writes anything (:func:`check_pair`).
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import pyarrow as pa
@@ -24,6 +26,7 @@ from fedrsu.data.pairs import ScenePair
 
 SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
+_FIX = "re-convert the source (python -m fedrsu.data convert) or drop this pair"
 
 
 class ShardError(ValueError):
@@ -37,6 +40,22 @@ class ShardError(ValueError):
         if column is not None:
             where += f" column '{column}'"
         super().__init__(f"{where}: {message}")
+
+
+class NoTrainingPairsError(ShardError):
+    """A client that must train has no usable training pair (e.g. a training shard of 0 rows)."""
+
+    def __init__(self, path: str | Path, client: str, message: str):
+        self.client = client
+        super().__init__(path, message)
+
+
+class PairError(ValueError):
+    """A pair no shard may hold: names the pair and the field (see :func:`check_pair`)."""
+
+    def __init__(self, pair_id: object, field_name: str, message: str):
+        self.pair_id, self.field = pair_id, field_name
+        super().__init__(f"pair '{pair_id}' field '{field_name}': {message}")
 
 
 @dataclass(frozen=True)
@@ -70,6 +89,7 @@ _ARROW_TYPES = {
 _PRIMITIVE_NUMPY = {pa.int8(): np.int8, pa.int32(): np.int32, pa.int64(): np.int64, pa.float32(): np.float32,
                     pa.float64(): np.float64}  # Arrow buffers read as numpy (list offsets and values)
 _NUMPY_TYPES = {"points": np.float32, "mask": np.bool_, "prob": np.float32, "labels": np.int8, "rays": np.int32}
+_ENTRY = {"points": "point", "mask": "entry", "prob": "probability", "labels": "label", "rays": "beam index"}
 
 
 @dataclass
@@ -88,6 +108,83 @@ def shard_path(root: str | Path, client: str, split: str) -> Path:
     return Path(root) / client / f"{split}.parquet"
 
 
+# ---------------------------------------------------------------------------- writing
+
+
+def _first(bad: np.ndarray) -> int:
+    return int(np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))[0])
+
+
+def _check_field(pair_id: object, spec: ColumnSpec, value: object, lengths: dict[str, int]) -> None:
+    kind = spec.kind
+
+    def fail(message: str) -> None:
+        raise PairError(pair_id, spec.name, message)
+
+    try:
+        a = np.asarray(value)
+    except ValueError as exc:  # ragged nested lists
+        fail(f"is not a regular array ({exc})")
+
+    if a.dtype == object and a.ndim:
+        nones = [i for i, v in enumerate(a.reshape(len(a), -1).tolist()) if None in v]
+        if nones:
+            fail(f"{_ENTRY[kind]} {nones[0]} is None: a null inside a list would shift every later value")
+    if a.dtype == object or a.dtype.kind not in "biuf":
+        fail(f"has dtype {a.dtype} (a None or non-numeric value inside it?), expected {np.dtype(_NUMPY_TYPES[kind])}")
+    if spec.required and not a.size:
+        fail("point cloud is empty: every pair needs at least one point in pc1 and in pc2")
+    if kind == "points":
+        if a.ndim != 2 or a.shape[1] != 3:
+            fail(f"has shape {a.shape}, expected (n, 3) xyz")
+    elif a.ndim != 1:
+        fail(f"has shape {a.shape}, expected one value per point")
+    if spec.length_of and len(a) != lengths[spec.length_of]:
+        fail(f"has {len(a)} entries but '{spec.length_of}' has {lengths[spec.length_of]} points")
+    if kind in ("points", "prob"):
+        with np.errstate(over="ignore"):
+            stored = a.astype(np.float32, copy=False)  # what the shard will hold: 1e39 becomes inf
+        finite = np.isfinite(stored)
+        if not finite.all():
+            i = _first(~finite)
+            fail(f"{_ENTRY[kind]} {i} is {a[i].tolist()}: NaN or infinite values (as float32) are not allowed")
+    if kind == "prob" and ((a < 0) | (a > 1)).any():
+        i = _first((a < 0) | (a > 1))
+        fail(f"probability {i} is {a[i].item()}: probabilities must lie in [0, 1]")
+    if kind == "mask" and a.dtype.kind != "b" and not np.isin(a, (0, 1)).all():
+        i = _first(~np.isin(a, (0, 1)))
+        fail(f"entry {i} is {a[i].item()}: a mask holds booleans (or 0/1)")
+    if kind in ("labels", "rays"):
+        info = np.iinfo(_NUMPY_TYPES[kind])
+        low = 0 if kind == "rays" else info.min
+        if a.dtype.kind == "f" and len(a) and not (np.isfinite(a).all() and (a == np.round(a)).all()):
+            fail("holds non-integer values, expected integers")
+        bad = (a < low) | (a > info.max)
+        if bad.any():
+            i = _first(bad)
+            fail(f"{_ENTRY[kind]} {i} is {a[i].item()}: must lie in [{low}, {info.max}]")
+
+
+def check_pair(pair: ScenePair) -> None:
+    """Raise :class:`PairError` (naming the pair and the field) if the reader would refuse ``pair``.
+
+    Checks that pc1/pc2 exist and are non-empty (n, 3) clouds, that every per-point field has one
+    entry per point of its cloud, and that no value is null, NaN or infinite or out of range.
+    """
+    if not isinstance(pair.pair_id, str):
+        raise PairError(pair.pair_id, "pair_id", f"is {pair.pair_id!r}, expected a string")
+    lengths: dict[str, int] = {}
+    for spec in COLUMNS:
+        value = getattr(pair, spec.name)
+        if value is None:
+            if spec.required:
+                raise PairError(pair.pair_id, spec.name, "is missing (None): every pair needs pc1 and pc2")
+            continue
+        _check_field(pair.pair_id, spec, value, lengths)
+        if spec.required:
+            lengths[spec.name] = len(value)
+
+
 def _list_array(kind: str, arrays: list[np.ndarray | None]) -> pa.Array:
     dtype = _NUMPY_TYPES[kind]
     lengths = np.array([0 if a is None else len(a) for a in arrays], dtype=np.int64)
@@ -103,6 +200,25 @@ def _list_array(kind: str, arrays: list[np.ndarray | None]) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array(offsets), values, type=_ARROW_TYPES[kind], mask=mask)
 
 
+def _write_atomically(path: Path, write: Callable[[str], None]) -> None:
+    """Call ``write(tmp)`` on a temp file beside ``path``, flush it to disk, then rename it over
+    ``path``: a reader sees the old file or the whole new one, never a part."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".parquet", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def write_shard(
     path: str | Path,
     pairs: Iterable[ScenePair],
@@ -111,26 +227,27 @@ def write_shard(
     split: str,
     meta: dict[str, Any] | None = None,
 ) -> Path:
-    """Write ``pairs`` to ``path`` atomically (temp file + rename)."""
+    """Write ``pairs`` to ``path`` atomically (temp file + rename).
+
+    Every pair is checked first (:func:`check_pair`); a bad one raises :class:`ShardError` naming
+    ``path``, the pair's row and the field, and nothing is written (an existing file stays as it was).
+    """
     pairs = list(pairs)
+    path = Path(path)
     if split not in SPLITS:
         raise ValueError(f"unknown split '{split}'; expected one of {SPLITS}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    for row, pair in enumerate(pairs):
+        try:
+            check_pair(pair)
+        except PairError as exc:
+            raise ShardError(path, f"{exc}; nothing was written", row=row, column=exc.field) from exc
     columns: dict[str, pa.Array] = {"pair_id": pa.array([p.pair_id for p in pairs], type=pa.string())}
     for spec in COLUMNS:
         values = [getattr(p, spec.name) for p in pairs]
         if spec.required or any(v is not None for v in values):
             columns[spec.name] = _list_array(spec.kind, values)
     table = pa.table(columns).replace_schema_metadata(_metadata(client, split, meta))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".parquet", dir=path.parent)
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp, compression="zstd", row_group_size=64)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    _write_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=64))
     return path
 
 
@@ -141,6 +258,9 @@ def _metadata(client: str, split: str, meta: dict[str, Any] | None) -> dict[byte
         b"fedrsu.split": split.encode(),
         b"fedrsu.meta": json.dumps(meta or {}, sort_keys=True).encode(),
     }
+
+
+# ---------------------------------------------------------------------------- reading
 
 
 def _check_metadata(path: Path, schema: pa.Schema) -> tuple[str, str, dict[str, Any]]:
@@ -157,29 +277,13 @@ def _check_metadata(path: Path, schema: pa.Schema) -> tuple[str, str, dict[str, 
     return md.get(b"fedrsu.client", b"").decode(), md.get(b"fedrsu.split", b"").decode(), meta
 
 
-def _column_values(path: Path, name: str, col: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return (offsets, flat numpy values, null mask) of a list column."""
-    spec = COLUMN_BY_NAME[name]
-    want = _ARROW_TYPES[spec.kind]
-    if not col.type.equals(want):
-        raise ShardError(path, f"has type {col.type}, expected {want}", column=name)
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    nulls = _numpy(arr.is_null())
-    if nulls.any() and spec.required:
-        raise ShardError(path, "is null", row=int(np.argmax(nulls)), column=name)
-    offsets = _numpy(arr.offsets)
-    values = arr.values
-    if spec.kind == "points":
-        values = values.flatten()
-    return offsets, _numpy(values), nulls
-
-
 def _numpy(arr: pa.Array) -> np.ndarray:
-    """A primitive Arrow array as numpy, read from its buffers. ``Array.to_numpy`` imports pandas
-    in pyarrow 26 (~0.4 s and ~30 MiB per client actor); it remains the path for arrays with nulls."""
-    if arr.null_count:
-        return arr.to_numpy(zero_copy_only=False)
+    """A null-free primitive Arrow array as numpy, read from its buffers. ``Array.to_numpy`` imports
+    pandas in pyarrow 26 (~0.4 s and ~30 MiB per client actor)."""
+    assert not arr.null_count, "callers refuse nulls first"
     data = arr.buffers()[1]
+    if not len(arr) or data is None:
+        return np.zeros(len(arr), bool if pa.types.is_boolean(arr.type) else _PRIMITIVE_NUMPY[arr.type])
     if pa.types.is_boolean(arr.type):
         bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
         return bits[arr.offset: arr.offset + len(arr)].astype(bool)
@@ -187,8 +291,107 @@ def _numpy(arr: pa.Array) -> np.ndarray:
     return np.frombuffer(data, dtype, count=len(arr), offset=arr.offset * dtype.itemsize)
 
 
-def _first_bad_row(offsets: np.ndarray, bad_index: int) -> int:
-    return int(np.searchsorted(offsets, bad_index, side="right") - 1)
+def _first_null(arr: pa.Array) -> int:
+    return int(np.argmax(_numpy(arr.is_null())))
+
+
+def _row_of(offsets: np.ndarray, index: int) -> tuple[int, int]:
+    """(row, position inside the row) of entry ``index`` of a flattened list column."""
+    row = int(np.searchsorted(offsets, index, side="right") - 1)
+    return row, index - int(offsets[row])
+
+
+@dataclass
+class _Column:
+    offsets: np.ndarray  # (rows + 1,) into ``values``; null rows are empty
+    values: np.ndarray  # flat values, (n, 3) for points
+    nulls: np.ndarray  # (rows,) bool: the row has no value for this column
+
+
+def _read_column(path: Path, spec: ColumnSpec, col: pa.ChunkedArray) -> _Column:
+    """Decode one list column, refusing a null at any level and NaN/inf/out-of-range values."""
+    name, kind = spec.name, spec.kind
+    want = _ARROW_TYPES[kind]
+    if not col.type.equals(want):
+        raise ShardError(path, f"has type {col.type}, expected {want}", column=name)
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if arr.null_count and spec.required:
+        raise ShardError(path, f"is null: every pair needs {name}; {_FIX}", row=_first_null(arr), column=name)
+    nulls = _numpy(arr.is_null())
+    lengths = np.diff(_numpy(arr.offsets)).astype(np.int64)  # pc.fill_null would import pandas (see _numpy)
+    lengths[nulls] = 0  # a null row may span values; flatten() below skips them
+    offsets = np.zeros(len(arr) + 1, dtype=np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = arr.flatten()  # the values of the non-null rows, in order (skips values hidden under null rows)
+    if flat.null_count:
+        row, pos = _row_of(offsets, _first_null(flat))
+        raise ShardError(path, f"{_ENTRY[kind]} {pos} of {lengths[row]} is null (a null inside a list would shift "
+                               f"every later value); {_FIX}", row=row, column=name)
+    if kind == "points":
+        coords = flat.flatten()
+        if coords.null_count:
+            row, pos = _row_of(offsets, _first_null(coords) // 3)
+            raise ShardError(path, f"point {pos} has a null coordinate; {_FIX}", row=row, column=name)
+        values = _numpy(coords).reshape(-1, 3)
+    else:
+        values = _numpy(flat)
+
+    def fail(bad: np.ndarray, message: str) -> None:
+        row, pos = _row_of(offsets, _first(bad))
+        value = values[offsets[row] + pos].tolist()
+        raise ShardError(path, f"{_ENTRY[kind]} {pos} is {value}: {message}; {_FIX}", row=row, column=name)
+
+    if kind in ("points", "prob"):
+        finite = np.isfinite(values)
+        if not finite.all():
+            fail(~finite, "NaN or infinite values are not allowed")
+    if kind == "prob":
+        out_of_range = (values < 0) | (values > 1)
+        if out_of_range.any():
+            fail(out_of_range, "probabilities must lie in [0, 1]")
+    if kind == "rays":
+        negative = values < 0
+        if negative.any():
+            fail(negative, "beam indices must be non-negative")
+    return _Column(offsets, values, nulls)
+
+
+def _validate(path: Path, table: pa.Table) -> tuple[list[str], dict[str, _Column]]:
+    """Check a shard's columns and rows; return its pair ids and decoded columns."""
+    names = set(table.column_names)
+    unknown = names - set(COLUMN_BY_NAME) - {"pair_id"}
+    if unknown:
+        raise ShardError(path, f"unknown columns {sorted(unknown)}", column=sorted(unknown)[0])
+    for spec in COLUMNS:
+        if spec.required and spec.name not in names:
+            raise ShardError(path, "required column is missing", column=spec.name)
+    if "pair_id" not in names:
+        raise ShardError(path, "required column is missing", column="pair_id")
+    ids = table.column("pair_id")
+    if not ids.type.equals(pa.string()):
+        raise ShardError(path, f"has type {ids.type}, expected string", column="pair_id")
+    if ids.null_count:
+        raise ShardError(path, f"is null: every pair needs an id; {_FIX}", row=_first_null(ids.combine_chunks()),
+                         column="pair_id")
+    decoded = {spec.name: _read_column(path, spec, table.column(spec.name)) for spec in COLUMNS if spec.name in names}
+    lengths = {name: np.diff(c.offsets) for name, c in decoded.items()}
+    for name in ("pc1", "pc2"):
+        empty = lengths[name] == 0
+        if empty.any():
+            raise ShardError(path, f"point cloud is empty; {_FIX}", row=int(np.argmax(empty)), column=name)
+    for spec in COLUMNS:
+        if spec.name in decoded and spec.length_of:
+            mismatch = (lengths[spec.name] != lengths[spec.length_of]) & ~decoded[spec.name].nulls
+            if mismatch.any():
+                row = int(np.argmax(mismatch))
+                raise ShardError(
+                    path,
+                    f"has {lengths[spec.name][row]} entries but '{spec.length_of}' has {lengths[spec.length_of][row]} "
+                    f"points; {_FIX}",
+                    row=row,
+                    column=spec.name,
+                )
+    return ids.to_pylist(), decoded
 
 
 def read_parquet(path: Path) -> pa.Table:
@@ -199,71 +402,27 @@ def read_parquet(path: Path) -> pa.Table:
         return f.read()
 
 
-def read_shard(path: str | Path) -> Shard:
-    """Read and validate one shard; raise :class:`ShardError` on the first problem."""
-    path = Path(path)
+def _read_table(path: Path) -> pa.Table:
     if not path.exists():
         raise ShardError(path, "file does not exist")
     try:
-        table = read_parquet(path)
+        return read_parquet(path)
     except (pa.ArrowException, OSError) as exc:
         raise ShardError(path, f"not a readable Parquet file ({exc})") from exc
+
+
+def read_shard(path: str | Path) -> Shard:
+    """Read and validate one shard; raise :class:`ShardError` on the first problem."""
+    path = Path(path)
+    table = _read_table(path)
     client, split, meta = _check_metadata(path, table.schema)
-    names = set(table.column_names)
-    unknown = names - set(COLUMN_BY_NAME) - {"pair_id"}
-    if unknown:
-        raise ShardError(path, f"unknown columns {sorted(unknown)}", column=sorted(unknown)[0])
-    for spec in COLUMNS:
-        if spec.required and spec.name not in names:
-            raise ShardError(path, "required column is missing", column=spec.name)
-    if "pair_id" not in names:
-        raise ShardError(path, "required column is missing", column="pair_id")
-    n_rows = table.num_rows
-    pair_ids = table.column("pair_id").to_pylist()
-    lengths: dict[str, np.ndarray] = {}
-    decoded: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    for spec in COLUMNS:
-        if spec.name not in names:
-            continue
-        offsets, flat, nulls = _column_values(path, spec.name, table.column(spec.name))
-        lengths[spec.name] = np.diff(offsets)
-        width = 3 if spec.kind == "points" else 1
-        if spec.kind in ("points", "prob"):
-            finite = np.isfinite(flat)
-            if not finite.all():
-                bad = int(np.argmin(finite)) // width
-                raise ShardError(path, "contains NaN or infinite values", row=_first_bad_row(offsets, bad), column=spec.name)
-        if spec.kind == "prob":
-            out_of_range = (flat < 0) | (flat > 1)
-            if out_of_range.any():
-                bad = int(np.argmax(out_of_range))
-                raise ShardError(path, "probabilities must lie in [0, 1]", row=_first_bad_row(offsets, bad), column=spec.name)
-        if spec.kind == "rays" and (flat < 0).any():
-            bad = int(np.argmax(flat < 0))
-            raise ShardError(path, "beam indices must be non-negative", row=_first_bad_row(offsets, bad), column=spec.name)
-        decoded[spec.name] = (offsets, flat.reshape(-1, 3) if width == 3 else flat, nulls)
-    for name in ("pc1", "pc2"):
-        empty = lengths[name] == 0
-        if empty.any():
-            raise ShardError(path, "point cloud is empty", row=int(np.argmax(empty)), column=name)
-    for spec in COLUMNS:
-        if spec.name in decoded and spec.length_of:
-            nulls = decoded[spec.name][2]
-            mismatch = (lengths[spec.name] != lengths[spec.length_of]) & ~nulls
-            if mismatch.any():
-                row = int(np.argmax(mismatch))
-                raise ShardError(
-                    path,
-                    f"has {lengths[spec.name][row]} entries but '{spec.length_of}' has {lengths[spec.length_of][row]} points",
-                    row=row,
-                    column=spec.name,
-                )
+    pair_ids, decoded = _validate(path, table)
     pairs = []
-    for row in range(n_rows):
+    for row, pair_id in enumerate(pair_ids):
         kwargs: dict[str, Any] = {}
-        for name, (offsets, flat, nulls) in decoded.items():
-            kwargs[name] = None if nulls[row] else flat[offsets[row]: offsets[row + 1]]
-        pairs.append(ScenePair(pair_id=str(pair_ids[row]), **kwargs))
+        for name, c in decoded.items():
+            kwargs[name] = None if c.nulls[row] else c.values[c.offsets[row]: c.offsets[row + 1]]
+        pairs.append(ScenePair(pair_id=pair_id, **kwargs))
     return Shard(path=path, client=client, split=split, pairs=pairs, meta=meta)
 
 
@@ -271,7 +430,8 @@ def merge_shards(parts: Iterable[str | Path], path: str | Path, *, client: str, 
                  meta: dict[str, Any] | None = None) -> Path:
     """Concatenate shard files (validated, in order) into one shard at ``path``, atomically.
 
-    Parts are streamed row group by row group; a column missing from a part is filled with nulls.
+    Every part is validated like :func:`read_shard` first, so the merged shard is one the reader
+    accepts. Parts are written row group by row group; a column missing from a part is filled with nulls.
     """
     parts = [Path(p) for p in parts]
     for p in parts:
@@ -279,22 +439,17 @@ def merge_shards(parts: Iterable[str | Path], path: str | Path, *, client: str, 
     names = ["pair_id"] + [c.name for c in COLUMNS if any(c.name in pq.read_schema(p).names for p in parts)]
     fields = [pa.field("pair_id", pa.string())] + [pa.field(n, _ARROW_TYPES[COLUMN_BY_NAME[n].kind]) for n in names[1:]]
     schema = pa.schema(fields).with_metadata(_metadata(client, split, meta))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".parquet", dir=path.parent)
-    os.close(fd)
-    try:
+    def write(tmp: str) -> None:
         with pq.ParquetWriter(tmp, schema, compression="zstd") as writer:
-            for p in parts:
-                table = read_parquet(p)
+            for p in parts:  # one part in memory at a time; a bad part aborts before the rename
+                table = _read_table(p)
+                _validate(p, table)
                 cols = [table.column(n) if n in table.column_names else pa.nulls(table.num_rows, f.type)
                         for n, f in zip(names, fields)]
                 writer.write_table(pa.Table.from_arrays(cols, schema=schema), row_group_size=64)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+
+    _write_atomically(Path(path), write)
+    return Path(path)
 
 
 def read_shard_schema(path: str | Path) -> tuple[str, str, dict[str, Any]]:

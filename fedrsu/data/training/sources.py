@@ -12,7 +12,7 @@ from pathlib import Path
 
 from fedrsu.config import DataConfig
 from fedrsu.data.pairs import ScenePair
-from fedrsu.data.shards import ShardError, read_shard, shard_path
+from fedrsu.data.shards import NoTrainingPairsError, ShardError, read_shard, shard_path
 from fedrsu.data.sim import synthetic
 from fedrsu.data.sim.generate import GENERATOR_VERSION, Job, generate_many, jobs_for, run_job
 
@@ -71,15 +71,18 @@ def ensure_synthetic_dataset(cfg: DataConfig, client_ids: list[str] | tuple[str,
     return jobs
 
 
-def client_shard_paths(cfg: DataConfig, client_id: str) -> dict[str, Path]:
+def client_shard_paths(cfg: DataConfig, client_id: str, need_train: bool = True) -> dict[str, Path]:
+    """Paths of ``client_id``'s splits ("train", and "test" if it has one); an evaluation-only
+    client (``need_train=False``) needs no training shard."""
     if cfg.source == "synthetic":
         return ensure_synthetic_shards(cfg, client_id)
     root = Path(cfg.shard_dir).expanduser().resolve()
     paths = {}
     train = shard_path(root, client_id, "train")
-    if not train.exists():
+    if train.exists():
+        paths["train"] = train
+    elif need_train:
         raise ShardError(train, f"training shard of client '{client_id}' not found (data.shard_dir={cfg.shard_dir})")
-    paths["train"] = train
     for split in EVAL_SPLITS:
         p = shard_path(root, client_id, split)
         if p.exists():
@@ -89,9 +92,19 @@ def client_shard_paths(cfg: DataConfig, client_id: str) -> dict[str, Path]:
 
 
 def load_client_data(cfg: DataConfig, client_id: str, need_train: bool = True) -> ClientData:
-    """Read (and validate) one client's training and evaluation pairs."""
-    paths = client_shard_paths(cfg, client_id)
+    """Read (and validate) one client's training and evaluation pairs.
+
+    With ``need_train`` (a client that trains), a training shard without a pair raises
+    :class:`NoTrainingPairsError` naming the client and the file; an evaluation-only client
+    (``need_train=False``) does not read its training split.
+    """
+    paths = client_shard_paths(cfg, client_id, need_train)
     train = read_shard(paths["train"]).pairs if need_train else []
+    if need_train and not train:
+        raise NoTrainingPairsError(
+            paths["train"], client_id,
+            f"client '{client_id}' has no training pairs (the training shard has 0 rows), so it cannot train; "
+            f"re-convert its data, or move it from data.clients to data.unseen_clients (evaluation only)")
     test = read_shard(paths["test"]).pairs if "test" in paths else []
     for pair in test:
         if pair.flow is None:

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from fedrsu.data.__main__ import main
-from fedrsu.data.rsusf import convert as convert_mod
 from fedrsu.data.rsusf.convert import REPORT_NAME, convert
 from fedrsu.data.rsusf.layout import dataset_of, discover
 from fedrsu.data.shards import read_shard
@@ -168,37 +167,37 @@ def test_rerun_is_up_to_date_and_a_changed_listing_reconverts(rsusf, tmp_path):
     convert(rsusf, dst, progress=False)
     again = convert(rsusf, dst, progress=False)
     assert {r.status for r in again.splits} == {"up to date"}
+    assert {a for r in again.splits for a in r.actions} == {"skip chunk 0: current"}
     assert len(again.all_skipped()) == 14
     save(rsusf / "LUMPI" / "client3" / "train" / "000007.npy", {"pc1": cloud(4), "pc2": cloud(4)})
     third = convert(rsusf, dst, progress=False)
     status = {(r.client_id, r.split): (r.status, r.pairs) for r in third.splits}
     assert status[("lumpi/client3", "train")] == ("converted", 3)
+    lumpi = next(r for r in third.splits if r.client_id == "lumpi/client3")
+    assert lumpi.actions == ["redo chunk 0: files differ (added 000007.npy)"]
     assert status[("dair_v2x/yizhuang02", "test")] == ("up to date", 2)
 
 
-def test_interrupted_conversion_resumes_from_finished_chunks(tmp_path, monkeypatch):
+def test_interrupted_conversion_resumes_from_finished_chunks(tmp_path):
     src = tmp_path / "src" / "IPS300+" / "PC1" / "test"
     for i in range(7):
         save(src / f"{i:06d}.npy", eval_sample(12, 14))
-    monkeypatch.setattr(convert_mod, "CHUNK", 2)
-    calls = []
-    real = convert_mod.parse_sample
+    finished = []
 
-    def flaky(path, *a, **k):
-        calls.append(Path(path).name)
-        if len(calls) == 5:
+    def interrupt_after_two_chunks(source, k, record):
+        finished.append((k, [s[0] for s in record["sources"]]))
+        if k == 1:
             raise KeyboardInterrupt
-        return real(path, *a, **k)
 
-    monkeypatch.setattr(convert_mod, "parse_sample", flaky)
     with pytest.raises(KeyboardInterrupt):
-        convert(tmp_path / "src", tmp_path / "dst", progress=False)
+        convert(tmp_path / "src", tmp_path / "dst", progress=False, chunk=2, on_chunk=interrupt_after_two_chunks)
     assert not (tmp_path / "dst" / "ips300" / "PC1" / "test.parquet").exists()
-    calls.clear()
-    monkeypatch.setattr(convert_mod, "parse_sample", real)
-    monkeypatch.setattr(convert_mod, "parse_sample", lambda path, *a, **k: calls.append(Path(path).name) or real(path, *a, **k))
-    report = convert(tmp_path / "src", tmp_path / "dst", progress=False)
-    assert calls == ["000004.npy", "000005.npy", "000006.npy"], "the two finished chunks were reused"
+    finished.clear()
+    report = convert(tmp_path / "src", tmp_path / "dst", progress=False, chunk=2,
+                     on_chunk=lambda source, k, record: finished.append((k, [s[0] for s in record["sources"]])))
+    assert report.splits[0].actions == ["resume chunks 0-1: finished by an interrupted run",
+                                        "convert chunks 2-3: no shard yet"], "the two finished chunks were reused"
+    assert finished[2:] == [(2, ["000004.npy", "000005.npy"]), (3, ["000006.npy"])]
     shard = read_shard(tmp_path / "dst" / "ips300" / "PC1" / "test.parquet")
     assert [p.pair_id for p in shard.pairs] == [f"{i:06d}" for i in range(7)] and report.splits[0].pairs == 7
 

@@ -1,6 +1,7 @@
 """``python -m fedrsu.data {convert,synth,stats}``: RSU-SF shards and their statistics.
 
-* ``convert --src ROOT --dst DIR``: released RSU-SF tree -> shards (resumable, with a report).
+* ``convert --src ROOT --dst DIR``: released RSU-SF tree -> shards (resumable: a rerun redoes only
+  the chunks whose sources, options or converter version changed, and says why).
 * ``synth --profile default [--out DIR]``: the synthetic RSU-SF in parallel (default: into the
   cache that ``data.source: synthetic`` reads), then its statistics.
 * ``stats --shards DIR [--out DIR]``: the data-property statistics (paper `fig:data`) of any shard root.
@@ -35,10 +36,22 @@ def _print_stats(root: Path, out: Path) -> None:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from fedrsu.data.rsusf.convert import convert, format_report
+    from fedrsu.data.rsusf.convert import STAGING, ConvertOptionError, convert, format_report
 
-    report = convert(args.src, args.dst, dataset=args.dataset, camera=args.camera, alpha=args.alpha,
-                     progress=not args.quiet)
+    try:
+        report = convert(args.src, args.dst, dataset=args.dataset, camera=args.camera, alpha=args.alpha,
+                         progress=not args.quiet, rehash=args.rehash)
+    except ConvertOptionError as exc:  # checked before anything is written
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: finished chunks are kept under {Path(args.dst) / STAGING}; "
+              "rerun the same command to resume", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        print(f"error: converting into '{args.dst}' failed: {exc}; free space or fix permissions, then rerun "
+              "(finished chunks are kept)", file=sys.stderr)
+        return 1
     print(format_report(report))
     if not report.splits or all(r.status == "empty" for r in report.splits):
         print(f"error: no RSU-SF samples converted from '{args.src}'", file=sys.stderr)
@@ -86,7 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--dst", required=True, help="shard root to write (data.shard_dir)")
     c.add_argument("--dataset", default=None, help="SRC is this one dataset's root (dair_v2x, lumpi, ips300, campus, vehicle)")
     c.add_argument("--camera", choices=("prefer", "ignore"), default="prefer", help="use train_cam instead of train")
-    c.add_argument("--alpha", type=float, default=DEFAULT_ALPHA, help="static probability exp(-alpha*|optical flow|)")
+    c.add_argument("--alpha", type=float, default=DEFAULT_ALPHA,
+                   help="static probability exp(-alpha*|optical flow|); a finite number > 0")
+    c.add_argument("--rehash", action="store_true",
+                   help="digest every source on a rerun, even where size and mtime are unchanged")
     c.add_argument("--strict", action="store_true", help="exit with status 2 when any file was skipped")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_convert)

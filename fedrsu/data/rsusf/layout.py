@@ -24,6 +24,7 @@ DATASET_ALIASES = {
     "vehicle": "vehicle", "dairv2xvehicle": "vehicle", "dairv2xv": "vehicle", "vehicleside": "vehicle",
 }
 SPLIT_DIRS = {"train": ("train", False), "train_cam": ("train", True), "val": ("val", False), "test": ("test", False)}
+CAMERA_MODES = ("prefer", "ignore")  # train_cam replaces train | train_cam is skipped
 UNUSED_SPLITS = {"val_cam": "camera evaluation split: not used (evaluation reads the plain 'val' split)",
                  "test_cam": "camera evaluation split: not used (evaluation reads the plain 'test' split)"}
 
@@ -56,8 +57,8 @@ def discover(src: str | Path, dataset: str | None = None, camera: str = "prefer"
     src = Path(src)
     if not src.is_dir():
         raise FileNotFoundError(f"--src '{src}' is not a directory")
-    if camera not in ("prefer", "ignore"):
-        raise ValueError(f"camera must be 'prefer' or 'ignore', got '{camera}'")
+    if camera not in CAMERA_MODES:
+        raise ValueError(f"camera must be one of {', '.join(CAMERA_MODES)}, got '{camera}'")
     layout = Layout()
     roots: dict[str, Path] = {}
     if dataset is not None:

@@ -242,6 +242,7 @@ class HParam:
     name: str
     default: Any
     doc: str
+    range: str | None = None  # allowed interval, e.g. "(0, 10]" (fedrsu.configtools.Range); checked by build_algorithm
 
 
 @dataclass(frozen=True)

@@ -114,8 +114,13 @@ def test_every_algorithm_names_a_paper_and_rejects_unknown_hparams():
 
 
 def test_invalid_hparam_values_name_the_key():
-    with pytest.raises(ConfigError, match="mu must be >= 0"):
+    with pytest.raises(ConfigError, match=r"'fl.hparams.mu': must be a finite number in \[0, 1000\], got -1.0") as err:
         build_algorithm("fedprox", {"mu": -1.0})
+    assert err.value.key == "fl.hparams.mu"
+    for name, hp in (("fedavgm", {"momentum": 1.0}), ("pfedme", {"beta": 0.0}), ("fedadam", {"tau": float("nan")})):
+        with pytest.raises(ConfigError) as err:
+            build_algorithm(name, hp)
+        assert err.value.key == f"fl.hparams.{next(iter(hp))}"
     with pytest.raises(ConfigError) as err:
         build_algorithm("pfedme", {"inner_steps": 2.5})
     assert err.value.key == "fl.hparams.inner_steps"

@@ -11,10 +11,9 @@ import importlib
 import pkgutil
 from typing import Any, Mapping
 
-import numpy as np
 
 from fedrsu.algorithm import Algorithm, AlgorithmEntry, registered
-from fedrsu.configtools import ConfigError
+from fedrsu.configtools import ConfigError, Range, check_number
 
 for _mod in pkgutil.iter_modules(__path__):
     if not _mod.name.startswith("_"):
@@ -44,12 +43,10 @@ def build_algorithm(name: str, hparams: Mapping[str, Any] | None = None) -> Algo
     for k, v in given.items():
         if k not in known:
             raise ConfigError(f"fl.hparams.{k}", f"algorithm '{name}' has no hyperparameter '{k}'; it has: {', '.join(known) or 'none'}")
-        default = known[k].default
-        if isinstance(default, (int, float)) and not isinstance(default, bool):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                raise ConfigError(f"fl.hparams.{k}", f"expected a finite number, got {v!r}")
-            if isinstance(default, int) and not isinstance(v, int):
-                raise ConfigError(f"fl.hparams.{k}", f"expected an integer, got {v!r}")
+        h = known[k]
+        if isinstance(h.default, (int, float)) and not isinstance(h.default, bool):
+            given[k] = check_number(f"fl.hparams.{k}", v, Range.parse(h.range) if h.range else None,
+                                    integer=isinstance(h.default, int))
     values = {h.name: given.get(h.name, h.default) for h in entry.hparams}
     try:
         algo = entry.builder(**values)

@@ -24,7 +24,7 @@ def _value(v: Any) -> str:
 
 
 def table_row(entry: AlgorithmEntry) -> str:
-    defaults = ", ".join(f"{h.name} {_value(h.default)}" for h in entry.hparams)
+    defaults = ", ".join(f"{h.name} {_value(h.default)}" + (f" in {h.range}" if h.range else "") for h in entry.hparams)
     cells = (f"`{entry.name}`", entry.display, KIND_LABELS.get(entry.kind, entry.kind), entry.paper, entry.summary, defaults)
     return _row(c.replace("|", "\\|") for c in cells)  # an escaped pipe stays inside its cell, code spans too
 

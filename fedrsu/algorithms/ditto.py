@@ -16,8 +16,8 @@ from fedrsu.algorithms._common import ProximalTerm
 
 @register_algorithm("ditto", paper="Li et al., ICML 2021", kind="pfl",
                     display="Ditto", order=140, summary="personal model with `+ lam/2 ||v - w_t||^2`", hparams=(
-    HParam("lam", 0.01, "weight lambda of the personal model's proximal term to the global model"),
-    HParam("global_epochs", 1.0, "local epochs on the global model per round"),
+    HParam("lam", 0.01, "weight lambda of the personal model's proximal term to the global model", "[0, 1000]"),
+    HParam("global_epochs", 1.0, "local epochs on the global model per round", "(0, 1000]"),
 ))
 def ditto(lam: float, global_epochs: float) -> Algorithm:
     if lam < 0:

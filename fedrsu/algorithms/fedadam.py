@@ -9,8 +9,8 @@ from fedrsu.algorithm import Algorithm, HParam, ServerOptSpec, register_algorith
 
 
 def _hparams(lr: float, beta1: float, beta2: float, tau: float) -> tuple[HParam, ...]:
-    return (HParam("server_lr", lr, "server learning rate eta"), HParam("beta1", beta1, "first-moment decay"),
-            HParam("beta2", beta2, "second-moment decay (unused by adagrad)"), HParam("tau", tau, "adaptivity tau (eps)"))
+    return (HParam("server_lr", lr, "server learning rate eta", "(0, 100]"), HParam("beta1", beta1, "first-moment decay", "[0, 1)"),
+            HParam("beta2", beta2, "second-moment decay (unused by adagrad)", "[0, 1)"), HParam("tau", tau, "adaptivity tau (eps)", "(0, 10]"))
 
 
 def _fedopt(name: str, rule: str, server_lr: float, beta1: float, beta2: float, tau: float) -> Algorithm:

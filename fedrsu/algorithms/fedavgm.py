@@ -9,8 +9,8 @@ from fedrsu.algorithm import Algorithm, HParam, ServerOptSpec, register_algorith
 
 @register_algorithm("fedavgm", paper="Hsu et al., arXiv:1909.06335", kind="gfl",
                     display="FedAvgM", order=40, summary="server SGD with momentum on `w - avg`", hparams=(
-    HParam("momentum", 0.9, "server momentum beta"),
-    HParam("server_lr", 1.0, "server learning rate"),
+    HParam("momentum", 0.9, "server momentum beta", "[0, 1)"),
+    HParam("server_lr", 1.0, "server learning rate", "(0, 100]"),
 ))
 def fedavgm(momentum: float, server_lr: float) -> Algorithm:
     return Algorithm(name="fedavgm", server_opt=ServerOptSpec("sgd", lr=server_lr, momentum=momentum))

@@ -60,7 +60,7 @@ class DynamicServerState(ServerHook):
 
 @register_algorithm("feddyn", paper="Acar et al., ICLR 2021", kind="gfl",
                     display="FedDyn", order=110, summary="linear + quadratic local term; server state h", hparams=(
-    HParam("alpha", 0.01, "dynamic regularisation weight alpha"),
+    HParam("alpha", 0.01, "dynamic regularisation weight alpha", "(0, 1000]"),
 ))
 def feddyn(alpha: float) -> Algorithm:
     if alpha <= 0:

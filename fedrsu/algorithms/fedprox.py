@@ -4,7 +4,7 @@ FedAvg. Default mu = 0.01 (FedRSU reference)."""
 from fedrsu.algorithm import Algorithm, ClientPhase, HParam, register_algorithm
 from fedrsu.algorithms._common import ProximalTerm
 
-MU = HParam("mu", 0.01, "weight of the proximal term (mu/2)||w - w_global||^2")
+MU = HParam("mu", 0.01, "weight of the proximal term (mu/2)||w - w_global||^2", "[0, 1000]")
 
 
 def fedprox_phase(mu: float) -> ClientPhase:

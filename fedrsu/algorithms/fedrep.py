@@ -11,8 +11,8 @@ from fedrsu.algorithms._common import PersonalHead
 @register_algorithm("fedrep", paper="Collins et al., ICML 2021", kind="pfl",
                     display="FedRep", order=160, summary="head epochs (body frozen), then body epochs (head frozen)",
                     hparams=(
-    HParam("head_epochs", 1.0, "epochs training the personal head, body frozen"),
-    HParam("body_epochs", 1.0, "epochs training the shared body, head frozen"),
+    HParam("head_epochs", 1.0, "epochs training the personal head, body frozen", "(0, 1000]"),
+    HParam("body_epochs", 1.0, "epochs training the shared body, head frozen", "(0, 1000]"),
 ))
 def fedrep(head_epochs: float, body_epochs: float) -> Algorithm:
     return Algorithm(name="fedrep", phases=(ClientPhase(epochs=head_epochs, trainable="head", hooks=(PersonalHead(),)),

@@ -5,7 +5,7 @@ that client's test split. Seen/unseen metrics use the global model unchanged."""
 from fedrsu.algorithm import Algorithm, ClientPhase, HParam, register_algorithm
 from fedrsu.algorithms.fedprox import MU, fedprox_phase
 
-FT_EPOCHS = HParam("ft_epochs", 1.0, "local fine-tuning epochs before personalised evaluation")
+FT_EPOCHS = HParam("ft_epochs", 1.0, "local fine-tuning epochs before personalised evaluation", "(0, 1000]")
 
 
 def _finetune(ft_epochs: float) -> ClientPhase:

@@ -86,8 +86,8 @@ def personalised_distribution(global_params: P.Params, client_ids: list[str], se
 @register_algorithm("pfedgraph", paper="Ye et al., ICML 2023", kind="pfl",
                     display="pFedGraph", order=180, summary="per-client aggregation weights from a similarity graph",
                     hparams=(
-    HParam("lam", 0.1, "graph regulariser lambda pulling each row towards the sample shares p"),
-    HParam("alpha", 0.1, "weight of the local cosine regulariser to the personalised aggregate"),
+    HParam("lam", 0.1, "graph regulariser lambda pulling each row towards the sample shares p", "(0, 1000]"),
+    HParam("alpha", 0.1, "weight of the local cosine regulariser to the personalised aggregate", "[0, 1000]"),
 ))
 def pfedgraph(lam: float, alpha: float) -> Algorithm:
     if lam <= 0 or alpha < 0:

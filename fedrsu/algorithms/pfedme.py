@@ -49,10 +49,10 @@ class MoreauEnvelope(ClientHook):
 
 @register_algorithm("pfedme", paper="Dinh et al., NeurIPS 2020", kind="pfl",
                     display="pFedMe", order=170, summary="Moreau-envelope personal model, K inner steps", hparams=(
-    HParam("lam", 1.0, "Moreau-envelope weight lambda"),
-    HParam("eta", 0.01, "step of the local model towards the personalised model"),
-    HParam("beta", 0.5, "server mixing: w = (1 - beta) w + beta mean(w_i)"),
-    HParam("inner_steps", 1, "optimizer steps K on each mini-batch for the personalised model"),
+    HParam("lam", 1.0, "Moreau-envelope weight lambda", "(0, 1000]"),
+    HParam("eta", 0.01, "step of the local model towards the personalised model", "(0, 100]"),
+    HParam("beta", 0.5, "server mixing: w = (1 - beta) w + beta mean(w_i)", "(0, 1]"),
+    HParam("inner_steps", 1, "optimizer steps K on each mini-batch for the personalised model", "[1, 1000]"),
 ))
 def pfedme(lam: float, eta: float, beta: float, inner_steps: int) -> Algorithm:
     if lam <= 0 or eta <= 0:

@@ -63,7 +63,7 @@ class ServerControlVariate(ServerHook):
 @register_algorithm("scaffold", paper="Karimireddy et al., ICML 2020", kind="gfl",
                     display="SCAFFOLD", order=60, summary="gradient `+ c - c_i`; control variates (option II)",
                     hparams=(
-    HParam("server_lr", 1.0, "global step size eta_g on the averaged update"),
+    HParam("server_lr", 1.0, "global step size eta_g on the averaged update", "(0, 100]"),
 ))
 def scaffold(server_lr: float) -> Algorithm:
     return Algorithm(name="scaffold", phases=(ClientPhase(hooks=(ControlVariateCorrection(),)),), aggregate=uniform_mean,

@@ -22,6 +22,7 @@ import torch
 
 from fedrsu.rsu.client import RSUClient
 from fedrsu.config import ExperimentConfig
+from fedrsu.device import describe
 from fedrsu.rng_state import rng_state, set_rng_state
 from fedrsu.tuning.memory import release_memory_soon, reuse_freed_memory
 from fedrsu.plan import ClientSpec
@@ -56,6 +57,28 @@ def batch_gate(delay_s: float, crash: bool) -> Callable[[], bool]:
     return gate
 
 
+def device_name(device: Any) -> str | None:
+    """``describe(device)`` for a torch device, else its text (None: the client has no device)."""
+    if isinstance(device, torch.device):
+        return describe(device)
+    return None if device is None else str(device)
+
+
+def device_line(client_id: str, info: dict[str, Any]) -> str:
+    """What a client's ``ready()`` says about its device, as one log line, e.g.
+    ``client ips300/PC1: device cpu (auto; no GPU assigned)`` or
+    ``client ips300/PC1: device cpu (auto; GPU ids [0] assigned, CUDA_VISIBLE_DEVICES=0, but CUDA is not available)``."""
+    device, requested, ids = info.get("device"), info.get("requested_device", "?"), info.get("gpu_ids") or []
+    if not ids:
+        why = "no GPU assigned"
+    else:
+        why = (f"GPU ids {list(ids)} ({info.get('gpu_share', 0):g} GPU) assigned, "
+               f"CUDA_VISIBLE_DEVICES={info.get('cuda_visible_devices')}")
+        if device is not None and not str(device).startswith("cuda"):
+            why += ", but CUDA is not available"
+    return f"client {client_id}: device {device} ({requested}; {why})"
+
+
 class RSUClientProcess:
     """What a client's actor process runs; :data:`RSUClientActor` is this class as a Ray actor.
     It stays a plain class because Ray forbids subclassing actor classes."""
@@ -70,7 +93,8 @@ class RSUClientProcess:
 
     def _configure(self, spec: ClientSpec, cfg: ExperimentConfig, torch_threads: int) -> None:
         torch.set_num_threads(torch_threads)
-        self.client = RSUClient(spec, cfg)
+        self.requested_device = cfg.runtime.device
+        self.client = RSUClient(spec, cfg)  # on fedrsu.device.resolve_device(runtime.device): raises if it cannot
         cid = spec.client_id
         self.delay_s = cfg.runtime.inject.delay_s.get(cid, 0.0)
         self.crash_rounds = set(cfg.runtime.inject.crash.get(cid, ()))
@@ -80,10 +104,17 @@ class RSUClientProcess:
             raise NotRestored(f"client '{self.client.spec.client_id}' was restarted and waits for its checkpointed state")
 
     def ready(self) -> dict[str, Any]:
+        """Where this client runs: node, process, threads, and its GPU: the ids and share Ray
+        assigned, ``CUDA_VISIBLE_DEVICES``, and the device it trains on (``auto`` falling back to
+        the CPU shows here)."""
         ctx = ray.get_runtime_context()
         return {"client_id": self.client.spec.client_id, "num_train": self.client.num_train,
                 "num_test": len(self.client.test_pairs), "node_id": ctx.get_node_id(), "pid": os.getpid(),
-                "restarted": bool(self.restarts), "torch_threads": torch.get_num_threads()}
+                "restarted": bool(self.restarts), "torch_threads": torch.get_num_threads(),
+                "gpu_ids": list(ray.get_gpu_ids()), "gpu_share": float(ctx.get_assigned_resources().get("GPU", 0.0)),
+                "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
+                "requested_device": self.requested_device,
+                "device": device_name(getattr(self.client, "device", None))}
 
     def planned_steps(self) -> int:
         return self.client.planned_steps()

@@ -1,7 +1,8 @@
 """Start a run's server actor inside a placement group that reserves all its actors.
 
 Inside a Tune trial the trial's own group is used; anywhere else (tests, scripts, benches)
-a group is created here. Either way the group must be placed before anything starts, so
+a group is created here. The actors ask for what their bundles hold: CPUs, their GPU share
+(``num_gpus``) and their memory. Either way the group must be placed before anything starts, so
 resources that cannot fit fail fast with :class:`ResourceError` instead of pending.
 """
 from __future__ import annotations
@@ -24,16 +25,36 @@ from actors.resources import ResourceError, TrialResources, derive_resources
 from actors.server_actor import ServerActor
 
 
+def _node_resource(name: str) -> list[float]:
+    """Resource ``name`` of each live node of the connected Ray cluster (same order every call)."""
+    return [float(n["Resources"].get(name, 0.0)) for n in ray.nodes() if n.get("Alive")]
+
+
 def node_cpus() -> list[float]:
-    return [float(n["Resources"].get("CPU", 0.0)) for n in ray.nodes() if n.get("Alive")]
+    return _node_resource("CPU")
+
+
+def node_gpus() -> list[float]:
+    """GPUs of each live node, aligned with :func:`node_cpus` (zeros on a CPU cluster)."""
+    return _node_resource("GPU")
+
+
+def node_memory() -> list[float]:
+    """Bytes of Ray's ``memory`` resource of each live node, aligned with :func:`node_cpus`."""
+    return _node_resource("memory")
 
 
 def num_client_actors(cfg: ExperimentConfig) -> int:
     return len(plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)).specs)
 
 
-def trial_resources(cfg: ExperimentConfig, cpus: list[float] | None = None) -> TrialResources:
-    return derive_resources(cfg, num_client_actors(cfg), cpus if cpus is not None else node_cpus())
+def trial_resources(cfg: ExperimentConfig, cpus: list[float] | None = None, gpus: list[float] | None = None,
+                    memory: list[float] | None = None) -> TrialResources:
+    """The trial's resources on the given nodes; without ``cpus``, on the connected cluster's
+    nodes (their CPUs, GPUs and memory)."""
+    if cpus is None:
+        cpus, gpus, memory = node_cpus(), node_gpus(), node_memory()
+    return derive_resources(cfg, num_client_actors(cfg), cpus, gpus, memory)
 
 
 @dataclass
@@ -75,9 +96,13 @@ def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
         placement = create_placement(res, ready_timeout_s)
         own = placement.group
     opts = {"num_cpus": res.server_cpus, "scheduling_strategy": placement.strategy(placement.server_bundle)}
+    if res.server_gpus > 0:
+        opts["num_gpus"] = res.server_gpus
+    if res.server_memory > 0:
+        opts["memory"] = res.server_memory
     if name is not None:
         opts["name"] = name
-    actor = ServerActor.options(**opts).remote(cfg, res.client_cpus, res.torch_threads, placement)
+    actor = ServerActor.options(**opts).remote(cfg, res, placement)
     return ServerHandle(actor, res, placement, own)
 
 
@@ -91,7 +116,8 @@ def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
     placement = create_placement(res, ready_timeout_s)
     exp = None
     try:
-        exp = Experiment(cfg, lambda plan, c: executor_class(plan, c, res.client_cpus, res.torch_threads, placement))
+        exp = Experiment(cfg, lambda plan, c: executor_class(plan, c, res.client_cpus, res.torch_threads, placement,
+                                                             client_gpus=res.client_gpus, client_memory=res.client_memory))
         yield exp
     finally:
         if exp is not None:

@@ -15,6 +15,7 @@ experiment checkpoints through it) or :meth:`set_client_states` loaded.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from typing import Any, Callable, Iterable, Mapping
@@ -27,8 +28,11 @@ from fedrsu.config import ExperimentConfig
 from fedrsu.wire import ClientFailure, ClientUpdate, EvalResult
 from fedrsu.plan import ClientPlan
 
-from actors.client_actor import NotRestored, RSUClientActor
+from actors.client_actor import NotRestored, RSUClientActor, device_line
 from actors.placement import Placement
+from actors.resources import fit_window
+
+log = logging.getLogger("fedrsu.clients")
 
 RESTART_WAIT_S = 180.0  # how long a call waits for a dead client's actor to come back
 RESTART_POLL_S = 0.5
@@ -52,11 +56,14 @@ class RayExecutor:
     actor_class = RSUClientActor  # the Ray actor class of the clients
 
     def __init__(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                 placement: Placement | None = None):
+                 placement: Placement | None = None, *, client_gpus: float = 0.0, client_memory: int = 0):
         self.timeout_s = cfg.runtime.round_timeout_s
-        # clients training at once: as many as the CPUs reserved for them (2 on a 2-core laptop,
-        # all of them when each has its own CPU); more only time-slice the same cores
-        self.window = cfg.runtime.max_concurrent_fits or max(1, math.ceil(client_cpus * len(plan.specs) - 1e-6))
+        self.client_gpus, self.client_memory = client_gpus, client_memory
+        # clients training at once (actors.resources.fit_window): as many as the CPUs reserved for
+        # them (2 on a 2-core laptop, all when each has its own CPU), or with GPU shares the GPU
+        # slots they hold (client_gpus 0.25 on 1 GPU: 4 at once)
+        self.window = cfg.runtime.max_concurrent_fits or fit_window(len(plan.specs), client_cpus, client_gpus,
+                                                                      cfg.runtime.client_gpus is None)
         self._fit_s: dict[str, float] = {}  # each client's last measured training time (dispatch order)
         self.puts = 0  # ray.put calls of weights, for the one-put-per-round guarantee
         self.restores: list[str] = []  # clients handed their checkpointed state after a restart, in order
@@ -70,6 +77,8 @@ class RayExecutor:
         if self._start_errors:
             self.close()
             raise ClientStartError(f"client actors failed to start: {self._start_errors}")
+        for cid, info in self.info.items():  # once per run: which device each client took
+            log.info(device_line(cid, info))
 
     def _start_actors(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
                       placement: Placement | None) -> dict[str, ray.actor.ActorHandle]:
@@ -77,6 +86,10 @@ class RayExecutor:
         actors = {}
         for i, spec in enumerate(plan.specs):
             opts: dict[str, Any] = {"num_cpus": client_cpus, "max_restarts": cfg.runtime.max_restarts, "max_task_retries": 0}
+            if self.client_gpus > 0:
+                opts["num_gpus"] = self.client_gpus
+            if self.client_memory > 0:
+                opts["memory"] = self.client_memory
             if placement is not None:
                 opts["scheduling_strategy"] = placement.strategy(placement.client_bundles[i])
             actors[spec.client_id] = self.actor_class.options(**opts).remote(spec, cfg, torch_threads)
@@ -90,7 +103,7 @@ class RayExecutor:
         return list(self.actors)
 
     def refresh_info(self) -> dict[str, dict[str, Any]]:
-        """Ask every actor where it runs (node, pid, restarted); dead ones keep their last answer."""
+        """Ask every actor where it runs (node, pid, restarted, GPU ids, device); dead ones keep their last answer."""
         got = self._call(self.actors, lambda c: self.actors[c].ready.remote())
         self.info.update({cid: v for cid, v in got.items() if not isinstance(v, ClientFailure)})
         self._start_errors = {cid: v.reason for cid, v in got.items() if isinstance(v, ClientFailure)}

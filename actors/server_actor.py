@@ -12,6 +12,7 @@ from fedrsu.experiment import Experiment
 
 from actors.placement import Placement
 from actors.ray_executor import RayExecutor
+from actors.resources import TrialResources
 from actors.round_log import record_dict, summary_line
 
 log = logging.getLogger("fedrsu.server")
@@ -19,9 +20,14 @@ log = logging.getLogger("fedrsu.server")
 
 @ray.remote
 class ServerActor:
-    def __init__(self, cfg: ExperimentConfig, client_cpus: float, torch_threads: int, placement: Placement | None = None):
+    """The trial's server: its client actors take the CPU, GPU and memory of ``res``'s client
+    bundles; each client's device is logged once when they have started (``fedrsu.clients``)."""
+
+    def __init__(self, cfg: ExperimentConfig, res: TrialResources, placement: Placement | None = None):
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, client_cpus, torch_threads, placement))
+        self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement,
+                                                               client_gpus=res.client_gpus,
+                                                               client_memory=res.client_memory))
 
     def info(self) -> dict[str, Any]:
         ex = self.exp.executor

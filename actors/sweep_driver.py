@@ -9,12 +9,17 @@ index plus its axis values, so the trainable sees ``config["fl.algorithm"]`` etc
 trial's name says what it runs. Every trial reserves its server and client actors in its
 placement group; Tune starts a trial only once its whole group is placed, so concurrent
 trials never wait on each other's actors. A sweep writes ``fedrsu_sweep.json`` into its
-Tune experiment directory (grid, overrides, trial fingerprint, MLflow ids) so that
-``--resume`` continues the same Tune experiment and the same MLflow parent run.
+Tune experiment directory (grid, overrides, trial fingerprint, MLflow ids, the nodes it was
+planned for) so that ``--resume`` continues the same Tune experiment and the same MLflow parent run.
+
+Trials are planned for the nodes' CPUs, GPUs and memory together (``actors.resources``); a
+local Ray started here sizes its object store from the largest trial's uploads
+(:func:`object_store_bytes`).
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -28,13 +33,15 @@ from fedrsu import tracking_schema as S
 from fedrsu.config import ConfigError
 from fedrsu.grid import GridSpec, fingerprint, load_grid
 
-from actors.launch import node_cpus, num_client_actors
+from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors
 from actors.progress import SweepProgress
-from actors.resources import ResourceError, TrialResources, derive_resources
+from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
 from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
 from actors.trial import SWEEP_KEY, TRIAL_KEY, PlannedTrial, fedrsu_trial
 
-DEFAULT_OBJECT_STORE = 512 * 1024**2
+DEFAULT_OBJECT_STORE = 512 * 1024**2  # the floor of a local Ray's object store
+OBJECT_STORE_COPIES = 3  # a round's weights in the store at once, per client: the broadcast, its upload, a spare
+OBJECT_STORE_RAM_SHARE = 0.3  # the cap: this share of the machine's RAM
 INDEX_KEY = "fedrsu_trial_index"
 STATE_FILE = "fedrsu_sweep.json"
 
@@ -68,6 +75,8 @@ class SweepState:
     parent_run_id: str
     node_cpus: list[float]
     created: float = field(default_factory=time.time)
+    node_gpus: list[float] | None = None  # aligned with node_cpus (None: a state saved before GPUs were planned)
+    node_memory: list[float] | None = None
 
     def save(self, exp_dir: Path) -> None:
         exp_dir.mkdir(parents=True, exist_ok=True)
@@ -94,34 +103,46 @@ def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: 
     return True
 
 
-def trial_plan(grid: GridSpec, cpus: list[float]) -> list[TrialResources]:
+def ram_bytes() -> int:
+    """This machine's physical memory."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def object_store_bytes(grid: GridSpec) -> int:
+    """The object store a local Ray needs so that a round of the largest trial does not spill:
+    :data:`OBJECT_STORE_COPIES` x client actors x the model's bytes (PointPWC-Net ``paper``, 21
+    actors: ~1.9 GiB), at least :data:`DEFAULT_OBJECT_STORE`, at most :data:`OBJECT_STORE_RAM_SHARE`
+    of this machine's RAM."""
+    need = max((OBJECT_STORE_COPIES * num_client_actors(t.config) * model_bytes(t.config) for t in grid.trials()),
+               default=0)
+    cap = int(OBJECT_STORE_RAM_SHARE * ram_bytes())
+    return max(DEFAULT_OBJECT_STORE, min(int(math.ceil(need / MiB)) * MiB, cap))
+
+
+def trial_plan(grid: GridSpec, cpus: list[float], gpus: list[float] | None = None,
+               memory: list[float] | None = None) -> list[TrialResources]:
     """Each trial's resources on this cluster (raises before anything starts if impossible)."""
-    return [derive_resources(t.config, num_client_actors(t.config), cpus) for t in grid.trials()]
+    return [derive_resources(t.config, num_client_actors(t.config), cpus, gpus, memory) for t in grid.trials()]
 
 
-def plan_resources(grid: GridSpec, cpus: list[float]) -> list[dict[str, Any]]:
+def plan_resources(grid: GridSpec, cpus: list[float], gpus: list[float] | None = None,
+                   memory: list[float] | None = None) -> list[dict[str, Any]]:
+    """Per trial: its actors, bundles, totals (CPUs, GPUs, memory) and how many such trials run at once."""
     out = []
-    for t, res in zip(grid.trials(), trial_plan(grid, cpus)):
+    for t, res in zip(grid.trials(), trial_plan(grid, cpus, gpus, memory)):
         out.append({"trial": t.name, "actors": res.num_clients + 1, "client_cpus": res.client_cpus,
-                    "server_cpus": res.server_cpus, "total_cpus": res.total_cpus, "bundles": res.bundles,
-                    "concurrent": copies_that_fit(res.bundles[1:], cpus)})
+                    "server_cpus": res.server_cpus, "total_cpus": res.total_cpus, "client_gpus": res.client_gpus,
+                    "total_gpus": res.total_gpus, "client_memory": res.client_memory, "total_memory": res.total_memory,
+                    "model_bytes": res.model_bytes, "fit_window": t.config.runtime.max_concurrent_fits or res.fit_window,
+                    "bundles": res.bundles, "concurrent": copies_that_fit(res.bundles[1:], cpus, gpus, memory)})
     return out
 
 
-def copies_that_fit(bundles: list[dict[str, float]], cpus: list[float]) -> int:
-    """How many trials with these bundles the nodes hold at once (first fit, largest bundle first)."""
-    free = sorted(cpus, reverse=True)
-    order = sorted((b.get("CPU", 0.0) for b in bundles), reverse=True)
-    copies = 0
-    while copies < 10_000:
-        trial_free = list(free)
-        for need in order:
-            slot = next((i for i, f in enumerate(trial_free) if f + 1e-9 >= need), None)
-            if slot is None:
-                return copies
-            trial_free[slot] -= need
-        free, copies = trial_free, copies + 1
-    return copies
+def copies_that_fit(bundles: list[dict[str, float]], cpus: list[float], gpus: list[float] | None = None,
+                    memory: list[float] | None = None) -> int:
+    """How many trials with these bundles the nodes (``cpus``, ``gpus``, ``memory`` bytes; aligned
+    lists) hold at once: CPUs, GPUs and memory together, first fit, largest bundle first."""
+    return trial_copies(bundles, make_nodes(cpus, gpus, memory))
 
 
 def find_sweep(storage: Path, grid_name: str) -> Path:
@@ -230,15 +251,16 @@ def run_sweep(
     trials = grid.trials()
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
-    started = connect_ray(address, num_cpus, object_store_memory)
+    started = connect_ray(address, num_cpus, object_store_memory or object_store_bytes(grid))
     try:
-        here = node_cpus()
-        cpus = state.node_cpus if state else here  # a resumed trial keeps the bundles it started with
-        resources = trial_plan(grid, cpus)  # derived once; each trial gets its config and resources
+        here = (node_cpus(), node_gpus(), node_memory())
+        planned_for = (state.node_cpus, state.node_gpus, state.node_memory) if state else here  # a resumed trial
+        resources = trial_plan(grid, *planned_for)  # keeps its bundles; derived once, passed to every trial
         for t, res in zip(trials, resources):
-            if copies_that_fit(res.bundles[1:], here) < 1:
-                raise ResourceError(f"trial {t.name} reserves {res.total_cpus:g} CPUs in {res.num_clients + 1} bundles "
-                                    f"(planned for nodes {cpus}), which this cluster ({here}) cannot place")
+            if copies_that_fit(res.bundles[1:], *here) < 1:
+                raise ResourceError(f"trial {t.name} reserves {_totals(res)} in {res.num_clients + 1} bundles "
+                                    f"(planned for nodes {planned_for[0]} CPUs, {planned_for[1]} GPUs), which this "
+                                    f"cluster ({here[0]} CPUs, {here[1]} GPUs) cannot place")
         if state is None:
             exp_id = prepare_experiment(tracking_uri, grid.experiment, artifact_root=project / "mlartifacts")
             preset_name = grid.preset.name if grid.preset else S.NO_PRESET
@@ -251,7 +273,8 @@ def run_sweep(
             state = SweepState(grid_path=str(Path(grid_path).resolve()), grid_name=grid.name,
                                preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
                                fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
-                               tracking_uri=tracking_uri, experiment_id=exp_id, parent_run_id=parent, node_cpus=cpus)
+                               tracking_uri=tracking_uri, experiment_id=exp_id, parent_run_id=parent,
+                               node_cpus=here[0], node_gpus=here[1], node_memory=here[2])
             state.save(storage_path / name)
         else:
             reopen_parent_run(tracking_uri, state.parent_run_id)
@@ -281,20 +304,40 @@ def run_sweep(
             ray.shutdown()
 
 
-def describe_dry_run(grid: GridSpec, cpus: list[float]) -> str:
+def _totals(res: TrialResources) -> str:
+    text = f"{res.total_cpus:g} CPU"
+    if res.total_gpus > 0:
+        text += f", {res.total_gpus:.4g} GPU"
+    return text + f", {res.total_memory / GiB:.1f} GiB"
+
+
+def describe_dry_run(grid: GridSpec, cpus: list[float], gpus: list[float] | None = None,
+                     memory: list[float] | None = None) -> str:
+    """The dry run's table: each trial, its bundles' CPUs, GPUs and memory, and how many such
+    trials the nodes hold at once; then the object store a local Ray would get."""
     trials = grid.trials()
     preset = f"preset '{grid.preset.name}' ({grid.preset.path})" if grid.preset else "no preset"
-    lines = [f"grid '{grid.name}' ({grid.path}), {preset}: {len(trials)} trials on nodes with CPUs {cpus}",
+    nodes = f"CPUs {cpus}" + (f", GPUs {list(gpus)}" if gpus is not None and any(gpus) else "")
+    nodes += f", memory [{', '.join(f'{m / GiB:.1f}' for m in memory)}] GiB" if memory is not None else ""
+    lines = [f"grid '{grid.name}' ({grid.path}), {preset}: {len(trials)} trials on nodes with {nodes}",
              f"MLflow experiment '{grid.experiment}'; axes: " + ", ".join(f"{k} {v}" for k, v in grid.axes.items())]
     if grid.exclude:
         lines.append("excluded: " + "; ".join(", ".join(f"{k}={v}" for k, v in e.items()) for e in grid.exclude))
-    for t, r in zip(trials, plan_resources(grid, cpus)):
+    for t, r in zip(trials, plan_resources(grid, cpus, gpus, memory)):
         c = t.config
         lines.append(f"  [{t.index:3d}] {t.name:<52} {c.model.backbone}/{c.model.preset} rounds={c.fl.rounds} "
                      f"points={c.data.num_points} actors={r['actors']:<3} client_cpus={r['client_cpus']:<5g} "
-                     f"reserves {r['total_cpus']:g} CPU in {len(r['bundles']) - 1} bundles, {r['concurrent']} at once")
+                     f"client_gpus={r['client_gpus']:<6g} client_mem={r['client_memory'] / GiB:.2f}GiB "
+                     f"reserves {r['total_cpus']:g} CPU, {r['total_gpus']:.4g} GPU, {r['total_memory'] / GiB:.1f} GiB "
+                     f"in {len(r['bundles']) - 1} bundles, clients train {r['fit_window']} at a time; "
+                     f"{r['concurrent']} at once")
+    store = object_store_bytes(grid)
+    lines.append(f"object store of a local Ray: {store / MiB:.0f} MiB ({OBJECT_STORE_COPIES} copies x client actors x "
+                 f"model bytes of the largest trial; at least {DEFAULT_OBJECT_STORE / MiB:.0f} MiB, at most "
+                 f"{OBJECT_STORE_RAM_SHARE:.0%} of RAM); memory is checked against nodes only with --address or a run")
     return "\n".join(lines)
 
 
 __all__ = ["run_sweep", "SweepResult", "SweepState", "describe_dry_run", "plan_resources", "trial_plan",
-           "copies_that_fit", "connect_ray", "find_sweep", "ResourceError", "INDEX_KEY", "STATE_FILE"]
+           "copies_that_fit", "connect_ray", "find_sweep", "object_store_bytes", "ResourceError", "INDEX_KEY",
+           "STATE_FILE"]

@@ -13,6 +13,7 @@ examples:
   python -m fedrsu.sweep --grid sweeps/smoke.yaml
   python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset laptop --set seed=0 --dry-run
   python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset laptop --resume     # after Ctrl+C
+  python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset paper --dry-run --cluster-cpus 16,16 --cluster-gpus 1,1
   ray job submit --address http://127.0.0.1:8265 --working-dir . -- python -m fedrsu.sweep \\
       --grid sweeps/paper_gfl.yaml --tracking-uri http://HEAD_IP:5000 --storage /shared/ray_results
 
@@ -24,14 +25,24 @@ exit status: 0 all trials finished, 1 some trial failed, 2 bad grid/option/resou
 """
 
 
-def _cpu_list(text: str) -> list[float]:
+def _count_list(text: str, what: str, allow_zero: bool) -> list[float]:
     try:
-        cpus = [float(x) for x in text.split(",") if x.strip()]
+        counts = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated CPU counts per node, e.g. 64,64; got {text!r}") from None
-    if not cpus or min(cpus) <= 0:
-        raise argparse.ArgumentTypeError(f"expected positive CPU counts per node, got {text!r}")
-    return cpus
+        raise argparse.ArgumentTypeError(f"expected comma-separated {what} counts per node, e.g. 64,64; "
+                                         f"got {text!r}") from None
+    if not counts or min(counts) < 0 or (not allow_zero and min(counts) == 0):
+        raise argparse.ArgumentTypeError(f"expected {'non-negative' if allow_zero else 'positive'} {what} counts per node, "
+                                         f"got {text!r}")
+    return counts
+
+
+def _cpu_list(text: str) -> list[float]:
+    return _count_list(text, "CPU", allow_zero=False)
+
+
+def _gpu_list(text: str) -> list[float]:
+    return _count_list(text, "GPU", allow_zero=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dry-run", action="store_true", help="print the expanded trials and the resources each reserves, run nothing")
     g.add_argument("--cluster-cpus", type=_cpu_list, default=None, metavar="N,N,...",
                    help="with --dry-run: plan for nodes with these CPU counts (default: --num-cpus or this machine)")
+    g.add_argument("--cluster-gpus", type=_gpu_list, default=None, metavar="N,N,...",
+                   help="with --dry-run and --cluster-cpus: the GPUs of the same nodes, one count per node, e.g. "
+                        "--cluster-cpus 16,16 --cluster-gpus 1,1 (default: none)")
     r = p.add_argument_group("where it runs")
     r.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else a new local Ray)")
     r.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray started when no cluster is given")
@@ -70,28 +84,50 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _local_gpus() -> float:
+    """GPUs this machine shows torch (what a local Ray would detect)."""
+    import torch
+
+    return float(torch.cuda.device_count()) if torch.cuda.is_available() else 0.0
+
+
 def _dry_run(args, grid) -> str:
+    """The dry run's plan for the nodes of --cluster-cpus/--cluster-gpus, of --address, or of this machine."""
     import os
 
     from actors import sweep_driver
 
+    memory = None  # known only from a running cluster
     if args.cluster_cpus:
         cpus = args.cluster_cpus
+        gpus = args.cluster_gpus or [0.0] * len(cpus)
     elif args.address:
         import ray
 
-        from actors.launch import node_cpus
+        from actors.launch import node_cpus, node_gpus, node_memory
 
         ray.init(address=args.address)
-        cpus = node_cpus()
+        cpus, gpus, memory = node_cpus(), node_gpus(), node_memory()
         ray.shutdown()
     else:
-        cpus = [float(args.num_cpus or os.cpu_count() or 1)]
-    return sweep_driver.describe_dry_run(grid, cpus)
+        cpus, gpus = [float(args.num_cpus or os.cpu_count() or 1)], [_local_gpus()]
+    return sweep_driver.describe_dry_run(grid, cpus, gpus, memory)
+
+
+def _check_cluster_options(parser: argparse.ArgumentParser, args) -> None:
+    if args.cluster_gpus is None:
+        return
+    if not args.cluster_cpus:
+        parser.error("--cluster-gpus needs --cluster-cpus (one CPU count per node, in the same order)")
+    if len(args.cluster_gpus) != len(args.cluster_cpus):
+        parser.error(f"--cluster-gpus names {len(args.cluster_gpus)} nodes but --cluster-cpus {len(args.cluster_cpus)}; "
+                     "give one GPU count per node, in the same order (0 for a node without GPUs)")
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check_cluster_options(parser, args)
     from fedrsu.config import ConfigError
     from fedrsu.grid import load_grid
 

@@ -87,3 +87,5 @@ def test_impossible_resources_fail_before_anything_starts(ray_local):
     res = trial_resources(tiny_config())
     assert res.num_clients == 4 and res.total_cpus <= 2.0 and res.client_cpus == pytest.approx(0.48)
     assert np.isclose(sum(b.get("CPU", 0) for b in res.bundles), res.total_cpus)
+    # no GPUs on this Ray: no bundle asks for one; every actor's bundle reserves its memory
+    assert res.client_gpus == 0 and all("GPU" not in b and b["memory"] > 0 for b in res.bundles[1:])

@@ -25,11 +25,33 @@ def test_cli_rejects_a_bad_grid_with_the_key_named(tmp_path, capsys):
     assert "no sweep of grid 't' to resume" in capsys.readouterr().err
 
 
+def test_dry_run_plans_gpus_next_to_cpus(tmp_path, capsys):
+    import pytest
+
+    from fedrsu.sweep import main
+
+    grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg", "local"]})
+    assert main(["--grid", str(grid), "--dry-run", "--cluster-cpus", "16,16", "--cluster-gpus", "1,1"]) == 0
+    out = capsys.readouterr().out
+    assert "GPUs [1.0, 1.0]" in out and out.count("client_gpus=0.5 ") == 2  # 4 client actors share the 2 GPUs
+    assert out.count("reserves 4.05 CPU, 2 GPU") == 2 and out.count("clients train 4 at a time; 1 at once") == 2
+    assert "object store of a local Ray: 512 MiB" in out
+    assert main(["--grid", str(grid), "--dry-run", "--cluster-cpus", "16,16", "--cluster-gpus", "1,1",
+                 "--set", "runtime.client_gpus=0.25"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("reserves 4.05 CPU, 1 GPU") == 2 and "2 at once" in out  # a GPU per trial: one trial per node
+    assert main(["--grid", str(grid), "--dry-run", "--cluster-cpus", "16,16", "--set", "runtime.device=cuda"]) == 2
+    assert "runtime.device" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["--grid", str(grid), "--dry-run", "--cluster-cpus", "16,16", "--cluster-gpus", "1"])
+    assert exit_.value.code == 2 and "one GPU count per node" in capsys.readouterr().err
+
+
 def test_help_names_every_option():
     from fedrsu.sweep import build_parser
 
     text = build_parser().format_help()
-    for flag in ("--grid", "--preset", "--set", "--dry-run", "--cluster-cpus", "--address", "--num-cpus", "--max-concurrent",
+    for flag in ("--grid", "--preset", "--set", "--dry-run", "--cluster-cpus", "--cluster-gpus", "--address", "--num-cpus", "--max-concurrent",
                  "--max-failures", "--resume", "--tracking-uri", "--storage", "--project-dir", "--progress-interval"):
         assert flag in text
     assert "Ctrl+C" in text and "exit status" in text

@@ -10,7 +10,8 @@ each actor reconfigured in place as a fresh client of the new run.
 - :class:`ReusableActorsExecutor`: :class:`~actors.ray_executor.RayExecutor` starting those;
 - :class:`ReusingExecutor`: a RayExecutor on given running actors, which it reconfigures for
   its run (again after an actor's restart: a restarted actor comes back as the client it was
-  created as) and leaves running on :meth:`~ReusingExecutor.close`;
+  created as) and leaves running on :meth:`~ReusingExecutor.close` (the actors keep the CPUs,
+  GPU share and memory they were started with; ``client_gpus`` only sets the fit window);
 - :func:`reusable_local_server` / :func:`reusing_local_server`: ``actors.launch.local_server``
   with either executor.
 
@@ -62,9 +63,9 @@ class ReusingExecutor(RayExecutor):
     ``len(plan.specs)`` of ``actors``), reconfigured for this run; :meth:`close` leaves them running."""
 
     def __init__(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                 actors: list[ray.actor.ActorHandle]):
+                 actors: list[ray.actor.ActorHandle], client_gpus: float = 0.0):
         self._pool = list(actors)
-        super().__init__(plan, cfg, client_cpus, torch_threads, placement=None)
+        super().__init__(plan, cfg, client_cpus, torch_threads, placement=None, client_gpus=client_gpus)
 
     def _start_actors(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
                       placement: Placement | None) -> dict[str, ray.actor.ActorHandle]:
@@ -98,7 +99,8 @@ def reusing_local_server(cfg: ExperimentConfig, actors: list[ray.actor.ActorHand
     res = res or trial_resources(cfg)
     exp = None
     try:
-        exp = Experiment(cfg, lambda plan, c: ReusingExecutor(plan, c, res.client_cpus, res.torch_threads, actors))
+        exp = Experiment(cfg, lambda plan, c: ReusingExecutor(plan, c, res.client_cpus, res.torch_threads, actors,
+                                                              client_gpus=res.client_gpus))
         yield exp
     finally:
         if exp is not None:

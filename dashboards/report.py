@@ -6,6 +6,12 @@ per experiment: its latest sweep by default (``--sweep all`` pools every sweep o
 parent run id). Each section holds the paper tables its runs can fill (generalization,
 personalization, M, backbones, V), convergence curves, per-client bars, the Fig. 7 flow
 picture and the dataset statistics.
+
+``--sweep latest`` (and ``all``) pass over sweeps that never started a trial (a sweep that failed at
+start-up); the output says which sweep each section shows. Bad input (an ``--out`` that is a file or
+cannot be written, a tracking URI that is no MLflow store, a missing experiment or sweep) is one
+``error: ...`` line and exit status 2, checked before anything is written; ``--verbose`` adds the
+traceback (:mod:`fedrsu.cli_errors`).
 """
 from __future__ import annotations
 
@@ -20,11 +26,12 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from fedrsu import tracking_schema as S
+from fedrsu.cli_errors import check_out_dir, run_cli
 
 from dashboards.figures import convergence_figure, per_client_figure
 from dashboards.page import FigureRef, Section, html_page, markdown_page
 from dashboards.paper_tables import paper_tables
-from dashboards.runs import Sweep, load_sweeps, run_config
+from dashboards.runs import Sweep, check_tracking_store, load_sweeps, run_config, store_error_message
 from dashboards.table_model import Table
 
 RUN_COLUMNS = (*(S.eval_metric(scope, m) for scope in S.EVAL_SCOPES for m in ("epe3d", "accs", "accr")),
@@ -52,7 +59,9 @@ def _meta(sweep: Sweep) -> list[str]:
         statuses[r.status] = statuses.get(r.status, 0) + 1
     lines = [f"MLflow experiment '{sweep.experiment}', sweep run(s) {', '.join(sweep.sweep_ids)}; grid '{sweep.tags.get(S.TAG_GRID, '?')}', "
              f"preset '{sweep.tags.get(S.TAG_PRESET, '?')}'; {len(sweep.runs)} trial runs in the tables "
-             f"({', '.join(f'{n} {s}' for s, n in sorted(statuses.items())) or 'none'})."]
+             f"({', '.join(f'{n} {s}' for s, n in sorted(statuses.items())) or 'none'}).",
+             f"{sweep.selection[0].upper()}{sweep.selection[1:]}." if sweep.selection else ""]
+    lines = [line for line in lines if line]
     if sweep.skipped:
         lines.append(f"{sweep.skipped} unfinished trial run(s) left out (--include-unfinished shows them).")
     return lines
@@ -131,9 +140,10 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *, 
                  data_stats: bool = True, include_unfinished: bool = False) -> Report:
     out = Path(out)
     fig_dir = out / "figures"
+    sweeps = load_sweeps(tracking_uri, experiments, sweep, include_unfinished)  # before anything is written
     fig_dir.mkdir(parents=True, exist_ok=True)
-    sweeps = load_sweeps(tracking_uri, experiments, sweep, include_unfinished)
     report = Report(out, out / "report.html", out / "report.md", out / "runs.csv")
+    report.notes += [s.selection for s in sweeps if s.selection]
     sections = []
     for s in sweeps:
         sec = _section(tracking_uri, s, fig_dir, flow, data_stats, report)
@@ -162,24 +172,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-flow", action="store_true", help="skip the Fig. 7 flow picture (it runs the logged models)")
     p.add_argument("--no-data-stats", action="store_true",
                    help="skip what reads the shards: the dataset statistics and the zero-flow reference row")
+    p.add_argument("--verbose", action="store_true", help="print the traceback of an error")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     uri = args.tracking_uri or S.default_tracking_uri(Path.cwd())
-    try:
+
+    def body() -> int:
+        check_out_dir(args.out, "--out")
+        check_tracking_store(uri)
         report = build_report(uri, args.experiment, args.out, sweep=args.sweep, flow=not args.no_flow,
                               data_stats=not args.no_data_stats, include_unfinished=args.include_unfinished)
-    except LookupError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    for title, tables in report.tables.items():
-        print(f"{title}: {', '.join(t.title for t in tables) or 'no tables'}")
-    for note in report.notes:
-        print(f"note: {note}")
-    print(f"wrote {report.html}, {report.markdown}, {report.runs_csv} and {len(report.figures)} figures")
-    return 0
+        for title, tables in report.tables.items():
+            print(f"{title}: {', '.join(t.title for t in tables) or 'no tables'}")
+        for note in report.notes:
+            print(f"note: {note}")
+        print(f"wrote {report.html}, {report.markdown}, {report.runs_csv} and {len(report.figures)} figures")
+        return 0
+
+    return run_cli(body, verbose=args.verbose, explain=lambda exc: store_error_message(exc, uri))
 
 
 if __name__ == "__main__":

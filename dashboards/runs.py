@@ -8,20 +8,91 @@ backbone, participation fraction, M, V, seed) and its flattened config params.
 from __future__ import annotations
 
 import ast
+import socket
+import sqlite3
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote, urlparse
 
 import yaml
 from mlflow.tracking import MlflowClient
 
 from fedrsu import tracking_schema as S
+from fedrsu.cli_errors import UsageError
 from fedrsu.config import ExperimentConfig, config_from_dict
 
 from dashboards.store import child_runs, search_all
 
 SWEEP_FILTER = S.tag_filter(S.TAG_KIND, S.KIND_SWEEP)
+MLFLOW_TABLES = {"experiments", "runs", "tags", "metrics", "params"}  # a SQLite file without them is no MLflow store
+STORE_FIX = "give the store a sweep wrote, e.g. --tracking-uri sqlite:///$PWD/mlflow.db"
+CONNECT_TIMEOUT_S = 5.0
+
+
+def _sqlite_path(uri: str) -> Path | None:
+    scheme, sep, rest = uri.partition(":///")
+    if not sep or not scheme.split("+")[0] == "sqlite":
+        return None
+    return Path(rest.split("?")[0]) if rest and rest != ":memory:" else None
+
+
+def check_tracking_store(uri: str) -> None:
+    """Refuse, before MLflow opens it (and would create or migrate tables in it), a tracking URI that
+    is no MLflow store: a SQLite file that is missing, corrupt or foreign, a store directory that is
+    missing, a server that does not answer. Reads only; raises :class:`UsageError`."""
+    where = f"--tracking-uri {uri}"
+    db = _sqlite_path(uri)
+    if db is not None:
+        if not db.exists():
+            raise UsageError("no MLflow store (the SQLite file does not exist)", where, STORE_FIX)
+        if not db.is_file():
+            raise UsageError("the SQLite store path is not a file", where, STORE_FIX)
+        try:
+            con = sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True)
+            try:
+                tables = {row[0] for row in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            finally:
+                con.close()
+        except sqlite3.DatabaseError as exc:
+            raise UsageError(f"the MLflow store cannot be opened as SQLite: it is corrupt or no SQLite file ({exc})", where, STORE_FIX) from exc
+        if not MLFLOW_TABLES <= tables:
+            raise UsageError(f"the SQLite file is not an MLflow store (tables: {', '.join(sorted(tables)) or 'none'})",
+                             where, STORE_FIX)
+        return
+    parsed = urlparse(uri)
+    if parsed.scheme in ("http", "https"):
+        port = parsed.port or (443 if parsed.scheme == "https" else 80)
+        try:
+            socket.create_connection((parsed.hostname or "localhost", port), timeout=CONNECT_TIMEOUT_S).close()
+        except OSError as exc:
+            raise UsageError(f"cannot reach the MLflow tracking server ({exc})", where,
+                             "start the server, or give the right --tracking-uri") from exc
+    elif parsed.scheme in ("", "file"):
+        root = Path(unquote(parsed.path) if parsed.scheme else uri)
+        if not root.is_dir():
+            raise UsageError("no MLflow store directory", where, STORE_FIX)
+
+
+def store_error_message(exc: BaseException, uri: str) -> str | None:
+    """One line for an error the MLflow store raised while being read (a corrupt or foreign store, a
+    server that went away), or None for any other error."""
+    from mlflow.exceptions import MlflowException
+
+    where = f"--tracking-uri {uri}"
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        seen.add(id(cause))
+        if isinstance(cause, sqlite3.DatabaseError) or type(cause).__module__.startswith("sqlalchemy"):
+            return f"the MLflow store cannot be read ({str(cause).splitlines()[0] if str(cause) else type(cause).__name__}), {where} ({STORE_FIX})"
+        cause = cause.__cause__ or cause.__context__
+    if isinstance(exc, MlflowException):
+        text = str(exc.message if hasattr(exc, "message") else exc).strip().splitlines()
+        return f"the MLflow store refused the request ({text[0] if text else exc.error_code}), {where} ({STORE_FIX})"
+    return None
 
 
 @dataclass
@@ -115,6 +186,8 @@ class Sweep:
     sweep_ids: list[str] = field(default_factory=list)
     tags: dict[str, str] = field(default_factory=dict)
     skipped: int = 0  # runs left out because they did not finish
+    selection: str = ""  # which sweep(s) it shows (parent run id, name, start time) and which it passed over
+    skipped_sweeps: int = 0  # sweeps passed over because they never started a trial
 
 
 def _record(run, experiment: str) -> TrialRecord:
@@ -128,28 +201,64 @@ def trial_records(client: MlflowClient, exp_id: str, experiment: str, parent_run
     return [_record(r, experiment) for r in runs]
 
 
+def started_a_round(run: TrialRecord) -> bool:
+    """Whether the trial logged at least one round (its round index or a per-round counter)."""
+    return any(k in run.metrics for k in (S.ROUND, *S.ROUND_COUNTERS))
+
+
+def describe_sweep(parent) -> str:
+    """``sweep <id> (<name>, started <YYYY-mm-dd HH:MM:SS>)`` of a parent run."""
+    started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime((parent.info.start_time or 0) / 1000))
+    return f"sweep {parent.info.run_id} ({parent.info.run_name or '?'}, started {started})"
+
+
 def load_sweeps(tracking_uri: str, experiments: list[str], sweep: str = "latest", include_unfinished: bool = False) -> list[Sweep]:
     """One :class:`Sweep` per experiment: its latest sweep (``latest``), all its sweeps (``all``),
-    or the sweep whose parent run id is given."""
+    or the sweep whose parent run id is given. ``latest`` and ``all`` pass over sweeps that never
+    started a trial (no trial runs, or none that logged a round: a sweep that failed at start-up);
+    :attr:`Sweep.selection` says which sweep is shown and how many were passed over."""
     client = MlflowClient(tracking_uri)
     out = []
     for name in experiments:
         exp = client.get_experiment_by_name(name)
         if exp is None:
             known = ", ".join(e.name for e in client.search_experiments()) or "none"
-            raise LookupError(f"no MLflow experiment '{name}' in {tracking_uri}; experiments: {known}")
+            raise LookupError(f"no MLflow experiment '{name}', --tracking-uri {tracking_uri} "
+                              f"(give one of its experiments: {known})")
         parents = list(search_all(client, [exp.experiment_id], SWEEP_FILTER, ["attributes.start_time DESC"]))
         if sweep not in ("latest", "all"):
-            parents = [p for p in parents if p.info.run_id == sweep]
-        elif sweep == "latest":
-            parents = parents[:1]
-        if not parents:
-            raise LookupError(f"experiment '{name}' has no sweep {'' if sweep in ('latest', 'all') else sweep + ' '}(parent run) to report")
-        runs = [r for p in parents for r in trial_records(client, exp.experiment_id, name, p.info.run_id)]
+            chosen = [p for p in parents if p.info.run_id == sweep]
+            if not chosen:
+                raise LookupError(f"experiment '{name}' has no sweep (parent run) {sweep}, --sweep {sweep} "
+                                  f"(give latest, all or one of: {', '.join(p.info.run_id for p in parents) or 'none'})")
+            picked = [(chosen[0], trial_records(client, exp.experiment_id, name, sweep))]
+            empty = []
+        else:
+            picked, empty = [], []
+            for p in parents:
+                runs = trial_records(client, exp.experiment_id, name, p.info.run_id)
+                (picked if any(started_a_round(r) for r in runs) else empty).append((p, runs))
+                if sweep == "latest" and picked:
+                    break
+            if not picked:
+                if not parents:
+                    raise LookupError(f"experiment '{name}' has no sweep (parent run) to report, --tracking-uri "
+                                      f"{tracking_uri} (run a sweep into this experiment first)")
+                raise LookupError(f"experiment '{name}' has no sweep that started a trial ({len(parents)} sweep(s) "
+                                  f"without a logged round, the latest {describe_sweep(parents[0])}), --tracking-uri "
+                                  f"{tracking_uri} (rerun the sweep, or pass --sweep RUN_ID to report one anyway)")
+        runs = [r for _, rs in picked for r in rs]
         kept = [r for r in runs if include_unfinished or r.status == "FINISHED"]
-        tags = dict(parents[0].data.tags)
-        title = tags.get(S.TAG_GRID, name) if len(parents) == 1 else f"{name} ({len(parents)} sweeps)"
-        out.append(Sweep(name, title, kept, [p.info.run_id for p in parents], tags, len(runs) - len(kept)))
+        tags = dict(picked[0][0].data.tags)
+        title = tags.get(S.TAG_GRID, name) if len(picked) == 1 else f"{name} ({len(picked)} sweeps)"
+        selection = (f"showing {describe_sweep(picked[0][0])}" if len(picked) == 1 else
+                     f"pooling {len(picked)} sweeps: " + ", ".join(describe_sweep(p) for p, _ in picked))
+        selection += f" of experiment '{name}'"
+        if empty:
+            n = len(empty)
+            selection += f"; skipped {n} {'later ' if sweep == 'latest' else ''}sweep{'s' if n > 1 else ''} with no trials"
+        out.append(Sweep(name, title, kept, [p.info.run_id for p, _ in picked], tags, len(runs) - len(kept), selection,
+                         len(empty)))
     return out
 
 

@@ -248,7 +248,11 @@ def parse_override(text: str) -> tuple[str, Any]:
     key = key.strip()
     if not key:
         raise ConfigError(text, "override has an empty key")
-    return key, yaml.safe_load(raw)
+    try:
+        return key, yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        raise ConfigError(key, f"the value of --set {text!r} is not valid YAML ({' '.join(str(exc).split())[:200]}); "
+                               "quote a string, e.g. --set 'name=\"a: b\"'") from exc
 
 
 def apply_overrides(data: Mapping[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:

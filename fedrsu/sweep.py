@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     o = p.add_argument_group("output")
     o.add_argument("--progress-interval", type=float, default=10.0, metavar="S",
                    help="print trials done/running/pending and each running trial's round and metrics every S seconds (default 10)")
+    o.add_argument("--verbose", action="store_true", help="print the traceback of an error (default: one 'error:' line)")
     o.add_argument("--tune-verbose", type=int, choices=(0, 1, 2), default=0, help="Ray Tune's own output level (default 0)")
     return p
 
@@ -125,33 +126,31 @@ def _check_cluster_options(parser: argparse.ArgumentParser, args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse, then run; every error is one ``error:`` line (exit 2 for bad input, 1 for a bug,
+    130 for Ctrl+C), with the traceback only under ``--verbose`` (:mod:`fedrsu.cli_errors`)."""
+    from fedrsu.cli_errors import run_cli
+
     parser = build_parser()
     args = parser.parse_args(argv)
     _check_cluster_options(parser, args)
-    from fedrsu.config import ConfigError
+    return run_cli(lambda: _run(args), verbose=args.verbose)
+
+
+def _run(args) -> int:
     from fedrsu.grid import load_grid
 
-    try:
-        grid = load_grid(args.grid, args.overrides or (), args.preset)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    from actors.resources import ResourceError
+    grid = load_grid(args.grid, args.overrides or (), args.preset)
     from actors import sweep_driver
 
-    try:
-        if args.dry_run:
-            print(_dry_run(args, grid))
-            return 0
-        result = sweep_driver.run_sweep(
-            args.grid, overrides=args.overrides, preset=args.preset, address=args.address,
-            tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
-            max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
-            resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
-        )
-    except (ConfigError, ResourceError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    if args.dry_run:
+        print(_dry_run(args, grid))
+        return 0
+    result = sweep_driver.run_sweep(
+        args.grid, overrides=args.overrides, preset=args.preset, address=args.address,
+        tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
+        max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
+        resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
+    )
     from dashboards.tables import comparison_table
 
     print()

@@ -62,4 +62,4 @@ def test_synth_and_stats_commands(tmp_path, capsys):
     assert "0 shards, 0 pairs" in capsys.readouterr().out
     assert main(["stats", "--shards", str(out), "--out", str(tmp_path / "st")]) == 0
     assert (tmp_path / "st" / "clients.md").exists()
-    assert main(["synth", "--clients", "nobody/x", "--out", str(out)]) == 1
+    assert main(["synth", "--clients", "nobody/x", "--out", str(out)]) == 2  # bad input: one error line, exit status 2

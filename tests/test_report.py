@@ -217,13 +217,17 @@ def test_flow_picture_scores_match_evaluation(store):
 def test_report_cli_and_missing_experiment(store, tmp_path, capsys):
     from dashboards.report import main
 
-    uri, _, _ = store
+    uri, ids, _ = store
     assert main(["--experiment", "rep-gfl", "--tracking-uri", uri, "--out", str(tmp_path / "r"), "--no-flow",
                  "--no-data-stats"]) == 0
-    assert "Generalization, Personalization" in capsys.readouterr().out and (tmp_path / "r" / "report.html").exists()
+    out = capsys.readouterr().out
+    assert "Generalization, Personalization" in out and (tmp_path / "r" / "report.html").exists()
+    parent = MlflowClient(uri).get_run(ids[("fedavg", 1.0, 0)]).data.tags["mlflow.parentRunId"]
+    assert f"note: showing sweep {parent} (sweep-rep-gfl, started " in out and "skipped" not in out
     assert main(["--experiment", "nope", "--tracking-uri", uri, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "no MLflow experiment 'nope'" in err and "rep-gfl" in err
+    assert err.count("\n") == 1 and err.startswith("error: ") and not (tmp_path / "x").exists()
 
 
 def _chromium() -> str | None:

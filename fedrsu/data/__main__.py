@@ -5,6 +5,10 @@
 * ``synth --profile default [--out DIR]``: the synthetic RSU-SF in parallel (default: into the
   cache that ``data.source: synthetic`` reads), then its statistics.
 * ``stats --shards DIR [--out DIR]``: the data-property statistics (paper `fig:data`) of any shard root.
+
+Bad input (an option, a path, a shard) is one ``error: ...`` line and exit status 2, checked before
+anything is written; any other error is one ``error: internal error: ...`` line and exit status 1;
+``--verbose`` adds the traceback (:mod:`fedrsu.cli_errors`).
 """
 from __future__ import annotations
 
@@ -13,17 +17,23 @@ import sys
 import time
 from pathlib import Path
 
-from fedrsu.catalog import ALL_CLIENT_IDS, client_info
+from fedrsu.catalog import ALL_CLIENT_IDS, BY_ID
+from fedrsu.cli_errors import UsageError, check_in_dir, check_out_dir, run_cli
 from fedrsu.data.optical_flow import DEFAULT_ALPHA
 from fedrsu.data.sim.synthetic import SIZES
 
 
 def _clients(text: str | None) -> list[str]:
-    if not text:
+    if text is None:
         return list(ALL_CLIENT_IDS)
     ids = [c.strip() for c in text.split(",") if c.strip()]
+    if not ids:
+        raise UsageError("no client ids given", f"--clients '{text}'", "give comma-separated client ids, or leave "
+                         f"--clients out for all {len(ALL_CLIENT_IDS)}")
     for cid in ids:
-        client_info(cid)
+        if cid not in BY_ID:
+            raise UsageError(f"unknown RSU-SF client '{cid}'", f"--clients '{text}'",
+                             f"known: {', '.join(ALL_CLIENT_IDS)}")
     return ids
 
 
@@ -63,7 +73,10 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from fedrsu.data.sim.generate import generate_many, jobs_for
     from fedrsu.data.progress import Progress
 
-    out = Path(args.out) if args.out else _cache_root(args.profile, args.seed)
+    if args.workers is not None and args.workers < 1:
+        raise UsageError("needs at least one worker process", f"--workers {args.workers}",
+                         "give a number >= 1, or leave it out for all cores")
+    out = check_out_dir(Path(args.out) if args.out else _cache_root(args.profile, args.seed), "--out")
     jobs = jobs_for(_clients(args.clients), args.profile, args.seed, out)
     todo = [j for j in jobs if args.force or not j.path.exists()]
     start = time.perf_counter()
@@ -86,15 +99,27 @@ def _cache_root(size: str, seed: int) -> Path:
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
-    root = Path(args.shards)
-    _print_stats(root, Path(args.out) if args.out else root / "stats")
+    from fedrsu.catalog import CLIENTS
+    from fedrsu.data.shards import SPLITS, shard_path
+
+    root = check_in_dir(args.shards, "--shards", "give a shard root written by 'convert' or 'synth'")
+    if not any(shard_path(root, c.client_id, split).exists() for c in CLIENTS for split in SPLITS):
+        raise UsageError("no shards (<client>/<split>.parquet) found", f"--shards '{root}'",
+                         "give a shard root written by 'convert' or 'synth'")
+    _print_stats(root, check_out_dir(Path(args.out) if args.out else root / "stats", "--out"))
     return 0
+
+
+VERBOSE_HELP = "print the traceback of an error"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m fedrsu.data", description=__doc__.split("\n")[0])
+    p.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
+    common = argparse.ArgumentParser(add_help=False)  # --verbose after the subcommand too
+    common.add_argument("--verbose", action="store_true", default=argparse.SUPPRESS, help=VERBOSE_HELP)
     sub = p.add_subparsers(dest="command", required=True)
-    c = sub.add_parser("convert", help="convert a released RSU-SF tree into shards")
+    c = sub.add_parser("convert", parents=[common], help="convert a released RSU-SF tree into shards")
     c.add_argument("--src", required=True, help="RSU-SF root (Dair-V2X/, LUMPI/, IPS300+/, Campus/, ...)")
     c.add_argument("--dst", required=True, help="shard root to write (data.shard_dir)")
     c.add_argument("--dataset", default=None, help="SRC is this one dataset's root (dair_v2x, lumpi, ips300, campus, vehicle)")
@@ -106,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--strict", action="store_true", help="exit with status 2 when any file was skipped")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_convert)
-    s = sub.add_parser("synth", help="generate the synthetic RSU-SF")
+    s = sub.add_parser("synth", parents=[common], help="generate the synthetic RSU-SF")
     s.add_argument("--profile", choices=sorted(SIZES), default="default", help="size preset")
     s.add_argument("--out", default=None, help="shard root (default: the synthetic cache of this size and seed)")
     s.add_argument("--seed", type=int, default=0)
@@ -115,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="regenerate existing shards")
     s.add_argument("--no-stats", action="store_true", help="skip the statistics")
     s.set_defaults(func=cmd_synth)
-    t = sub.add_parser("stats", help="statistics of a shard root (table + plots like the paper's data-property figure)")
+    t = sub.add_parser("stats", parents=[common], help="statistics of a shard root (table + plots like the paper's data-property figure)")
     t.add_argument("--shards", required=True)
     t.add_argument("--out", default=None, help="output directory (default: SHARDS/stats)")
     t.set_defaults(func=cmd_stats)
@@ -124,11 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (FileNotFoundError, ValueError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    return run_cli(lambda: args.func(args), verbose=args.verbose)
 
 
 if __name__ == "__main__":

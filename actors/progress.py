@@ -6,12 +6,13 @@ prints what an FL sweep needs, at a chosen interval and whenever a trial starts 
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
-from ray import tune
+from ray import cloudpickle, tune
 
 from fedrsu import tracking_schema as S
 
@@ -51,6 +52,26 @@ def status_block(sweep: str, elapsed_s: float, lines: Sequence[TrialLine], total
     head = (f"[{sweep} {h:02d}:{rem // 60:02d}:{rem % 60:02d}] trials: {count[DONE]} done, {count[RUNNING]} running, "
             f"{pending} pending, {count[FAILED]} failed (of {total})")
     return "\n".join([head, *(trial_line(t, metrics) for t in lines if t.status == RUNNING)])
+
+
+def error_line(trial, limit: int = 500) -> str:
+    """The first line of the error that ended ``trial`` (the user exception behind Ray's wrapper); "" if unknown."""
+    try:  # the driver-side copy: the one in the trial's storage is synced later
+        path = getattr(trial, "pickled_error_file", None)
+        if path and os.path.exists(path):
+            with open(path, "rb") as fh:
+                exc = cloudpickle.load(fh)
+        else:
+            exc = trial.get_pickled_error()
+    except Exception:  # noqa: BLE001 - a missing or unreadable error file only costs the reason
+        return ""
+    if exc is None:
+        return ""
+    while getattr(exc, "cause", None) is not None:  # Ray wraps a trial's error, which may wrap its server's
+        exc = exc.cause
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    text = f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class SweepProgress(tune.Callback):
@@ -103,7 +124,9 @@ class SweepProgress(tune.Callback):
         self._dirty = True
 
     def on_trial_error(self, iteration, trials, trial, **info):
-        self._print(f"FAILED  {self._label(trial)} (see {getattr(trial, 'path', None) or trial.trial_id})")
+        why = error_line(trial)
+        self._print(f"FAILED  {self._label(trial)}{': ' + why if why else ''} "
+                    f"(see {getattr(trial, 'path', None) or trial.trial_id})")
         self._dirty = True
 
     def on_step_end(self, iteration, trials, **info):

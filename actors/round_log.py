@@ -12,8 +12,9 @@ from fedrsu.round import RoundRecord
 
 
 def record_dict(record: RoundRecord, restored: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
-    """A JSON-ready dict of one round; ``restored``: clients restored from the last checkpoint after it."""
-    return {**dataclasses.asdict(record), "restored": list(restored)}
+    """A JSON-ready dict of one round (with who was ``asked`` to train and who of them ``failed``);
+    ``restored``: clients restored from the last checkpoint after it."""
+    return {**dataclasses.asdict(record), "asked": record.asked, "failed": record.failed, "restored": list(restored)}
 
 
 def summary_line(record: RoundRecord) -> str:

@@ -35,9 +35,10 @@ from fedrsu.grid import GridSpec, fingerprint, load_grid
 
 from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors
 from actors.progress import SweepProgress
+from actors.startup_checks import check_storage, check_tracking, claim_sweep_dir
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
 from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
-from actors.trial import SWEEP_KEY, TRIAL_KEY, PlannedTrial, fedrsu_trial
+from actors.trial import SWEEP_KEY, TRIAL_KEY, NoRetryOnDeterministicErrors, PlannedTrial, fedrsu_trial
 
 DEFAULT_OBJECT_STORE = 512 * 1024**2  # the floor of a local Ray's object store
 OBJECT_STORE_COPIES = 3  # a round's weights in the store at once, per client: the broadcast, its upload, a spare
@@ -230,6 +231,11 @@ def run_sweep(
     grid must still expand to the same trials (same fingerprint), else nothing runs.
     """
     t0 = time.perf_counter()
+    if max_concurrent is not None and max_concurrent < 1:
+        raise ConfigError("--max-concurrent", f"must be at least 1, got {max_concurrent} (leave it out to run as many "
+                                              "trials at once as the cluster holds)")
+    if max_failures < -1:
+        raise ConfigError("--max-failures", f"must be -1 (retry forever), 0 or more, got {max_failures}")
     project = Path(project_dir or os.getcwd()).resolve()
     storage_path = Path(storage).resolve() if storage else project / "ray_results"
     state: SweepState | None = None
@@ -247,11 +253,16 @@ def run_sweep(
     else:
         grid = load_grid(grid_path, overrides or (), preset)
         tracking_uri = tracking_uri or S.default_tracking_uri(project)
-        name = f"{grid.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        check_storage(storage_path)
+        name = ""
+    check_tracking(tracking_uri)  # before Ray starts and before any MLflow run exists
+    if not resume:
+        name = claim_sweep_dir(storage_path, f"{grid.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     trials = grid.trials()
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
     started = connect_ray(address, num_cpus, object_store_memory or object_store_bytes(grid))
+    parent_open: str | None = None  # a parent run this call made RUNNING and has not closed yet
     try:
         here = (node_cpus(), node_gpus(), node_memory())
         planned_for = (state.node_cpus, state.node_gpus, state.node_memory) if state else here  # a resumed trial
@@ -270,6 +281,7 @@ def run_sweep(
                       S.TAG_PRESET: preset_name, S.TAG_TUNE_PATH: str(storage_path / name)},
                 params={"grid": grid.path, "overrides": list(grid.overrides), "axes": grid.axes,
                         "exclude": list(grid.exclude), "preset": preset_name})
+            parent_open = parent
             state = SweepState(grid_path=str(Path(grid_path).resolve()), grid_name=grid.name,
                                preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
                                fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
@@ -278,6 +290,7 @@ def run_sweep(
             state.save(storage_path / name)
         else:
             reopen_parent_run(tracking_uri, state.parent_run_id)
+            parent_open = state.parent_run_id
         progress = SweepProgress(grid.name, [t.name for t in trials], [t.config.fl.rounds for t in trials], INDEX_KEY,
                                  interval_s=progress_interval_s)
         sweep = {"grid": grid.name, "tracking_uri": tracking_uri, "experiment_id": state.experiment_id,
@@ -287,7 +300,8 @@ def run_sweep(
                                        resume_errored=True, restart_errored=False)
         else:
             planned = [PlannedTrial(t.config, res) for t, res in zip(trials, resources)]
-            tuner = _new_tuner(grid, planned, sweep, name, str(storage_path), max_concurrent, max_failures, [progress],
+            tuner = _new_tuner(grid, planned, sweep, name, str(storage_path), max_concurrent, max_failures,
+                               [progress, NoRetryOnDeterministicErrors()],
                                verbose)
         results = tuner.fit()
         errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
@@ -297,11 +311,37 @@ def run_sweep(
 
         status = "KILLED" if interrupted else ("FAILED" if errors else "FINISHED")
         MlflowClient(tracking_uri).set_terminated(state.parent_run_id, status=status)
+        parent_open = None
         return SweepResult(grid, tracking_uri, state.experiment_id, state.parent_run_id, len(trials), errors,
                            time.perf_counter() - t0, str(storage_path / name), interrupted, finished)
+    except BaseException as exc:
+        if parent_open is not None:  # a sweep that fails to start (or run) leaves no RUNNING parent run
+            _close_parent(tracking_uri, parent_open, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED", exc)
+        elif not resume:
+            _drop_if_empty(storage_path / name)
+        raise
     finally:
         if started:
             ray.shutdown()
+
+
+def _close_parent(tracking_uri: str, run_id: str, status: str, exc: BaseException) -> None:
+    from mlflow.tracking import MlflowClient
+
+    try:
+        client = MlflowClient(tracking_uri)
+        client.set_tag(run_id, S.TAG_ERROR, f"{type(exc).__name__}: {str(exc).strip().splitlines()[0][:400] if str(exc).strip() else ''}")
+        client.set_terminated(run_id, status=status)
+    except Exception:  # noqa: BLE001 - the original error is what the user must see
+        pass
+
+
+def _drop_if_empty(path: Path) -> None:
+    """Remove a claimed sweep directory that never received a state file."""
+    try:
+        path.rmdir()
+    except OSError:
+        pass
 
 
 def _totals(res: TrialResources) -> str:

@@ -98,8 +98,11 @@ class TrialRun:
                                          tags={**tags, S.TAG_PARENT_RUN: parent_run_id, S.TAG_KIND: S.KIND_TRIAL})
             run_id = run.info.run_id
             log_params(self.client, run_id, params)
-        else:
+        else:  # a restarted attempt: RUNNING again, and the last attempt's error no longer stands
             self.client.update_run(run_id, status="RUNNING")
+            stale = self.client.get_run(run_id).data.tags.keys() & {S.TAG_ERROR, S.TAG_ERROR_DETERMINISTIC}
+            for key in sorted(stale):
+                self.client.delete_tag(run_id, key)
         self.run_id = run_id
 
     def log_metrics(self, metrics: Mapping[str, Any], step: int) -> None:
@@ -155,6 +158,15 @@ class TrialRun:
                 names.append(name)
         if names:
             self.set_tags({S.TAG_MODELS: S.models_tag(names)})
+
+    def log_tables(self, tables: Mapping[str, str]) -> None:
+        """Text artifacts by path (the client-failure and dropped-client tables; overwritten each round)."""
+        for path, text in tables.items():
+            self.client.log_text(self.run_id, text, path)
+
+    def record_error(self, reason: str, deterministic: bool) -> None:
+        """Why the trial failed (:data:`~fedrsu.tracking_schema.TAG_ERROR`) and whether a retry would repeat it."""
+        self.set_tags({S.TAG_ERROR: reason[: S.MAX_TAG_LEN], S.TAG_ERROR_DETERMINISTIC: str(deterministic).lower()})
 
     def finish(self, status: str = "FINISHED") -> None:
         self.client.set_terminated(self.run_id, status=status)

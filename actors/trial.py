@@ -9,18 +9,30 @@ the report carries a round checkpoint (:mod:`actors.checkpoint_store`). A restar
 (``tune.FailureConfig(max_failures=...)``, or ``Tuner.restore``) continues from its last
 checkpoint and keeps logging into the same MLflow run: the run id is in the checkpoint, and a
 trial that failed before its first checkpoint finds its run by the ``fedrsu.trial_id`` tag.
+
+Every round also rewrites the run's client-failure and dropped-client tables
+(``client_failures.csv``, ``dropped_clients.csv``). A failed trial's run ends FAILED with its
+reason in the ``fedrsu.error`` tag; a failure that a retry would repeat (bad config, bad data,
+a client failing every round: :func:`failure_of`) is raised as :class:`DeterministicTrialError`
+right after a result flagged ``fault/no_retry``, which :class:`NoRetryOnDeterministicErrors`
+(a Tune callback of the driver) turns into "do not retry": Tune's ``FailureConfig`` retries every
+error and cannot filter them by type.
 """
 from __future__ import annotations
 
+import sys
 import tempfile
 from dataclasses import dataclass
 from typing import Any
 
 import ray
 from ray import tune
+from ray.exceptions import RayActorError, RayTaskError
 
 from fedrsu import tracking_schema as S
-from fedrsu.config import ExperimentConfig
+from fedrsu.config import ConfigError, ExperimentConfig
+from fedrsu.experiment import CheckpointError
+from fedrsu.round import FAULT_PREFIXES, ClientFailures, ClientFailuresError
 
 from actors.checkpoint_store import load_checkpoint, save_checkpoint
 from actors.launch import start_server
@@ -64,6 +76,50 @@ def existing_run_id(tracking_uri: str, experiment_id: str, parent_run_id: str, t
     return runs[0].info.run_id if runs else None
 
 
+class DeterministicTrialError(RuntimeError):
+    """A trial failure that a retry would repeat (bad config, bad data, a client that fails every round);
+    the message is the reason. Raised right after a ``fault/no_retry`` result (see the module doc)."""
+
+
+class NoRetryOnDeterministicErrors(tune.Callback):
+    """Driver-side: a trial that reports :data:`~fedrsu.tracking_schema.FAULT_NO_RETRY` gets
+    ``max_failures = 0``, so the :class:`DeterministicTrialError` it raises next is not retried
+    (Tune handles a trial's results in order, the error after its last result)."""
+
+    def on_trial_result(self, iteration, trials, trial, result, **info):
+        if result.get(S.FAULT_NO_RETRY):
+            trial.max_failures = 0
+
+
+def _cause(exc: BaseException) -> BaseException:
+    """The user exception behind (nested) Ray task errors (the error itself otherwise)."""
+    while isinstance(exc, RayTaskError) and exc.cause is not None:
+        exc = exc.cause
+    return exc
+
+
+def _last_line(text: str) -> str:
+    lines = [ln.strip() for ln in str(text).splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
+
+
+def failure_of(exc: BaseException) -> tuple[str, bool]:
+    """``(reason in one line, deterministic)`` of the exception that ends a trial. Deterministic: a
+    config or checkpoint error, a client-failure verdict or an all-clients failure whose failures were all
+    errors of the clients' own code, and a server actor whose construction raised (its clients' data or
+    model could not load) unless a client actor died while starting."""
+    cause = _cause(exc)
+    if isinstance(cause, (ConfigError, CheckpointError)):
+        return f"{type(cause).__name__}: {cause}", True
+    flag = getattr(cause, "deterministic", None)
+    if isinstance(flag, bool):  # ClientFailuresError, AllClientsFailed
+        return f"{type(cause).__name__}: {cause}", flag
+    if isinstance(cause, RayActorError) and getattr(cause, "actor_init_failed", False):
+        line = _last_line(str(cause))
+        return f"the server actor failed to start: {line}", not any(f"'{p}" in line for p in FAULT_PREFIXES)
+    return f"{type(cause).__name__}: {_last_line(str(cause)) or type(cause).__name__}", False
+
+
 def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     sweep = tune_config[SWEEP_KEY]
     planned: PlannedTrial = tune_config[TRIAL_KEY]
@@ -81,10 +137,13 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
                    run_id=run_id)
     if run_id is None:
         run.log_dict(cfg.to_dict(), S.CONFIG_ARTIFACT)
-    handle = start_server(cfg, res, name=server_actor_name(trial_id))
-    server = handle.actor
+    failures = ClientFailures.from_history(restored.state.get("history", []) if restored else [],
+                                           cfg.fl.max_client_failure_share, cfg.fl.rounds)
     status = "FAILED"
+    handle = None
     try:
+        handle = start_server(cfg, res, name=server_actor_name(trial_id))
+        server = handle.actor
         info = ray.get(server.info.remote())
         start = 0
         if restored is not None:
@@ -96,6 +155,8 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
             metrics, record = ray.get(server.step_record.remote())
             run.log_metrics(metrics, step=metrics[S.ROUND])
             run.log_dict(record, S.round_artifact(metrics[S.ROUND]))
+            failures.add(metrics[S.ROUND], metrics[S.PARTICIPANTS]["asked"], metrics[S.PARTICIPANTS]["dropped"])
+            run.log_tables(failures.tables())
             last = r + 1 == cfg.fl.rounds
             if last or (r + 1) % cfg.runtime.checkpoint_every == 0:
                 state = ray.get(server.checkpoint.remote())
@@ -107,6 +168,22 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
         if metrics is not None:  # summary, per-client table and final model(s) as artifacts
             run.log_final(metrics, ray.get(server.final_models.remote()))
         status = "FINISHED"
+    except Exception as exc:
+        reason, deterministic = failure_of(exc)
+        verdict = _cause(exc)
+        if isinstance(verdict, ClientFailuresError) and verdict.failures is not None:
+            failures = verdict.failures  # includes the round that failed the trial
+        try:
+            run.record_error(reason, deterministic)
+            if failures.clients or failures.drops:
+                run.log_tables(failures.tables())
+        except Exception as record_exc:  # noqa: BLE001 - the trial's own error is the one to raise
+            print(f"fedrsu: could not record the trial's error in MLflow: {record_exc}", file=sys.stderr)
+        if not deterministic:
+            raise
+        tune.report({S.FAULT_NO_RETRY: 1.0})
+        raise DeterministicTrialError(reason) from exc
     finally:
         run.finish(status)
-        handle.stop()
+        if handle is not None:
+            handle.stop()

@@ -46,6 +46,26 @@ def client_table(client: MlflowClient, run_id: str) -> dict[str, dict[str, float
     return S.read_client_table(read_text_artifact(client, run_id, S.CLIENT_TABLE))
 
 
+def client_failures(client: MlflowClient, run_id: str) -> dict[str, dict]:
+    """The run's :data:`~fedrsu.tracking_schema.CLIENT_FAILURES_TABLE`: per client, rounds asked, failed, late,
+    which rounds failed and the last reason."""
+    return S.read_client_failures(read_text_artifact(client, run_id, S.CLIENT_FAILURES_TABLE))
+
+
+def dropped_clients(client: MlflowClient, run_id: str) -> list[dict]:
+    """The run's :data:`~fedrsu.tracking_schema.DROPPED_TABLE`: every (round, client) that did not arrive, and why."""
+    return S.read_dropped_table(read_text_artifact(client, run_id, S.DROPPED_TABLE))
+
+
+def run_error(run) -> str | None:
+    """Why a trial run that did not finish failed (its ``fedrsu.error`` tag), or None; a run that failed
+    without saying why reads "unknown error"."""
+    if run.info.status == "FINISHED":
+        return None
+    error = run.data.tags.get(S.TAG_ERROR)
+    return error if error else ("unknown error" if run.info.status == "FAILED" else None)
+
+
 def logged_models(tags: dict[str, str]) -> list[str]:
     """The model names a trial run logged (``global``, ``client/<id>``), from its tags."""
     return S.parse_models_tag(tags.get(S.TAG_MODELS))

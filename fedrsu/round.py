@@ -1,6 +1,11 @@
 """THE round loop (paper Sec. III-C): sample -> straggler plan -> distribute -> client work
 -> aggregate -> server step -> server hooks. Every algorithm and both executors go through
-``run_round``; stragglers are simulated on a seeded clock (:mod:`fedrsu.stragglers`)."""
+``run_round``; stragglers are simulated on a seeded clock (:mod:`fedrsu.stragglers`).
+
+A client asked to train that returns no update is dropped from the round, not the run; but a
+client that keeps failing would leave an N-1 client result that looks like an N-client one, so
+:class:`ClientFailures` tallies every client's rounds and fails the run (:class:`ClientFailuresError`)
+by the rule documented there."""
 from __future__ import annotations
 
 import time
@@ -20,7 +25,140 @@ from fedrsu.wire import ClientFailure, ClientUpdate
 
 
 class AllClientsFailed(RuntimeError):
-    """Every client asked to train failed in a round; the run stops, checkpoints stay."""
+    """Every client asked to train failed in a round; the run stops, checkpoints stay.
+    ``deterministic``: every failure was an error raised by the client's own code (a retry repeats it)."""
+
+    deterministic = False
+
+
+# Reason prefixes of a client that returned no update (set by actors.ray_executor): a missed real round
+# deadline, and runtime faults (the actor process died or is restarting, the call was cancelled, nothing came
+# back). Any other reason is an error raised by the client's own code ("actor failed to start": its __init__).
+LATE_PREFIX = "late"
+FAULT_PREFIXES = ("actor died", "actor restarted", "cancelled", "no result")
+
+
+def failure_cause(reason: str) -> str:
+    """:data:`~fedrsu.tracking_schema.CAUSE_LATE`, ``CAUSE_FAULT`` or ``CAUSE_ERROR`` of a failed client's reason."""
+    if reason.startswith(LATE_PREFIX):
+        return S.CAUSE_LATE
+    return S.CAUSE_FAULT if reason.startswith(FAULT_PREFIXES) else S.CAUSE_ERROR
+
+
+class ClientFailuresError(RuntimeError):
+    """A client failed too many of the rounds it was asked to train (:class:`ClientFailures`); the message
+    names the client, its failed rounds and its last reason. ``failures``: the tally, this round included;
+    ``deterministic``: every counted failure was an error raised by the client's own code."""
+
+    def __init__(self, message: str, failures: "ClientFailures | None" = None, deterministic: bool = False):
+        super().__init__(message)  # args == (message,): pickles (and crosses Ray) with its attributes
+        self.failures = failures
+        self.deterministic = deterministic
+
+
+@dataclass
+class ClientTally:
+    """One client's rounds: asked to train, failed (errors and runtime faults), late (missed the real deadline)."""
+
+    asked: list[int] = field(default_factory=list)
+    failed: list[int] = field(default_factory=list)
+    late: list[int] = field(default_factory=list)
+    causes: list[str] = field(default_factory=list)  # the cause of each failed round
+    last_round: int | None = None  # the last round it failed or was late in, and why
+    last_reason: str = ""
+
+
+class ClientFailures:
+    """Every client's rounds asked / failed, every drop with its reason, and the rule that fails a run.
+
+    Counted: rounds in which the client was asked to train and returned no update because its code
+    raised or its actor died (a missed real round deadline, ``runtime.round_timeout_s``, is the deadline
+    doing its job: listed, not counted; clients the straggler policy never trained are not asked).
+    With ``a`` rounds asked, ``f`` of them failed and ``left`` rounds still to run, after each round a
+    client fails the run when
+
+    1. ``f == a >= 2``: it failed every round it was asked, twice or more (a client that always fails is
+       caught in round 1 when asked every round, at its second ask otherwise);
+    2. ``f > share * (a + left)``: more than ``share`` of its rounds failed even if it succeeds in every
+       round left (certain; after the last round this is ``f / a > share``);
+    3. after the last round, ``f == a >= 1``: it failed every round it was asked, even once.
+
+    So ``share=0`` tolerates no failure; ``share=1`` only the all-rounds rules; with ``share=0.5`` a client
+    failing 1 of 3 rounds passes, 2 of 3 fails.
+    """
+
+    def __init__(self, max_share: float, rounds: int):
+        self.max_share, self.rounds = max_share, rounds
+        self.clients: dict[str, ClientTally] = {}
+        self.drops: list[tuple[int, str, str, str]] = []  # (round, client, cause, reason)
+
+    @classmethod
+    def from_history(cls, history: list[dict[str, Any]], max_share: float, rounds: int) -> "ClientFailures":
+        """The tally of a run's metric history (each round's :data:`~fedrsu.tracking_schema.PARTICIPANTS`)."""
+        out = cls(max_share, rounds)
+        for m in history:
+            p = m.get(S.PARTICIPANTS)
+            if p is not None:
+                out.add(int(m[S.ROUND]), p["asked"], p["dropped"])
+        return out
+
+    def add(self, round_idx: int, asked: list[str], dropped: dict[str, str]) -> None:
+        """One round: the clients asked to train, and every client dropped with its reason."""
+        for c in asked:
+            t = self.clients.setdefault(c, ClientTally())
+            t.asked.append(round_idx)
+            if c in dropped:
+                cause = failure_cause(dropped[c])
+                (t.late if cause == S.CAUSE_LATE else t.failed).append(round_idx)
+                if cause != S.CAUSE_LATE:
+                    t.causes.append(cause)
+                t.last_round, t.last_reason = round_idx, dropped[c]
+        for c, reason in dropped.items():
+            self.drops.append((round_idx, c, failure_cause(reason) if c in asked else S.CAUSE_NOT_TRAINED, reason))
+
+    def violations(self, rounds_left: int) -> dict[str, str]:
+        """Clients that fail the run now (by the rule above), each with why."""
+        out = {}
+        for c, t in self.clients.items():
+            a, f = len(t.asked), len(t.failed)
+            if f == 0:
+                continue
+            if f == a and (a >= 2 or rounds_left == 0):
+                out[c] = "every round it was asked"
+            elif f > self.max_share * (a + rounds_left):
+                out[c] = f"more than fl.max_client_failure_share={self.max_share:g} of its rounds"
+        return out
+
+    def check(self, round_idx: int) -> None:
+        """Raise :class:`ClientFailuresError` if a client fails the run after round ``round_idx``."""
+        bad = self.violations(rounds_left=max(0, self.rounds - round_idx - 1))
+        if not bad:
+            return
+        parts = []
+        for c, why in bad.items():
+            t = self.clients[c]
+            rounds = ", ".join(map(str, t.failed))
+            parts.append(f"client '{c}' failed {len(t.failed)} of the {len(t.asked)} rounds it was asked to train "
+                         f"(rounds {rounds}; {why}); last reason (round {t.last_round}): {t.last_reason}")
+        deterministic = all(cause == S.CAUSE_ERROR for c in bad for cause in self.clients[c].causes)
+        raise ClientFailuresError(
+            f"after round {round_idx}: " + "; ".join(parts) + " [fix the client's data, leave it out of data.clients, "
+            "or allow more failures with fl.max_client_failure_share]", self, deterministic)
+
+    def rows(self) -> list[dict[str, Any]]:
+        """:data:`~fedrsu.tracking_schema.CLIENT_FAILURES_TABLE` rows, one per client asked at least once."""
+        return [{"client": c, "asked": len(t.asked), "failed": len(t.failed), "late": len(t.late),
+                 "failed_rounds": list(t.failed), "last_round": "" if t.last_round is None else t.last_round,
+                 "last_reason": t.last_reason} for c, t in sorted(self.clients.items())]
+
+    def drop_rows(self) -> list[dict[str, Any]]:
+        """:data:`~fedrsu.tracking_schema.DROPPED_TABLE` rows, one per (round, dropped client)."""
+        return [dict(zip(S.DROPPED_COLUMNS, d)) for d in sorted(self.drops, key=lambda d: (d[0], d[1]))]
+
+    def tables(self) -> dict[str, str]:
+        """Artifact path -> CSV text of both tables."""
+        return {S.CLIENT_FAILURES_TABLE: S.write_table(S.CLIENT_FAILURES_COLUMNS, self.rows()),
+                S.DROPPED_TABLE: S.write_table(S.DROPPED_COLUMNS, self.drop_rows())}
 
 
 @dataclass
@@ -55,6 +193,20 @@ class RoundRecord:
     client_bytes_down: dict[str, int] = field(default_factory=dict)  # per trained client: weights + extras sent
     client_bytes_up: dict[str, int] = field(default_factory=dict)  # per arrived client: its upload
 
+    @property
+    def asked(self) -> list[str]:
+        """The clients asked to train this round (sampled and kept by the straggler plan)."""
+        return list(self.client_bytes_down)
+
+    @property
+    def failed(self) -> dict[str, str]:
+        """Clients asked to train that returned no update, with why (a subset of ``dropped``)."""
+        return {c: why for c, why in self.dropped.items() if c in self.client_bytes_down}
+
+    def participants(self) -> dict[str, Any]:
+        """The round's :data:`~fedrsu.tracking_schema.PARTICIPANTS` entry (what :class:`ClientFailures` reads)."""
+        return {"asked": self.asked, "dropped": dict(self.dropped)}
+
     def metrics(self) -> dict[str, float]:
         per_client = {S.comm_client_bytes(c, way): float(n) for way, d in
                       (("down", self.client_bytes_down), ("up", self.client_bytes_up)) for c, n in d.items()}
@@ -62,6 +214,7 @@ class RoundRecord:
             S.TRAIN_LOSS: self.loss, **{S.train_part(k): v for k, v in self.loss_parts.items()},
             S.PARTICIPATION_SAMPLED: len(self.sampled), S.PARTICIPATION_ARRIVED: len(self.arrived),
             S.PARTICIPATION_DROPPED: len(self.dropped), S.PARTICIPATION_PARTIAL: len(self.partial),
+            S.PARTICIPATION_FAILED: len(self.failed),
             S.COMM_BYTES_DOWN: self.bytes_down, S.COMM_BYTES_UP: self.bytes_up, S.TIME_ROUND_S: self.duration_s,
             S.TIME_SIM_ROUND_S: self.sim_duration_s, S.TIME_SIM_CLOCK_S: self.sim_clock_s,
         }
@@ -85,7 +238,10 @@ def run_round(
     seed: int,
     participation: float,
     stragglers: StragglerConfig | None = None,
+    failures: ClientFailures | None = None,
 ) -> RoundRecord:
+    """Run round ``state.round``. ``failures``: the run's tally; this round is added to it and a client that
+    fails the run by its rule raises :class:`ClientFailuresError` before the round changes ``state``."""
     t0 = time.perf_counter()
     r = state.round
     strag = stragglers or StragglerConfig()
@@ -104,8 +260,13 @@ def run_round(
     for c in training:
         if not isinstance(results.get(c), ClientUpdate):
             dropped[c] = results[c].reason if isinstance(results.get(c), ClientFailure) else "no result"
+    if failures is not None:
+        failures.add(r, training, dropped)
+        failures.check(r)
     if training and not updates:
-        raise AllClientsFailed(f"round {r}: every client asked to train failed: {dropped}")
+        err = AllClientsFailed(f"round {r}: every client asked to train failed: {dropped}")
+        err.deterministic = all(failure_cause(dropped[c]) == S.CAUSE_ERROR for c in training)
+        raise err
     new_params = state.params
     if any(u.params is not None for u in updates):
         aggregated = algorithm.aggregate(updates, state.params, frozenset(state.optimizer.keys))

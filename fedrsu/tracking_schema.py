@@ -87,6 +87,10 @@ PARTICIPATION_SAMPLED = metric(PARTICIPATION, "sampled")
 PARTICIPATION_ARRIVED = metric(PARTICIPATION, "arrived")
 PARTICIPATION_DROPPED = metric(PARTICIPATION, "dropped")
 PARTICIPATION_PARTIAL = metric(PARTICIPATION, "partial")
+PARTICIPATION_FAILED = metric(PARTICIPATION, "failed")  # asked to train, returned no update (errors, faults, deadline misses)
+# not a metric: a round's flat metrics also carry ``{"asked": [ids], "dropped": {id: reason}}`` under this key (the
+# experiment's history keeps it, so the per-client failure tally survives a restore; MLflow and Tune get numbers only)
+PARTICIPANTS = "participants"
 
 # comm/*: bytes moved in one round, in total and per client
 COMM_BYTES_DOWN, COMM_BYTES_UP = metric(COMM, "bytes_down"), metric(COMM, "bytes_up")
@@ -107,8 +111,9 @@ TIME_STARTUP_S = metric(TIME, "startup_s")
 TIME_SIM_ROUND_S = metric(TIME, "sim_round_s")
 TIME_SIM_CLOCK_S = metric(TIME, "sim_clock_s")
 
-# fault/*: the round a restored trial continued from
+# fault/*: the round a restored trial continued from; the flag a trial reports just before a deterministic failure
 FAULT_RESUMED_FROM_ROUND = metric(FAULT, "resumed_from_round")
+FAULT_NO_RETRY = metric(FAULT, "no_retry")  # 1: the error that follows would repeat on a retry (actors.trial)
 
 # summary/*: whole-run figures logged once after the last round
 SUMMARY_BEST_SEEN_EPE3D = metric(SUMMARY, "best_seen_epe3d")
@@ -139,6 +144,9 @@ TAG_PARENT_RUN = "mlflow.parentRunId"  # MLflow's own nesting tag
 TAG_TRIAL_ID = "fedrsu.trial_id"  # the Tune trial id (a restarted trial finds its run by it)
 TAG_RESUMES = "fedrsu.resumes"  # parent run: how often the sweep was resumed
 TAG_MODELS = "fedrsu.models"  # trial run: the logged model names, comma-separated
+TAG_ERROR = "fedrsu.error"  # failed trial run: why, in one line (names the client, rounds and reason)
+TAG_ERROR_DETERMINISTIC = "fedrsu.error_deterministic"  # "true": a retry would fail the same way (not retried)
+MAX_TAG_LEN = 5000  # tag values are cut to this length
 
 # a trial run's setting
 TAG_ALGORITHM, TAG_BACKBONE, TAG_PRESET = "algorithm", "backbone", "preset"
@@ -187,6 +195,13 @@ CLIENT_TABLE = "client_metrics.csv"  # the last round's per-client metrics, one 
 CLIENT_TABLE_JSON = "client_metrics.json"  # the same as {id: {metric: value}}
 MODEL_DIR = "model"  # final models: model/global.npz, model/client/<id>.npz
 GLOBAL_MODEL = "global"
+CLIENT_FAILURES_TABLE = "client_failures.csv"  # per client: rounds asked, failed, late, which, last reason
+DROPPED_TABLE = "dropped_clients.csv"  # one row per (round, client) that did not arrive: cause and reason
+CLIENT_FAILURES_COLUMNS = ("client", "asked", "failed", "late", "failed_rounds", "last_round", "last_reason")
+DROPPED_COLUMNS = ("round", "client", "cause", "reason")
+# the causes of DROPPED_TABLE: the client's code raised, its actor died or restarted (a runtime fault), it missed
+# the real round deadline, or it was sampled but never asked to train (unavailable, straggler policy)
+CAUSE_ERROR, CAUSE_FAULT, CAUSE_LATE, CAUSE_NOT_TRAINED = "error", "fault", "late", "not trained"
 
 
 def round_artifact(round_index: int) -> str:
@@ -220,6 +235,36 @@ def read_client_table(text: str) -> dict[str, dict[str, float]]:
     """:data:`CLIENT_TABLE` text -> ``{id: {metric: value}}``."""
     rows = list(csv.DictReader(io.StringIO(text)))
     return {r[CLIENT]: {k: float(v) for k, v in r.items() if k != CLIENT and v != ""} for r in rows}
+
+
+def _rounds_cell(rounds: Iterable[int]) -> str:
+    return " ".join(str(int(r)) for r in rounds)
+
+
+def write_table(columns: tuple[str, ...], rows: Iterable[Mapping[str, Any]]) -> str:
+    """CSV text of ``rows`` (dicts keyed by ``columns``; lists of rounds as space-separated numbers)."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(columns)
+    for row in rows:
+        w.writerow([_rounds_cell(v) if isinstance(v, (list, tuple)) else v for v in (row.get(c, "") for c in columns)])
+    return buf.getvalue()
+
+
+def read_client_failures(text: str) -> dict[str, dict[str, Any]]:
+    """:data:`CLIENT_FAILURES_TABLE` text -> ``{id: {asked, failed, late: int, failed_rounds: [int], last_round,
+    last_reason}}``."""
+    out = {}
+    for r in csv.DictReader(io.StringIO(text)):
+        out[r["client"]] = {"asked": int(r["asked"]), "failed": int(r["failed"]), "late": int(r["late"]),
+                            "failed_rounds": [int(x) for x in r["failed_rounds"].split()],
+                            "last_round": int(r["last_round"]) if r["last_round"] else None, "last_reason": r["last_reason"]}
+    return out
+
+
+def read_dropped_table(text: str) -> list[dict[str, Any]]:
+    """:data:`DROPPED_TABLE` text -> ``[{round: int, client, cause, reason}]`` in round order."""
+    return [{**r, "round": int(r["round"])} for r in csv.DictReader(io.StringIO(text))]
 
 
 # --------------------------------------------------------------------------- the store

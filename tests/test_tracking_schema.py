@@ -55,5 +55,21 @@ def test_round_record_metrics_keys():
     assert set(rec.metrics()) == {
         "comm/client/a/bytes_down", "comm/client/a/bytes_up", "train/loss", "train/chamfer", "train/smoothness",
         "participation/sampled", "participation/arrived", "participation/dropped", "participation/partial",
-        "comm/bytes_down", "comm/bytes_up", "time/round_s", "time/sim_round_s", "time/sim_clock_s"}
+        "participation/failed", "comm/bytes_down", "comm/bytes_up", "time/round_s", "time/sim_round_s", "time/sim_clock_s"}
     assert rec.metrics()["participation/dropped"] == 1 and rec.metrics()["train/chamfer"] == 0.7
+    assert rec.metrics()["participation/failed"] == 0  # b was dropped before training: not asked, so not failed
+    assert rec.asked == ["a"] and rec.failed == {} and rec.participants() == {"asked": ["a"], "dropped": {"b": "late"}}
+
+
+def test_failure_names_and_tables():
+    assert (S.PARTICIPATION_FAILED, S.PARTICIPANTS, S.FAULT_NO_RETRY) == ("participation/failed", "participants", "fault/no_retry")
+    assert (S.TAG_ERROR, S.TAG_ERROR_DETERMINISTIC) == ("fedrsu.error", "fedrsu.error_deterministic")
+    assert (S.CLIENT_FAILURES_TABLE, S.DROPPED_TABLE) == ("client_failures.csv", "dropped_clients.csv")
+    assert (S.CAUSE_ERROR, S.CAUSE_FAULT, S.CAUSE_LATE, S.CAUSE_NOT_TRAINED) == ("error", "fault", "late", "not trained")
+    row = {"client": "a/b", "asked": 3, "failed": 2, "late": 0, "failed_rounds": [0, 2], "last_round": 2,
+           "last_reason": 'ValueError: bad, "quoted"\nsecond line'}
+    text = S.write_table(S.CLIENT_FAILURES_COLUMNS, [row])
+    assert text.splitlines()[0] == "client,asked,failed,late,failed_rounds,last_round,last_reason"
+    assert S.read_client_failures(text) == {"a/b": {k: v for k, v in row.items() if k != "client"}}
+    drops = [{"round": 1, "client": "a/b", "cause": S.CAUSE_FAULT, "reason": "actor died: x"}]
+    assert S.read_dropped_table(S.write_table(S.DROPPED_COLUMNS, drops)) == drops

@@ -47,7 +47,9 @@ def assert_same_metrics(local: list[dict], remote: list[dict]) -> None:
         keys = {k for k in a if not k.startswith("time/")}
         assert keys == {k for k in b if not k.startswith("time/")}
         for k in keys:
-            if isinstance(a[k], float) and math.isnan(a[k]):
+            if isinstance(a[k], dict):  # the round's participants record (asked, dropped): equal on both
+                assert a[k] == b[k], k
+            elif isinstance(a[k], float) and math.isnan(a[k]):
                 assert math.isnan(b[k]), k
             else:
                 assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-7), k

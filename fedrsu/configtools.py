@@ -21,7 +21,8 @@ class ConfigError(ValueError):
 
     def __init__(self, key: str, message: str):
         self.key = key
-        super().__init__(f"config key '{key}': {message}" if key else message)
+        label = "option" if key.startswith("--") else "config key"  # driver options reuse this error
+        super().__init__(f"{label} '{key}': {message}" if key else message)
 
 
 def _join(prefix: str, name: str) -> str:

@@ -78,6 +78,47 @@ def predict(cfg: ExperimentConfig, params: P.Params, sample: dict[str, np.ndarra
     return model(pc1, pc2)[-1][0].numpy()
 
 
+def draw_flow_panel(ax, pc1: np.ndarray, pred: np.ndarray, gt: np.ndarray | None, title: str,
+                    pc2: np.ndarray | None = None) -> dict[str, float]:
+    """One Fig. 7 panel (bird's-eye view): source ``pc1`` black, ``pc1 + pred`` blue where its
+    end-point error against ``gt`` is below :data:`EPE_OK`, red elsewhere. Without ``gt`` the
+    predicted points are all blue and ``pc2`` (when given) is drawn in grey as the target.
+    Returns ``{"epe3d", "correct"}`` (empty without ``gt``)."""
+    warped = pc1 + pred
+    if gt is None and pc2 is not None:
+        ax.scatter(pc2[:, 0], pc2[:, 1], s=2, c="0.7", label="target pc2")
+    ax.scatter(pc1[:, 0], pc1[:, 1], s=2, c="black", label="source")
+    summary: dict[str, float] = {}
+    if gt is None:
+        ax.scatter(warped[:, 0], warped[:, 1], s=3, c="blue", label="source + predicted flow")
+        ax.set_title(title, fontsize=9)
+    else:
+        epe = np.linalg.norm(pred - gt, axis=1)
+        ok = epe < EPE_OK
+        ax.scatter(warped[ok, 0], warped[ok, 1], s=3, c="blue", label=f"epe3d < {EPE_OK} m")
+        ax.scatter(warped[~ok, 0], warped[~ok, 1], s=3, c="red", label=f"epe3d >= {EPE_OK} m")
+        ax.set_title(f"{title}\nepe3d {100 * epe.mean():.1f} cm, {100 * ok.mean():.0f}% < {EPE_OK} m", fontsize=9)
+        summary = {"epe3d": float(epe.mean()), "correct": float(ok.mean())}
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    return summary
+
+
+def pair_figure(path: str | Path, pc1: np.ndarray, pc2: np.ndarray, preds: list[tuple[str, np.ndarray]],
+                gt: np.ndarray | None, title: str) -> Path:
+    """Fig. 7 of one pair: a :func:`draw_flow_panel` per ``(label, predicted flow)`` of ``preds``."""
+    fig = Figure(figsize=(5.0 * len(preds), 5.0))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(preds), squeeze=False)[0]
+    for ax, (label, pred) in zip(axes, preds):
+        draw_flow_panel(ax, pc1, pred, gt, label, pc2=pc2)
+    axes[0].legend(fontsize=7, loc="upper right", markerscale=3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return Path(path)
+
+
 def flow_figure(tracking_uri: str, sweep: Sweep, path: Path) -> tuple[Path, list[dict]] | None:
     """Write the figure; returns it with one summary per panel (method, epe3d, share correct)."""
     runs = pick_runs(sweep)
@@ -99,17 +140,8 @@ def flow_figure(tracking_uri: str, sweep: Sweep, path: Path) -> tuple[Path, list
             ax.set_title(f"{label(run)}: no model of {cid}")
             continue
         pred = predict(cfg, load_params(client, run, name), sample)
-        epe = np.linalg.norm(pred - sample["flow"], axis=1)
-        ok = epe < EPE_OK
-        warped = sample["pc1"] + pred
-        ax.scatter(sample["pc1"][:, 0], sample["pc1"][:, 1], s=2, c="black", label="source")
-        ax.scatter(warped[ok, 0], warped[ok, 1], s=3, c="blue", label=f"epe3d < {EPE_OK} m")
-        ax.scatter(warped[~ok, 0], warped[~ok, 1], s=3, c="red", label=f"epe3d >= {EPE_OK} m")
-        ax.set_aspect("equal")
-        ax.set_title(f"{label(run)}\nepe3d {100 * epe.mean():.1f} cm, {100 * ok.mean():.0f}% < {EPE_OK} m", fontsize=9)
-        ax.set_xlabel("x (m)")
-        panels.append({"method": label(run), "run_id": run.run_id, "model": name, "epe3d": float(epe.mean()),
-                       "correct": float(ok.mean())})
+        summary = draw_flow_panel(ax, sample["pc1"], pred, sample["flow"], label(run))
+        panels.append({"method": label(run), "run_id": run.run_id, "model": name, **summary})
     axes[0].legend(fontsize=7, loc="upper right", markerscale=3)
     fig.suptitle(f"{sweep.title}: test pair {sample['pair_id']} of {cid} ({cfg0.data.num_points} points, bird's-eye view)")
     fig.tight_layout()

@@ -10,8 +10,10 @@ def _run(code: str) -> list[str]:
 
 
 def test_client_code_imports_open3d_without_the_web_viewer(tmp_path):
-    """What a client actor loads to start and read its shard: open3d, but no web viewer, no OpenCV
-    (only data generation needs it) and no pandas (pyarrow's read_table / to_numpy would import it)."""
+    """What importing the client code and reading a shard loads: not even open3d (the first CPU
+    neighbour search or synthetic scene loads it, so a GPU node needs none; a CPU client actor
+    loads it at start-up), no web viewer, no OpenCV (only data generation needs it) and no
+    pandas (pyarrow's read_table / to_numpy would import it)."""
     import numpy as np
 
     from fedrsu.data.pairs import ScenePair
@@ -25,7 +27,7 @@ def test_client_code_imports_open3d_without_the_web_viewer(tmp_path):
                f"s = read_shard({str(path)!r})\n"
                "assert s.pairs[0].tracked1.tolist() == [True, False, True, True, False], s.pairs[0].tracked1\n"
                "print(*[m in sys.modules for m in ('open3d', 'dash', 'plotly', 'IPython', 'cv2', 'pandas')])")
-    assert got == ["True", "False", "False", "False", "False", "False"]
+    assert got == ["False", "False", "False", "False", "False", "False"]
 
 
 def test_the_viewer_loads_on_first_use_and_works():

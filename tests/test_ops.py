@@ -163,3 +163,147 @@ def test_centring_keeps_float32_search_exact_at_lidar_coordinates():
     idx = ops.knn(c1, c2, 8)
     expected = _sq_dist(c1.double(), c2.double()).topk(8, dim=-1, largest=False).indices
     assert (idx == expected).float().mean() > 0.999
+
+
+# ---------------------------------------------------------------- the GPU paths on CPU tensors
+
+
+def _tied_clouds(seed: int, b: int, n: int) -> torch.Tensor:
+    """Clouds full of exact ties: half duplicates of the other half, one on an integer grid."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, n, 3, generator=g) * 4
+    x[:, n // 2:] = x[:, : n - n // 2]
+    x[0] = x[0].round()
+    return x
+
+
+def test_dense_ball_query_equals_the_cpu_path_with_ties_and_duplicates():
+    q, r = _tied_clouds(10, 2, 150), _tied_clouds(11, 2, 260)
+    for radius, k in [(1.0, 8), (2.0, 32), (3.0, 300)]:  # k > N pads with the first hit
+        got = ops.ball_query(q, r, radius, k)
+        assert torch.equal(ops.ball_query_dense(q, r, radius, k), got)
+        for b in range(2):
+            assert np.array_equal(got[b].numpy(), _ball_query_loops(q[b].numpy(), r[b].numpy(), radius, k))
+
+
+def test_dense_knn_gives_the_cpu_paths_distances_with_ties_and_duplicates():
+    q, r = _tied_clouds(12, 2, 120), _clouds(13, 2, 200, 1)[0] * 1.5
+    r[:, 150:] = r[:, :50]  # a quarter of the reference points are duplicates
+    r[0, :40] = q[0, :40]  # and some sit exactly on (integer-grid) queries
+    k = 6
+    cpu, dense = ops.knn(q, r, k), ops.knn_dense(q, r, k)
+    d_cpu = ((ops.gather(r, cpu) - q.unsqueeze(2)) ** 2).sum(-1)
+    d_dense = ((ops.gather(r, dense) - q.unsqueeze(2)) ** 2).sum(-1)
+    assert torch.equal(d_cpu, d_dense)  # the same neighbour distances, ties or not
+    full = _sq_dist(q, r).sort(dim=-1).values
+    untied = (full[..., 1:k + 1] > full[..., :k]).all(-1)  # rows whose first k + 1 distances are distinct
+    assert untied.any() and torch.equal(cpu[untied], dense[untied])
+    same_d = d_dense[..., 1:] == d_dense[..., :-1]  # among equal distances the dense path is in index order
+    assert (dense[..., 1:] > dense[..., :-1])[same_d].all()
+    assert torch.equal(ops.nearest_distance(q, r), _sq_dist(q, r).min(-1).values)
+
+
+def test_dense_search_chunks_give_the_unchunked_result(monkeypatch):
+    q, r = _clouds(14, 2, 300, 500)
+    whole_knn, whole_bq = ops.knn_dense(q, r, 8), ops.ball_query_dense(q, r, 1.5, 16)
+    monkeypatch.setattr(ops, "_DENSE_CHUNK", 2 * 500 * 7)  # 7 query rows per chunk
+    assert len(ops._row_chunks(q, 500)) == 43
+    assert torch.equal(ops.knn_dense(q, r, 8), whole_knn)
+    assert torch.equal(ops.ball_query_dense(q, r, 1.5, 16), whole_bq)
+
+
+def test_the_dense_cpu_search_is_a_switch_and_open3d_stays_the_default(monkeypatch):
+    q, r = _clouds(15, 2, 50, 80)
+    monkeypatch.delenv("FEDRSU_CPU_SEARCH", raising=False)
+    assert ops.cpu_search_backend() == "open3d"
+    monkeypatch.setenv("FEDRSU_CPU_SEARCH", "dense")
+    assert ops.cpu_search_backend() == "dense"
+    monkeypatch.setattr(ops, "load_open3d", lambda: pytest.fail("the dense search must not load open3d"))
+    assert torch.equal(ops.knn(q, r, 4), ops.knn_dense(q, r, 4))
+    assert torch.equal(ops.ball_query(q, r, 1.0, 8), ops.ball_query_dense(q, r, 1.0, 8))
+    monkeypatch.delenv("FEDRSU_CPU_SEARCH")
+
+    def missing():
+        raise ImportError("No module named 'open3d'")
+
+    monkeypatch.setattr(ops, "load_open3d", missing)
+    with pytest.raises(ImportError, match="FEDRSU_CPU_SEARCH=dense"):  # without open3d: an error, not a slow fallback
+        ops.knn(q, r, 4)
+    monkeypatch.setattr(ops, "_CPU_SEARCH", [])
+    assert ops.set_cpu_search("dense") is None and torch.equal(ops.knn(q, r, 4), ops.knn_dense(q, r, 4))
+    assert ops.set_cpu_search(None) == "dense" and ops.cpu_search_backend() == "open3d"
+    with pytest.raises(ValueError, match="CPU search"):
+        ops.set_cpu_search("kdtree")
+
+
+@pytest.mark.parametrize("n,m", [(700, 500), (33, 33), (1, 1), (257, 64)])
+def test_torch_fps_loop_equals_numpy_with_ties_and_duplicates(n, m):
+    x = _tied_clouds(16, 3, n)
+    want = ops.farthest_point_order(x, m)
+    assert torch.equal(ops.farthest_point_order_torch(x, m), want)
+    assert torch.equal(ops._fps_loop(x, m), want)
+    same = torch.zeros(2, n, 3)  # every distance equal: argmax ties go to index 0, as numpy's
+    assert torch.equal(ops._fps_loop(same, m), ops.farthest_point_order(same, m))
+    if n >= 2:
+        assert ops.farthest_point_order(same, m)[:, 1:].eq(0).all()
+
+
+def test_torch_argmax_takes_the_first_maximum():
+    d = torch.tensor([[1.0, 3.0, 3.0, 0.0, 3.0], [0.0, 0.0, 0.0, 0.0, 0.0]])
+    assert torch.argmax(d, 1).tolist() == [1, 0] == np.argmax(d.numpy(), 1).tolist()
+
+
+def test_triton_fps_kernel_equals_numpy_in_the_interpreter():
+    """The Triton kernel itself, run by Triton's CPU interpreter (skipped where triton is absent)."""
+    pytest.importorskip("triton")
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "from fedrsu import ops\n"
+        "k = ops._build_triton_kernel()\n"
+        "g = torch.Generator().manual_seed(0)\n"
+        "x = torch.randn(2, 150, 3, generator=g) * 4\n"
+        "x[:, 75:] = x[:, :75]\n"
+        "x[0] = x[0].round()\n"
+        "want = ops.farthest_point_order(x, 120)\n"
+        "assert torch.equal(ops._fps_triton(x, 120, kernel=k), want), 'one tile'\n"
+        "ops._TRITON_MAX_BLOCK = 32\n"
+        "assert torch.equal(ops._fps_triton(x, 120, kernel=k), want), 'tiled'\n"
+        "print('ok')\n"
+    )
+    env = {**__import__("os").environ, "TRITON_INTERPRET": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_fps_backend_selection_self_checks_falls_back_and_says_why(monkeypatch):
+    monkeypatch.setitem(ops._FPS_STATE, "backend", None)
+    monkeypatch.setitem(ops._FPS_STATE, "why", {})
+    monkeypatch.delenv("FEDRSU_FPS", raising=False)
+
+    def wrong(xyz, m):
+        return torch.zeros(xyz.shape[0], m, dtype=torch.long)
+
+    def broken(xyz, m):
+        raise RuntimeError("no graphs here")
+
+    monkeypatch.setitem(ops._FPS_IMPLS, "triton", wrong)
+    monkeypatch.setitem(ops._FPS_IMPLS, "cuda-graph", broken)
+    with pytest.warns(RuntimeWarning, match="uses torch-loop"):
+        assert ops._select_fps_backend(torch.device("cpu")) == "torch-loop"
+    why = ops.fps_fallback_reasons()
+    assert "other indices than the CPU path" in why["triton"] and "no graphs here" in why["cuda-graph"]
+    assert ops.fps_backend("cpu") == "numpy"
+    # a backend that passes the self-check but fails on a later shape hands over to the next one
+    monkeypatch.setitem(ops._FPS_STATE, "backend", "cuda-graph")
+    x = _tied_clouds(17, 2, 90)
+    with pytest.warns(RuntimeWarning, match="uses torch-loop"):
+        assert torch.equal(ops._fps_cuda(x, 40, None), ops.farthest_point_order(x, 40))
+    assert ops._FPS_STATE["backend"] == "torch-loop"
+    monkeypatch.setenv("FEDRSU_FPS", "cuda-graph")
+    assert ops._select_fps_backend(torch.device("cpu")) == "cuda-graph"  # forced: no self-check, no fallback
+    monkeypatch.setenv("FEDRSU_FPS", "fast")
+    with pytest.raises(ValueError, match="FEDRSU_FPS"):
+        ops._select_fps_backend(torch.device("cpu"))

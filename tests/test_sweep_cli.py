@@ -34,12 +34,13 @@ def test_dry_run_plans_gpus_next_to_cpus(tmp_path, capsys):
     assert main(["--grid", str(grid), "--dry-run", "--cluster-cpus", "16,16", "--cluster-gpus", "1,1"]) == 0
     out = capsys.readouterr().out
     assert "GPUs [1.0, 1.0]" in out and out.count("client_gpus=0.5 ") == 2  # 4 client actors share the 2 GPUs
-    assert out.count("reserves 4.05 CPU, 2 GPU") == 2 and out.count("clients train 4 at a time; 1 at once") == 2
+    assert out.count("reserves 4.05 CPU, 2 GPU") == 2 and out.count("clients train 2 at a time; 1 at once") == 2  # derived shares: one fit per GPU
     assert "object store of a local Ray: 512 MiB" in out
     assert main(["--grid", str(grid), "--dry-run", "--cluster-cpus", "16,16", "--cluster-gpus", "1,1",
                  "--set", "runtime.client_gpus=0.25"]) == 0
     out = capsys.readouterr().out
     assert out.count("reserves 4.05 CPU, 1 GPU") == 2 and "2 at once" in out  # a GPU per trial: one trial per node
+    assert out.count("clients train 4 at a time") == 2  # chosen shares: every client holds its slot
     assert main(["--grid", str(grid), "--dry-run", "--cluster-cpus", "16,16", "--set", "runtime.device=cuda"]) == 2
     assert "runtime.device" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_:

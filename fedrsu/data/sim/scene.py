@@ -9,9 +9,10 @@ plane z = 0, intersected analytically: a huge ground quad in the BVH halves open
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from fedrsu.tuning.o3d import open3d as o3d
+from fedrsu.tuning.o3d import load_open3d
 
 from fedrsu.data.sim.geometry import rot_z
 from fedrsu.data.sim.traffic import Track
@@ -55,7 +56,7 @@ class ActorMeshes:
 
 @dataclass
 class FrameScene:
-    raycaster: o3d.t.geometry.RaycastingScene
+    raycaster: Any  # open3d.t.geometry.RaycastingScene (open3d is loaded by the first scene built)
     tri_object: np.ndarray  # (T,) 0 = static world, i + 1 = track i
     tri_material: np.ndarray  # (T,) world material id (actors: VEHICLE)
     object_yaw: np.ndarray  # (O,) world-from-object yaw (0 for the world)
@@ -67,7 +68,7 @@ class FrameScene:
 
         A ray whose first hit is the ground reports ``obj`` 0 with material ``GROUND``.
         """
-        out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=threads)
+        out = self.raycaster.cast_rays(load_open3d().core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=threads)
         t = out["t_hit"].numpy()
         prim = out["primitive_ids"].numpy()
         dz, oz = rays[:, 5], rays[:, 2]
@@ -86,7 +87,7 @@ class FrameScene:
 
     def cast_objects(self, rays: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sparse hits (ray index, t, object index) of rays whose first hit is not the ground."""
-        out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=threads)
+        out = self.raycaster.cast_rays(load_open3d().core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=threads)
         prim = out["primitive_ids"].numpy()
         idx = np.nonzero(prim != _INVALID)[0]
         t = out["t_hit"].numpy()[idx]
@@ -104,6 +105,7 @@ def build_frame_scene(world: World, tracks: list[Track], meshes: ActorMeshes, k:
     wv, wt = world.mesh
     vertices = np.concatenate([wv, actor_v.astype(np.float32)])
     triangles = np.concatenate([wt, meshes.triangles + len(wv)]).astype(np.uint32)
+    o3d = load_open3d()
     scene = o3d.t.geometry.RaycastingScene(nthreads=threads)
     scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
     tri_object = np.concatenate([np.zeros(len(wt), np.int32), meshes.tri_owner + 1])

@@ -24,6 +24,7 @@ from fedrsu.rsu.client import RSUClient
 from fedrsu.config import ExperimentConfig
 from fedrsu.device import describe
 from fedrsu.rng_state import rng_state, set_rng_state
+from fedrsu.tuning.o3d import load_open3d
 from fedrsu.tuning.memory import release_memory_soon, reuse_freed_memory
 from fedrsu.plan import ClientSpec
 
@@ -95,6 +96,8 @@ class RSUClientProcess:
         torch.set_num_threads(torch_threads)
         self.requested_device = cfg.runtime.device
         self.client = RSUClient(spec, cfg)  # on fedrsu.device.resolve_device(runtime.device): raises if it cannot
+        if self.client.device.type == "cpu":
+            load_open3d()  # the CPU neighbour searches need it: load it now, not inside the first round's deadline
         cid = spec.client_id
         self.delay_s = cfg.runtime.inject.delay_s.get(cid, 0.0)
         self.crash_rounds = set(cfg.runtime.inject.crash.get(cid, ()))

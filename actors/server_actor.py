@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from typing import Any
 
 import ray
@@ -16,6 +17,7 @@ from actors.resources import TrialResources
 from actors.round_log import record_dict, summary_line
 
 log = logging.getLogger("fedrsu.server")
+VERBOSE_ENV = "FEDRSU_VERBOSE"  # set (to 1) by ``python -m fedrsu.sweep --verbose``: the round and device lines are logged
 
 
 @ray.remote
@@ -25,6 +27,9 @@ class ServerActor:
 
     def __init__(self, cfg: ExperimentConfig, res: TrialResources, placement: Placement | None = None):
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        # fedrsu's per-round and per-client lines (also in MLflow: rounds/round_NNNN.json) only when asked
+        logging.getLogger("fedrsu").setLevel(logging.INFO if os.environ.get(VERBOSE_ENV, "") not in ("", "0")
+                                             else logging.WARNING)
         self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement,
                                                                client_gpus=res.client_gpus,
                                                                client_memory=res.client_memory))
@@ -64,10 +69,17 @@ class ServerActor:
         return self.exp.state.params
 
     def final_models(self) -> dict[str, Any]:
-        """What a finished run keeps: the global model, or (Local: no global model) each client's personal one."""
-        if self.exp.algorithm.upload == "none":
-            return {S.client_model(c): p for c, p in self.exp.executor.personal_params(list(self.exp.plan.population)).items()}
-        return {S.GLOBAL_MODEL: self.exp.state.params}
+        """What a finished run keeps: the global model, or (Local: no global model) each client's personal one;
+        an algorithm that personalises and keeps a global model too (Ditto, pFedMe) keeps both. A client that
+        keeps no full personal model (FedPer, FedRep, fine-tuning) is left out."""
+        alg = self.exp.algorithm
+        personal = {}
+        if alg.upload == "none" or alg.personalizes:
+            got = self.exp.executor.personal_params(list(self.exp.plan.population))
+            personal = {S.client_model(c): p for c, p in got.items() if p is not None}
+        if alg.upload == "none":
+            return personal
+        return {S.GLOBAL_MODEL: self.exp.state.params, **personal}
 
     def close(self) -> None:
         self.exp.close()

@@ -12,6 +12,13 @@ trials never wait on each other's actors. A sweep writes ``fedrsu_sweep.json`` i
 Tune experiment directory (grid, overrides, trial fingerprint, MLflow ids, the nodes it was
 planned for) so that ``--resume`` continues the same Tune experiment and the same MLflow parent run.
 
+Before Ray starts, :func:`preflight` checks that every client of every trial has its data
+(:mod:`fedrsu.data.preflight`). ``--storage`` is a local path or a URI of pyarrow's filesystems
+(``s3://bucket/prefix``, ``gs://...``, ``file://...``): Tune gets it with its filesystem, and the
+state file, ``--resume`` and :func:`find_sweep` read and write there (:class:`Storage`). The
+console shows fedrsu's progress and tables; the actors' and Ray's lines only with
+``console_verbose`` (:func:`console`).
+
 Trials are planned for the nodes' CPUs, GPUs and memory together (``actors.resources``); a
 local Ray started here sizes its object store from the largest trial's uploads
 (:func:`object_store_bytes`).
@@ -19,23 +26,30 @@ local Ray started here sizes its object store from the largest trial's uploads
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
+import sys
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import ray
 from ray import tune
+from ray.tune.logger import JsonLoggerCallback
 
 from fedrsu import tracking_schema as S
+from fedrsu.algorithms import build_algorithm
 from fedrsu.config import ConfigError
+from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_data
 from fedrsu.grid import GridSpec, fingerprint, load_grid
+from fedrsu.plan import plan_clients
 
 from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors
 from actors.progress import SweepProgress
-from actors.startup_checks import check_storage, check_tracking, claim_sweep_dir
+from actors.startup_checks import Storage, check_storage, check_tracking, claim_sweep_dir, is_uri, open_storage
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
 from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
 from actors.trial import SWEEP_KEY, TRIAL_KEY, NoRetryOnDeterministicErrors, PlannedTrial, fedrsu_trial
@@ -79,27 +93,89 @@ class SweepState:
     node_gpus: list[float] | None = None  # aligned with node_cpus (None: a state saved before GPUs were planned)
     node_memory: list[float] | None = None
 
-    def save(self, exp_dir: Path) -> None:
-        exp_dir.mkdir(parents=True, exist_ok=True)
-        (exp_dir / STATE_FILE).write_text(json.dumps(asdict(self), indent=1))
+    def save(self, exp_dir: "Path | str | Storage") -> None:
+        """Write the state file into ``exp_dir``: a local directory or a :class:`Storage` (``s3://``...)."""
+        open_storage(exp_dir).child(STATE_FILE).write_text(json.dumps(asdict(self), indent=1))
 
     @classmethod
-    def load(cls, exp_dir: Path) -> "SweepState":
-        path = Path(exp_dir) / STATE_FILE
+    def load(cls, exp_dir: "Path | str | Storage") -> "SweepState":
+        path = open_storage(exp_dir).child(STATE_FILE)
         try:
             return cls(**json.loads(path.read_text()))
         except (OSError, ValueError, TypeError) as exc:
             raise ConfigError("--resume", f"{exp_dir} is not a fedrsu sweep directory (cannot read {path}: {exc})") from exc
 
 
-def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: int | None) -> bool:
-    """Connect to ``address`` / ``RAY_ADDRESS`` or start a small local Ray; True if we started it."""
+VERBOSE_ENV = "FEDRSU_VERBOSE"  # the server actor logs its round lines when set (actors.server_actor)
+QUIET_LOGGERS = ("mlflow.store.db.utils", "alembic", "ray._private.authentication.authentication_token_setup")
+
+
+class _Below(logging.Filter):
+    def __init__(self, level: int):
+        super().__init__()
+        self.level = level
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= self.level
+
+
+@contextmanager
+def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int = 0) -> Iterator[None]:
+    """The sweep's console: fedrsu's progress and tables; Ray's, Tune's and MLflow's chatter only
+    with ``verbose``. Sets (and afterwards restores) the environment that Ray and Tune read:
+    Tune's CSV/TensorBoard loggers off unless ``tune_loggers`` (the sweep keeps the JSON one:
+    Tune reads its results back from ``result.json``), Tune's start banner off,
+    no colour codes on forwarded worker lines when stdout is not a terminal, and
+    :data:`VERBOSE_ENV` for the actors a local Ray starts."""
+    env = {"TUNE_DISABLE_AUTO_CALLBACK_LOGGERS": "0" if tune_loggers else "1"}
+    if tune_verbose == 0:
+        env["RAY_AIR_NEW_OUTPUT"] = "0"  # the legacy reporter prints nothing at verbose=0 (the new one prints a banner)
+    if not sys.stdout.isatty():
+        env["RAY_COLOR_PREFIX"] = "0"
+    if verbose:
+        env[VERBOSE_ENV] = "1"
+    saved = {k: os.environ.get(k) for k in env}
+    for k, v in env.items():
+        if k == "RAY_COLOR_PREFIX" or k not in os.environ:  # what the user set explicitly wins
+            os.environ[k] = v
+    filters = []
+    if not verbose:
+        for name in QUIET_LOGGERS:
+            f = _Below(logging.WARNING if "authentication" not in name else logging.ERROR)
+            logging.getLogger(name).addFilter(f)
+            filters.append((name, f))
+    try:
+        yield
+    finally:
+        for name, f in filters:
+            logging.getLogger(name).removeFilter(f)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: int | None,
+                verbose: bool = False) -> bool:
+    """Connect to ``address`` / ``RAY_ADDRESS`` or start a small local Ray; True if we started it.
+
+    Without ``verbose`` a local Ray forwards no worker output (trial errors still reach the
+    driver through Tune), and Ray's own driver logger shows warnings only; on a cluster the
+    workers' INFO lines (the server's rounds, Tune's checkpoint lines) are dropped by a WARNING
+    logging level for the job's workers."""
     if ray.is_initialized():
         return False
+    level = logging.INFO if verbose else logging.WARNING
     if address or os.environ.get("RAY_ADDRESS"):
-        ray.init(address=address or None, log_to_driver=True)
+        kwargs: dict[str, Any] = {}
+        if not verbose:
+            kwargs["logging_config"] = ray.LoggingConfig(log_level="WARNING")
+        elif "RAY_JOB_CONFIG_JSON_ENV_VAR" not in os.environ:  # under `ray job submit` the job's runtime env rules
+            kwargs["runtime_env"] = {"env_vars": {VERBOSE_ENV: "1"}}
+        ray.init(address=address or None, log_to_driver=True, logging_level=level, **kwargs)
         return False
-    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
+    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose, logging_level=level,
              object_store_memory=object_store_memory or DEFAULT_OBJECT_STORE)
     return True
 
@@ -146,20 +222,44 @@ def copies_that_fit(bundles: list[dict[str, float]], cpus: list[float], gpus: li
     return trial_copies(bundles, make_nodes(cpus, gpus, memory))
 
 
-def find_sweep(storage: Path, grid_name: str) -> Path:
-    """The most recently started sweep of ``grid_name`` under ``storage``."""
+def preflight(grid: GridSpec) -> None:
+    """Check, before Ray starts, that every client of every trial has its data (converted shards:
+    the directory, each client's shards, their schema); raise :class:`DataPreflightError` (a
+    ``ConfigError``: exit 2, never retried) naming every missing client and the fixes. One check
+    per shard directory covers all the trials that read it."""
+    by_dir: dict[str, tuple[Any, dict[str, ClientNeed], list[str]]] = {}
+    for t in grid.trials():
+        cfg = t.config
+        if cfg.data.source != "shards":
+            continue
+        _, needs, names = by_dir.setdefault(str(cfg.data.shard_dir), (cfg.data, {}, []))
+        for n in needs_from_specs(plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)).specs):
+            old = needs.get(n.client_id)
+            needs[n.client_id] = n if old is None else ClientNeed(n.client_id, old.train or n.train,
+                                                                   old.evaluate or n.evaluate)
+        names.append(t.name)
+    for data, needs, names in by_dir.values():
+        what = f"trial '{names[0]}'" + (f" (and {len(names) - 1} more trial(s) of grid '{grid.name}')" if len(names) > 1 else "")
+        require_client_data(data, list(needs.values()), what)
+
+
+def find_sweep(storage: "Path | str | Storage", grid_name: str) -> Storage:
+    """The most recently started sweep of ``grid_name`` under ``storage`` (local or a URI)."""
+    storage = open_storage(storage)
     found = []
-    for state_file in storage.glob(f"*/{STATE_FILE}"):
+    for exp_dir in storage.subdirs():
+        if not exp_dir.child(STATE_FILE).exists():
+            continue
         try:
-            state = SweepState.load(state_file.parent)
+            state = SweepState.load(exp_dir)
         except ConfigError:
             continue
         if state.grid_name == grid_name:
-            found.append((state.created, state_file.parent))
+            found.append((state.created, exp_dir.uri, exp_dir))
     if not found:
         raise ConfigError("--resume", f"no sweep of grid '{grid_name}' to resume under {storage} "
                                       "(give its directory: --resume STORAGE/NAME, or --storage)")
-    return max(found)[1]
+    return max(found, key=lambda f: f[:2])[2]
 
 
 def _completed(result, trials) -> bool:
@@ -180,13 +280,14 @@ def _trainable():
     return tune.with_resources(fedrsu_trial, resources)
 
 
-def _run_config(name: str, storage_path: str, callbacks: list, max_failures: int, verbose: int) -> tune.RunConfig:
-    return tune.RunConfig(name=name, storage_path=storage_path, verbose=verbose, callbacks=callbacks,
+def _run_config(name: str, storage: Storage, callbacks: list, max_failures: int, verbose: int) -> tune.RunConfig:
+    return tune.RunConfig(name=name, storage_path=storage.path, storage_filesystem=storage.fs, verbose=verbose,
+                          callbacks=callbacks,
                           failure_config=tune.FailureConfig(max_failures=max_failures),
                           checkpoint_config=tune.CheckpointConfig(num_to_keep=2))
 
 
-def _new_tuner(grid: GridSpec, planned: list[PlannedTrial], sweep: dict[str, Any], name: str, storage_path: str,
+def _new_tuner(grid: GridSpec, planned: list[PlannedTrial], sweep: dict[str, Any], name: str, storage_path: Storage,
                max_concurrent: int | None, max_failures: int, callbacks: list, verbose: int) -> tune.Tuner:
     trials = grid.trials()
     points = [t.axes for t in trials]
@@ -224,12 +325,27 @@ def run_sweep(
     resume: bool | str | Path = False,
     progress_interval_s: float = 10.0,
     verbose: int = 0,
+    console_verbose: bool = False,
+    tune_loggers: bool = False,
 ) -> SweepResult:
     """Run the grid (or, with ``resume``, continue its latest sweep or the sweep directory given).
 
     A resumed sweep reuses the stored overrides and preset unless new ones are given; the
     grid must still expand to the same trials (same fingerprint), else nothing runs.
+    ``verbose``: Tune's own output level; ``console_verbose``: also the actors' and Ray's lines
+    (:func:`console`); ``tune_loggers``: Tune's CSV/JSON/TensorBoard files per trial.
     """
+    with console(console_verbose, tune_loggers, verbose):
+        return _run_sweep(grid_path, overrides=overrides, preset=preset, address=address, tracking_uri=tracking_uri,
+                          storage=storage, project_dir=project_dir, max_concurrent=max_concurrent,
+                          max_failures=max_failures, num_cpus=num_cpus, object_store_memory=object_store_memory,
+                          resume=resume, progress_interval_s=progress_interval_s, verbose=verbose,
+                          console_verbose=console_verbose)
+
+
+def _run_sweep(grid_path, *, overrides, preset, address, tracking_uri, storage, project_dir, max_concurrent,
+               max_failures, num_cpus, object_store_memory, resume, progress_interval_s, verbose,
+               console_verbose) -> SweepResult:
     t0 = time.perf_counter()
     if max_concurrent is not None and max_concurrent < 1:
         raise ConfigError("--max-concurrent", f"must be at least 1, got {max_concurrent} (leave it out to run as many "
@@ -237,10 +353,15 @@ def run_sweep(
     if max_failures < -1:
         raise ConfigError("--max-failures", f"must be -1 (retry forever), 0 or more, got {max_failures}")
     project = Path(project_dir or os.getcwd()).resolve()
-    storage_path = Path(storage).resolve() if storage else project / "ray_results"
+    storage_path = open_storage(storage if storage else project / "ray_results")
     state: SweepState | None = None
     if resume:
-        exp_dir = find_sweep(storage_path, load_grid(grid_path, overrides or (), preset).name) if resume is True else Path(resume).resolve()
+        if resume is True:
+            exp_dir = find_sweep(storage_path, load_grid(grid_path, overrides or (), preset).name)
+        else:
+            exp_dir = open_storage(resume)
+            if storage_path.remote and not is_uri(str(resume)):  # a sweep name under a remote --storage
+                exp_dir = storage_path.child(str(resume).strip("/"))
         state = SweepState.load(exp_dir)
         grid = load_grid(grid_path, state.overrides if overrides is None else overrides, preset or state.preset)
         if fingerprint(grid.trials()) != state.fingerprint:
@@ -249,10 +370,14 @@ def run_sweep(
         if tracking_uri and tracking_uri != state.tracking_uri:
             raise ConfigError("--tracking-uri", f"the sweep in {exp_dir} tracks to {state.tracking_uri}, not {tracking_uri}")
         tracking_uri = state.tracking_uri
+        preflight(grid)
         storage_path, name = exp_dir.parent, exp_dir.name
+        if storage_path.remote:
+            check_storage(storage_path)
     else:
         grid = load_grid(grid_path, overrides or (), preset)
         tracking_uri = tracking_uri or S.default_tracking_uri(project)
+        preflight(grid)
         check_storage(storage_path)
         name = ""
     check_tracking(tracking_uri)  # before Ray starts and before any MLflow run exists
@@ -261,7 +386,7 @@ def run_sweep(
     trials = grid.trials()
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
-    started = connect_ray(address, num_cpus, object_store_memory or object_store_bytes(grid))
+    started = connect_ray(address, num_cpus, object_store_memory or object_store_bytes(grid), console_verbose)
     parent_open: str | None = None  # a parent run this call made RUNNING and has not closed yet
     try:
         here = (node_cpus(), node_gpus(), node_memory())
@@ -278,7 +403,7 @@ def run_sweep(
             parent = start_parent_run(
                 tracking_uri, exp_id, f"sweep-{name}",
                 tags={S.TAG_GRID: grid.name, **grid.tags, S.TAG_NUM_TRIALS: str(len(trials)),
-                      S.TAG_PRESET: preset_name, S.TAG_TUNE_PATH: str(storage_path / name)},
+                      S.TAG_PRESET: preset_name, S.TAG_TUNE_PATH: storage_path.child(name).uri},
                 params={"grid": grid.path, "overrides": list(grid.overrides), "axes": grid.axes,
                         "exclude": list(grid.exclude), "preset": preset_name})
             parent_open = parent
@@ -287,22 +412,22 @@ def run_sweep(
                                fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
                                tracking_uri=tracking_uri, experiment_id=exp_id, parent_run_id=parent,
                                node_cpus=here[0], node_gpus=here[1], node_memory=here[2])
-            state.save(storage_path / name)
+            state.save(storage_path.child(name))
         else:
             reopen_parent_run(tracking_uri, state.parent_run_id)
             parent_open = state.parent_run_id
         progress = SweepProgress(grid.name, [t.name for t in trials], [t.config.fl.rounds for t in trials], INDEX_KEY,
-                                 interval_s=progress_interval_s)
+                                 interval_s=progress_interval_s, actors=[r.num_clients + 1 for r in resources])
         sweep = {"grid": grid.name, "tracking_uri": tracking_uri, "experiment_id": state.experiment_id,
                  "parent_run_id": state.parent_run_id}
         if resume:
-            tuner = tune.Tuner.restore(str(storage_path / name), _trainable(), resume_unfinished=True,
-                                       resume_errored=True, restart_errored=False)
+            tuner = tune.Tuner.restore(storage_path.child(name).path, _trainable(), resume_unfinished=True,
+                                       resume_errored=True, restart_errored=False, storage_filesystem=storage_path.fs)
         else:
             planned = [PlannedTrial(t.config, res) for t, res in zip(trials, resources)]
-            tuner = _new_tuner(grid, planned, sweep, name, str(storage_path), max_concurrent, max_failures,
-                               [progress, NoRetryOnDeterministicErrors()],
-                               verbose)
+            tuner = _new_tuner(grid, planned, sweep, name, storage_path, max_concurrent, max_failures,
+                               [progress, NoRetryOnDeterministicErrors(), JsonLoggerCallback()],
+                               verbose)  # result.json: what Tune's ResultGrid reads back (CSV/TensorBoard only if asked)
         results = tuner.fit()
         errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
         finished = sum(1 for r in results if r.error is None and _completed(r, trials))
@@ -313,12 +438,12 @@ def run_sweep(
         MlflowClient(tracking_uri).set_terminated(state.parent_run_id, status=status)
         parent_open = None
         return SweepResult(grid, tracking_uri, state.experiment_id, state.parent_run_id, len(trials), errors,
-                           time.perf_counter() - t0, str(storage_path / name), interrupted, finished)
+                           time.perf_counter() - t0, storage_path.child(name).uri, interrupted, finished)
     except BaseException as exc:
         if parent_open is not None:  # a sweep that fails to start (or run) leaves no RUNNING parent run
             _close_parent(tracking_uri, parent_open, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED", exc)
         elif not resume:
-            _drop_if_empty(storage_path / name)
+            _drop_if_empty(storage_path.child(name))
         raise
     finally:
         if started:
@@ -336,11 +461,15 @@ def _close_parent(tracking_uri: str, run_id: str, status: str, exc: BaseExceptio
         pass
 
 
-def _drop_if_empty(path: Path) -> None:
+def _drop_if_empty(path: Storage) -> None:
     """Remove a claimed sweep directory that never received a state file."""
     try:
-        path.rmdir()
-    except OSError:
+        if path.remote:
+            if not path.child(STATE_FILE).exists():
+                path.fs.delete_dir(path.path)
+        else:
+            Path(path.path).rmdir()
+    except (OSError, ValueError):
         pass
 
 
@@ -352,9 +481,12 @@ def _totals(res: TrialResources) -> str:
 
 
 def describe_dry_run(grid: GridSpec, cpus: list[float], gpus: list[float] | None = None,
-                     memory: list[float] | None = None) -> str:
+                     memory: list[float] | None = None, check_data: bool = True) -> str:
     """The dry run's table: each trial, its bundles' CPUs, GPUs and memory, and how many such
-    trials the nodes hold at once; then the object store a local Ray would get."""
+    trials the nodes hold at once; then the object store a local Ray would get. With
+    ``check_data``, first the data pre-flight (:func:`preflight`), which raises if a client lacks data."""
+    if check_data:
+        preflight(grid)
     trials = grid.trials()
     preset = f"preset '{grid.preset.name}' ({grid.preset.path})" if grid.preset else "no preset"
     nodes = f"CPUs {cpus}" + (f", GPUs {list(gpus)}" if gpus is not None and any(gpus) else "")
@@ -380,4 +512,4 @@ def describe_dry_run(grid: GridSpec, cpus: list[float], gpus: list[float] | None
 
 __all__ = ["run_sweep", "SweepResult", "SweepState", "describe_dry_run", "plan_resources", "trial_plan",
            "copies_that_fit", "connect_ray", "find_sweep", "object_store_bytes", "ResourceError", "INDEX_KEY",
-           "STATE_FILE"]
+           "STATE_FILE", "Storage", "open_storage", "console", "preflight"]

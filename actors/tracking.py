@@ -9,17 +9,31 @@ its checkpoint (or found by its trial-id tag, ``actors.trial``), so ``--resume``
 creates a second run per trial. Metric steps re-logged after a restore are resolved by
 :func:`metric_history` (latest value per step wins). Metric keys, tags and artifact paths are
 those of :mod:`fedrsu.tracking_schema`; reading runs back is ``dashboards.store``'s job.
+
+What MLflow itself understands is written too: every run carries the code that wrote it
+(``mlflow.source.name``, and ``mlflow.source.git.commit`` / ``.branch`` / ``.dirty`` when the code is a
+git checkout); the experiment is a model-training one (``mlflow.experimentKind``), so the UI opens on
+its runs; a trial's final model(s) are MLflow PyTorch models (the backbone module, pickled, with a
+signature and an input example; :func:`log_pytorch_models`) next to the raw ``model/<name>.npz``
+weights; its client shards are dataset inputs with a digest (:func:`shard_datasets`); after the sweep
+the parent run gets the comparison table, summary metrics and the report (:func:`log_sweep_results`).
 """
 from __future__ import annotations
 
+import contextlib
+import functools
+import hashlib
+import json
+import logging
 import math
+import subprocess
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
-from mlflow.entities import Metric, Param, RunTag
+from mlflow.entities import Dataset, DatasetInput, InputTag, Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from fedrsu import tracking_schema as S
@@ -27,6 +41,34 @@ from fedrsu.configtools import flatten
 from fedrsu.tracking_schema import client_metrics, client_table_csv, model_artifact
 
 MAX_PARAM_LEN = 6000
+DIGEST_CHUNK = 1 << 20  # a shard's digest reads its size, first and last MiB (cheap on any shard size)
+PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the checkout this code runs from
+
+
+@functools.lru_cache(maxsize=None)
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(PROJECT_ROOT), *args], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def source_tags() -> dict[str, str]:
+    """MLflow's source tags of the code running now: its entry point, and its git commit, branch and
+    whether tracked files differ from the commit (only when this code is a git checkout: a Ray job's
+    uploaded working dir is not, and gets the entry point alone)."""
+    tags = {S.TAG_SOURCE_NAME: S.SOURCE_NAME, S.TAG_SOURCE_TYPE: S.SOURCE_TYPE}
+    commit = _git("rev-parse", "HEAD")
+    if commit:
+        tags[S.TAG_GIT_COMMIT] = commit
+        branch = _git("rev-parse", "--abbrev-ref", "HEAD")
+        if branch and branch != "HEAD":
+            tags[S.TAG_GIT_BRANCH] = branch
+        status = _git("status", "--porcelain", "--untracked-files=no")
+        if status is not None:
+            tags[S.TAG_GIT_DIRTY] = str(bool(status)).lower()
+    return tags
 
 
 def is_local_store(tracking_uri: str) -> bool:
@@ -41,27 +83,43 @@ def prepare_experiment(tracking_uri: str, name: str, artifact_root: str | Path |
     the artifact location itself, so trials on other nodes can upload through it.
     """
     client = MlflowClient(tracking_uri)
+    kind = {S.TAG_EXPERIMENT_KIND: S.EXPERIMENT_KIND_TRAINING}
     exp = client.get_experiment_by_name(name)
     if exp is not None:
+        if S.TAG_EXPERIMENT_KIND not in exp.tags:  # an experiment of an older fedrsu (or made elsewhere)
+            client.set_experiment_tag(exp.experiment_id, S.TAG_EXPERIMENT_KIND, S.EXPERIMENT_KIND_TRAINING)
         return exp.experiment_id
     location = Path(artifact_root).resolve().as_uri() if artifact_root and is_local_store(tracking_uri) else None
-    return client.create_experiment(name, artifact_location=location)
+    return client.create_experiment(name, artifact_location=location, tags=kind)
+
+
+def parent_tags(tags: Mapping[str, str]) -> dict[str, str]:
+    """A parent run's tags: the scale preset under :data:`~fedrsu.tracking_schema.TAG_SCALE_PRESET` (a caller's
+    ``preset`` is the scale preset here; on trial runs ``preset`` is the model preset), the kind and the source."""
+    out = dict(tags)
+    if S.TAG_PRESET in out:
+        out.setdefault(S.TAG_SCALE_PRESET, out.pop(S.TAG_PRESET))
+    return {**source_tags(), **out, S.TAG_KIND: S.KIND_SWEEP}
 
 
 def start_parent_run(tracking_uri: str, experiment_id: str, run_name: str, tags: Mapping[str, str], params: Mapping[str, Any]) -> str:
     client = MlflowClient(tracking_uri)
-    run = client.create_run(experiment_id, run_name=run_name, tags={**tags, S.TAG_KIND: S.KIND_SWEEP})
+    run = client.create_run(experiment_id, run_name=run_name, tags=parent_tags(tags))
     log_params(client, run.info.run_id, params)
     return run.info.run_id
 
 
 def reopen_parent_run(tracking_uri: str, run_id: str) -> int:
-    """Mark a resumed sweep's parent run RUNNING again; returns how often it was resumed."""
+    """Mark a resumed sweep's parent run RUNNING again; returns how often it was resumed. A parent run of an
+    older fedrsu gets its scale preset under its own tag name."""
     client = MlflowClient(tracking_uri)
     run = client.get_run(run_id)
     resumes = int(run.data.tags.get(S.TAG_RESUMES, "0")) + 1
     client.update_run(run_id, status="RUNNING")
     client.set_tag(run_id, S.TAG_RESUMES, str(resumes))
+    if S.TAG_PRESET in run.data.tags and S.TAG_SCALE_PRESET not in run.data.tags:
+        client.set_tag(run_id, S.TAG_SCALE_PRESET, run.data.tags[S.TAG_PRESET])
+        client.delete_tag(run_id, S.TAG_PRESET)
     return resumes
 
 
@@ -95,7 +153,8 @@ class TrialRun:
         self.resumed = run_id is not None
         if run_id is None:
             run = self.client.create_run(experiment_id, run_name=run_name,
-                                         tags={**tags, S.TAG_PARENT_RUN: parent_run_id, S.TAG_KIND: S.KIND_TRIAL})
+                                         tags={**source_tags(), **tags, S.TAG_PARENT_RUN: parent_run_id,
+                                               S.TAG_KIND: S.KIND_TRIAL})
             run_id = run.info.run_id
             log_params(self.client, run_id, params)
         else:  # a restarted attempt: RUNNING again, and the last attempt's error no longer stands
@@ -104,6 +163,8 @@ class TrialRun:
             for key in sorted(stale):
                 self.client.delete_tag(run_id, key)
         self.run_id = run_id
+        self.tracking_uri = tracking_uri
+        self.experiment_id = experiment_id
 
     def log_metrics(self, metrics: Mapping[str, Any], step: int) -> None:
         ts = int(time.time() * 1000)
@@ -138,10 +199,12 @@ class TrialRun:
             out[S.SUMMARY_SIM_TIME_S] = clock[-1][1]
         return out
 
-    def log_final(self, metrics: Mapping[str, Any], models: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> None:
+    def log_final(self, metrics: Mapping[str, Any], models: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+                  model_config: Any = None, input_example: Mapping[str, np.ndarray] | None = None) -> None:
         """After the last round: summary metrics, the per-client metrics table (CSV + JSON) of
         ``metrics`` (the last round's flat metrics) and each model as ``model/<name>.npz``
-        (``global`` for the global model, ``client/<id>`` for personal models)."""
+        (``global`` for the global model, ``client/<id>`` for personal models); with ``model_config``
+        (the trial's ``ModelConfig``) each one also as an MLflow PyTorch model (:func:`log_pytorch_models`)."""
         step = int(metrics.get(S.ROUND, 0))
         self.log_metrics(self.summary(), step=step)
         self.client.log_text(self.run_id, client_table_csv(metrics), S.CLIENT_TABLE)
@@ -158,6 +221,18 @@ class TrialRun:
                 names.append(name)
         if names:
             self.set_tags({S.TAG_MODELS: S.models_tag(names)})
+        if model_config is not None and names:
+            log_pytorch_models(self.tracking_uri, self.experiment_id, self.run_id, model_config,
+                               {n: models[n] for n in names}, input_example, step=step)
+
+    def has_inputs(self) -> bool:
+        run = self.client.get_run(self.run_id)
+        return bool(run.inputs and run.inputs.dataset_inputs)
+
+    def log_datasets(self, datasets: list[tuple[Dataset, str]]) -> None:
+        """Dataset inputs, each with its context (``train``/``test``) as :data:`~fedrsu.tracking_schema.TAG_DATASET_CONTEXT`."""
+        if datasets:
+            self.client.log_inputs(self.run_id, [DatasetInput(d, [InputTag(S.TAG_DATASET_CONTEXT, ctx)]) for d, ctx in datasets])
 
     def log_tables(self, tables: Mapping[str, str]) -> None:
         """Text artifacts by path (the client-failure and dropped-client tables; overwritten each round)."""
@@ -170,3 +245,197 @@ class TrialRun:
 
     def finish(self, status: str = "FINISHED") -> None:
         self.client.set_terminated(self.run_id, status=status)
+
+
+# --------------------------------------------------------------------------- MLflow PyTorch models
+@contextlib.contextmanager
+def _fluent_store(tracking_uri: str, experiment_id: str) -> Iterator[None]:
+    """``mlflow.pytorch.log_model`` writes through the fluent API: this store and experiment while it runs
+    (the logged model's experiment is the fluent one, not its run's), and MLflow's advice-level warnings quiet:
+    the module is pickled on purpose (the backbones take two clouds, which 'pt2' tracing and the pyfunc flavour
+    cannot express), and its pyfunc serving check cannot call a two-input module."""
+    import mlflow
+
+    prev_uri = mlflow.get_tracking_uri()
+    loggers = [logging.getLogger(n) for n in ("mlflow.pytorch", "mlflow.models.model", "mlflow.models.signature")]
+    levels = [lg.level for lg in loggers]
+    mlflow.set_tracking_uri(tracking_uri)
+    mlflow.set_experiment(experiment_id=experiment_id)
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+        mlflow.set_tracking_uri(prev_uri)
+
+
+def example_pair(model_config: Any, n_points: int, pair: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """The input example of a logged model: ``{"pc1", "pc2"}`` of shape (1, N, 3) float32 (a sampled, centred
+    pair when one is given, else a deterministic random one)."""
+    if pair is None:
+        rng = np.random.default_rng(0)
+        pc1 = rng.uniform(-20, 20, (n_points, 3)).astype(np.float32)
+        pair = {"pc1": pc1, "pc2": pc1 + np.array([0.5, 0.0, 0.0], np.float32)}
+    return {k: np.asarray(pair[k], np.float32)[None] for k in ("pc1", "pc2")}
+
+
+def shard_example(data_cfg: Any) -> dict[str, np.ndarray]:
+    """:func:`example_pair` of the first test pair of the trial's shards on this node, sampled as the clients
+    sample it (``data.num_points`` per cloud, centred); a random pair when no test shard is here."""
+    from fedrsu.data.shards import read_shard
+    from fedrsu.data.training.batching import sample_pair
+
+    for _, split, path, _ in shard_files(data_cfg):
+        if split != "test" or not path.exists():
+            continue
+        try:
+            pairs = read_shard(path).pairs
+        except Exception:  # noqa: BLE001 - an example is a convenience; the trial's own reads report bad shards
+            continue
+        if pairs:
+            return example_pair(None, data_cfg.num_points, sample_pair(pairs[0], data_cfg.num_points, np.random.default_rng(0)))
+    return example_pair(None, data_cfg.num_points)
+
+
+def _signature(pc_example: Mapping[str, np.ndarray], flow: np.ndarray):
+    from mlflow.models.signature import ModelSignature
+    from mlflow.types.schema import Schema, TensorSpec
+
+    spec = lambda name, dtype: TensorSpec(np.dtype(dtype), (-1, -1, 3), name)  # noqa: E731
+    return ModelSignature(inputs=Schema([spec("pc1", pc_example["pc1"].dtype), spec("pc2", pc_example["pc2"].dtype)]),
+                          outputs=Schema([spec("flow", flow.dtype)]))
+
+
+def build_module(model_config: Any, params: Mapping[str, np.ndarray]):
+    """The trial's backbone (``fedrsu.backbones``) with ``params`` loaded, in eval mode, on the CPU."""
+    from fedrsu.backbones import build_backbone
+    from fedrsu.params import set_params
+
+    module = build_backbone(model_config.backbone, model_config.preset, **dict(model_config.options or {}))
+    set_params(module, params)
+    return module.eval()
+
+
+def log_pytorch_models(tracking_uri: str, experiment_id: str, run_id: str, model_config: Any,
+                       models: Mapping[str, Mapping[str, np.ndarray]], input_example: Mapping[str, np.ndarray] | None = None,
+                       step: int = 0) -> dict[str, str]:
+    """Each of ``models`` (``global`` / ``client/<id>`` -> weights) as an MLflow PyTorch model of the run, named
+    :func:`~fedrsu.tracking_schema.mlflow_model_name` (``runs:/<run>/model`` is the global model): the backbone
+    module itself, so ``mlflow.pytorch.load_model`` returns a backbone that ``fedrsu.backbones`` defines, called as
+    ``model(pc1, pc2)[-1]`` -> flow. Signature: named tensors ``pc1``, ``pc2`` (B, N, 3) -> ``flow`` (B, N, 3);
+    input example: ``input_example`` (or :func:`example_pair`). Returns ``{name: model id}``."""
+    import mlflow.pytorch
+    import torch
+
+    example = dict(input_example) if input_example is not None else example_pair(model_config, 256)
+    requirements = [f"torch=={torch.__version__.split('+')[0]}", f"numpy=={np.__version__}", f"mlflow=={mlflow.__version__}"]
+    metadata = {"backbone": model_config.backbone, "preset": model_config.preset,
+                "options": json.dumps(dict(model_config.options or {}), sort_keys=True, default=str),
+                "forward": "model(pc1, pc2) -> list of (B, N, 3) flows, the last one the prediction; "
+                           "pc1, pc2: (B, N, 3) float32 clouds centred on pc1's centroid"}
+    signature, ids = None, {}
+    with _fluent_store(tracking_uri, experiment_id):
+        for name, params in models.items():
+            module = build_module(model_config, params)
+            if signature is None:
+                with torch.no_grad():
+                    flow = module(*(torch.from_numpy(example[k]) for k in ("pc1", "pc2")))[-1].numpy()
+                signature = _signature(example, flow)
+            tags = {S.TAG_MODEL_CLIENT: name.split("/", 1)[1]} if name != S.GLOBAL_MODEL else {}
+            info = mlflow.pytorch.log_model(module, name=S.mlflow_model_name(name), run_id=run_id, signature=signature,
+                                            input_example=example, serialization_format="pickle",
+                                            pip_requirements=requirements, metadata=metadata, tags=tags or None, step=step)
+            ids[name] = info.model_id
+    return ids
+
+
+# --------------------------------------------------------------------------- dataset inputs
+def file_digest(path: str | Path) -> str:
+    """A cheap content digest of a shard file: its size, first and last MiB (16 hex digits)."""
+    path = Path(path)
+    h = hashlib.sha256()
+    size = path.stat().st_size
+    h.update(str(size).encode())
+    with path.open("rb") as f:
+        h.update(f.read(DIGEST_CHUNK))
+        if size > DIGEST_CHUNK:
+            f.seek(max(DIGEST_CHUNK, size - DIGEST_CHUNK))
+            h.update(f.read(DIGEST_CHUNK))
+    return h.hexdigest()[:16]
+
+
+def shard_files(data_cfg: Any) -> list[tuple[str, str, Path, dict[str, Any]]]:
+    """``(client, split, path, recipe)`` of every shard the trial's clients read: training clients' train and test
+    shards, unseen clients' test shards. Synthetic shards are named by their cache path and generator recipe
+    (``recipe`` non-empty: a shard not on this node is still identified by it); converted shards by their path."""
+    from fedrsu.data.shards import shard_path
+    from fedrsu.data.training.sources import EVAL_SPLITS, GENERATOR_VERSION, synthetic_root
+
+    seen, unseen = list(data_cfg.clients), list(getattr(data_cfg, "unseen_clients", []) or [])
+    out = []
+    if data_cfg.source == "synthetic":
+        from fedrsu.data.sim.generate import jobs_for
+
+        for job in jobs_for(seen + unseen, data_cfg.synthetic_size, data_cfg.seed, synthetic_root(data_cfg)):
+            if job.client_id in unseen and job.split == "train":
+                continue
+            recipe = {"generator": f"fedrsu.synthetic/{GENERATOR_VERSION}", "size": job.size, "seed": job.seed,
+                      "pairs": job.n_pairs}
+            out.append((job.client_id, "test" if job.split in EVAL_SPLITS else job.split, job.path, recipe))
+        return out
+    root = Path(data_cfg.shard_dir).expanduser().resolve()
+    for cid in seen + unseen:
+        if cid in seen:
+            out.append((cid, "train", shard_path(root, cid, "train"), {}))
+        test = next((p for p in (shard_path(root, cid, s) for s in EVAL_SPLITS) if p.exists()), None)
+        if test is not None:
+            out.append((cid, "test", test, {}))
+    return out
+
+
+def shard_datasets(data_cfg: Any) -> list[tuple[Dataset, str]]:
+    """The trial's shards as MLflow datasets (:func:`shard_files`; name ``<client>/<split>``, source the shard's path,
+    digest :func:`file_digest`, or of the synthetic recipe for a shard this node does not hold), each with its
+    context (the split). Nothing is uploaded."""
+    out = []
+    for cid, split, path, recipe in shard_files(data_cfg):
+        exists = path.exists()
+        profile: dict[str, Any] = {"client": cid, "split": split, **recipe}
+        if exists:
+            digest = file_digest(path)
+            profile["bytes"] = path.stat().st_size
+        else:
+            digest = hashlib.sha256(json.dumps([cid, split, recipe], sort_keys=True).encode()).hexdigest()[:16]
+        source = json.dumps({"uri": path.as_uri()})
+        out.append((Dataset(S.dataset_name(cid, split), digest, S.DATASET_SOURCE_TYPE, source, profile=json.dumps(profile)),
+                    split))
+    return out
+
+
+# --------------------------------------------------------------------------- the parent run, after the sweep
+def log_sweep_results(tracking_uri: str, parent_run_id: str, table: str, summary: Mapping[str, Any],
+                      report_dir: str | Path | None = None) -> dict[str, float]:
+    """The parent run's record of a finished (or stopped) sweep: the comparison table
+    (:data:`~fedrsu.tracking_schema.COMPARISON_TABLE`), the summary as JSON and as ``sweep/*`` metrics (trials,
+    finished, failed, wall time, best final seen epe3d of the finished trials) and the report directory under
+    :data:`~fedrsu.tracking_schema.REPORT_DIR`. Returns the metrics."""
+    client = MlflowClient(tracking_uri)
+    parent = client.get_run(parent_run_id)
+    children = client.search_runs([parent.info.experiment_id], S.tag_filter(S.TAG_PARENT_RUN, parent_run_id), max_results=5000)
+    finished = [c for c in children if c.info.status == "FINISHED"]
+    metrics = {S.SWEEP_TRIALS: float(summary.get("num_trials", len(children))), S.SWEEP_FINISHED: float(len(finished)),
+               S.SWEEP_FAILED: float(sum(c.info.status == "FAILED" for c in children))}
+    if summary.get("wall_s") is not None:
+        metrics[S.SWEEP_WALL_S] = float(summary["wall_s"])
+    best = [c.data.metrics[S.SEEN_EPE3D] for c in finished if S.SEEN_EPE3D in c.data.metrics]
+    if best:
+        metrics[S.SWEEP_BEST_SEEN_EPE3D] = float(min(best))
+    ts = int(time.time() * 1000)
+    client.log_batch(parent_run_id, metrics=[Metric(k, v, ts, 0) for k, v in metrics.items()], synchronous=True)
+    client.log_text(parent_run_id, table, S.COMPARISON_TABLE)
+    client.log_dict(parent_run_id, {**dict(summary), "metrics": metrics}, S.SWEEP_SUMMARY)
+    if report_dir is not None and Path(report_dir).is_dir():
+        client.log_artifacts(parent_run_id, str(report_dir), S.REPORT_DIR)
+    return metrics

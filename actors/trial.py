@@ -10,6 +10,10 @@ the report carries a round checkpoint (:mod:`actors.checkpoint_store`). A restar
 checkpoint and keeps logging into the same MLflow run: the run id is in the checkpoint, and a
 trial that failed before its first checkpoint finds its run by the ``fedrsu.trial_id`` tag.
 
+After the last round the run gets its final model(s) as ``model/<name>.npz`` and as MLflow PyTorch
+models (``runs:/<run id>/model``; Local and personalised algorithms: each client's, ``client-<id>``),
+and, once, the client shards as dataset inputs (``actors.tracking``).
+
 Every round also rewrites the run's client-failure and dropped-client tables
 (``client_failures.csv``, ``dropped_clients.csv``). A failed trial's run ends FAILED with its
 reason in the ``fedrsu.error`` tag; a failure that a retry would repeat (bad config, bad data,
@@ -37,7 +41,7 @@ from fedrsu.round import FAULT_PREFIXES, ClientFailures, ClientFailuresError
 from actors.checkpoint_store import load_checkpoint, save_checkpoint
 from actors.launch import start_server
 from actors.resources import TrialResources
-from actors.tracking import TrialRun, numeric_metrics
+from actors.tracking import TrialRun, numeric_metrics, shard_datasets, shard_example
 
 SWEEP_KEY = "fedrsu_sweep"  # what every trial of a sweep shares: tracking store, parent run, grid name
 TRIAL_KEY = "fedrsu_planned"  # this trial's PlannedTrial
@@ -74,6 +78,15 @@ def existing_run_id(tracking_uri: str, experiment_id: str, parent_run_id: str, t
         [experiment_id], filter_string=f"{S.tag_filter(S.TAG_TRIAL_ID, trial_id)} and {S.tag_filter(S.TAG_PARENT_RUN, parent_run_id)}",
         max_results=1)
     return runs[0].info.run_id if runs else None
+
+
+def log_shard_inputs(run: TrialRun, cfg) -> None:
+    """The trial's shards as the run's dataset inputs, once per run (a restarted attempt logs none again)."""
+    try:
+        if not run.has_inputs():
+            run.log_datasets(shard_datasets(cfg.data))
+    except Exception as exc:  # noqa: BLE001 - lineage must not fail a trial that can train
+        print(f"fedrsu: could not log the trial's dataset inputs in MLflow: {exc}", file=sys.stderr)
 
 
 class DeterministicTrialError(RuntimeError):
@@ -150,6 +163,7 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
             ray.get(server.restore.remote(restored.state))
             start = restored.state["round"]
         run.log_metrics({S.TIME_STARTUP_S: info["startup_s"], S.FAULT_RESUMED_FROM_ROUND: start}, step=start)
+        log_shard_inputs(run, cfg)  # the clients have their shards now (synthetic ones generated on this node)
         metrics = None
         for r in range(start, cfg.fl.rounds):
             metrics, record = ray.get(server.step_record.remote())
@@ -165,8 +179,9 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
                     tune.report(numeric_metrics(metrics), checkpoint=tune.Checkpoint.from_directory(d))
             else:
                 tune.report(numeric_metrics(metrics))
-        if metrics is not None:  # summary, per-client table and final model(s) as artifacts
-            run.log_final(metrics, ray.get(server.final_models.remote()))
+        if metrics is not None:  # summary, per-client table and final model(s) as npz and as MLflow PyTorch models
+            models = ray.get(server.final_models.remote())
+            run.log_final(metrics, models, model_config=cfg.model, input_example=shard_example(cfg.data))
         status = "FINISHED"
     except Exception as exc:
         reason, deterministic = failure_of(exc)

@@ -58,7 +58,7 @@ def _meta(sweep: Sweep) -> list[str]:
     for r in sweep.runs:
         statuses[r.status] = statuses.get(r.status, 0) + 1
     lines = [f"MLflow experiment '{sweep.experiment}', sweep run(s) {', '.join(sweep.sweep_ids)}; grid '{sweep.tags.get(S.TAG_GRID, '?')}', "
-             f"preset '{sweep.tags.get(S.TAG_PRESET, '?')}'; {len(sweep.runs)} trial runs in the tables "
+             f"preset '{sweep.scale_preset}'; {len(sweep.runs)} trial runs in the tables "
              f"({', '.join(f'{n} {s}' for s, n in sorted(statuses.items())) or 'none'}).",
              f"{sweep.selection[0].upper()}{sweep.selection[1:]}." if sweep.selection else ""]
     lines = [line for line in lines if line]

@@ -139,6 +139,7 @@ class TrialRecord:
 
     @property
     def preset(self) -> str:
+        """The model preset (``model.preset``)."""
         return self.setting(S.TAG_PRESET, "?")
 
     def hparams(self) -> tuple[tuple[str, str], ...]:
@@ -188,6 +189,12 @@ class Sweep:
     skipped: int = 0  # runs left out because they did not finish
     selection: str = ""  # which sweep(s) it shows (parent run id, name, start time) and which it passed over
     skipped_sweeps: int = 0  # sweeps passed over because they never started a trial
+
+    @property
+    def scale_preset(self) -> str:
+        """The sweep's scale preset (its parent run's ``scale_preset`` tag; parent runs of an older fedrsu
+        named it ``preset``, which on trial runs is the model preset)."""
+        return self.tags.get(S.TAG_SCALE_PRESET) or self.tags.get(S.TAG_PRESET) or "?"
 
 
 def _record(run, experiment: str) -> TrialRecord:

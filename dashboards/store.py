@@ -71,6 +71,20 @@ def logged_models(tags: dict[str, str]) -> list[str]:
     return S.parse_models_tag(tags.get(S.TAG_MODELS))
 
 
+def load_pytorch_model(tracking_uri: str, run_id: str, name: str = S.GLOBAL_MODEL):
+    """A logged model as its backbone module (``mlflow.pytorch.load_model`` of
+    :func:`~fedrsu.tracking_schema.model_uri`): ``model(pc1, pc2)[-1]`` is the predicted flow."""
+    import mlflow
+    import mlflow.pytorch
+
+    prev = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(tracking_uri)  # runs:/ URIs resolve in the fluent store
+    try:
+        return mlflow.pytorch.load_model(S.model_uri(run_id, name), map_location="cpu")
+    finally:
+        mlflow.set_tracking_uri(prev)
+
+
 def load_model(client: MlflowClient, run_id: str, name: str) -> dict[str, np.ndarray]:
     """The weights of a logged model (``model/<name>.npz``)."""
     with tempfile.TemporaryDirectory() as tmp:

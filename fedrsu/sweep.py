@@ -68,20 +68,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="at most N trials at once (default: as many as the cluster holds; each trial reserves all its actors)")
     r.add_argument("--max-failures", type=int, default=1, metavar="N",
                    help="restart a failed trial from its last checkpoint up to N times (default 1; -1 = forever)")
-    r.add_argument("--resume", nargs="?", const=True, default=False, metavar="SWEEP_DIR",
+    r.add_argument("--resume", nargs="?", const=True, default=False, metavar="SWEEP_DIR|URI",
                    help="continue the latest interrupted sweep of this grid (or the Tune directory given): finished trials "
                         "are skipped, unfinished ones continue from their last checkpoint, no MLflow run is duplicated")
     t = p.add_argument_group("where results go")
     t.add_argument("--tracking-uri", default=None,
                    help="MLflow tracking URI (default: sqlite:///<project>/mlflow.db; on a cluster http://HEAD_IP:5000)")
-    t.add_argument("--storage", default=None, metavar="PATH",
-                   help="Ray Tune storage (default: <project>/ray_results; a path all nodes share on clusters)")
+    t.add_argument("--storage", default=None, metavar="PATH|URI",
+                   help="Ray Tune storage and the sweep's state file: a local path (default: <project>/ray_results; a path "
+                        "all nodes share on clusters) or a URI of pyarrow's filesystems: s3://bucket/prefix, gs://..., "
+                        "file://... (S3 credentials and endpoint from AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY/AWS_ENDPOINT_URL_S3)")
     t.add_argument("--project-dir", default=None, help="where the default MLflow store and results live (default: cwd)")
     o = p.add_argument_group("output")
     o.add_argument("--progress-interval", type=float, default=10.0, metavar="S",
                    help="print trials done/running/pending and each running trial's round and metrics every S seconds (default 10)")
-    o.add_argument("--verbose", action="store_true", help="print the traceback of an error (default: one 'error:' line)")
+    o.add_argument("--verbose", action="store_true",
+                   help="print the traceback of an error (default: one 'error:' line), and the actors' lines (the server's "
+                        "rounds, Ray's checkpoints), Ray's and MLflow's INFO lines (default: fedrsu's progress and tables only)")
     o.add_argument("--tune-verbose", type=int, choices=(0, 1, 2), default=0, help="Ray Tune's own output level (default 0)")
+    o.add_argument("--tune-loggers", action="store_true",
+                   help="let Tune write its CSV and TensorBoard files per trial too (default: only result.json; MLflow has the metrics)")
     return p
 
 
@@ -98,6 +104,7 @@ def _dry_run(args, grid) -> str:
 
     from actors import sweep_driver
 
+    sweep_driver.preflight(grid)  # the data every trial needs, before anything connects
     memory = None  # known only from a running cluster
     if args.cluster_cpus:
         cpus = args.cluster_cpus
@@ -112,7 +119,7 @@ def _dry_run(args, grid) -> str:
         ray.shutdown()
     else:
         cpus, gpus = [float(args.num_cpus or os.cpu_count() or 1)], [_local_gpus()]
-    return sweep_driver.describe_dry_run(grid, cpus, gpus, memory)
+    return sweep_driver.describe_dry_run(grid, cpus, gpus, memory, check_data=False)
 
 
 def _check_cluster_options(parser: argparse.ArgumentParser, args) -> None:
@@ -136,6 +143,27 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _run(args), verbose=args.verbose)
 
 
+def _record_on_parent_run(result, table: str) -> None:
+    """The parent run keeps the comparison table, the sweep's summary metrics and its report as artifacts
+    (``actors.tracking.log_sweep_results``); a failure here only warns: the trials' runs are already complete."""
+    import tempfile
+
+    from actors.tracking import log_sweep_results
+    from dashboards.report import build_report
+
+    summary = {"grid": result.grid.name, "num_trials": result.num_trials, "finished": result.finished, "wall_s": result.wall_s,
+               "errors": [str(e) for e in result.errors], "interrupted": result.interrupted, "tune_path": str(result.path)}
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            build_report(result.tracking_uri, [result.grid.experiment], tmp, sweep=result.parent_run_id, flow=False)
+        except Exception as exc:  # noqa: BLE001 - e.g. no trial finished: the parent run gets the rest
+            print(f"note: the parent run gets no report ({type(exc).__name__}: {exc})", file=sys.stderr)
+        try:
+            log_sweep_results(result.tracking_uri, result.parent_run_id, table, summary, tmp)
+        except Exception as exc:  # noqa: BLE001
+            print(f"note: could not record the sweep's results on its parent run ({type(exc).__name__}: {exc})", file=sys.stderr)
+
+
 def _run(args) -> int:
     from fedrsu.grid import load_grid
 
@@ -150,15 +178,21 @@ def _run(args) -> int:
         tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
         max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
         resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
+        console_verbose=args.verbose, tune_loggers=args.tune_loggers,
     )
     from dashboards.tables import comparison_table
 
+    table = comparison_table(result.tracking_uri, result.parent_run_id)
     print()
-    print(comparison_table(result.tracking_uri, result.parent_run_id))
+    print(table)
+    _record_on_parent_run(result, table)
     print(f"\nsweep '{result.grid.name}': {result.finished}/{result.num_trials} trials finished in {result.wall_s:.1f} s "
           f"(MLflow experiment '{result.grid.experiment}', parent run {result.parent_run_id}; Tune state {result.path})")
     uri = result.tracking_uri
-    print(f"open the MLflow UI:  mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000")
+    from fedrsu import tracking_schema as S
+
+    print(f"open the MLflow UI:  mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000, then "
+          f"http://127.0.0.1:5000/{S.ui_runs_path(result.experiment_id)}")
     print(f"build the report:    python -m dashboards.report --experiment {result.grid.experiment} --tracking-uri {uri} "
           f"--out reports/{result.grid.name}")
     if result.interrupted:

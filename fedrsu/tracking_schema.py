@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -157,9 +158,37 @@ TAG_GRID, TAG_TRIAL = "grid", "trial"
 TRIAL_TAGS = (TAG_ALGORITHM, TAG_BACKBONE, TAG_PRESET, TAG_PARTICIPATION, TAG_PARTICIPATION_FRACTION, TAG_M, TAG_V,
               TAG_SEED, TAG_GRID, TAG_TRIAL)
 
-# a sweep's parent run (also TAG_GRID, TAG_PRESET and the grid's own tags)
+# a sweep's parent run (also TAG_GRID, TAG_SCALE_PRESET and the grid's own tags). TAG_PRESET names the model
+# preset of a trial run only; the parent's scale preset (sweeps/presets/<name>.yaml) is TAG_SCALE_PRESET
 TAG_NUM_TRIALS, TAG_TUNE_PATH = "num_trials", "tune_path"
+TAG_SCALE_PRESET = "scale_preset"
 NO_PRESET = "none"
+
+# MLflow's own run tags (``mlflow.utils.mlflow_tags``; the UI shows them): what code wrote a run
+TAG_SOURCE_NAME, TAG_SOURCE_TYPE = "mlflow.source.name", "mlflow.source.type"
+TAG_GIT_COMMIT, TAG_GIT_BRANCH, TAG_GIT_DIRTY = "mlflow.source.git.commit", "mlflow.source.git.branch", "mlflow.source.git.dirty"
+SOURCE_NAME, SOURCE_TYPE = "fedrsu.sweep", "LOCAL"  # the entry point behind every sweep and trial run
+
+# MLflow's experiment tag that picks the UI's layout: a model-training experiment opens on its runs (not on
+# the GenAI traces page); the value is MLflow 3's ``custom_model_development`` ("Machine learning" in the UI)
+TAG_EXPERIMENT_KIND, EXPERIMENT_KIND_TRAINING = "mlflow.experimentKind", "custom_model_development"
+# MLflow 3.18's UI picks its layout from the sidebar's GenAI / Model-training switch (the ``workflowType`` URL
+# parameter, else the browser's last choice, else GenAI) and not from the tag: the link that opens on the runs
+UI_WORKFLOW_PARAM = "workflowType=machine_learning"
+
+
+def ui_runs_path(experiment_id: str) -> str:
+    """The ``mlflow ui`` path (after ``http://HOST:PORT/``) of an experiment's runs table."""
+    return f"#/experiments/{experiment_id}/runs?{UI_WORKFLOW_PARAM}"
+
+# a run's dataset inputs (``mlflow.log_input``): one per client shard file, its context the split
+TAG_DATASET_CONTEXT = "mlflow.data.context"  # MLflow's input tag: "train" or "test"
+DATASET_SOURCE_TYPE = "local"
+
+
+def dataset_name(client_id: str, split: str) -> str:
+    """The MLflow dataset name of a client's shard: ``<client id>/<split>``."""
+    return f"{client_id}/{split}"
 
 
 def participation_tag(fraction: float) -> str:
@@ -195,6 +224,10 @@ CLIENT_TABLE = "client_metrics.csv"  # the last round's per-client metrics, one 
 CLIENT_TABLE_JSON = "client_metrics.json"  # the same as {id: {metric: value}}
 MODEL_DIR = "model"  # final models: model/global.npz, model/client/<id>.npz
 GLOBAL_MODEL = "global"
+# the same final models as MLflow PyTorch models (the backbone module, pickled): ``runs:/<run id>/model`` is the
+# global one, ``runs:/<run id>/client-<id>`` a client's own (Local) or personal (pFL) one
+MLFLOW_MODEL = "model"
+TAG_MODEL_CLIENT = "fedrsu.client"  # a client's logged model: the client id
 CLIENT_FAILURES_TABLE = "client_failures.csv"  # per client: rounds asked, failed, late, which, last reason
 DROPPED_TABLE = "dropped_clients.csv"  # one row per (round, client) that did not arrive: cause and reason
 CLIENT_FAILURES_COLUMNS = ("client", "asked", "failed", "late", "failed_rounds", "last_round", "last_reason")
@@ -217,6 +250,32 @@ def client_model(client_id: str) -> str:
 def model_artifact(name: str) -> str:
     """Artifact path of a logged model: ``global`` -> ``model/global.npz``."""
     return f"{MODEL_DIR}/{name}.npz"
+
+
+def mlflow_model_name(name: str) -> str:
+    """The MLflow model name of a logged model: ``global`` -> ``model``, ``client/<id>`` -> ``client-<id>`` with
+    the characters MLflow refuses in model names (``/ : . % " '``) as ``-``."""
+    if name == GLOBAL_MODEL:
+        return MLFLOW_MODEL
+    prefix = f"{CLIENT}/"
+    if not name.startswith(prefix) or len(name) == len(prefix):
+        raise ValueError(f"a model name is '{GLOBAL_MODEL}' or '{CLIENT}/<id>', got {name!r}")
+    return f"{CLIENT}-" + re.sub(r"[/:.%\"']", "-", name[len(prefix):])
+
+
+def model_uri(run_id: str, name: str = GLOBAL_MODEL) -> str:
+    """``runs:/<run id>/<MLflow model name>``: what ``mlflow.pytorch.load_model`` takes."""
+    return f"runs:/{run_id}/{mlflow_model_name(name)}"
+
+
+# --------------------------------------------------------------------------- a sweep's parent run, after the sweep
+SWEEP = "sweep"
+SWEEP_TRIALS, SWEEP_FINISHED, SWEEP_FAILED = metric(SWEEP, "trials"), metric(SWEEP, "finished"), metric(SWEEP, "failed")
+SWEEP_WALL_S = metric(SWEEP, "wall_s")
+SWEEP_BEST_SEEN_EPE3D = metric(SWEEP, "best_seen_epe3d")  # the best final seen epe3d of the finished trials
+COMPARISON_TABLE = "comparison_table.txt"  # the table the sweep prints (dashboards.tables.comparison_table)
+SWEEP_SUMMARY = "sweep_summary.json"  # counts, wall time, errors, where the Tune state is
+REPORT_DIR = "report"  # the sweep's report (dashboards.report): report.html, report.md, runs.csv, figures/
 
 
 def client_table_csv(flat: Mapping[str, Any]) -> str:

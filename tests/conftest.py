@@ -42,6 +42,20 @@ def tiny_config(**sections: Any) -> ExperimentConfig:
     return config_from_dict(tiny_config_dict(**sections))
 
 
+def write_grid(path: Path, axes: dict, name: str = "t", experiment: str = "fedrsu-test", **base_sections: Any) -> Path:
+    """A grid file over the tiny config: ``axes`` as its grid, ``base_sections`` merged into its base
+    (``runtime`` replaces the tiny one instead of merging)."""
+    import yaml
+
+    runtime = base_sections.pop("runtime", None)
+    base = tiny_config_dict(**base_sections)
+    base.pop("runtime")
+    if runtime:
+        base["runtime"] = runtime
+    path.write_text(yaml.safe_dump({"name": name, "experiment": experiment, "base": base, "grid": axes}))
+    return path
+
+
 @pytest.fixture(scope="session")
 def ray_local():
     """One small local Ray for the whole session (2 CPUs, capped object store)."""

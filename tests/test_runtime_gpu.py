@@ -115,7 +115,7 @@ def test_object_store_is_sized_from_the_largest_trials_uploads(tmp_path):
     from actors.sweep_driver import DEFAULT_OBJECT_STORE, object_store_bytes
     from fedrsu.grid import load_grid
 
-    from test_sweep import write_grid
+    from conftest import write_grid
 
     grid = load_grid(write_grid(tmp_path / "g.yaml", {"model.backbone": ["flownet3d", "pointpwc"]},
                                 model={"preset": "paper"}))

@@ -3,25 +3,15 @@ import re
 from pathlib import Path
 
 import pytest
-import yaml
 
-from conftest import tiny_config_dict
+from conftest import write_grid
 
 pytestmark = pytest.mark.slow
 
 
-def write_grid(path: Path, axes: dict, **base_sections) -> Path:
-    runtime = base_sections.pop("runtime", None)
-    base = tiny_config_dict(**base_sections)
-    base.pop("runtime")
-    if runtime:
-        base["runtime"] = runtime
-    path.write_text(yaml.safe_dump({"name": "t", "experiment": "fedrsu-test", "base": base, "grid": axes}))
-    return path
-
-
 def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsys):
     """Two trials that each reserve under half the cluster run at the same time, without deadlock."""
+    import mlflow
     from mlflow.tracking import MlflowClient
 
     from actors.sweep_driver import STATE_FILE, run_sweep
@@ -34,6 +24,7 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
     assert result.tracking_uri == f"sqlite:///{tmp_path.resolve()}/mlflow.db"
     assert (Path(result.path) / STATE_FILE).exists() and Path(result.path).parent == tmp_path.resolve() / "ray_results"
     client = MlflowClient(result.tracking_uri)
+    mlflow.set_tracking_uri(result.tracking_uri)  # MLflow 3.18 lists a logged model's files through the default store
     parent = client.get_run(result.parent_run_id)
     assert parent.info.status == "FINISHED" and parent.data.tags["fedrsu.kind"] == "sweep"
     assert parent.data.tags["tune_path"] == result.path and parent.data.tags["num_trials"] == "2"
@@ -53,7 +44,8 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
         assert [m.value for m in client.get_metric_history(child.info.run_id, "participation/sampled")] == [2.0, 2.0]
         top = [a.path for a in client.list_artifacts(child.info.run_id)]
         assert {"config.yaml", "client_metrics.csv", "client_metrics.json"} <= set(top)
-        models = [a.path for a in client.list_artifacts(child.info.run_id, "model")]
+        # the npz weights (the MLflow PyTorch model logged as "model" lists its own files here too)
+        models = [a.path for a in client.list_artifacts(child.info.run_id, "model") if a.path.endswith(".npz") or a.path.startswith("model/client")]
         if tags["algorithm"] == "fedavg":
             assert models == ["model/global.npz"] and tags["fedrsu.models"] == "global"
         else:  # Local keeps no global model: each client's own

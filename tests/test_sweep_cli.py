@@ -1,7 +1,7 @@
 """The sweep CLI without starting Ray: validation errors name the key, dry runs show trials and resources."""
 from pathlib import Path
 
-from test_sweep import write_grid
+from conftest import write_grid
 
 REPO = Path(__file__).resolve().parents[1]
 

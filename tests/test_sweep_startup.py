@@ -60,7 +60,10 @@ def test_storage_under_a_file_names_the_path(tmp_path):
     with pytest.raises(ConfigError, match=r"--storage.*cannot write the Tune state"):
         check_storage(tmp_path / "f" / "sub")
     assert check_storage(tmp_path / "new" / "dir") == (tmp_path / "new" / "dir").resolve()
-    assert check_storage("s3://bucket/path") == "s3://bucket/path"  # remote storage is left to Tune
+    # a file:// URI is a local directory; remote URIs are probed by writing an object (tests/test_storage_s3.py)
+    assert check_storage(f"file://{tmp_path}/via-uri") == (tmp_path / "via-uri").resolve()
+    with pytest.raises(ConfigError, match=r"--storage.*not a storage URI"):
+        check_storage("nosuchscheme://bucket/path")
 
 
 def test_an_unreachable_tracking_server_fails_fast_naming_the_uri(tmp_path, capsys):

@@ -73,3 +73,29 @@ def test_failure_names_and_tables():
     assert S.read_client_failures(text) == {"a/b": {k: v for k, v in row.items() if k != "client"}}
     drops = [{"round": 1, "client": "a/b", "cause": S.CAUSE_FAULT, "reason": "actor died: x"}]
     assert S.read_dropped_table(S.write_table(S.DROPPED_COLUMNS, drops)) == drops
+
+
+def test_mlflow_names():
+    """Tags that mean one thing each, MLflow's own tag names, model names MLflow accepts."""
+    assert (S.TAG_PRESET, S.TAG_SCALE_PRESET) == ("preset", "scale_preset")  # trial: model preset; parent: scale preset
+    assert S.TAG_PRESET in S.TRIAL_TAGS and S.TAG_SCALE_PRESET not in S.TRIAL_TAGS
+    assert (S.TAG_SOURCE_NAME, S.TAG_SOURCE_TYPE) == ("mlflow.source.name", "mlflow.source.type")
+    assert (S.TAG_GIT_COMMIT, S.TAG_GIT_BRANCH, S.TAG_GIT_DIRTY) == (
+        "mlflow.source.git.commit", "mlflow.source.git.branch", "mlflow.source.git.dirty")
+    assert (S.TAG_EXPERIMENT_KIND, S.EXPERIMENT_KIND_TRAINING) == ("mlflow.experimentKind", "custom_model_development")
+    assert S.TAG_DATASET_CONTEXT == "mlflow.data.context" and S.dataset_name("dair_v2x/yizhuang02", "train") == "dair_v2x/yizhuang02/train"
+    from mlflow.utils import mlflow_tags
+    from mlflow.utils.validation import _validate_logged_model_name
+
+    assert (mlflow_tags.MLFLOW_SOURCE_NAME, mlflow_tags.MLFLOW_GIT_COMMIT, mlflow_tags.MLFLOW_DATASET_CONTEXT) == (
+        S.TAG_SOURCE_NAME, S.TAG_GIT_COMMIT, S.TAG_DATASET_CONTEXT)
+    assert S.mlflow_model_name(S.GLOBAL_MODEL) == "model" and S.model_uri("abc") == "runs:/abc/model"
+    assert S.mlflow_model_name(S.client_model("dair_v2x/yizhuang02")) == "client-dair_v2x-yizhuang02"
+    assert S.model_uri("abc", S.client_model("ips300/PC1")) == "runs:/abc/client-ips300-PC1"
+    for name in (S.GLOBAL_MODEL, S.client_model("a/b.c:d%e'f\"g")):
+        _validate_logged_model_name(S.mlflow_model_name(name))  # raises on a name MLflow refuses
+    with pytest.raises(ValueError):
+        S.mlflow_model_name("client/")
+    assert (S.SWEEP_TRIALS, S.SWEEP_FINISHED, S.SWEEP_FAILED, S.SWEEP_WALL_S, S.SWEEP_BEST_SEEN_EPE3D) == (
+        "sweep/trials", "sweep/finished", "sweep/failed", "sweep/wall_s", "sweep/best_seen_epe3d")
+    assert (S.COMPARISON_TABLE, S.SWEEP_SUMMARY, S.REPORT_DIR) == ("comparison_table.txt", "sweep_summary.json", "report")

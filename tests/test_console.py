@@ -1,0 +1,128 @@
+"""The sweep's console: fedrsu's progress and tables by default; the actors' round lines, Ray's
+checkpoint lines, Tune's banner and its CSV/JSON/TensorBoard loggers only when asked; no colour
+codes when the output is not a terminal; a start-up state until a trial's first round."""
+import os
+import re
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import tiny_config_dict
+
+ESC = "\x1b["
+
+
+def test_a_starting_trial_shows_its_actors_not_a_round():
+    from actors.progress import TrialLine, trial_line
+
+    assert "starting 7 actors, 3/7 ready" in trial_line(TrialLine("[0] a", "RUNNING", 3, {}, (3, 7)))
+    assert "round 0/3, actors ready" in trial_line(TrialLine("[0] a", "RUNNING", 3, {}, (7, 7)))
+    assert "round 2/3" in trial_line(TrialLine("[0] a", "RUNNING", 3, {"round": 1}, (7, 7)))  # a result wins
+    assert "round -/3" in trial_line(TrialLine("[0] a", "RUNNING", 3, {}))  # Ray could not say
+
+
+def test_startup_counts_read_the_server_and_the_clients_in_its_group():
+    from actors.progress import startup_counts
+
+    trial = {"name": "", "state": "ALIVE", "group": "pg1", "worker": "w-trial", "owner": "w-driver"}
+    srv = {"name": "fedrsu-server-t1", "state": "PENDING_CREATION", "group": "pg1", "worker": "", "owner": "w-trial"}
+    client = lambda state, group="pg1": {"name": "", "state": state, "group": group, "worker": "w", "owner": ""}
+    table = [trial, srv, client("ALIVE"), client("ALIVE"), client("PENDING_CREATION"), client("ALIVE", "pg2"),
+             {**srv, "state": "DEAD", "group": "pg0"}]
+    assert startup_counts(table, "fedrsu-server-t1") == 2  # two live clients; the server still constructing
+    assert startup_counts([trial, {**srv, "state": "ALIVE"}, *table[2:]], "fedrsu-server-t1") == 3
+    assert startup_counts(table, "fedrsu-server-other") == 0
+
+
+def test_startup_counts_of_real_actors(ray_local):
+    """Against Ray's own actor table: a named 'server' actor that starts two 'client' actors."""
+    import ray
+
+    from actors.progress import actor_states, startup_counts
+
+    @ray.remote(num_cpus=0)
+    class Client:
+        def ping(self):
+            return 1
+
+    @ray.remote(num_cpus=0)
+    class Server:
+        def __init__(self):
+            self.clients = [Client.remote() for _ in range(2)]
+            ray.get([c.ping.remote() for c in self.clients])
+
+        def ok(self):
+            return True
+
+    s = Server.options(name="fedrsu-server-console-test").remote()
+    try:
+        assert ray.get(s.ok.remote(), timeout=60)
+        assert startup_counts(actor_states(), "fedrsu-server-console-test") == 3
+    finally:
+        ray.kill(s)
+
+
+def test_console_sets_and_restores_the_environment(monkeypatch):
+    from actors.sweep_driver import VERBOSE_ENV, console
+
+    for k in ("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "RAY_AIR_NEW_OUTPUT", VERBOSE_ENV):
+        monkeypatch.delenv(k, raising=False)
+    with console():
+        assert os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] == "1" and os.environ["RAY_AIR_NEW_OUTPUT"] == "0"
+        assert VERBOSE_ENV not in os.environ
+        if not sys.stdout.isatty():
+            assert os.environ["RAY_COLOR_PREFIX"] == "0"
+    assert "TUNE_DISABLE_AUTO_CALLBACK_LOGGERS" not in os.environ and "RAY_AIR_NEW_OUTPUT" not in os.environ
+    with console(verbose=True, tune_loggers=True, tune_verbose=1):
+        assert os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] == "0" and os.environ[VERBOSE_ENV] == "1"
+        assert "RAY_AIR_NEW_OUTPUT" not in os.environ
+    assert VERBOSE_ENV not in os.environ
+
+
+def test_verbose_is_passed_down_from_the_cli(monkeypatch, tmp_path):
+    from actors import sweep_driver
+    from fedrsu.sweep import main
+
+    seen = {}
+
+    def fake(*a, **kw):
+        seen.update(kw)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep_driver, "run_sweep", fake)
+    main(["--grid", "sweeps/smoke.yaml", "--verbose", "--tune-loggers", "--project-dir", str(tmp_path)])
+    assert seen["console_verbose"] is True and seen["tune_loggers"] is True
+    main(["--grid", "sweeps/smoke.yaml", "--project-dir", str(tmp_path)])
+    assert seen["console_verbose"] is False and seen["tune_loggers"] is False
+
+
+@pytest.mark.slow
+def test_a_sweep_console_has_no_forwarded_actor_lines(tmp_path):
+    """A real sweep in a fresh process (its own local Ray): no '(ServerActor pid=...)' round lines, no
+    'Checkpoint successfully created', no Tune banner or TensorBoard hint, no colour codes, no Tune
+    logger files; the progress and the table are there."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    base = tiny_config_dict(fl={"rounds": 1}, runtime={"client_cpus": 0.2, "torch_threads": 1})
+    grid = tmp_path / "g.yaml"
+    grid.write_text(yaml.safe_dump({"name": "quiet", "experiment": "fedrsu-test", "base": base,
+                                    "grid": {"fl.algorithm": ["fedavg"]}}))
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    proc = subprocess.run([sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path),
+                           "--num-cpus", "2", "--progress-interval", "1"], env=env, cwd=tmp_path, capture_output=True,
+                          text=True, timeout=600)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-4000:]
+    assert "pid=" not in out and "round 0: sampled" not in out and "Checkpoint successfully created" not in out
+    assert "TensorBoard" not in out and "Configuration for experiment" not in out and ESC not in out
+    assert "Started a local Ray instance" not in out and "Creating initial MLflow database" not in out
+    print("\n".join(ln for ln in out.splitlines() if "starting" in ln or "round 0/" in ln))
+    assert re.search(r"starting (\d+) actors, \d+/\1 ready", out)  # the start-up state, not "round -/1"
+    assert "[quiet 00:" in out and "1/1 trials finished" in out and re.search(r"done +\[0\] algorithm=fedavg", out)
+    assert not list(tmp_path.glob("ray_results/*/*/events.out.tfevents*"))
+    assert not list(tmp_path.glob("ray_results/*/*/progress.csv"))
+    assert list(tmp_path.glob("ray_results/*/*/result.json"))  # Tune reads its results back from it
+    assert "Failed to fetch metrics" not in out

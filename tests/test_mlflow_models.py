@@ -1,0 +1,326 @@
+"""What MLflow itself understands of a run, on real parts: a real SQLite store, real FL runs logged as a
+trial logs them (``TrialRun``), and a real Ray Tune sweep through ``python -m fedrsu.sweep``.
+
+- the final model(s) are MLflow PyTorch models: ``mlflow.pytorch.load_model("runs:/<id>/model")`` returns the
+  backbone, which predicts the flow of a sampled synthetic pair exactly as the logged npz weights do; with a
+  signature and an input example; Local and personalised (Ditto) runs log each client's model;
+- runs carry their source (``mlflow.source.name``, the git commit of this checkout);
+- the client shards are dataset inputs with a digest of the shard file;
+- the parent run's scale preset is ``scale_preset`` (``preset`` is the trial's model preset);
+- after a sweep the parent run holds the comparison table, summary metrics and the report;
+- the experiment is a model-training experiment, so ``mlflow ui`` opens on its runs (headless Chromium).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from mlflow.tracking import MlflowClient
+
+from conftest import tiny_config, write_grid
+from fedrsu import tracking_schema as S
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+ALGORITHMS = ("fedavg", "ditto", "local")
+
+
+def run_name(alg: str) -> str:
+    return f"mm-{alg}-trial"
+
+
+def git_head() -> str | None:
+    out = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True)
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def final_models(exp) -> dict:
+    """What the trial logs: ``ServerActor.final_models`` plus ``actors.trial.personal_models``."""
+    from actors.trial import personal_models
+
+    if exp.algorithm.upload == "none":
+        models = {S.client_model(c): p for c, p in exp.executor.personal_params(list(exp.plan.population)).items()}
+    else:
+        models = {S.GLOBAL_MODEL: exp.state.params}
+    return {**models, **personal_models(SimpleNamespace(exp=exp))}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """Three in-process runs (FedAvg, Ditto, Local) logged through ``TrialRun`` into a fresh SQLite store."""
+    from actors.tracking import TrialRun, prepare_experiment, shard_example, start_parent_run
+    from actors.trial import log_shard_inputs, trial_tags
+    from fedrsu.in_process import in_process_experiment
+
+    root = tmp_path_factory.mktemp("mlflow_models")
+    uri = S.default_tracking_uri(root)
+    exp_id = prepare_experiment(uri, "mm-test", root / "mlartifacts")
+    parent = start_parent_run(uri, exp_id, "sweep-mm", {S.TAG_GRID: "mm", S.TAG_PRESET: "smoke"}, {})
+    runs = {}
+    for alg in ALGORITHMS:
+        cfg = tiny_config(fl={"algorithm": alg, "rounds": 1}, data={"num_points": 128})
+        run = TrialRun(uri, exp_id, parent, run_name(alg), tags=trial_tags(cfg, "mm", run_name(alg)), params=cfg.to_dict())
+        exp = in_process_experiment(cfg)
+        metrics = None
+        for metrics in exp.rounds():
+            run.log_metrics(metrics, step=metrics[S.ROUND])
+        log_shard_inputs(run, cfg)
+        models = final_models(exp)
+        run.log_final(metrics, models, model_config=cfg.model, input_example=shard_example(cfg.data))
+        run.finish()
+        exp.close()
+        runs[alg] = (run.run_id, cfg, models)
+    MlflowClient(uri).set_terminated(parent)
+    return SimpleNamespace(uri=uri, exp_id=exp_id, parent=parent, runs=runs, root=root)
+
+
+def synthetic_batch(cfg, n_points: int = 128):
+    """A real synthetic test pair of the first seen client, sampled and collated as the clients do."""
+    from fedrsu.data.training.batching import collate, sample_pair
+    from fedrsu.data.training.sources import load_client_data
+
+    data = load_client_data(cfg.data, cfg.data.clients[0])
+    return collate([sample_pair(data.test[0], n_points, np.random.default_rng(1))])
+
+
+def check_model(uri: str, run_id: str, name: str, cfg, weights) -> None:
+    """``runs:/<id>/<name>`` loads as the trial's backbone and predicts as the logged weights do."""
+    import mlflow
+    import mlflow.pytorch
+    from mlflow.models import Model
+
+    from actors.tracking import build_module
+    from dashboards.store import load_pytorch_model
+    from fedrsu.backbones import build_backbone
+
+    mlflow.set_tracking_uri(uri)
+    model_uri = S.model_uri(run_id, name)
+    module = mlflow.pytorch.load_model(model_uri)
+    assert type(module) is type(build_backbone(cfg.model.backbone, cfg.model.preset))
+    assert type(module).__module__.startswith("fedrsu.backbones.")
+    batch = synthetic_batch(cfg)
+    with torch.no_grad():
+        flow = module(batch.pc1, batch.pc2)[-1]
+        want = build_module(cfg.model, weights)(batch.pc1, batch.pc2)[-1]
+    assert flow.shape == batch.pc1.shape and torch.isfinite(flow).all()
+    torch.testing.assert_close(flow, want)
+    assert np.abs(flow.numpy()).max() > 0  # a prediction, not zeros
+    again = load_pytorch_model(uri, run_id, name)  # the dashboards' reader, from any fluent tracking URI
+    with torch.no_grad():
+        torch.testing.assert_close(again(batch.pc1, batch.pc2)[-1], flow)
+    info = mlflow.models.get_model_info(model_uri)
+    assert info.flavors.keys() >= {"pytorch"} and info.model_id
+    assert [i.name for i in info.signature.inputs.inputs] == ["pc1", "pc2"]
+    assert [o.name for o in info.signature.outputs.inputs] == ["flow"]
+    assert info.metadata["backbone"] == cfg.model.backbone and info.metadata["preset"] == cfg.model.preset
+    local = mlflow.artifacts.download_artifacts(model_uri)
+    example = Model.load(local).load_input_example(local)
+    assert set(example) == {"pc1", "pc2"} and example["pc1"].shape == (1, cfg.data.num_points, 3)
+    with torch.no_grad():
+        out = module(*(torch.from_numpy(np.asarray(example[k], np.float32)) for k in ("pc1", "pc2")))[-1]
+    assert out.shape == (1, cfg.data.num_points, 3)
+
+
+def test_final_models_load_back_as_working_backbones(store):
+    client = MlflowClient(store.uri)
+    for alg, (run_id, cfg, models) in store.runs.items():
+        logged = client.search_logged_models(experiment_ids=[store.exp_id], filter_string=f"source_run_id = '{run_id}'")
+        names = sorted(m.name for m in logged)
+        assert names == sorted(S.mlflow_model_name(n) for n in models), alg
+        if alg == "fedavg":
+            assert names == ["model"]
+        elif alg == "ditto":  # the global model and each client's personal model
+            assert "model" in names and len(names) == 1 + len(cfg.data.clients)
+        else:  # Local: each client's own model, no global one
+            assert "model" not in names and len(names) == len(cfg.data.clients)
+        for m in logged:
+            if m.name != "model":
+                assert S.client_model(m.tags[S.TAG_MODEL_CLIENT]) in models
+        for name in sorted(models)[:2]:
+            check_model(store.uri, run_id, name, cfg, models[name])
+        # the raw weights stay next to them
+        assert S.parse_models_tag(client.get_run(run_id).data.tags[S.TAG_MODELS]) == list(models)
+        npz = {a.path for a in client.list_artifacts(run_id, S.MODEL_DIR)}
+        assert (S.model_artifact(S.GLOBAL_MODEL) in npz) == (S.GLOBAL_MODEL in models)
+        assert (f"{S.MODEL_DIR}/{S.CLIENT}" in npz) == any(n != S.GLOBAL_MODEL for n in models)
+
+
+def test_source_tags_datasets_and_tag_names(store):
+    from actors.tracking import file_digest, shard_files
+
+    client = MlflowClient(store.uri)
+    exp = client.get_experiment(store.exp_id)
+    assert exp.tags[S.TAG_EXPERIMENT_KIND] == S.EXPERIMENT_KIND_TRAINING
+    parent = client.get_run(store.parent)
+    assert parent.data.tags[S.TAG_SCALE_PRESET] == "smoke" and S.TAG_PRESET not in parent.data.tags
+    head = git_head()
+    for run in [parent, *(client.get_run(r) for r, _, _ in store.runs.values())]:
+        tags = run.data.tags
+        assert tags[S.TAG_SOURCE_NAME] == S.SOURCE_NAME and tags[S.TAG_SOURCE_TYPE] == S.SOURCE_TYPE
+        if head is not None:
+            assert tags[S.TAG_GIT_COMMIT] == head and tags[S.TAG_GIT_DIRTY] in ("true", "false")
+    for alg, (run_id, cfg, _) in store.runs.items():
+        run = client.get_run(run_id)
+        assert run.data.tags[S.TAG_PRESET] == cfg.model.preset  # on a trial run: the model preset
+        inputs = run.inputs.dataset_inputs
+        expected = {S.dataset_name(c, split): (p, split) for c, split, p, _ in shard_files(cfg.data)}
+        assert {i.dataset.name for i in inputs} == set(expected) and len(inputs) == len(expected)
+        assert {n.rsplit("/", 1)[0] for n in expected if n.endswith("/train")} == set(cfg.data.clients)
+        assert {n.rsplit("/", 1)[0] for n in expected if n.endswith("/test")} >= set(cfg.data.unseen_clients)
+        for i in inputs:
+            path, split = expected[i.dataset.name]
+            assert path.exists() and i.dataset.digest == file_digest(path)
+            assert json.loads(i.dataset.source) == {"uri": path.as_uri()} and i.dataset.source_type == "local"
+            assert {t.key: t.value for t in i.tags} == {S.TAG_DATASET_CONTEXT: split}
+            assert json.loads(i.dataset.profile)["bytes"] == path.stat().st_size
+    # a resumed parent run of an older fedrsu gets its scale preset under its own name
+    from actors.tracking import reopen_parent_run
+
+    old = client.create_run(store.exp_id, tags={S.TAG_KIND: S.KIND_SWEEP, S.TAG_PRESET: "laptop"}).info.run_id
+    assert reopen_parent_run(store.uri, old) == 1
+    tags = client.get_run(old).data.tags
+    assert tags[S.TAG_SCALE_PRESET] == "laptop" and S.TAG_PRESET not in tags
+    client.delete_run(old)
+
+
+def test_readers_take_the_scale_preset_from_its_own_tag(store):
+    from dashboards.runs import Sweep, load_sweeps
+
+    (sweep,) = load_sweeps(store.uri, ["mm-test"], sweep=store.parent, include_unfinished=True)
+    assert sweep.scale_preset == "smoke"
+    assert {r.preset for r in sweep.runs} == {"tiny"}  # the trials' model preset
+    assert Sweep("e", "t", [], tags={S.TAG_PRESET: "paper"}).scale_preset == "paper"  # a parent of an older fedrsu
+
+
+def test_sweep_cli_logs_models_inputs_and_parent_results(ray_local, tmp_path, capsys):
+    """A real two-trial Tune sweep through the CLI: models, inputs and the parent run's record."""
+    from fedrsu.sweep import main
+
+    grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg", "local"]}, name="mm", experiment="fedrsu-mm",
+                      fl={"rounds": 1, "participation": 0.67}, data={"num_points": 128}, runtime={"client_cpus": 0.2})
+    assert main(["--grid", str(grid), "--project-dir", str(tmp_path), "--max-concurrent", "2",
+                 "--progress-interval", "5"]) == 0
+    out = capsys.readouterr().out
+    uri = S.default_tracking_uri(tmp_path)
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name("fedrsu-mm")
+    assert exp.tags[S.TAG_EXPERIMENT_KIND] == S.EXPERIMENT_KIND_TRAINING
+    (parent,) = client.search_runs([exp.experiment_id], S.tag_filter(S.TAG_KIND, S.KIND_SWEEP))
+    pid = parent.info.run_id
+    assert parent.data.tags[S.TAG_SCALE_PRESET] == S.NO_PRESET and S.TAG_PRESET not in parent.data.tags
+    if git_head():
+        assert parent.data.tags[S.TAG_GIT_COMMIT] == git_head()
+    m = parent.data.metrics
+    assert (m[S.SWEEP_TRIALS], m[S.SWEEP_FINISHED], m[S.SWEEP_FAILED]) == (2.0, 2.0, 0.0) and m[S.SWEEP_WALL_S] > 0
+    top = {a.path for a in client.list_artifacts(pid)}
+    assert {S.COMPARISON_TABLE, S.SWEEP_SUMMARY, S.REPORT_DIR} <= top
+    from dashboards.store import read_text_artifact
+
+    table = read_text_artifact(client, pid, S.COMPARISON_TABLE)
+    assert table.strip() and table.strip() in out and table.count("FINISHED") == 2
+    summary = json.loads(read_text_artifact(client, pid, S.SWEEP_SUMMARY))
+    assert summary["num_trials"] == 2 and summary["finished"] == 2 and summary["errors"] == []
+    report = {a.path for a in client.list_artifacts(pid, S.REPORT_DIR)}
+    assert {f"{S.REPORT_DIR}/report.html", f"{S.REPORT_DIR}/report.md", f"{S.REPORT_DIR}/runs.csv"} <= report
+    children = client.search_runs([exp.experiment_id], S.tag_filter(S.TAG_PARENT_RUN, pid))
+    assert len(children) == 2
+    best = min(c.data.metrics[S.SEEN_EPE3D] for c in children)
+    assert m[S.SWEEP_BEST_SEEN_EPE3D] == pytest.approx(best)
+    from fedrsu.config import config_from_dict
+
+    for child in children:
+        tags = child.data.tags
+        cfg = config_from_dict(yaml.safe_load(read_text_artifact(client, child.info.run_id, S.CONFIG_ARTIFACT)))
+        assert tags[S.TAG_SOURCE_NAME] == S.SOURCE_NAME and tags[S.TAG_PRESET] == "tiny"
+        if git_head():
+            assert tags[S.TAG_GIT_COMMIT] == git_head()
+        inputs = child.inputs.dataset_inputs
+        assert len(inputs) >= len(cfg.data.clients) and all(len(i.dataset.digest) == 16 for i in inputs)
+        names = S.parse_models_tag(tags[S.TAG_MODELS])
+        from dashboards.store import load_model
+
+        first = names[0]
+        assert (first == S.GLOBAL_MODEL) == (tags[S.TAG_ALGORITHM] == "fedavg")
+        check_model(uri, child.info.run_id, first, cfg, load_model(client, child.info.run_id, first))
+        logged = client.search_logged_models(experiment_ids=[exp.experiment_id],
+                                             filter_string=f"source_run_id = '{child.info.run_id}'")
+        assert sorted(m.name for m in logged) == sorted(S.mlflow_model_name(n) for n in names)
+        if tags[S.TAG_ALGORITHM] == "local":  # each client that trained (participation 0.67: not every one)
+            assert names and all(n.startswith(f"{S.CLIENT}/") and n.split("/", 1)[1] in cfg.data.clients for n in names)
+
+
+# --------------------------------------------------------------------------- mlflow ui in a real browser
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+@pytest.fixture(scope="module")
+def mlflow_ui(store):
+    port = _free_port()
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    mlflow_bin = str(Path(sys.executable).with_name("mlflow"))
+    proc = subprocess.Popen([mlflow_bin, "ui", "--backend-store-uri", store.uri, "--host", "127.0.0.1", "--port",
+                             str(port), "--workers", "1"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                if urllib.request.urlopen(f"{base}/health", timeout=2).read().strip() == b"OK":
+                    break
+            except OSError:
+                pass
+            if proc.poll() is not None or time.time() > deadline:
+                raise RuntimeError(f"mlflow ui did not start: {proc.stderr.read().decode()[-2000:] if proc.poll() is not None else 'timeout'}")
+            time.sleep(1)
+        yield base
+    finally:  # the server and its workers: the process group this fixture started
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_mlflow_ui_opens_the_experiment_on_its_runs(store, mlflow_ui, tmp_path):
+    """``mlflow ui`` in headless Chromium: the experiment's runs table with the trial runs (not the GenAI page
+    "Send your first trace"). MLflow 3.18 picks the page from its workflow switch, not from the experiment tag
+    (which is set, for the MLflow versions and hosts that read it): the link is :func:`ui_runs_path`."""
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install -y chromium; .ci/run installs it)")
+    assert MlflowClient(store.uri).get_experiment(store.exp_id).tags[S.TAG_EXPERIMENT_KIND] == S.EXPERIMENT_KIND_TRAINING
+    out = subprocess.run([browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=30000",
+                          "--dump-dom", f"{mlflow_ui}/{S.ui_runs_path(store.exp_id)}"], capture_output=True, text=True,
+                         timeout=180)
+    assert out.returncode == 0, out.stderr[-2000:]
+    page = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", re.sub(r"<(script|style).*?</\1>", "", out.stdout, flags=re.S)))
+    assert "mm-test" in page and "Send your first trace" not in page
+    # the runs table: the sweep's parent run, its trial runs nested under it (collapsed: "Expand rows")
+    assert "sweep-mm" in page and f"{1 + len(ALGORITHMS)} matching runs" in page and "Expand rows" in page

@@ -20,6 +20,20 @@ log = logging.getLogger("fedrsu.server")
 VERBOSE_ENV = "FEDRSU_VERBOSE"  # set (to 1) by ``python -m fedrsu.sweep --verbose``: the round and device lines are logged
 
 
+def final_models(exp: Experiment) -> dict[str, Any]:
+    """What a finished run keeps: the global model, or (Local: no global model) each client's personal one;
+    an algorithm that personalises and keeps a global model too (Ditto, pFedMe) keeps both. A client that
+    keeps no full personal model (FedPer, FedRep, fine-tuning) is left out."""
+    alg = exp.algorithm
+    personal = {}
+    if alg.upload == "none" or alg.personalizes:
+        got = exp.executor.personal_params(list(exp.plan.population))
+        personal = {S.client_model(c): p for c, p in got.items() if p is not None}
+    if alg.upload == "none":
+        return personal
+    return {S.GLOBAL_MODEL: exp.state.params, **personal}
+
+
 @ray.remote
 class ServerActor:
     """The trial's server: its client actors take the CPU, GPU and memory of ``res``'s client
@@ -69,17 +83,7 @@ class ServerActor:
         return self.exp.state.params
 
     def final_models(self) -> dict[str, Any]:
-        """What a finished run keeps: the global model, or (Local: no global model) each client's personal one;
-        an algorithm that personalises and keeps a global model too (Ditto, pFedMe) keeps both. A client that
-        keeps no full personal model (FedPer, FedRep, fine-tuning) is left out."""
-        alg = self.exp.algorithm
-        personal = {}
-        if alg.upload == "none" or alg.personalizes:
-            got = self.exp.executor.personal_params(list(self.exp.plan.population))
-            personal = {S.client_model(c): p for c, p in got.items() if p is not None}
-        if alg.upload == "none":
-            return personal
-        return {S.GLOBAL_MODEL: self.exp.state.params, **personal}
+        return final_models(self.exp)
 
     def close(self) -> None:
         self.exp.close()

@@ -50,14 +50,10 @@ def git_head() -> str | None:
 
 
 def final_models(exp) -> dict:
-    """What the trial logs: ``ServerActor.final_models`` plus ``actors.trial.personal_models``."""
-    from actors.trial import personal_models
+    """What the trial logs: the server actor's ``final_models``."""
+    from actors.server_actor import final_models as server_final_models
 
-    if exp.algorithm.upload == "none":
-        models = {S.client_model(c): p for c, p in exp.executor.personal_params(list(exp.plan.population)).items()}
-    else:
-        models = {S.GLOBAL_MODEL: exp.state.params}
-    return {**models, **personal_models(SimpleNamespace(exp=exp))}
+    return server_final_models(exp)
 
 
 @pytest.fixture(scope="module")

@@ -43,15 +43,16 @@ def _no_runs(db: Path) -> bool:
             return True
 
 
-def test_storage_that_is_a_file_fails_before_ray_and_mlflow(tmp_path, capsys):
-    import ray
-
+def test_storage_that_is_a_file_fails_before_ray_and_mlflow(tmp_path):
+    """In its own process, so that no Ray of another test hides whether this one started Ray."""
     blocker = tmp_path / "results"
     blocker.write_text("not a directory")
-    rc = main(["--grid", SMOKE, "--storage", str(blocker), "--project-dir", str(tmp_path)])
-    line = _one_error_line(capsys)
-    assert rc == 2 and "--storage" in line and str(blocker) in line and "is a file" in line
-    assert not ray.is_initialized()
+    proc = subprocess.run([sys.executable, "-m", "fedrsu.sweep", "--grid", SMOKE, "--storage", str(blocker),
+                           "--project-dir", str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=120)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1 and err[0].startswith("error: option '--storage'"), proc.stderr
+    assert str(blocker) in err[0] and "is a file" in err[0]
+    assert "Ray" not in proc.stdout + proc.stderr  # Ray never started
     assert _no_runs(tmp_path / "mlflow.db") and blocker.read_text() == "not a directory"
 
 

@@ -7,7 +7,24 @@ from fedrsu import tracking_schema as S
 
 from dashboards import store
 
-COLUMNS = tuple((S.eval_metric(scope, m), f"{scope} {m}") for scope in S.EVAL_SCOPES for m in ("epe3d", "accs", "accr"))
+# the paper's columns per scope, then epe3d on moving points (where zero flow is wrong by the whole motion)
+COLUMNS = tuple((S.eval_metric(scope, m), f"{scope} {m.replace('epe3d_dyn', 'epe3d moving')}")
+                for scope in S.EVAL_SCOPES for m in ("epe3d", "accs", "accr", "epe3d_dyn"))
+
+
+def _cell(key: str, v: float | None) -> str:
+    return "-" if v is None else (f"{v:.4f}" if "epe3d" in key else f"{100 * v:.2f}")
+
+
+def zero_flow_row(runs) -> list[str] | None:
+    """The reference row: zero flow on the trials' test points, when every trial that logged it agrees
+    (trials of one sweep score the same points; a grid over the data has no single reference)."""
+    rows = {tuple(round(r.data.metrics[S.ZERO_FLOW + "/" + key], 9) if S.ZERO_FLOW + "/" + key in r.data.metrics else None
+                  for key, _ in COLUMNS) for r in runs if any(k.startswith(S.ZERO_FLOW + "/") for k in r.data.metrics)}
+    if len(rows) != 1:
+        return None
+    (values,) = rows
+    return ["zero flow", "-", "-", *(_cell(key, v) for (key, _), v in zip(COLUMNS, values)), "reference"]
 
 
 def child_runs(tracking_uri: str, parent_run_id: str):
@@ -27,13 +44,13 @@ def comparison_table(tracking_uri: str, parent_run_id: str) -> str:
     shows no results (what it logged is not the trial's result), its status with a note number, and
     the note after the table gives its reason (``fedrsu.error``)."""
     rows, notes = [], []
-    for run in child_runs(tracking_uri, parent_run_id):
+    runs = child_runs(tracking_uri, parent_run_id)
+    for run in runs:
         t, m = run.data.tags, run.data.metrics
         error = store.run_error(run)
         cells = [t.get(S.TAG_ALGORITHM, "?"), t.get(S.TAG_BACKBONE, "?"), t.get(S.TAG_PARTICIPATION, "?")]
         for key, _ in COLUMNS:
-            v = None if error is not None else m.get(key)
-            cells.append("-" if v is None else (f"{v:.4f}" if key.endswith("epe3d") else f"{100 * v:.2f}"))
+            cells.append(_cell(key, None if error is not None else m.get(key)))
         if error is not None:
             notes.append((t.get(S.TAG_TRIAL) or run.info.run_name or run.info.run_id, error))
             cells.append(f"{run.info.status} [{len(notes)}]")
@@ -42,5 +59,6 @@ def comparison_table(tracking_uri: str, parent_run_id: str) -> str:
         rows.append((error is not None, m.get(S.SEEN_EPE3D, float("inf")), cells))
     rows.sort(key=lambda r: r[:2])
     header = ["algorithm", "backbone", "participation", *(label for _, label in COLUMNS), "status"]
-    table = format_table(header, [c for *_, c in rows])
+    reference = zero_flow_row([r for r in runs if store.run_error(r) is None])
+    table = format_table(header, [c for *_, c in rows] + ([reference] if reference else []))
     return "\n".join([table, *(f"[{i}] {name}: {why}" for i, (name, why) in enumerate(notes, 1))])

@@ -32,26 +32,39 @@ def _scoped(scope: str, values: dict[str, float]) -> dict[str, float]:
     return {S.eval_metric(scope, k): v for k, v in values.items()}
 
 
+def _zero_flow(scope: str, results: list[EvalResult]) -> dict[str, float]:
+    """Zero flow's metrics on the test points the model was scored on (the reference row of the tables)."""
+    sums = [r.zero_flow for r in results if r.zero_flow is not None]
+    if not sums:
+        return {}
+    return {S.zero_flow_metric(scope, k): v for k, v in union(sums).means().items()}
+
+
 def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: ClientPlan, global_params: P.Params) -> dict[str, float]:
     out: dict[str, float] = {}
     seen, unseen = list(plan.seen), list(plan.unseen)
     if algorithm.upload == "none":
         per_client = _ok(executor.evaluate(seen, None, personal=True))
         out.update(_scoped(S.SEEN, union([r.sums for r in per_client.values()]).means()))
+        out.update(_zero_flow(S.SEEN, list(per_client.values())))
         if unseen:
             model_means = []
             for _, p in sorted(executor.personal_params(list(plan.population)).items()):
                 if p is not None:
                     res = _ok(executor.evaluate(unseen, p, personal=False))
                     model_means.append(union([r.sums for r in res.values()]).means())
+                    if not model_means[1:]:  # zero flow is the same for every model
+                        out.update(_zero_flow(S.UNSEEN, list(res.values())))
             if model_means:
                 keys = set.intersection(*(set(m) for m in model_means))
                 out.update(_scoped(S.UNSEEN, {k: float(np.mean([m[k] for m in model_means])) for k in sorted(keys)}))
     else:
         results = _ok(executor.evaluate(seen + unseen, global_params, personal=False))
         out.update(_scoped(S.SEEN, union([results[c].sums for c in seen if c in results]).means()))
+        out.update(_zero_flow(S.SEEN, [results[c] for c in seen if c in results]))
         if unseen:
             out.update(_scoped(S.UNSEEN, union([results[c].sums for c in unseen if c in results]).means()))
+            out.update(_zero_flow(S.UNSEEN, [results[c] for c in unseen if c in results]))
         per_client = _ok(executor.evaluate(seen, global_params, personal=True)) if algorithm.personalizes else {
             c: results[c] for c in seen if c in results}
     client_means = {c: r.sums.means() for c, r in per_client.items() if r.sums.num_pairs}

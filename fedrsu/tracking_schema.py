@@ -43,6 +43,12 @@ def eval_metric(scope: str, name: str) -> str:
 
 
 SEEN_EPE3D, UNSEEN_EPE3D = eval_metric(SEEN, "epe3d"), eval_metric(UNSEEN, "epe3d")
+ZERO_FLOW = "zero_flow"
+
+
+# zero_flow/seen|unseen/<metric>: predicting no motion on the same test points (the reference every model must beat)
+def zero_flow_metric(scope: str, name: str) -> str:
+    return f"{ZERO_FLOW}/{eval_metric(scope, name)}"
 
 
 # client/<id>/<metric>: each client's own model on its own test split

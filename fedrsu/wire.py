@@ -59,3 +59,4 @@ class ClientFailure:
 class EvalResult:
     client_id: str
     sums: MetricSums
+    zero_flow: MetricSums | None = None  # the same test points scored for a zero-flow prediction

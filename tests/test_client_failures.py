@@ -247,7 +247,7 @@ def test_a_trial_whose_client_fails_every_round_fails_with_its_reason_one_failur
                                                                                                      capsys):
     from actors.progress import SweepProgress
     from dashboards import store
-    from dashboards.tables import comparison_table
+    from dashboards.tables import COLUMNS, comparison_table
 
     both = {"client_cpus": 0.4}  # the two trials run at once
     trials = {"always": planned(small_dict(fl={"rounds": 3}, runtime={**both, "inject": {"crash": {SLOW: [0, 1, 2]}}})),
@@ -280,8 +280,9 @@ def test_a_trial_whose_client_fails_every_round_fails_with_its_reason_one_failur
 
     table = comparison_table(uri, parent).splitlines()
     assert "FINISHED" in table[2] and "seen epe3d" in table[0]  # the finished trial first, with its results
-    assert table[3].split()[3:] == ["-"] * 6 + ["FAILED", "[1]"]  # the failed one: no results, a note
-    assert table[4].startswith(f"[1] always: ClientFailuresError: after round 1: client '{SLOW}' failed 2 of the 2 rounds")
+    assert table[3].split()[3:] == ["-"] * len(COLUMNS) + ["FAILED", "[1]"]  # the failed one: no results, a note
+    assert table[4].startswith("zero flow") and table[4].rstrip().endswith("reference")  # from the finished trial
+    assert table[5].startswith(f"[1] always: ClientFailuresError: after round 1: client '{SLOW}' failed 2 of the 2 rounds")
 
 
 @pytest.mark.slow

@@ -52,3 +52,26 @@ def test_personalised_run_against_local_gives_an_improved_ratio():
     assert ft["pfl/epe3d_mean"] != pytest.approx(ft["seen/epe3d"])  # fine-tuned models differ from the global one
     out = improved_ratio(ft, local)
     assert 0.0 <= out["epe3d_improved_ratio"] <= 1.0 and out["clients"] == 2
+
+
+def test_zero_flow_reference_is_logged_and_does_not_depend_on_the_model():
+    """Every evaluation also scores zero flow on the same test points (the comparison table's reference row):
+    the same numbers for a global model (FedAvg) and for each client's own models (Local)."""
+    from fedrsu import tracking_schema as S
+    from fedrsu.in_process import in_process_experiment
+    from tests.conftest import tiny_config
+
+    got = {}
+    for alg in ("fedavg", "local"):
+        cfg = tiny_config(fl={"algorithm": alg, "rounds": 1}, train={"max_local_steps": 1},
+                          data={"clients": ["dair_v2x/yizhuang02", "ips300/PC1"], "num_points": 128}, eval={"max_pairs": 2})
+        exp = in_process_experiment(cfg)
+        try:
+            got[alg] = exp.run()[-1]
+        finally:
+            exp.close()
+    for scope in (S.SEEN, S.UNSEEN):
+        key = S.zero_flow_metric(scope, "epe3d")
+        assert got["fedavg"][key] > 0 and got["fedavg"][key] == got["local"][key], scope
+        assert got["fedavg"][S.zero_flow_metric(scope, "epe3d_dyn")] >= got["fedavg"][key]  # moving points move more
+    assert got["fedavg"][S.SEEN_EPE3D] != got["fedavg"][S.zero_flow_metric(S.SEEN, "epe3d")]

@@ -55,6 +55,9 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
     assert b.info.start_time < a.info.end_time  # both trials held their placement groups at once
     table = comparison_table(result.tracking_uri, result.parent_run_id)
     assert table.count("FINISHED") == 2 and "seen epe3d" in table and "fedavg" in table
+    assert "seen epe3d moving" in table.splitlines()[0]
+    reference = [ln for ln in table.splitlines() if ln.startswith("zero flow")]  # both trials score the same points
+    assert len(reference) == 1 and reference[0].rstrip().endswith("reference")
     out = capsys.readouterr().out
     assert "[t 00:" in out and "trials: 2 done, 0 running, 0 pending, 0 failed (of 2)" in out
     assert "done    [0] algorithm=fedavg: 2 rounds" in out

@@ -57,9 +57,9 @@ class RSUClient(FLClient):
         Test points are sampled once per pair from a seed of (data seed, client, pair),
         so every round, algorithm and backbone is scored on the same points.
         """
-        sums = MetricSums()
+        sums, zero = MetricSums(), MetricSums()
         if not self.test_pairs:
-            return EvalResult(self.client_id, sums)
+            return EvalResult(self.client_id, sums, zero)
         with torch.enable_grad():  # fine-tuning (FedAvg+FT) trains before evaluation
             module = self.eval_module(params, personal)
         module.eval()
@@ -76,5 +76,7 @@ class RSUClient(FLClient):
                 pred = module(on_device.pc1, on_device.pc2)[-1]
             pred = pred.float().cpu().numpy()  # to the host only for the metrics
             for b in range(batch.size):
-                sums.add(pair_metrics(pred[b], batch.flow[b].numpy()))
-        return EvalResult(self.client_id, sums)
+                gt = batch.flow[b].numpy()
+                sums.add(pair_metrics(pred[b], gt))
+                zero.add(pair_metrics(np.zeros_like(gt), gt))
+        return EvalResult(self.client_id, sums, zero)

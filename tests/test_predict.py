@@ -1,4 +1,4 @@
-"""``python -m fedrsu.predict``: a model trained for one round in process, saved as a run saves it
+"""``python -m dashboards.predict``: a model trained for one round in process, saved as a run saves it
 (``model/global.npz`` beside ``config.yaml``), applied to a synthetic ``.npz`` pair, a converted
 shard entry, a run in a real MLflow store and the real Argoverse 2 pair; bad input gives one line."""
 from __future__ import annotations
@@ -16,7 +16,7 @@ from fedrsu.data.pairs import ScenePair
 from fedrsu.data.shards import write_shard
 from fedrsu.data.training.batching import sample_pair
 from fedrsu.in_process import in_process_experiment
-from fedrsu.predict import main, sample_for_model
+from dashboards.predict import main, sample_for_model
 
 AV2_PAIR = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "av2_sceneflow_val_pair" / "av2_pair_derived.npz"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

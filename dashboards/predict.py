@@ -1,4 +1,4 @@
-"""Apply a trained model to one point-cloud pair: ``python -m fedrsu.predict MODEL PAIR``.
+"""Apply a trained model to one point-cloud pair: ``python -m dashboards.predict MODEL PAIR``.
 
 MODEL is one of
 
@@ -470,7 +470,7 @@ def _explain(exc: BaseException) -> str | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m fedrsu.predict", description=(
+    p = argparse.ArgumentParser(prog="python -m dashboards.predict", description=(
         "Apply a trained model to one point-cloud pair: write the predicted flow (.npz) and the paper's Fig. 7 "
         "picture (.png); with ground truth, print the metrics next to zero flow."))
     p.add_argument("model", metavar="MODEL",

@@ -75,10 +75,11 @@ def head_keys(model: torch.nn.Module) -> list[str]:
 def sq_distance(model: torch.nn.Module, anchor: Mapping[str, torch.Tensor]) -> torch.Tensor:
     """||theta - anchor||^2 over the trainable parameters present in ``anchor``."""
     terms = [((p - anchor[k]) ** 2).sum() for k, p in trainable_params(model) if k in anchor]
-    return torch.stack(terms).sum() if terms else torch.zeros((), device=_device_of(model))
+    return torch.stack(terms).sum() if terms else torch.zeros((), device=model_device(model))
 
 
-def _device_of(model: torch.nn.Module) -> torch.device:
+def model_device(model: torch.nn.Module) -> torch.device:
+    """The device of ``model``'s parameters (the CPU for a model without any)."""
     return next((p.device for p in model.parameters()), torch.device("cpu"))
 
 

@@ -16,7 +16,7 @@ from typing import Any, Callable, Iterator, Protocol
 import numpy as np
 import torch
 
-from fedrsu.algorithm import ClientContext, ClientHook
+from fedrsu.algorithm import ClientContext, ClientHook, model_device
 from fedrsu.config import TrainConfig
 from fedrsu.precision import LossScaler, autocast
 from fedrsu.tuning.optim import SGD, Adam, LocalOptimizer
@@ -70,11 +70,6 @@ def torch_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch
     if cfg.optimizer == "adam":
         return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay, foreach=True)
-
-
-def model_device(model: torch.nn.Module) -> torch.device:
-    """The device of ``model``'s parameters (the CPU for a model without any)."""
-    return next((p.device for p in model.parameters()), torch.device("cpu"))
 
 
 def select_trainable(model: torch.nn.Module, which: str) -> list[torch.nn.Parameter]:

@@ -117,7 +117,8 @@ def test_hooks_build_their_tensors_on_the_models_device():
 
 
 def test_the_loop_trains_where_the_model_is_with_the_torch_optimizer_there():
-    from fedrsu.local import make_optimizer, model_device
+    from fedrsu.algorithm import model_device
+    from fedrsu.local import make_optimizer
     from fedrsu.tuning.optim import Adam
 
     model = torch.nn.Linear(2, 2)

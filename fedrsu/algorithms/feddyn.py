@@ -15,7 +15,7 @@ import torch
 
 from fedrsu import params as P
 from fedrsu.algorithm import (Algorithm, ClientContext, ClientHook, ClientPhase, HParam, ServerContext, ServerHook,
-                              register_algorithm, sq_distance, trainable_params, uniform_mean)
+                              model_device, register_algorithm, sq_distance, trainable_params, uniform_mean)
 
 G, H = "feddyn_g", "feddyn_h"
 
@@ -32,7 +32,7 @@ class DynamicRegularizer(ClientHook):
     def extra_loss(self, ctx: ClientContext, model: torch.nn.Module) -> torch.Tensor:
         g = ctx.scratch[G]
         linear = [(p * g[k]).sum() for k, p in trainable_params(model) if k in g]
-        lin = torch.stack(linear).sum() if linear else torch.zeros((), device=next(model.parameters()).device)
+        lin = torch.stack(linear).sum() if linear else torch.zeros((), device=model_device(model))
         return 0.5 * self.alpha * sq_distance(model, ctx.anchor()) - lin
 
     def on_round_end(self, ctx: ClientContext) -> None:

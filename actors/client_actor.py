@@ -23,6 +23,7 @@ import torch
 from fedrsu.rsu.client import RSUClient
 from fedrsu.config import ExperimentConfig
 from fedrsu.device import describe
+from fedrsu.execution import check_client_call
 from fedrsu.rng_state import rng_state, set_rng_state
 from fedrsu.tuning.o3d import load_open3d
 from fedrsu.tuning.memory import release_memory_soon, reuse_freed_memory
@@ -146,6 +147,12 @@ class RSUClientProcess:
     def personal_params(self):
         self._require_restored()
         return self.client.personal_params()
+
+    def client_call(self, method: str, args: tuple):
+        """An extension's client step (``fedrsu.execution.CLIENT_CALLS``), e.g. secure aggregation."""
+        self._require_restored()
+        check_client_call(method)
+        return getattr(self.client, method)(*args)
 
     def get_state(self):
         self._require_restored()

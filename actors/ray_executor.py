@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterable, Mapping
 import ray
 from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError, RayError, RayTaskError, TaskCancelledError
 
+from fedrsu.execution import check_client_call
 from fedrsu.wire import Distribution
 from fedrsu.config import ExperimentConfig
 from fedrsu.wire import ClientFailure, ClientUpdate, EvalResult
@@ -231,6 +232,12 @@ class RayExecutor:
     def personal_params(self, client_ids):
         got = self._call(client_ids, lambda c: self.actors[c].personal_params.remote())
         return {cid: v for cid, v in got.items() if not isinstance(v, ClientFailure)}
+
+    def client_call(self, client_ids, method, args=None, timeout_s=None):
+        check_client_call(method)
+        args = args or {}
+        got = self._call(client_ids, lambda c: self.actors[c].client_call.remote(method, tuple(args.get(c, ()))), timeout_s)
+        return {cid: got[cid] for cid in client_ids if cid in got}
 
     def get_client_states(self):
         """Every client's state; this becomes the restore point of restarted actors. A client

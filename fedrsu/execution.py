@@ -26,11 +26,26 @@ class ClientExecutor(Protocol):
 
     def personal_params(self, client_ids: list[str]) -> dict[str, P.Params]: ...
 
+    def client_call(self, client_ids: list[str], method: str, args: Mapping[str, tuple] | None = None,
+                    timeout_s: float | None = None) -> dict[str, Any]:
+        """``client.<method>(*args[client_id])`` on each client where it lives (a protocol step
+        of an extension, e.g. secure aggregation); a client that fails gives a :class:`ClientFailure`.
+        Only methods listed in :data:`CLIENT_CALLS` may be called."""
+        ...
+
     def get_client_states(self) -> dict[str, dict[str, Any]]: ...
 
     def set_client_states(self, states: Mapping[str, dict[str, Any]]) -> None: ...
 
     def close(self) -> None: ...
+
+
+CLIENT_CALLS: set[str] = set()  # client methods an executor's ``client_call`` may run (extensions register theirs)
+
+
+def check_client_call(method: str) -> None:
+    if method not in CLIENT_CALLS:
+        raise ValueError(f"client method {method!r} is not callable through an executor; registered: {sorted(CLIENT_CALLS)}")
 
 
 class InProcessExecutor:
@@ -56,6 +71,18 @@ class InProcessExecutor:
 
     def personal_params(self, client_ids):
         return {cid: self._clients[cid].personal_params() for cid in client_ids}
+
+    def client_call(self, client_ids, method, args=None, timeout_s=None):
+        """Runs the calls in order; an exception of a client becomes its :class:`ClientFailure`
+        (the same as the Ray executor reports it)."""
+        check_client_call(method)
+        out: dict[str, Any] = {}
+        for cid in client_ids:
+            try:
+                out[cid] = getattr(self._clients[cid], method)(*(args or {}).get(cid, ()))
+            except Exception as exc:  # noqa: BLE001 - reported per client, as a remote call would be
+                out[cid] = ClientFailure(cid, f"{type(exc).__name__}: {exc}")
+        return out
 
     def get_client_states(self):
         return {cid: c.get_state() for cid, c in self._clients.items()}

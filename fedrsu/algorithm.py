@@ -231,6 +231,16 @@ class Algorithm:
         return tuple(h for ph in self.phases for h in ph.hooks)
 
     @property
+    def averages_uploads(self) -> bool:
+        """True when the server's aggregate is the sample-weighted mean of the uploaded weights of clients that
+        all received the same weights and upload nothing else the server needs: what ``fl.privacy`` (DP-FedAvg's
+        clipped mean, secure aggregation's sum) can replace. FedAvg, FedAvgM, FedProx, FedAdam/FedAdagrad/FedYogi
+        (and the +FT, Ditto, FedPer, FedRep, pFedMe variants) qualify; Local, Central, SCAFFOLD, FedDyn, FedNova
+        and pFedGraph do not."""
+        return (self.upload == "global" and not self.pooled_data and self.aggregate is sample_weighted_mean
+                and self.distribute is broadcast and not self.server_hooks)
+
+    @property
     def personalizes(self) -> bool:
         """True when per-client metrics need a model other than the global one."""
         return (self.eval_model != "global" or self.finetune is not None

@@ -24,7 +24,10 @@ from fedrsu.evaluate import evaluate_models
 from fedrsu.execution import ClientExecutor
 from fedrsu.model import build_model, initial_params
 from fedrsu.params import trainable_keys
+from fedrsu.participation import clients_per_round
 from fedrsu.plan import ClientPlan, plan_clients
+from fedrsu.privacy import check_algorithm, check_population
+from fedrsu.privacy.server import PrivateAggregation
 from fedrsu.round import ClientFailures, RoundRecord, ServerState, run_round
 from fedrsu.rng_state import rng_state, set_rng_state
 from fedrsu.server_opt import ServerOptimizer
@@ -49,11 +52,23 @@ def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     return [k for k in keys if not any(k == r or k.startswith(r if r.endswith(".") else r + ".") for r in RESUMABLE_CHANGES)]
 
 
+def private_aggregation(cfg: ExperimentConfig, algorithm: Algorithm, population: int) -> PrivateAggregation | None:
+    """``fl.privacy``'s mechanism for this run (None when it is off), after checking it fits the algorithm."""
+    priv = cfg.fl.privacy
+    check_algorithm(priv, cfg.fl.algorithm, algorithm.averages_uploads)
+    if not priv.enabled:
+        return None
+    check_population(priv, population, clients_per_round(population, cfg.fl.participation))
+    return PrivateAggregation(priv, population, cfg.fl.participation, cfg.fl.rounds, cfg.seed,
+                              cfg.fl.stragglers.sampling_factor)
+
+
 class Experiment:
     def __init__(self, cfg: ExperimentConfig, executor_factory: ExecutorFactory):
         self.cfg = cfg
         self.algorithm: Algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
         self.plan = plan_clients(cfg, self.algorithm)
+        self.privacy = private_aggregation(cfg, self.algorithm, len(self.plan.population))
         params = initial_params(cfg)
         trainable = set(trainable_keys(build_model(cfg)))
         self.state = ServerState(params=params, optimizer=ServerOptimizer(self.algorithm.server_opt, params, trainable))
@@ -65,7 +80,9 @@ class Experiment:
 
     @property
     def done(self) -> bool:
-        return self.state.round >= self.cfg.fl.rounds
+        """Every round has run, or (``fl.privacy.dp.on_target: stop``) the next one would spend past the budget."""
+        return self.state.round >= self.cfg.fl.rounds or (
+            self.privacy is not None and self.privacy.budget_spent(self.state.round))
 
     def client_failures(self) -> ClientFailures:
         """Every client's rounds asked / failed and every drop so far, from the metric history."""
@@ -77,7 +94,7 @@ class Experiment:
         (the state stays at the round before) when a client has failed too many of its rounds."""
         record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
                            seed=self.cfg.seed, participation=self.cfg.fl.participation,
-                           stragglers=self.cfg.fl.stragglers, failures=self.client_failures())
+                           stragglers=self.cfg.fl.stragglers, failures=self.client_failures(), privacy=self.privacy)
         self.last_record = record
         metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics(), S.PARTICIPANTS: record.participants()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:

@@ -19,6 +19,7 @@ from fedrsu import tracking_schema as S
 from fedrsu.algorithm import Algorithm, ServerContext
 from fedrsu.execution import ClientExecutor
 from fedrsu.participation import clients_per_round, sample_clients
+from fedrsu.privacy.server import PrivateAggregation, StageCall
 from fedrsu.server_opt import ServerOptimizer
 from fedrsu.stragglers import StragglerConfig, plan_round
 from fedrsu.wire import ClientFailure, ClientUpdate
@@ -192,6 +193,7 @@ class RoundRecord:
     sim_clock_s: float = 0.0  # simulated time at the end of this round
     client_bytes_down: dict[str, int] = field(default_factory=dict)  # per trained client: weights + extras sent
     client_bytes_up: dict[str, int] = field(default_factory=dict)  # per arrived client: its upload
+    privacy: dict[str, float] = field(default_factory=dict)  # fl.privacy's metrics (privacy/*, its protocol's cost)
 
     @property
     def asked(self) -> list[str]:
@@ -216,7 +218,7 @@ class RoundRecord:
             S.PARTICIPATION_DROPPED: len(self.dropped), S.PARTICIPATION_PARTIAL: len(self.partial),
             S.PARTICIPATION_FAILED: len(self.failed),
             S.COMM_BYTES_DOWN: self.bytes_down, S.COMM_BYTES_UP: self.bytes_up, S.TIME_ROUND_S: self.duration_s,
-            S.TIME_SIM_ROUND_S: self.sim_duration_s, S.TIME_SIM_CLOCK_S: self.sim_clock_s,
+            S.TIME_SIM_ROUND_S: self.sim_duration_s, S.TIME_SIM_CLOCK_S: self.sim_clock_s, **self.privacy,
         }
 
 
@@ -229,6 +231,15 @@ def _mean_parts(updates: list[ClientUpdate]) -> dict[str, float]:
     return {k: _mean([u.loss_parts[k] for u in updates if k in u.loss_parts]) for k in names}
 
 
+def _privacy_call(executor: ClientExecutor, timeout_s: float | None) -> StageCall:
+    """One stage of the privacy protocol on the clients (``FLClient.privacy_step`` via ``client_call``)."""
+    def call(stage: str, payloads):
+        got = executor.client_call(list(payloads), "privacy_step", {c: (stage, p) for c, p in payloads.items()}, timeout_s)
+        ok = {c: v for c, v in got.items() if not isinstance(v, ClientFailure)}
+        return ok, {c: got[c].reason if isinstance(got.get(c), ClientFailure) else "no result" for c in payloads if c not in ok}
+    return call
+
+
 def run_round(
     state: ServerState,
     algorithm: Algorithm,
@@ -239,9 +250,11 @@ def run_round(
     participation: float,
     stragglers: StragglerConfig | None = None,
     failures: ClientFailures | None = None,
+    privacy: PrivateAggregation | None = None,
 ) -> RoundRecord:
     """Run round ``state.round``. ``failures``: the run's tally; this round is added to it and a client that
-    fails the run by its rule raises :class:`ClientFailuresError` before the round changes ``state``."""
+    fails the run by its rule raises :class:`ClientFailuresError` before the round changes ``state``.
+    ``privacy`` (``fl.privacy``): the clients' uploads are private updates and its round aggregates them."""
     t0 = time.perf_counter()
     r = state.round
     strag = stragglers or StragglerConfig()
@@ -254,7 +267,15 @@ def run_round(
     plan = plan_round(strag, seed, r, sampled, state.planned_steps, down, down,
                       keep=clients_per_round(len(population), participation))
     training = [c for c in sampled if c in plan.train]
-    results = executor.fit(r, training, dist, plan.partial) if training else {}
+    priv = None if privacy is None or not training else privacy.open_round(
+        r, training, dist.shared, frozenset(state.optimizer.keys), state.hook_state,
+        _privacy_call(executor, privacy.stage_timeout_s))
+    fitting = training if priv is None else priv.participants
+    results = executor.fit(r, fitting, dist, plan.partial) if fitting else {}
+    if priv is not None:  # a stage before training failed, or an upload is not a private update: dropped
+        results.update({c: ClientFailure(c, why) for c, why in priv.dropped.items() if c not in results})
+        ups = {c: u.params for c, u in results.items() if isinstance(u, ClientUpdate)}
+        results.update({c: ClientFailure(c, why) for c, why in priv.reject(ups).items()})
     updates = [results[c] for c in training if isinstance(results.get(c), ClientUpdate)]
     dropped = dict(plan.dropped)
     for c in training:
@@ -269,7 +290,8 @@ def run_round(
         raise err
     new_params = state.params
     if any(u.params is not None for u in updates):
-        aggregated = algorithm.aggregate(updates, state.params, frozenset(state.optimizer.keys))
+        aggregated = (priv.aggregate({u.client_id: u.params for u in updates}, state.params) if priv is not None
+                      else algorithm.aggregate(updates, state.params, frozenset(state.optimizer.keys)))
         new_params = state.optimizer.step(state.params, aggregated)
     sctx = ServerContext(r, state.params, new_params, updates, state.hook_state, dict(state.broadcast), len(population),
                          frozenset(state.optimizer.keys), {c: dist.params_for(c) for c in training})
@@ -288,4 +310,5 @@ def run_round(
         arrival_s={c: t for c, t in plan.arrival_s.items() if c in arrived},
         sim_duration_s=plan.duration_s, sim_clock_s=state.sim_clock_s,
         client_bytes_down={c: down[c] for c in training}, client_bytes_up={u.client_id: u.nbytes for u in updates},
+        privacy={} if priv is None else priv.metrics(),
     )

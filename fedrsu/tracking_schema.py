@@ -118,6 +118,19 @@ TIME_STARTUP_S = metric(TIME, "startup_s")
 TIME_SIM_ROUND_S = metric(TIME, "sim_round_s")
 TIME_SIM_CLOCK_S = metric(TIME, "sim_clock_s")
 
+# privacy/*: fl.privacy's guarantee and mechanism per round (epsilon so far at fl.privacy.dp.delta, the clip norm C,
+# the noise multiplier z, the std of the central noise on the sum, adaptive clipping's noisy unclipped share); the
+# cost of its extra protocol stages (DP's announcement, secure aggregation's keys, shares and unmasking) sits next
+# to comm/* and time/*
+PRIVACY = "privacy"
+PRIVACY_EPSILON = metric(PRIVACY, "epsilon")
+PRIVACY_CLIP_NORM = metric(PRIVACY, "clip_norm")
+PRIVACY_NOISE_MULTIPLIER = metric(PRIVACY, "noise_multiplier")
+PRIVACY_NOISE_STD = metric(PRIVACY, "noise_std")
+PRIVACY_UNCLIPPED_SHARE = metric(PRIVACY, "unclipped_share")
+COMM_PRIVACY_BYTES_UP, COMM_PRIVACY_BYTES_DOWN = metric(COMM, "privacy_bytes_up"), metric(COMM, "privacy_bytes_down")
+TIME_PRIVACY_S = metric(TIME, "privacy_s")
+
 # fault/*: the round a restored trial continued from; the flag a trial reports just before a deterministic failure
 FAULT_RESUMED_FROM_ROUND = metric(FAULT, "resumed_from_round")
 FAULT_NO_RETRY = metric(FAULT, "no_retry")  # 1: the error that follows would repeat on a retry (actors.trial)

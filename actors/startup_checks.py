@@ -7,20 +7,15 @@ was created (which then stays RUNNING and hides the finished sweeps in the repor
 - ``--storage``: a local directory that can be created and written (a probe file), or a URI
   that pyarrow's filesystems take (``s3://``, ``gs://``, ``file://``...) under which a probe
   object can be written and deleted (:class:`Storage` is how the sweep reads and writes there);
-- the tracking URI: an ``http(s)`` server answers MLflow's health endpoint within a short
-  connect timeout; a SQLite store's directory is writable and an existing file is a readable
-  SQLite database; a ``file:`` store's directory is writable;
+- the tracking URI (:mod:`fedrsu.tracking_store`, shared with the report): an ``http(s)`` server
+  answers MLflow's health endpoint within a short timeout; an existing SQLite file is a readable
+  MLflow store, a new one can be created; a ``file:`` store is a directory or can be created;
 - the sweep's own state directory is new: :func:`claim_sweep_dir` creates it exclusively, so
   two sweeps of one grid started in the same second never share it.
 """
 from __future__ import annotations
 
-import os
-import sqlite3
-import time
-import urllib.error
 import urllib.parse
-import urllib.request
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,8 +24,8 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 
 from fedrsu.config import ConfigError
+from fedrsu.tracking_store import TIMEOUT_S as TRACKING_TIMEOUT_S, check_tracking_store
 
-TRACKING_TIMEOUT_S = 5.0
 REMOTE_STORAGE_SCHEMES = ("s3", "gs", "gcs", "abfs", "abfss", "hdfs", "viewfs")
 
 
@@ -159,63 +154,10 @@ def check_storage(storage: "str | Path | Storage") -> Path | str:
     return path
 
 
-def _writable_dir(key: str, path: Path, what: str) -> None:
-    parent = path if path.is_dir() else path.parent
-    probe_from = next((p for p in (parent, *parent.parents) if p.exists()), None)
-    if probe_from is None or not os.access(probe_from, os.W_OK | os.X_OK):
-        raise ConfigError(key, f"cannot create {what} in {parent}: not writable; choose another --tracking-uri")
-
-
-def check_sqlite_store(uri: str, path: Path) -> None:
-    """An existing SQLite file must open as a database; a new one must be creatable."""
-    _writable_dir("--tracking-uri", path, "the MLflow SQLite store")
-    if not path.exists():
-        return
-    if path.is_dir():
-        raise ConfigError("--tracking-uri", f"{uri}: {path} is a directory, not a SQLite file")
-    try:
-        with sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=TRACKING_TIMEOUT_S) as db:
-            db.execute("PRAGMA schema_version").fetchone()
-            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-    except sqlite3.DatabaseError as exc:
-        raise ConfigError("--tracking-uri", f"{uri}: {path} is not a readable SQLite database ({exc}); move it away "
-                                            "or give another --tracking-uri") from exc
-    if tables and "experiments" not in tables:
-        raise ConfigError("--tracking-uri", f"{uri}: {path} is a SQLite database but not an MLflow store "
-                                            f"(tables {sorted(tables)[:5]}); give another --tracking-uri")
-
-
-def check_tracking_server(uri: str, timeout_s: float = TRACKING_TIMEOUT_S) -> None:
-    """An MLflow server answers ``/health`` within ``timeout_s``."""
-    url = uri.rstrip("/") + "/health"
-    t0 = time.monotonic()
-    try:
-        with urllib.request.urlopen(url, timeout=timeout_s) as resp:  # noqa: S310 - the user's tracking server
-            if resp.status >= 400:
-                raise ConfigError("--tracking-uri", f"MLflow tracking server {uri} answered {resp.status} on /health")
-    except urllib.error.HTTPError as exc:
-        raise ConfigError("--tracking-uri", f"MLflow tracking server {uri} answered {exc.code} on /health; is it an "
-                                            "MLflow server?") from exc
-    except (urllib.error.URLError, OSError) as exc:
-        reason = getattr(exc, "reason", exc)
-        raise ConfigError("--tracking-uri", f"cannot reach the MLflow tracking server {uri} "
-                                            f"({reason}; gave up after {time.monotonic() - t0:.1f} s); start it "
-                                            "(mlflow server --host ... --port ...) or fix --tracking-uri") from exc
-
-
 def check_tracking(uri: str, timeout_s: float = TRACKING_TIMEOUT_S) -> None:
-    """Fail fast when the tracking store cannot be used (see the module docstring)."""
-    parsed = urllib.parse.urlparse(uri)
-    if parsed.scheme in ("http", "https"):
-        check_tracking_server(uri, timeout_s)
-    elif parsed.scheme == "sqlite":
-        path = uri[len("sqlite:///"):] if uri.startswith("sqlite:///") else parsed.path
-        check_sqlite_store(uri, Path(path if path.startswith("/") else os.path.abspath(path)))
-    elif parsed.scheme in ("file", ""):
-        path = Path(parsed.path or uri).expanduser()
-        if path.exists() and not path.is_dir():
-            raise ConfigError("--tracking-uri", f"{uri}: {path} is a file; a file store is a directory")
-        _writable_dir("--tracking-uri", path, "the MLflow file store")
+    """Fail fast when the sweep cannot write to its tracking store; a new store may be created
+    (:func:`fedrsu.tracking_store.check_tracking_store`, the same check the report makes before it reads)."""
+    check_tracking_store(uri, create=True, timeout_s=timeout_s)
 
 
 def claim_sweep_dir(storage: "Path | Storage", base_name: str) -> str:

@@ -27,11 +27,12 @@ from mlflow.tracking import MlflowClient
 
 from fedrsu import tracking_schema as S
 from fedrsu.cli_errors import check_out_dir, run_cli
+from fedrsu.tracking_store import check_tracking_store
 
 from dashboards.figures import convergence_figure, per_client_figure
 from dashboards.page import FigureRef, Section, html_page, markdown_page
 from dashboards.paper_tables import paper_tables
-from dashboards.runs import Sweep, check_tracking_store, load_sweeps, run_config, store_error_message
+from dashboards.runs import Sweep, load_sweeps, run_config, store_error_message
 from dashboards.table_model import Table
 
 RUN_COLUMNS = (*(S.eval_metric(scope, m) for scope in S.EVAL_SCOPES for m in ("epe3d", "accs", "accr")),

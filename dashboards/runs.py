@@ -8,72 +8,23 @@ backbone, participation fraction, M, V, seed) and its flattened config params.
 from __future__ import annotations
 
 import ast
-import socket
 import sqlite3
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from urllib.parse import unquote, urlparse
 
 import yaml
 from mlflow.tracking import MlflowClient
 
 from fedrsu import tracking_schema as S
-from fedrsu.cli_errors import UsageError
 from fedrsu.config import ExperimentConfig, config_from_dict
+from fedrsu.tracking_store import READ_FIX
 
 from dashboards.store import child_runs, search_all
 
 SWEEP_FILTER = S.tag_filter(S.TAG_KIND, S.KIND_SWEEP)
-MLFLOW_TABLES = {"experiments", "runs", "tags", "metrics", "params"}  # a SQLite file without them is no MLflow store
-STORE_FIX = "give the store a sweep wrote, e.g. --tracking-uri sqlite:///$PWD/mlflow.db"
-CONNECT_TIMEOUT_S = 5.0
-
-
-def _sqlite_path(uri: str) -> Path | None:
-    scheme, sep, rest = uri.partition(":///")
-    if not sep or not scheme.split("+")[0] == "sqlite":
-        return None
-    return Path(rest.split("?")[0]) if rest and rest != ":memory:" else None
-
-
-def check_tracking_store(uri: str) -> None:
-    """Refuse, before MLflow opens it (and would create or migrate tables in it), a tracking URI that
-    is no MLflow store: a SQLite file that is missing, corrupt or foreign, a store directory that is
-    missing, a server that does not answer. Reads only; raises :class:`UsageError`."""
-    where = f"--tracking-uri {uri}"
-    db = _sqlite_path(uri)
-    if db is not None:
-        if not db.exists():
-            raise UsageError("no MLflow store (the SQLite file does not exist)", where, STORE_FIX)
-        if not db.is_file():
-            raise UsageError("the SQLite store path is not a file", where, STORE_FIX)
-        try:
-            con = sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True)
-            try:
-                tables = {row[0] for row in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-            finally:
-                con.close()
-        except sqlite3.DatabaseError as exc:
-            raise UsageError(f"the MLflow store cannot be opened as SQLite: it is corrupt or no SQLite file ({exc})", where, STORE_FIX) from exc
-        if not MLFLOW_TABLES <= tables:
-            raise UsageError(f"the SQLite file is not an MLflow store (tables: {', '.join(sorted(tables)) or 'none'})",
-                             where, STORE_FIX)
-        return
-    parsed = urlparse(uri)
-    if parsed.scheme in ("http", "https"):
-        port = parsed.port or (443 if parsed.scheme == "https" else 80)
-        try:
-            socket.create_connection((parsed.hostname or "localhost", port), timeout=CONNECT_TIMEOUT_S).close()
-        except OSError as exc:
-            raise UsageError(f"cannot reach the MLflow tracking server ({exc})", where,
-                             "start the server, or give the right --tracking-uri") from exc
-    elif parsed.scheme in ("", "file"):
-        root = Path(unquote(parsed.path) if parsed.scheme else uri)
-        if not root.is_dir():
-            raise UsageError("no MLflow store directory", where, STORE_FIX)
 
 
 def store_error_message(exc: BaseException, uri: str) -> str | None:
@@ -87,11 +38,11 @@ def store_error_message(exc: BaseException, uri: str) -> str | None:
     while cause is not None and id(cause) not in seen:
         seen.add(id(cause))
         if isinstance(cause, sqlite3.DatabaseError) or type(cause).__module__.startswith("sqlalchemy"):
-            return f"the MLflow store cannot be read ({str(cause).splitlines()[0] if str(cause) else type(cause).__name__}), {where} ({STORE_FIX})"
+            return f"the MLflow store cannot be read ({str(cause).splitlines()[0] if str(cause) else type(cause).__name__}), {where} ({READ_FIX})"
         cause = cause.__cause__ or cause.__context__
     if isinstance(exc, MlflowException):
         text = str(exc.message if hasattr(exc, "message") else exc).strip().splitlines()
-        return f"the MLflow store refused the request ({text[0] if text else exc.error_code}), {where} ({STORE_FIX})"
+        return f"the MLflow store refused the request ({text[0] if text else exc.error_code}), {where} ({READ_FIX})"
     return None
 
 

@@ -23,6 +23,11 @@ before anything starts, so a typo in a grid fails in the driver with the key nam
 hours later in a worker: each value of the preset, the base, every axis and every ``--set``
 is checked on its own first (the error says where it came from), then every trial as a whole.
 
+A trial that would repeat an earlier one exactly is dropped, with a note (:attr:`GridSpec.dropped`,
+:func:`dropped_note`): two trials are the same run when their *effective* configs are equal
+(:func:`effective_config`), e.g. Central at participation 0.6 and 1.0 (it trains one pooled client:
+both sample 1 of 1 per round). Local at 0.6 is not dropped: it trains only the sampled clients.
+
 A grid file must be a mapping with a non-empty ``grid:``; its ``name`` (default: the file
 name) and every trial's name are safe path components (:data:`SAFE_NAME`), since the Tune
 state directory and the MLflow run names are made from them.
@@ -36,10 +41,15 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 from fedrsu.config import ConfigError, ExperimentConfig, apply_overrides, config_from_dict, load_yaml, parse_override
 from fedrsu.configtools import deep_merge, flatten, from_dict, set_dotted
+from fedrsu.participation import clients_per_round
+from fedrsu.privacy import check_algorithm
+
+if TYPE_CHECKING:
+    from fedrsu.algorithm import Algorithm
 
 GRID_KEYS = {"name", "description", "experiment", "preset", "base", "grid", "exclude", "tags"}
 REQUIRED_GRID_KEYS = ("grid",)
@@ -56,6 +66,16 @@ class Trial:
     name: str
     axes: dict[str, Any]  # the grid values of this trial
     config: ExperimentConfig
+
+
+@dataclass(frozen=True)
+class DroppedTrial:
+    """A grid point that repeats an earlier trial exactly (:func:`effective_config`), so it is not run."""
+
+    name: str
+    axes: dict[str, Any]
+    twin: str  # the name of the earlier trial it repeats
+    why: str  # what makes the differing axis values the same run
 
 
 @dataclass(frozen=True)
@@ -79,11 +99,19 @@ class GridSpec:
     exclude: tuple[dict[str, Any], ...] = ()
     overrides: tuple[str, ...] = ()
     expanded: tuple[Trial, ...] = field(default=(), repr=False, compare=False)  # set by load_grid
-
+    dropped: tuple[DroppedTrial, ...] = field(default=(), repr=False, compare=False)  # set by load_grid
 
     def trials(self) -> list[Trial]:
         """The validated trials; :func:`load_grid` expands and validates them once."""
         return list(self.expanded) if self.expanded else expand(self)
+
+    def dropped_note(self) -> str | None:
+        """One line naming the grid points dropped as repeats (None when there are none)."""
+        if not self.dropped:
+            return None
+        n = len(self.dropped)
+        items = "; ".join(f"{d.name} runs as {d.twin} ({d.why})" for d in self.dropped)
+        return f"note: dropped {n} trial{'s' if n > 1 else ''} that repeat{'s' if n == 1 else ''} another exactly: {items}"
 
 
 def unsafe_name(name: str, limit: int) -> str | None:
@@ -244,10 +272,11 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
     spec = GridSpec(name=name, experiment=experiment, base=base, axes=axes,
                     description=str(data.get("description") or ""), tags=tags, path=str(path), preset=spec_preset,
                     exclude=exclude, overrides=tuple(overrides))
-    trials = expand(spec)  # validate every trial now, once
+    dropped: list[DroppedTrial] = []
+    trials = expand(spec, dropped)  # validate every trial now, once
     if not trials:
         raise ConfigError("exclude", f"{path}: every trial of the grid is excluded")
-    return dataclasses.replace(spec, expanded=tuple(trials))
+    return dataclasses.replace(spec, expanded=tuple(trials), dropped=tuple(dropped))
 
 
 def trial_config(base: Mapping[str, Any], axes: Mapping[str, Any]) -> ExperimentConfig:
@@ -257,15 +286,33 @@ def trial_config(base: Mapping[str, Any], axes: Mapping[str, Any]) -> Experiment
     return config_from_dict(data)
 
 
-def check_names(cfg: ExperimentConfig) -> None:
-    """Registry lookups a config implies: algorithm and its hyperparameters, backbone and preset."""
+def check_names(cfg: ExperimentConfig) -> Algorithm:
+    """Registry lookups a config implies: algorithm and its hyperparameters, backbone and preset; returns
+    the algorithm."""
     from fedrsu.algorithms import build_algorithm
     from fedrsu.backbones import backbone_spec
 
-    build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
+    algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
+    check_algorithm(cfg.fl.privacy, cfg.fl.algorithm, algorithm.averages_uploads)
     spec = backbone_spec(cfg.model.backbone)
     if cfg.model.preset not in spec.presets:
         raise ConfigError("model.preset", f"backbone '{spec.name}' has no preset '{cfg.model.preset}'; presets: {', '.join(spec.presets)}")
+    return algorithm
+
+
+def effective_config(cfg: ExperimentConfig, algorithm: Algorithm) -> tuple[str, dict[str, str]]:
+    """The config as the run sees it (a canonical JSON text): equal for two trials iff they are the same run. It
+    is the whole config except ``fl.participation``, which enters the round loop only as the number of clients
+    sampled per round (``fedrsu.participation.clients_per_round`` of the training population: Central's one
+    pooled client is sampled at any fraction). Second: what was normalised, for the note."""
+    from fedrsu.plan import plan_clients
+
+    data = cfg.to_dict()
+    population = len(plan_clients(cfg, algorithm).population)
+    k = clients_per_round(population, cfg.fl.participation)
+    data["fl"]["participation"] = {"clients_per_round": k, "population": population}
+    why = {"fl.participation": f"sample {k} of {population} client{'s' if population > 1 else ''} per round"}
+    return json.dumps(data, sort_keys=True, default=str), why
 
 
 def _short(v: Any) -> str:
@@ -282,9 +329,12 @@ def _excluded(axes: Mapping[str, Any], exclude: tuple[dict[str, Any], ...]) -> b
     return any(all(axes.get(k) == v for k, v in entry.items()) for entry in exclude)
 
 
-def expand(spec: GridSpec) -> list[Trial]:
+def expand(spec: GridSpec, dropped: list[DroppedTrial] | None = None) -> list[Trial]:
+    """The grid's trials, each validated; a point that repeats an earlier trial exactly (:func:`effective_config`)
+    is left out and appended to ``dropped``."""
     keys = list(spec.axes)
     trials = []
+    seen: dict[str, Trial] = {}
     for values in itertools.product(*(spec.axes[k] for k in keys)):
         axes = dict(zip(keys, values))
         if _excluded(axes, spec.exclude):
@@ -292,7 +342,7 @@ def expand(spec: GridSpec) -> list[Trial]:
         i = len(trials)
         try:
             cfg = trial_config(spec.base, axes)
-            check_names(cfg)
+            algorithm = check_names(cfg)
         except ConfigError as exc:
             where = ", ".join(f"{k}={v!r}" for k, v in axes.items())
             err = ConfigError("", f"grid '{spec.name}' trial {i} ({where}): {exc}")
@@ -303,7 +353,17 @@ def expand(spec: GridSpec) -> list[Trial]:
         if twin is not None:
             raise ConfigError("grid", f"{spec.path}: trials {twin.index} and {i} are both named {name!r}; "
                                       "make the axis values differ in their short form (1 and 1.0 read alike)")
-        trials.append(Trial(index=i, name=name, axes=axes, config=cfg))
+        effective, why = effective_config(cfg, algorithm)
+        twin = seen.get(effective)
+        if twin is not None:
+            if dropped is not None:
+                same = [f"{k.split('.')[-1]} {_short(axes[k])} and {_short(twin.axes[k])} both "
+                        f"{why.get(k, 'give the same config')}" for k in keys if axes[k] != twin.axes[k]]
+                dropped.append(DroppedTrial(name, axes, twin.name, "; ".join(same)))
+            continue
+        trial = Trial(index=i, name=name, axes=axes, config=cfg)
+        seen[effective] = trial
+        trials.append(trial)
     return trials
 
 

@@ -168,6 +168,8 @@ def _run(args) -> int:
     from fedrsu.grid import load_grid
 
     grid = load_grid(args.grid, args.overrides or (), args.preset)
+    if grid.dropped_note():  # grid points that would repeat another trial exactly
+        print(grid.dropped_note())
     from actors import sweep_driver
 
     if args.dry_run:

@@ -31,8 +31,8 @@ def test_every_grid_expands_and_every_trial_fits_laptop_and_cluster(name, preset
     assert trials and len({t.name for t in trials}) == len(trials)
     assert [t.index for t in trials] == list(range(len(trials)))
     for t in trials:
-        n = num_client_actors(t.config)
         for cpus in (LAPTOP, CLUSTER):
+            n = num_client_actors(t.config, cpus)  # client actors (hosts) on these nodes
             res = derive_resources(t.config, n, cpus)
             assert len(res.bundles) == n + 2  # empty head (the idle trial) + server + one per client actor
             assert res.total_cpus <= sum(cpus) + 1e-9
@@ -84,8 +84,13 @@ def test_dair_grids_match_tables_5_to_8():
 
 
 def test_smoke_grid_stays_small():
-    trials = load_grid(SWEEPS / "smoke.yaml").trials()
-    assert len(trials) == 6
+    grid = load_grid(SWEEPS / "smoke.yaml")
+    trials = grid.trials()
+    assert len(trials) == 5  # Central at participation 0.6 repeats Central at 1.0 (one pooled client): dropped
+    assert [(t.index, t.config.fl.algorithm, t.config.fl.participation) for t in trials] == [
+        (0, "fedavg", 1.0), (1, "fedavg", 0.6), (2, "local", 1.0), (3, "local", 0.6), (4, "central", 1.0)]
+    assert [(d.name, d.twin) for d in grid.dropped] == [("algorithm=central_participation=0.6",
+                                                         "algorithm=central_participation=1")]
     for t in trials:
         c = t.config
         assert (c.model.preset, c.fl.rounds, c.data.num_points, c.data.synthetic_size) == ("tiny", 3, 512, "smoke")
@@ -247,3 +252,72 @@ def test_each_value_is_checked_where_it_comes_from(tmp_path):
     with pytest.raises(ConfigError, match=r"\[0.05, 1024\], got 0.0001 \(in preset .*bad.yaml\)") as exc:
         load_grid(_write(tmp_path, {"preset": "bad", "base": BASE, "grid": {"seed": [0]}}))
     assert exc.value.key == "runtime.client_cpus"
+
+
+# --------------------------------------------------------------------------- trials that repeat another exactly
+FIVE = ["dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "dair_v2x/yizhuang08", "lumpi/client0", "ips300/PC1"]
+
+
+def _kept_and_dropped(tmp_path: Path, axes: dict, clients=FIVE, **extra):
+    grid = load_grid(_write(tmp_path, {"base": {"data": {"clients": clients, "unseen_clients": ["campus/rsu1"]}},
+                                       "grid": axes, **extra}))
+    return grid, [t.name for t in grid.trials()], {d.name: d.twin for d in grid.dropped}
+
+
+def test_a_trial_is_dropped_only_when_its_run_would_repeat_another(tmp_path):
+    """Participation enters a run only as the clients sampled per round (floor(N * fraction), at least 1): Central's
+    one pooled client is sampled at every fraction; FedAvg on 5 clients samples 5, 3 and 2 at 1.0, 0.6 and 0.5
+    (all kept), on 4 clients 2 at both 0.6 and 0.5 (a repeat); Local trains only the sampled clients (kept)."""
+    grid, kept, dropped = _kept_and_dropped(tmp_path, {"fl.algorithm": ["fedavg", "local", "central"],
+                                                       "fl.participation": [1.0, 0.6, 0.5]})
+    assert kept == [f"algorithm={a}_participation={p}" for a in ("fedavg", "local") for p in ("1", "0.6", "0.5")] + [
+        "algorithm=central_participation=1"]
+    assert dropped == {f"algorithm=central_participation={p}": "algorithm=central_participation=1" for p in ("0.6", "0.5")}
+    assert [t.index for t in grid.trials()] == list(range(7))  # Tune's indices stay contiguous
+    note = grid.dropped_note()
+    assert note.startswith("note: dropped 2 trials that repeat another exactly: algorithm=central_participation=0.6 "
+                           "runs as algorithm=central_participation=1 (participation 0.6 and 1 both sample 1 of 1 "
+                           "client per round)") and "\n" not in note
+    _, kept, dropped = _kept_and_dropped(tmp_path, {"fl.participation": [1.0, 0.6, 0.5]}, clients=FIVE[:4])
+    assert kept == ["participation=1", "participation=0.6"]
+    assert dropped == {"participation=0.5": "participation=0.6"}
+    # anything else that differs keeps the trial: another seed, or a twin that the grid excludes
+    _, kept, dropped = _kept_and_dropped(tmp_path, {"seed": [0, 1], "fl.participation": [1.0, 0.6]}, clients=FIVE[:1])
+    assert kept == ["participation=1_seed=0", "participation=1_seed=1"] and len(dropped) == 2  # (axes sorted by the YAML dump)
+    grid, kept, dropped = _kept_and_dropped(tmp_path, {"fl.algorithm": ["central"], "fl.participation": [1.0, 0.6]},
+                                            exclude=[{"fl.participation": 1.0}])
+    assert kept == ["algorithm=central_participation=0.6"] and not dropped and grid.dropped_note() is None
+    for name in GRIDS:  # the shipped grids: only the smoke grid's Central at 0.6
+        expected = {"algorithm=central_participation=0.6"} if name == "smoke" else set()
+        assert {d.name for d in load_grid(SWEEPS / f"{name}.yaml").dropped} == expected, name
+
+
+def test_the_dry_run_names_the_dropped_trial(capsys):
+    from fedrsu.sweep import main
+
+    assert main(["--grid", str(SWEEPS / "smoke.yaml"), "--dry-run", "--cluster-cpus", "2"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    notes = [ln for ln in out if ln.startswith("note: dropped")]
+    assert len(notes) == 1 and "algorithm=central_participation=0.6 runs as algorithm=central_participation=1" in notes[0]
+    assert "5 trials" in out[1] and not any("central_participation=0.6 " in ln for ln in out[2:])
+
+
+@pytest.mark.slow
+def test_a_dropped_trial_would_have_repeated_its_twin_and_a_kept_one_differs(tmp_path):
+    """On real in-process runs (two rounds): Central at 0.6 gives exactly Central at 1.0's metrics; Local at 0.6
+    does not give Local at 1.0's (only the sampled clients train), so it is kept."""
+    from conftest import tiny_config
+    from fedrsu.in_process import in_process_experiment
+
+    def history(alg: str, participation: float) -> list[dict]:
+        exp = in_process_experiment(tiny_config(fl={"algorithm": alg, "rounds": 2, "participation": participation},
+                                                data={"num_points": 64}, train={"max_local_steps": 2, "batch_size": 2},
+                                                eval={"max_pairs": 2}))
+        try:
+            return [{k: v for k, v in m.items() if not k.startswith(("time/", "summary/"))} for m in exp.run()]
+        finally:
+            exp.close()
+
+    assert history("central", 0.6) == history("central", 1.0)
+    full, partial = history("local", 1.0), history("local", 0.6)
+    assert full[-1]["seen/epe3d"] != partial[-1]["seen/epe3d"]

@@ -3,7 +3,9 @@ trial logs them (``TrialRun``), and a real Ray Tune sweep through ``python -m fe
 
 - the final model(s) are MLflow PyTorch models: ``mlflow.pytorch.load_model("runs:/<id>/model")`` returns the
   backbone, which predicts the flow of a sampled synthetic pair exactly as the logged npz weights do; with a
-  signature and an input example; Local and personalised (Ditto) runs log each client's model;
+  signature and an input example; Local and personalised runs log each client's model: Ditto's personal
+  model, and the model FedPer (own head on the global body) and FedAvg+FT (fine-tuned) score a client with,
+  which reproduces that client's logged personalised metrics;
 - runs carry their source (``mlflow.source.name``, the git commit of this checkout);
 - the client shards are dataset inputs with a digest of the shard file;
 - the parent run's scale preset is ``scale_preset`` (``preset`` is the trial's model preset);
@@ -37,7 +39,8 @@ from fedrsu import tracking_schema as S
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
-ALGORITHMS = ("fedavg", "ditto", "local")
+PERSONALISED = ("ditto", "fedper", "fedavg_ft")  # the global model and each client's own
+ALGORITHMS = ("fedavg", "local", *PERSONALISED)
 
 
 def run_name(alg: str) -> str:
@@ -58,7 +61,7 @@ def final_models(exp) -> dict:
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    """Three in-process runs (FedAvg, Ditto, Local) logged through ``TrialRun`` into a fresh SQLite store."""
+    """In-process runs (FedAvg, Local and the personalised ones) logged through ``TrialRun`` into a fresh SQLite store."""
     from actors.tracking import TrialRun, prepare_experiment, shard_example, start_parent_run
     from actors.trial import log_shard_inputs, trial_tags
     from fedrsu.in_process import in_process_experiment
@@ -140,7 +143,7 @@ def test_final_models_load_back_as_working_backbones(store):
         assert names == sorted(S.mlflow_model_name(n) for n in models), alg
         if alg == "fedavg":
             assert names == ["model"]
-        elif alg == "ditto":  # the global model and each client's personal model
+        elif alg in PERSONALISED:  # the global model and each client's personal model
             assert "model" in names and len(names) == 1 + len(cfg.data.clients)
         else:  # Local: each client's own model, no global one
             assert "model" not in names and len(names) == len(cfg.data.clients)
@@ -154,6 +157,63 @@ def test_final_models_load_back_as_working_backbones(store):
         npz = {a.path for a in client.list_artifacts(run_id, S.MODEL_DIR)}
         assert (S.model_artifact(S.GLOBAL_MODEL) in npz) == (S.GLOBAL_MODEL in models)
         assert (f"{S.MODEL_DIR}/{S.CLIENT}" in npz) == any(n != S.GLOBAL_MODEL for n in models)
+
+
+def test_personalised_client_models_score_as_the_clients_did(store):
+    """FedPer keeps no full personal model (its head on the global body) and FedAvg+FT fine-tunes at evaluation:
+    each client's logged ``client-<id>`` model loads with ``mlflow.pytorch.load_model`` and, scored on that
+    client's test split, gives exactly the personalised metrics the run logged for the client; the global model
+    does not. FedPer's client model is the global body with the client's own head."""
+    import mlflow
+    import mlflow.pytorch
+
+    from fedrsu import params as P
+    from fedrsu.algorithm import head_keys
+    from fedrsu.algorithms import build_algorithm
+    from fedrsu.plan import plan_clients
+    from fedrsu.rsu.client import RSUClient
+
+    mlflow.set_tracking_uri(store.uri)
+    for alg in ("fedper", "fedavg_ft"):
+        run_id, cfg, models = store.runs[alg]
+        plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams))
+        assert sorted(models) == sorted([S.GLOBAL_MODEL, *(S.client_model(c) for c in plan.population)]), alg
+        logged = MlflowClient(store.uri).get_run(run_id).data.metrics  # the last round's values
+        global_weights = models[S.GLOBAL_MODEL]
+        for cid in plan.population:
+            module = mlflow.pytorch.load_model(S.model_uri(run_id, S.client_model(cid)), map_location="cpu")
+            weights = P.get_params(module)
+            scorer = RSUClient(plan.spec(cid), cfg)  # scores the weights it is given (personal=False)
+            mine = scorer.evaluate(weights, personal=False).sums.means()
+            want = logged[S.client_metric(cid, "epe3d")]
+            assert mine["epe3d"] == pytest.approx(want, rel=1e-5, abs=1e-7), (alg, cid)
+            assert scorer.evaluate(global_weights, personal=False).sums.means()["epe3d"] != pytest.approx(want, rel=1e-5)
+            if alg == "fedper":
+                head = set(head_keys(module))
+                assert head and all(np.array_equal(weights[k], global_weights[k]) for k in weights if k not in head)
+                assert not all(np.array_equal(weights[k], global_weights[k]) for k in head), cid
+
+
+def test_client_actors_build_the_personalised_models_the_in_process_run_logged(store, ray_local):
+    """The same FedPer run with its clients as Ray actors (the server actor's path): each client actor builds its
+    evaluated model through the executor's ``client_call``, with the weights the in-process run logged."""
+    from actors.launch import local_server
+    from fedrsu.in_process import in_process_experiment
+
+    run_id, cfg, logged = store.runs["fedper"]
+    with local_server(cfg) as exp:
+        exp.run()
+        got = final_models(exp)
+    assert sorted(got) == sorted(logged)
+    for name, weights in logged.items():
+        for k, v in weights.items():
+            np.testing.assert_allclose(got[name][k], v, rtol=1e-5, atol=1e-6, err_msg=f"{name} {k}")
+    plain = in_process_experiment(tiny_config(fl={"algorithm": "fedavg", "rounds": 1}, data={"num_points": 128}))
+    try:  # an algorithm that does not personalise keeps the global model only (no client is asked)
+        plain.run()
+        assert list(final_models(plain)) == [S.GLOBAL_MODEL]
+    finally:
+        plain.close()
 
 
 def test_source_tags_datasets_and_tag_names(store):

@@ -16,7 +16,9 @@ def test_cli_rejects_a_bad_grid_with_the_key_named(tmp_path, capsys):
     good = write_grid(tmp_path / "good.yaml", {"fl.algorithm": ["fedavg", "central"], "fl.participation": [1.0, 0.5]})
     assert main(["--grid", str(good), "--dry-run", "--num-cpus", "2"]) == 0
     out = capsys.readouterr().out
-    assert "4 trials" in out and out.count("reserves") == 4 and "1 at once" in out
+    # central at 0.5 repeats central at 1.0 (one pooled client): dropped with a note
+    assert "3 trials" in out and out.count("reserves") == 3 and "1 at once" in out
+    assert "note: dropped 1 trial that repeats another exactly: algorithm=central_participation=0.5" in out
     assert main(["--grid", str(REPO / "sweeps" / "paper_gfl.yaml"), "--preset", "laptop", "--set", "seed=0", "--dry-run",
                  "--cluster-cpus", "64,64"]) == 0
     out = capsys.readouterr().out

@@ -109,7 +109,7 @@ def test_a_corrupt_sqlite_store_is_refused_and_left_untouched(tmp_path, capsys):
     db.write_bytes(garbage)
     rc = main(["--grid", SMOKE, "--tracking-uri", f"sqlite:///{db}", "--storage", str(tmp_path / "rr")])
     line = _one_error_line(capsys)
-    assert rc == 2 and str(db) in line and "not a readable SQLite database" in line
+    assert rc == 2 and str(db) in line and "cannot be opened as SQLite: it is corrupt" in line
     assert db.read_bytes() == garbage
 
 

@@ -8,7 +8,7 @@ resources that cannot fit fail fast with :class:`ResourceError` instead of pendi
 from __future__ import annotations
 
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator
 
 import ray
@@ -19,8 +19,10 @@ from fedrsu.config import ExperimentConfig
 from fedrsu.experiment import Experiment
 from fedrsu.plan import plan_clients
 
+from actors.client_actor import ClientHostActor
+from actors.hosting import host_count, preloads
 from actors.placement import Placement, current_placement
-from actors.ray_executor import RayExecutor
+from actors.ray_executor import RayExecutor, host_groups, start_hosts
 from actors.resources import ResourceError, TrialResources, derive_resources
 from actors.server_actor import ServerActor
 
@@ -44,8 +46,14 @@ def node_memory() -> list[float]:
     return _node_resource("memory")
 
 
-def num_client_actors(cfg: ExperimentConfig) -> int:
+def num_clients(cfg: ExperimentConfig) -> int:
+    """The trial's clients (client specs: training and evaluation-only)."""
     return len(plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)).specs)
+
+
+def num_client_actors(cfg: ExperimentConfig, cpus: list[float], gpus: list[float] | None = None) -> int:
+    """The trial's client actors on nodes with ``cpus`` / ``gpus`` (``runtime.clients_per_actor``, :mod:`actors.hosting`)."""
+    return host_count(cfg, num_clients(cfg), cpus, gpus)
 
 
 def trial_resources(cfg: ExperimentConfig, cpus: list[float] | None = None, gpus: list[float] | None = None,
@@ -54,7 +62,7 @@ def trial_resources(cfg: ExperimentConfig, cpus: list[float] | None = None, gpus
     nodes (their CPUs, GPUs and memory)."""
     if cpus is None:
         cpus, gpus, memory = node_cpus(), node_gpus(), node_memory()
-    return derive_resources(cfg, num_client_actors(cfg), cpus, gpus, memory)
+    return derive_resources(cfg, num_client_actors(cfg, cpus, gpus), cpus, gpus, memory)
 
 
 @dataclass
@@ -63,6 +71,7 @@ class ServerHandle:
     resources: TrialResources
     placement: Placement
     own_group: PlacementGroup | None  # created here (removed by ``stop``)
+    clients: list[ray.actor.ActorHandle] = field(default_factory=list)  # its client actors, started here
 
     def stop(self) -> None:
         try:
@@ -70,6 +79,8 @@ class ServerHandle:
         except Exception:  # noqa: BLE001 - the actor may already be dead; we are tearing down
             pass
         ray.kill(self.actor)
+        for a in self.clients:  # started here, so they outlive a dead server: killed with it
+            ray.kill(a, no_restart=True)
         if self.own_group is not None:
             remove_placement_group(self.own_group)
 
@@ -87,14 +98,21 @@ def create_placement(res: TrialResources, ready_timeout_s: float = 60.0) -> Plac
 
 def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0,
                  name: str | None = None) -> ServerHandle:
-    """The run's server actor (named ``name`` if given) in the caller's placement group, or in
-    one created here; its constructor starts the client actors."""
+    """The run's server actor (named ``name`` if given) and its client actors, in the caller's placement
+    group or in one created here. All start at once (the server takes the running client actors), so a
+    trial pays one actor start-up, not the server's and then its clients'."""
     res = res or trial_resources(cfg)
     placement = current_placement(res)
     own = None
     if placement is None:
         placement = create_placement(res, ready_timeout_s)
         own = placement.group
+    # the client actors start now, next to the server's process instead of after it
+    plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams))
+    groups = host_groups(plan, res.num_clients)
+    clients = start_hosts(ClientHostActor, groups, cfg, res.client_cpus, res.torch_threads, placement,
+                          client_gpus=res.client_gpus, client_memory=res.client_memory,
+                          preload=preloads(cfg, len(plan.specs), len(groups)))
     opts = {"num_cpus": res.server_cpus, "scheduling_strategy": placement.strategy(placement.server_bundle)}
     if res.server_gpus > 0:
         opts["num_gpus"] = res.server_gpus
@@ -102,8 +120,8 @@ def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
         opts["memory"] = res.server_memory
     if name is not None:
         opts["name"] = name
-    actor = ServerActor.options(**opts).remote(cfg, res, placement)
-    return ServerHandle(actor, res, placement, own)
+    actor = ServerActor.options(**opts).remote(cfg, res, placement, clients)
+    return ServerHandle(actor, res, placement, own, clients)
 
 
 @contextmanager
@@ -117,7 +135,8 @@ def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
     exp = None
     try:
         exp = Experiment(cfg, lambda plan, c: executor_class(plan, c, res.client_cpus, res.torch_threads, placement,
-                                                             client_gpus=res.client_gpus, client_memory=res.client_memory))
+                                                             client_gpus=res.client_gpus, client_memory=res.client_memory,
+                                                             hosts=res.num_clients))
         yield exp
     finally:
         if exp is not None:

@@ -27,9 +27,10 @@ from fedrsu.execution import check_client_call
 from fedrsu.wire import Distribution
 from fedrsu.config import ExperimentConfig
 from fedrsu.wire import ClientFailure, ClientUpdate, EvalResult
-from fedrsu.plan import ClientPlan
+from fedrsu.plan import ClientPlan, ClientSpec
 
-from actors.client_actor import NotRestored, RSUClientActor, device_line
+from actors.client_actor import ClientHostActor, NotRestored, device_line, host_label
+from actors.hosting import assign_hosts, preloads
 from actors.placement import Placement
 from actors.resources import fit_window
 
@@ -48,87 +49,144 @@ def _first_line(exc: BaseException) -> str:
     return text[0][:300] if text else type(exc).__name__
 
 
+def start_hosts(actor_class: Any, host_specs: list[tuple[ClientSpec, ...]], cfg: ExperimentConfig, client_cpus: float,
+                torch_threads: int, placement: Placement | None, *, client_gpus: float = 0.0, client_memory: int = 0,
+                preload: bool = True) -> list[ray.actor.ActorHandle]:
+    """One ``actor_class`` actor per group of ``host_specs`` (client bundle ``h`` of ``placement`` for group ``h``),
+    asking for ``client_cpus``, ``client_gpus`` and ``client_memory``; restarted up to ``runtime.max_restarts``."""
+    hosts = []
+    for h, group in enumerate(host_specs):
+        opts: dict[str, Any] = {"num_cpus": client_cpus, "max_restarts": cfg.runtime.max_restarts, "max_task_retries": 0}
+        if client_gpus > 0:
+            opts["num_gpus"] = client_gpus
+        if client_memory > 0:
+            opts["memory"] = client_memory
+        if placement is not None:
+            opts["scheduling_strategy"] = placement.strategy(placement.client_bundles[h])
+        hosts.append(actor_class.options(**opts).remote(group, cfg, torch_threads, preload))
+    return hosts
+
+
+def host_groups(plan: ClientPlan, hosts: int | None) -> list[tuple[ClientSpec, ...]]:
+    """The clients of each of ``hosts`` actors (None: one per client spec), :func:`~actors.hosting.assign_hosts`."""
+    return [group for group in assign_hosts(list(plan.specs), hosts or len(plan.specs)) if group]
+
+
 class RayExecutor:
-    """One :class:`~actors.client_actor.RSUClientActor` per client spec of ``plan``, started here
-    and killed by :meth:`close`. :meth:`_start_actors` and :meth:`_restore` are the seams where a
-    variant obtains its actors or restores them otherwise (the actor-reusing executor of the tests
+    """The client actors of ``plan``, started here and killed by :meth:`close`: ``hosts`` actors
+    (:class:`~actors.client_actor.ClientHostActor`, one per client spec unless
+    ``runtime.clients_per_actor`` packs several, :mod:`actors.hosting`), each in its bundle of
+    ``placement``. :meth:`_start_actors` and :meth:`_on_host_restarted` are the seams where a variant
+    obtains its actors or prepares a restarted one otherwise (the actor-reusing executor of the tests
     and benches, ``bench/tools/actor_reuse.py``)."""
 
-    actor_class = RSUClientActor  # the Ray actor class of the clients
+    actor_class = ClientHostActor  # the Ray actor class of the clients
 
     def __init__(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                 placement: Placement | None = None, *, client_gpus: float = 0.0, client_memory: int = 0):
+                 placement: Placement | None = None, *, client_gpus: float = 0.0, client_memory: int = 0,
+                 hosts: int | None = None, started: list[ray.actor.ActorHandle] | None = None):
         self.timeout_s = cfg.runtime.round_timeout_s
+        self._started = started
         self.client_gpus, self.client_memory = client_gpus, client_memory
+        self.host_specs = host_groups(plan, hosts)
+        self.host_of = {s.client_id: h for h, group in enumerate(self.host_specs) for s in group}
+        self.preload = preloads(cfg, len(plan.specs), len(self.host_specs))
         # clients training at once (actors.resources.fit_window): as many as the CPUs reserved for
-        # them (2 on a 2-core laptop, all when each has its own CPU), or with GPU shares the GPU
-        # slots they hold (client_gpus 0.25 on 1 GPU: 4 at once)
-        self.window = cfg.runtime.max_concurrent_fits or fit_window(len(plan.specs), client_cpus, client_gpus,
+        # the client actors (2 on a 2-core laptop, all when each has its own CPU), or with GPU shares
+        # the GPU slots they hold (client_gpus 0.25 on 1 GPU: 4 at once); one per actor at a time
+        self.window = cfg.runtime.max_concurrent_fits or fit_window(len(self.host_specs), client_cpus, client_gpus,
                                                                       cfg.runtime.client_gpus is None)
         self._fit_s: dict[str, float] = {}  # each client's last measured training time (dispatch order)
         self.puts = 0  # ray.put calls of weights, for the one-put-per-round guarantee
         self.restores: list[str] = []  # clients handed their checkpointed state after a restart, in order
         self._last: tuple[Any, ray.ObjectRef] | None = None
         self._restore_point: dict[str, Any] = {}
-        self._recovering: set[str] = set()  # actors that died or restarted and still need their state
+        self._recovering: set[str] = set()  # clients whose actor died or restarted and that still need their state
+        self._restarted_hosts: set[int] = set()  # hosts that came back and were not prepared yet
         self.info: dict[str, dict[str, Any]] = {}
-        self.actors: dict[str, ray.actor.ActorHandle] = self._start_actors(plan, cfg, client_cpus, torch_threads,
-                                                                           placement)
+        self.hosts: list[ray.actor.ActorHandle] = self._start_actors(plan, cfg, client_cpus, torch_threads, placement)
+        self.actors: dict[str, ray.actor.ActorHandle] = {cid: self.hosts[h] for cid, h in self.host_of.items()}
         self.refresh_info()
         if self._start_errors:
             self.close()
             raise ClientStartError(f"client actors failed to start: {self._start_errors}")
-        for cid, info in self.info.items():  # once per run: which device each client took
-            log.info(device_line(cid, info))
+        for h, group in enumerate(self.host_specs):  # once per run: which device each actor took
+            log.info(device_line(host_label(group), self.info[group[0].client_id]))
 
     def _start_actors(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                      placement: Placement | None) -> dict[str, ray.actor.ActorHandle]:
-        """A new :attr:`actor_class` actor per client spec, in its bundle of ``placement``."""
-        actors = {}
-        for i, spec in enumerate(plan.specs):
-            opts: dict[str, Any] = {"num_cpus": client_cpus, "max_restarts": cfg.runtime.max_restarts, "max_task_retries": 0}
-            if self.client_gpus > 0:
-                opts["num_gpus"] = self.client_gpus
-            if self.client_memory > 0:
-                opts["memory"] = self.client_memory
-            if placement is not None:
-                opts["scheduling_strategy"] = placement.strategy(placement.client_bundles[i])
-            actors[spec.client_id] = self.actor_class.options(**opts).remote(spec, cfg, torch_threads)
-        return actors
+                      placement: Placement | None) -> list[ray.actor.ActorHandle]:
+        """The actors of :attr:`host_specs`: those handed in as ``started`` (started by the caller while this
+        process was starting), else a new :attr:`actor_class` actor per host in its bundle of ``placement``."""
+        if self._started is not None:
+            if len(self._started) != len(self.host_specs):
+                raise ValueError(f"{len(self._started)} client actors handed in for {len(self.host_specs)} hosts")
+            return list(self._started)
+        return start_hosts(self.actor_class, self.host_specs, cfg, client_cpus, torch_threads, placement,
+                           client_gpus=self.client_gpus, client_memory=self.client_memory, preload=self.preload)
 
-    def _restore(self, client_id: str, state: Any) -> ray.ObjectRef:
-        """Hand a restarted actor its checkpointed client state (``None``: the initial state)."""
-        return self.actors[client_id].set_state.remote(state)
+    def _on_host_restarted(self, host: int) -> None:
+        """Called once after host ``host``'s process came back, before its clients get their states."""
+
+    def _restore(self, host: int, states: dict[str, Any]) -> ray.ObjectRef:
+        """Hand restarted actor ``host`` its clients' checkpointed states (``None``: the initial state)."""
+        return self.hosts[host].set_states.remote(states)
 
     def client_ids(self) -> list[str]:
         return list(self.actors)
 
+    def _hosts_call(self, submit: Callable[[int, ray.actor.ActorHandle], ray.ObjectRef]) -> dict[int, Any]:
+        """One call per host (``submit(index, actor)``); results by host index, failures as the
+        :class:`ClientFailure` of its first client."""
+        self._recover(list(self._recovering))
+        reps = {group[0].client_id: h for h, group in enumerate(self.host_specs)}
+        got = self._call(list(reps), lambda c: submit(reps[c], self.hosts[reps[c]]), recover=False)
+        return {reps[c]: v for c, v in got.items()}
+
     def refresh_info(self) -> dict[str, dict[str, Any]]:
         """Ask every actor where it runs (node, pid, restarted, GPU ids, device); dead ones keep their last answer."""
-        got = self._call(self.actors, lambda c: self.actors[c].ready.remote())
-        self.info.update({cid: v for cid, v in got.items() if not isinstance(v, ClientFailure)})
-        self._start_errors = {cid: v.reason for cid, v in got.items() if isinstance(v, ClientFailure)}
+        self._start_errors = {}
+        for h, v in self._hosts_call(lambda h, a: a.ready.remote()).items():
+            for spec in self.host_specs[h]:
+                cid = spec.client_id
+                if isinstance(v, ClientFailure):
+                    self._start_errors[cid] = v.reason
+                    continue
+                self.info[cid] = {**{k: x for k, x in v.items() if k not in ("clients", "hosted")}, "client_id": cid,
+                                  "host": h, "hosted": len(v["hosted"]), **v["clients"].get(cid, {})}
         return self.info
 
     # ------------------------------------------------------------------ faults
+    def _host_lost(self, cid: str) -> None:
+        """``cid``'s actor died or came back restarted: every client it hosts needs its state again."""
+        h = self.host_of[cid]
+        self._restarted_hosts.add(h)
+        self._recovering.update(s.client_id for s in self.host_specs[h])
+
     def _recover(self, client_ids: Iterable[str], wait_s: float = RESTART_WAIT_S) -> None:
-        """Wait for the restarted actors among ``client_ids`` and restore their checkpointed state.
-        An actor that is gone for good (restarts used up) stays failed."""
+        """Wait for the restarted actors among those of ``client_ids`` and restore those clients'
+        checkpointed state (one call per actor). An actor that is gone for good (restarts used up)
+        stays failed."""
         todo = [c for c in client_ids if c in self._recovering]
         deadline = time.monotonic() + wait_s
         while todo:
-            refs = {c: self._restore(c, self._restore_point.get(c)) for c in todo}
+            by_host: dict[int, list[str]] = {}
+            for c in todo:
+                by_host.setdefault(self.host_of[c], []).append(c)
+            for h in sorted(set(by_host) & self._restarted_hosts):
+                self._on_host_restarted(h)
+            refs = {h: self._restore(h, {c: self._restore_point.get(c) for c in cs}) for h, cs in by_host.items()}
             ray.wait(list(refs.values()), num_returns=len(refs), timeout=max(0.0, deadline - time.monotonic()))
             again = []
-            for c, ref in refs.items():
+            for h, ref in refs.items():
                 try:
                     ray.get(ref, timeout=0)
-                    self.restores.append(c)
-                    self._recovering.discard(c)
+                    self.restores.extend(by_host[h])
+                    self._recovering.difference_update(by_host[h])
+                    self._restarted_hosts.discard(h)
                 except ActorDiedError:
-                    self._recovering.discard(c)  # permanently dead: every later call fails at once
+                    self._recovering.difference_update(by_host[h])  # permanently dead: every later call fails at once
                 except (RayActorError, GetTimeoutError):
-                    again.append(c)  # still restarting
+                    again.extend(by_host[h])  # still restarting
             if not again or time.monotonic() >= deadline:
                 return
             time.sleep(RESTART_POLL_S)
@@ -141,10 +199,10 @@ class RayExecutor:
         if "creation task" in str(exc) and lines:  # __init__ raised (its error may not even unpickle here)
             return ClientFailure(cid, f"actor failed to start: {lines[-1][:500]}")
         if isinstance(exc, RayActorError):
-            self._recovering.add(cid)
+            self._host_lost(cid)
             return ClientFailure(cid, f"actor died: {_first_line(exc)}")
         if isinstance(exc, RayTaskError) and isinstance(exc.cause, NotRestored):
-            self._recovering.add(cid)
+            self._host_lost(cid)
             return ClientFailure(cid, f"actor restarted: {_first_line(exc.cause)}")
         if isinstance(exc, TaskCancelledError):
             return ClientFailure(cid, "cancelled")
@@ -152,25 +210,36 @@ class RayExecutor:
         return ClientFailure(cid, f"{type(cause).__name__}: {_first_line(cause)}")
 
     def _call(self, client_ids: Iterable[str], submit: Callable[[str], ray.ObjectRef],
-              timeout_s: float | None = None, window: int | None = None) -> dict[str, Any]:
-        """Recover restarted actors, submit one call per client (at most ``window`` in flight,
-        the next one as soon as one finishes), gather the results by client; failures as
-        :class:`ClientFailure`. Work not done after ``timeout_s`` is cancelled and reported late."""
+              timeout_s: float | None = None, window: int | None = None, recover: bool = True) -> dict[str, Any]:
+        """Recover restarted actors, submit one call per client, gather the results by client;
+        failures as :class:`ClientFailure`. With a ``window`` (fits), at most that many calls are in
+        flight and at most one per actor, the next one as soon as one finishes; without, all go at
+        once (an actor runs its queue in order). Work not done after ``timeout_s`` is cancelled and
+        reported late."""
         queue = list(client_ids)
         if not queue:
             return {}
-        self._recover(queue)
+        if recover:
+            self._recover(queue)
         end = None if timeout_s is None else time.monotonic() + timeout_s
         limit = window or len(queue)
         refs: dict[str, ray.ObjectRef] = {}
+        busy: dict[ray.ObjectRef, int] = {}  # in flight -> its host (windowed calls: one per host)
         inflight: list[ray.ObjectRef] = []
         while queue or inflight:
             while queue and len(inflight) < limit:
-                cid = queue.pop(0)
+                taken = set(busy.values())
+                cid = next((c for c in queue if self.host_of[c] not in taken), None) if window else queue[0]
+                if cid is None:
+                    break
+                queue.remove(cid)
                 refs[cid] = submit(cid)
                 inflight.append(refs[cid])
+                busy[refs[cid]] = self.host_of[cid]
             remaining = None if end is None else max(0.0, end - time.monotonic())
             ready, inflight = ray.wait(inflight, num_returns=1 if queue else len(inflight), timeout=remaining)
+            for ref in ready:
+                busy.pop(ref, None)
             if not ready and remaining is not None and time.monotonic() >= end:
                 break
         late = set(inflight) | set(queue)
@@ -190,7 +259,7 @@ class RayExecutor:
 
     # ------------------------------------------------------------------ executor protocol
     def planned_steps(self, client_ids: list[str]) -> dict[str, int]:
-        got = self._call(client_ids, lambda c: self.actors[c].planned_steps.remote())
+        got = self._call(client_ids, lambda c: self.actors[c].planned_steps.remote(c))
         return {cid: (0 if isinstance(v, ClientFailure) else int(v)) for cid, v in got.items()}
 
     def _weights_ref(self, params: Any) -> ray.ObjectRef | None:
@@ -210,13 +279,21 @@ class RayExecutor:
 
         def submit(cid: str) -> ray.ObjectRef:
             weights = self._weights_ref(distribution.per_client[cid]) if cid in distribution.per_client else shared
-            return self.actors[cid].fit.remote(round_idx, weights, extras, max_steps.get(cid))
+            return self.actors[cid].fit.remote(cid, round_idx, weights, extras, max_steps.get(cid))
 
-        got = self._call(self._longest_first(client_ids), submit, self.timeout_s, self.window)
+        # as many actors as training slots or fewer: each actor gets its whole queue at once and runs it
+        # back to back; more actors than slots: at most a window's worth at once, one per actor
+        window = self.window if len(self.hosts) > self.window else None
+        got = self._call(self._longest_first(client_ids), submit, self.timeout_s, window)
         for cid, r in got.items():
             if isinstance(r, ClientUpdate):
                 self._fit_s[cid] = r.train_time_s
         return {cid: got[cid] for cid in client_ids if isinstance(got.get(cid), (ClientUpdate, ClientFailure))}
+
+    @property
+    def fit_seconds(self) -> dict[str, float]:
+        """Each client's last measured local training time (``ClientUpdate.train_time_s``)."""
+        return dict(self._fit_s)
 
     def _longest_first(self, client_ids: list[str]) -> list[str]:
         """Dispatch order of a round's fits: longest last-measured training first (clients not
@@ -226,44 +303,47 @@ class RayExecutor:
 
     def evaluate(self, client_ids, params, personal):
         ref = self._weights_ref(params)
-        got = self._call(client_ids, lambda c: self.actors[c].evaluate.remote(ref, personal))
+        got = self._call(client_ids, lambda c: self.actors[c].evaluate.remote(c, ref, personal))
         return {cid: r for cid, r in got.items() if isinstance(r, (EvalResult, ClientFailure))}
 
     def personal_params(self, client_ids):
-        got = self._call(client_ids, lambda c: self.actors[c].personal_params.remote())
+        got = self._call(client_ids, lambda c: self.actors[c].personal_params.remote(c))
         return {cid: v for cid, v in got.items() if not isinstance(v, ClientFailure)}
 
     def client_call(self, client_ids, method, args=None, timeout_s=None):
         check_client_call(method)
         args = args or {}
-        got = self._call(client_ids, lambda c: self.actors[c].client_call.remote(method, tuple(args.get(c, ()))), timeout_s)
+        got = self._call(client_ids, lambda c: self.actors[c].client_call.remote(c, method, tuple(args.get(c, ()))), timeout_s)
         return {cid: got[cid] for cid in client_ids if cid in got}
 
     def get_client_states(self):
         """Every client's state; this becomes the restore point of restarted actors. A client
         whose actor cannot answer keeps its previous restore point (it lost what came after)."""
-        got = self._call(self.actors, lambda c: self.actors[c].get_state.remote())
-        for cid, st in got.items():
-            if not isinstance(st, ClientFailure):
-                self._restore_point[cid] = st
+        for got in self._hosts_call(lambda h, a: a.get_states.remote()).values():
+            if not isinstance(got, ClientFailure):
+                self._restore_point.update(got)
         return {cid: self._restore_point.get(cid) for cid in self.actors}
 
     def set_client_states(self, states) -> None:
         self._restore_point.update(states)
         self._recovering -= set(states)  # the states being set are the restore
-        got = self._call(states, lambda c: self.actors[c].set_state.remote(states[c]))
-        failed = {cid: f.reason for cid, f in got.items() if isinstance(f, ClientFailure)}
+        by_host: dict[int, dict[str, Any]] = {}
+        for cid, st in states.items():
+            by_host.setdefault(self.host_of[cid], {})[cid] = st
+        got = self._hosts_call(lambda h, a: a.set_states.remote(by_host.get(h, {})))
+        failed = {self.host_specs[h][0].client_id: f.reason for h, f in got.items() if isinstance(f, ClientFailure)}
         if failed:
             raise RuntimeError(f"could not restore client states: {failed}")
 
     def wait_idle(self, timeout_s: float = 60.0) -> None:
         """Wait until every actor has finished its queued work (e.g. cancelled tasks winding down)."""
-        refs = [a.planned_steps.remote() for a in self.actors.values()]
+        refs = [a.ready.remote() for a in self.hosts]
         ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
 
     def close(self) -> None:
         """Kill the client actors."""
-        for a in self.actors.values():
+        for a in self.hosts:
             ray.kill(a, no_restart=True)
+        self.hosts.clear()
         self.actors.clear()
 

@@ -10,6 +10,8 @@ import ray
 from fedrsu import tracking_schema as S
 from fedrsu.config import ExperimentConfig
 from fedrsu.experiment import Experiment
+from fedrsu.fl_client import FLClient
+from fedrsu.wire import ClientFailure
 
 from actors.placement import Placement
 from actors.ray_executor import RayExecutor
@@ -21,14 +23,26 @@ VERBOSE_ENV = "FEDRSU_VERBOSE"  # set (to 1) by ``python -m fedrsu.sweep --verbo
 
 
 def final_models(exp: Experiment) -> dict[str, Any]:
-    """What a finished run keeps: the global model, or (Local: no global model) each client's personal one;
-    an algorithm that personalises and keeps a global model too (Ditto, pFedMe) keeps both. A client that
-    keeps no full personal model (FedPer, FedRep, fine-tuning) is left out."""
+    """What a finished run keeps: the global model, or (Local: no global model) each client's personal one
+    (a client that never trained has none); an algorithm that personalises keeps both: the global model and,
+    for each client, the model its personalised metrics score, built by the client from the global model
+    (``FLClient.evaluated_params``: Ditto's and pFedMe's personal model, FedPer's and FedRep's own head on the
+    global body, +FT's fine-tuned model). A client whose call fails is left out (and named in the log). A
+    population of virtual RSUs (``data.population``) keeps the personal models of its evaluated subset only
+    (``plan.seen``), not one per RSU."""
     alg = exp.algorithm
-    personal = {}
-    if alg.upload == "none" or alg.personalizes:
-        got = exp.executor.personal_params(list(exp.plan.population))
-        personal = {S.client_model(c): p for c, p in got.items() if p is not None}
+    population = list(exp.plan.seen if exp.cfg.data.population is not None else exp.plan.population)
+    if alg.upload == "none":
+        got = exp.executor.personal_params(population)
+    elif alg.personalizes:
+        got = exp.executor.client_call(population, FLClient.evaluated_params.__name__,
+                                       {c: (exp.state.params,) for c in population})
+    else:
+        got = {}
+    failed = {c: v.reason for c, v in got.items() if isinstance(v, ClientFailure)}
+    if failed:
+        log.warning("final models: no model from %s", failed)
+    personal = {S.client_model(c): p for c, p in got.items() if p is not None and c not in failed}
     if alg.upload == "none":
         return personal
     return {S.GLOBAL_MODEL: exp.state.params, **personal}
@@ -37,16 +51,19 @@ def final_models(exp: Experiment) -> dict[str, Any]:
 @ray.remote
 class ServerActor:
     """The trial's server: its client actors take the CPU, GPU and memory of ``res``'s client
-    bundles; each client's device is logged once when they have started (``fedrsu.clients``)."""
+    bundles; ``clients``: those actors, started by the caller (``actors.launch.start_server``), else
+    started here. Each client's device is logged once when they have started (``fedrsu.clients``)."""
 
-    def __init__(self, cfg: ExperimentConfig, res: TrialResources, placement: Placement | None = None):
+    def __init__(self, cfg: ExperimentConfig, res: TrialResources, placement: Placement | None = None,
+                 clients: list[Any] | None = None):
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         # fedrsu's per-round and per-client lines (also in MLflow: rounds/round_NNNN.json) only when asked
         logging.getLogger("fedrsu").setLevel(logging.INFO if os.environ.get(VERBOSE_ENV, "") not in ("", "0")
                                              else logging.WARNING)
         self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement,
                                                                client_gpus=res.client_gpus,
-                                                               client_memory=res.client_memory))
+                                                               client_memory=res.client_memory, hosts=res.num_clients,
+                                                               started=clients))
 
     def info(self) -> dict[str, Any]:
         ex = self.exp.executor

@@ -29,6 +29,7 @@ import json
 import logging
 import math
 import os
+import re
 import sys
 import time
 from contextlib import contextmanager
@@ -47,7 +48,7 @@ from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_d
 from fedrsu.grid import GridSpec, fingerprint, load_grid
 from fedrsu.plan import plan_clients
 
-from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors
+from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors, num_clients
 from actors.progress import SweepProgress
 from actors.startup_checks import Storage, check_storage, check_tracking, claim_sweep_dir, is_uri, open_storage
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
@@ -119,13 +120,26 @@ class _Below(logging.Filter):
         return record.levelno >= self.level
 
 
+ANSI_CODE = re.compile(r"\x1b\[[0-9;]*m")
+
+
+class _Plain(logging.Filter):
+    """Strips colour codes from a record's message (Ray's own driver lines embed them)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if "\x1b[" in text:
+            record.msg, record.args = ANSI_CODE.sub("", text), None
+        return True
+
+
 @contextmanager
 def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int = 0) -> Iterator[None]:
     """The sweep's console: fedrsu's progress and tables; Ray's, Tune's and MLflow's chatter only
     with ``verbose``. Sets (and afterwards restores) the environment that Ray and Tune read:
     Tune's CSV/TensorBoard loggers off unless ``tune_loggers`` (the sweep keeps the JSON one:
     Tune reads its results back from ``result.json``), Tune's start banner off,
-    no colour codes on forwarded worker lines when stdout is not a terminal, and
+    no colour codes on forwarded worker lines and on Ray's own driver lines when stdout is not a terminal, and
     :data:`VERBOSE_ENV` for the actors a local Ray starts."""
     env = {"TUNE_DISABLE_AUTO_CALLBACK_LOGGERS": "0" if tune_loggers else "1"}
     if tune_verbose == 0:
@@ -144,11 +158,19 @@ def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int
             f = _Below(logging.WARNING if "authentication" not in name else logging.ERROR)
             logging.getLogger(name).addFilter(f)
             filters.append((name, f))
+    plain = []
+    if not sys.stdout.isatty():
+        for handler in logging.getLogger("ray").handlers:
+            f = _Plain()
+            handler.addFilter(f)
+            plain.append((handler, f))
     try:
         yield
     finally:
         for name, f in filters:
             logging.getLogger(name).removeFilter(f)
+        for handler, f in plain:
+            handler.removeFilter(f)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -187,10 +209,10 @@ def ram_bytes() -> int:
 
 def object_store_bytes(grid: GridSpec) -> int:
     """The object store a local Ray needs so that a round of the largest trial does not spill:
-    :data:`OBJECT_STORE_COPIES` x client actors x the model's bytes (PointPWC-Net ``paper``, 21
+    :data:`OBJECT_STORE_COPIES` x clients x the model's bytes (PointPWC-Net ``paper``, 21
     actors: ~1.9 GiB), at least :data:`DEFAULT_OBJECT_STORE`, at most :data:`OBJECT_STORE_RAM_SHARE`
     of this machine's RAM."""
-    need = max((OBJECT_STORE_COPIES * num_client_actors(t.config) * model_bytes(t.config) for t in grid.trials()),
+    need = max((OBJECT_STORE_COPIES * num_clients(t.config) * model_bytes(t.config) for t in grid.trials()),
                default=0)
     cap = int(OBJECT_STORE_RAM_SHARE * ram_bytes())
     return max(DEFAULT_OBJECT_STORE, min(int(math.ceil(need / MiB)) * MiB, cap))
@@ -199,7 +221,7 @@ def object_store_bytes(grid: GridSpec) -> int:
 def trial_plan(grid: GridSpec, cpus: list[float], gpus: list[float] | None = None,
                memory: list[float] | None = None) -> list[TrialResources]:
     """Each trial's resources on this cluster (raises before anything starts if impossible)."""
-    return [derive_resources(t.config, num_client_actors(t.config), cpus, gpus, memory) for t in grid.trials()]
+    return [derive_resources(t.config, num_client_actors(t.config, cpus, gpus), cpus, gpus, memory) for t in grid.trials()]
 
 
 def plan_resources(grid: GridSpec, cpus: list[float], gpus: list[float] | None = None,
@@ -304,6 +326,9 @@ def _new_tuner(grid: GridSpec, planned: list[PlannedTrial], sweep: dict[str, Any
             max_concurrent_trials=max_concurrent,
             trial_name_creator=lambda t: f"{prefix}-{t.config[INDEX_KEY]:03d}-{labels[t.config[INDEX_KEY]]}",
             trial_dirname_creator=lambda t: f"{t.config[INDEX_KEY]:03d}_{t.trial_id}",
+            # a finished trial's trainable process (torch, MLflow and fedrsu imported) runs the next trial
+            # that asks for the same bundles (the smoke grid: all of them); its actors are per trial
+            reuse_actors=True,
         ),
         run_config=_run_config(name, storage_path, callbacks, max_failures, verbose),
     )

@@ -398,7 +398,16 @@ def shard_files(data_cfg: Any) -> list[tuple[str, str, Path, dict[str, Any]]]:
 def shard_datasets(data_cfg: Any) -> list[tuple[Dataset, str]]:
     """The trial's shards as MLflow datasets (:func:`shard_files`; name ``<client>/<split>``, source the shard's path,
     digest :func:`file_digest`, or of the synthetic recipe for a shard this node does not hold), each with its
-    context (the split). Nothing is uploaded."""
+    context (the split). Nothing is uploaded. A population of virtual RSUs is one dataset, ``population``, named
+    by its recipe (generator, size, data seed, population config): its clients' shards are made where and when
+    they are first needed."""
+    if getattr(data_cfg, "population", None) is not None:
+        from fedrsu.data.training.population import population_recipe
+
+        recipe = population_recipe(data_cfg)
+        digest = hashlib.sha256(json.dumps(recipe, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return [(Dataset(S.dataset_name("population", "all"), digest, S.DATASET_SOURCE_TYPE,
+                         json.dumps({"recipe": recipe}, default=str), profile=json.dumps(recipe, default=str)), "train")]
     out = []
     for cid, split, path, recipe in shard_files(data_cfg):
         exists = path.exists()

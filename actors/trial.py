@@ -133,6 +133,19 @@ def failure_of(exc: BaseException) -> tuple[str, bool]:
     return f"{type(cause).__name__}: {_last_line(str(cause)) or type(cause).__name__}", False
 
 
+def open_trial_run(sweep: dict[str, Any], cfg: ExperimentConfig, trial_name: str, trial_id: str, restored) -> TrialRun:
+    """The trial's MLflow child run: the one of its checkpoint or of an earlier attempt, else a new one
+    (with the config as an artifact)."""
+    run_id = restored.meta.get("mlflow_run_id") if restored else None
+    run_id = run_id or existing_run_id(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_id)
+    run = TrialRun(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_name,
+                   tags={**trial_tags(cfg, sweep["grid"], trial_name), S.TAG_TRIAL_ID: trial_id}, params=cfg.to_dict(),
+                   run_id=run_id)
+    if run_id is None:
+        run.log_dict(cfg.to_dict(), S.CONFIG_ARTIFACT)
+    return run
+
+
 def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     sweep = tune_config[SWEEP_KEY]
     planned: PlannedTrial = tune_config[TRIAL_KEY]
@@ -143,19 +156,23 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     if (ckpt := tune.get_checkpoint()) is not None:
         with ckpt.as_directory() as d:
             restored = load_checkpoint(d)
-    run_id = restored.meta.get("mlflow_run_id") if restored else None
-    run_id = run_id or existing_run_id(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_id)
-    run = TrialRun(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_name,
-                   tags={**trial_tags(cfg, sweep["grid"], trial_name), S.TAG_TRIAL_ID: trial_id}, params=cfg.to_dict(),
-                   run_id=run_id)
-    if run_id is None:
-        run.log_dict(cfg.to_dict(), S.CONFIG_ARTIFACT)
+    handle, start_error = None, None
+    try:  # the server and its client actors start while the MLflow run is prepared
+        handle = start_server(cfg, res, name=server_actor_name(trial_id))
+    except Exception as exc:  # noqa: BLE001 - raised below, once the run can record it
+        start_error = exc
+    try:
+        run = open_trial_run(sweep, cfg, trial_name, trial_id, restored)
+    except BaseException:
+        if handle is not None:
+            handle.stop()  # a reused trainable process must not keep this trial's actors
+        raise
     failures = ClientFailures.from_history(restored.state.get("history", []) if restored else [],
                                            cfg.fl.max_client_failure_share, cfg.fl.rounds)
     status = "FAILED"
-    handle = None
     try:
-        handle = start_server(cfg, res, name=server_actor_name(trial_id))
+        if start_error is not None:
+            raise start_error
         server = handle.actor
         info = ray.get(server.info.remote())
         start = 0

@@ -142,7 +142,7 @@ def efficiency(pairs: int = 5) -> dict[str, float]:
     with reusable_local_server(cfg) as exp:
         windowed = paired_rounds(exp, ideal, pairs)
         idle = idle_cpu([i["pid"] for i in exp.executor.info.values()])
-        actors = list(exp.executor.actors.values())
+        actors = list(exp.executor.hosts)
         with reusing_local_server(efficiency_config(max_concurrent_fits=len(cfg.data.clients)), actors) as exp2:
             at_once = paired_rounds(exp2, ideal, pairs)
     ratio = lambda ps, key="ideal_round_s": statistics.median(r / i[key] for i, r in ps)  # noqa: E731
@@ -176,7 +176,7 @@ def startup_and_memory() -> dict[str, float]:
         startup = time.perf_counter() - t0
         pids = [i["pid"] for i in exp.executor.info.values()]
         idle = memory_table(pids)
-        actors = list(exp.executor.actors.values())
+        actors = list(exp.executor.hosts)
         t0 = time.perf_counter()
         with reusing_local_server(cfg, actors) as again:
             reuse = time.perf_counter() - t0

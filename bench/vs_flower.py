@@ -7,6 +7,8 @@ its own venv (``flwr[simulation]==1.42`` pins ``ray==2.55.1``), built here on fi
 ``build/flower-venv``. Runs alternate (Flower, fedrsu) so both see the same machine noise;
 each is a separate process, timed from launch to exit, with its process tree's memory sampled.
 The final global weights of both are scored with fedrsu's evaluation on the seen clients.
+fedrsu runs twice per repeat: one actor per client (the default, the paper's system model) and
+``runtime.clients_per_actor: auto`` (one actor per core, each hosting its share of the clients).
 
     python bench/vs_flower.py [--repeats 2]
 """
@@ -117,9 +119,10 @@ def main() -> None:
     ensure_synthetic_dataset(cfg.data, list(cfg.data.clients))  # data exists before either harness starts
     harnesses = {
         "flower": lambda out: [str(flower_python), "bench/flower/run_flower.py", str(out), str(WORK / "raytmp")],
-        "fedrsu": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out)],
+        "fedrsu": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), "1"],
+        "fedrsu_auto": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), "auto"],
     }
-    results: dict[str, list[dict]] = {"flower": [], "fedrsu": []}
+    results: dict[str, list[dict]] = {name: [] for name in harnesses}
     for rep in range(args.repeats):
         for name, cmd in harnesses.items():
             out = WORK / f"{name}_{rep}"
@@ -129,28 +132,35 @@ def main() -> None:
             print(f"  {name:<7} run {rep + 1}: {wall:6.1f} s launch to exit, rounds {[round(x, 2) for x in report['rounds_s']]}",
                   flush=True)
     finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
-    max_diff = max(float(np.max(np.abs(finals["flower"][k].astype(np.float64) - v))) for k, v in finals["fedrsu"].items())
+    max_diff = {n: max(float(np.max(np.abs(finals["flower"][k].astype(np.float64) - v))) for k, v in finals[n].items())
+                for n in ("fedrsu", "fedrsu_auto")}
     metrics = {n: evaluate(p) for n, p in finals.items()}
-    loss_diff = max(abs(a - b) for a, b in zip(results["flower"][-1]["train_loss"], results["fedrsu"][-1]["train_loss"]))
     s = {n: summary(r) for n, r in results.items()}
     print(f"\nFedAvg, {len(cfg.data.clients)} clients, {cfg.fl.rounds} rounds, FlowNet3D {cfg.model.preset}, "
           f"{cfg.data.num_points} points, {os.cpu_count()} cores; medians of {args.repeats} runs each")
-    print(f"  {'':<32} {'Flower 1.42':>12} {'fedrsu':>12} {'fedrsu/Flower':>14}")
+    print(f"  {'':<32} {'Flower 1.42':>12} {'fedrsu':>12} {'/Flower':>8} {'fedrsu auto':>12} {'/Flower':>8}")
     for key, label in (("wall_s", "launch to exit"), ("run_s", "run call (Ray start to stop)"), ("startup_s", "start-up"),
                        ("round1_s", "round 1"), ("steady_round_s", "rounds 2-5, mean"), ("teardown_s", "teardown"),
                        ("peak_tree_rss_mib", "peak RSS of process tree, MiB")):
-        a, b = s["flower"][key], s["fedrsu"][key]
-        print(f"  {label:<32} {a:12.2f} {b:12.2f} {b / a:14.3f}")
-    print(f"  final seen metrics  Flower {metrics['flower']}\n                      fedrsu {metrics['fedrsu']}")
-    print(f"  max |weight difference| {max_diff:.3g}, max |round train loss difference| {loss_diff:.3g}")
+        a, b, c = s["flower"][key], s["fedrsu"][key], s["fedrsu_auto"][key]
+        print(f"  {label:<32} {a:12.2f} {b:12.2f} {b / a:8.3f} {c:12.2f} {c / a:8.3f}")
+    for n in results:
+        print(f"  final seen metrics {n:<12} {metrics[n]}")
+    print(f"  max |weight difference| to Flower: fedrsu {max_diff['fedrsu']:.3g}, fedrsu auto {max_diff['fedrsu_auto']:.3g}")
+    ratio = lambda n, key: round(s[n][key] / s["flower"][key], 3)  # noqa: E731
     print(json.dumps({
-        "bench": "vs_flower", "wall_ratio": round(s["fedrsu"]["wall_s"] / s["flower"]["wall_s"], 3),
-        "run_ratio": round(s["fedrsu"]["run_s"] / s["flower"]["run_s"], 3),
-        "steady_round_ratio": round(s["fedrsu"]["steady_round_s"] / s["flower"]["steady_round_s"], 3),
+        "bench": "vs_flower", "wall_ratio": ratio("fedrsu", "wall_s"), "run_ratio": ratio("fedrsu", "run_s"),
+        "steady_round_ratio": ratio("fedrsu", "steady_round_s"), "peak_rss_ratio": ratio("fedrsu", "peak_tree_rss_mib"),
+        "auto_wall_ratio": ratio("fedrsu_auto", "wall_s"), "auto_run_ratio": ratio("fedrsu_auto", "run_s"),
+        "auto_steady_round_ratio": ratio("fedrsu_auto", "steady_round_s"),
+        "auto_peak_rss_ratio": ratio("fedrsu_auto", "peak_tree_rss_mib"),
         "flower_wall_s": round(s["flower"]["wall_s"], 1), "fedrsu_wall_s": round(s["fedrsu"]["wall_s"], 1),
+        "fedrsu_auto_wall_s": round(s["fedrsu_auto"]["wall_s"], 1),
         "flower_startup_s": round(s["flower"]["startup_s"], 1), "fedrsu_startup_s": round(s["fedrsu"]["startup_s"], 1),
-        "max_weight_diff": max_diff, "seen_epe3d_flower": metrics["flower"].get("seen/epe3d"),
-        "seen_epe3d_fedrsu": metrics["fedrsu"].get("seen/epe3d"), "repeats": args.repeats,
+        "fedrsu_auto_startup_s": round(s["fedrsu_auto"]["startup_s"], 1),
+        "max_weight_diff": max_diff["fedrsu"], "auto_max_weight_diff": max_diff["fedrsu_auto"],
+        "seen_epe3d_flower": metrics["flower"].get("seen/epe3d"), "seen_epe3d_fedrsu": metrics["fedrsu"].get("seen/epe3d"),
+        "seen_epe3d_fedrsu_auto": metrics["fedrsu_auto"].get("seen/epe3d"), "repeats": args.repeats,
     }))
 
 

@@ -18,11 +18,13 @@ from typing import Any, Literal, Mapping
 import yaml
 
 from fedrsu.configtools import ConfigError, check_fields, deep_merge, from_dict, range_table, ranged, set_dotted, to_dict
-from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_ids
+from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_ids, client_info
+from fedrsu.catalog import population as catalog_population
 from fedrsu.stragglers import StragglerConfig
+from fedrsu.privacy.config import PrivacyConfig
 
 __all__ = [
-    "ConfigError", "DataConfig", "ModelConfig", "LossConfig", "TrainConfig", "FLConfig",
+    "ConfigError", "DataConfig", "PopulationConfig", "ModelConfig", "LossConfig", "TrainConfig", "FLConfig",
     "RuntimeConfig", "EvalConfig", "ExperimentConfig", "load_config", "config_from_dict",
     "parse_override", "apply_overrides", "MIN_CLIENT_CPUS", "SEED_RANGE",
 ]
@@ -35,9 +37,47 @@ RADIUS_M = "(0, 1000]"  # a radius in metres
 WEIGHT = "[0, 1000]"  # a loss weight
 
 
+def _mix(key: str, mix: Mapping[str, float], need_gt: bool) -> None:
+    check_client_ids(list(mix), key, population_ids=False)
+    if not any(w > 0 for w in mix.values()):
+        raise ConfigError(key, "needs at least one profile with a positive weight")
+    if need_gt:
+        lacking = sorted(c for c, w in mix.items() if w > 0 and not client_info(c).has_gt)
+        if lacking:
+            raise ConfigError(key, f"profiles {lacking} have no ground truth, so their RSUs cannot be evaluated; "
+                                   "give them weight 0 or drop them")
+
+
+@dataclass(frozen=True)
+class PopulationConfig:
+    """``data.population``: N virtual RSUs with stable ids, drawn from the 21 sensor profiles
+    (:mod:`fedrsu.catalog.population`); synthetic data, generated per client on first use."""
+
+    count: int = ranged(f"[1, {catalog_population.MAX_COUNT}]", 100)  # training RSUs pop/00000 ...
+    unseen: int = ranged(f"[0, {catalog_population.MAX_UNSEEN}]", 3)  # held-out RSUs pop/u0000 ... (evaluation only)
+    # profile (catalogue client id) -> weight; default: the RSU-SF seen clients, one each
+    profiles: dict[str, float] = ranged(WEIGHT, default_factory=lambda: dict.fromkeys(SEEN_RSU_CLIENTS, 1.0))
+    # the held-out RSUs' mix (profiles with ground truth); default: the Campus RSUs, as in the paper
+    unseen_profiles: dict[str, float] = ranged(WEIGHT, default_factory=lambda: dict.fromkeys(UNSEEN_RSU_CLIENTS, 1.0))
+    train_pairs: int = ranged("[1, 10000]", 2)  # per RSU
+    test_pairs: int = ranged("[1, 10000]", 1)  # per RSU with ground truth
+    eval_clients: int | None = ranged(f"[1, {catalog_population.MAX_COUNT}]", 20)  # seen RSUs evaluated (fixed, seeded); None: all
+    seed: int = ranged(SEED_RANGE, 0)  # ids -> profiles and the evaluation subset (scenes follow data.seed)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "data.population")
+        _mix("data.population.profiles", self.profiles, need_gt=False)
+        if self.unseen:
+            _mix("data.population.unseen_profiles", self.unseen_profiles, need_gt=True)
+
+
 @dataclass(frozen=True)
 class DataConfig:
-    """Which clients exist and where their shards come from."""
+    """Which clients exist and where their shards come from.
+
+    ``population`` replaces the catalogue clients by virtual RSUs; it then owns the clients, so
+    ``clients``, ``unseen_clients`` and ``vehicle_clients`` must keep their defaults.
+    """
 
     source: Literal["synthetic", "shards"] = "synthetic"
     shard_dir: str | None = None  # root of converted shards (source=shards)
@@ -48,6 +88,7 @@ class DataConfig:
     num_points: int = ranged(COUNT, 512)  # points sampled per cloud for training and evaluation
     cache_dir: str | None = None  # synthetic shard cache; default ~/.cache/fedrsu
     seed: int = ranged(SEED_RANGE, 0)  # data seed (scenes), independent of the experiment seed
+    population: PopulationConfig | None = None  # virtual RSUs instead of the catalogue clients
 
     def __post_init__(self) -> None:
         check_fields(self, "data")
@@ -55,11 +96,22 @@ class DataConfig:
             raise ConfigError("data.shard_dir", "required when data.source is 'shards'")
         if not self.clients:
             raise ConfigError("data.clients", "at least one training client is required")
-        check_client_ids(self.clients, "data.clients")
-        check_client_ids(self.unseen_clients, "data.unseen_clients")
+        check_client_ids(self.clients, "data.clients", population_ids=False)
+        check_client_ids(self.unseen_clients, "data.unseen_clients", population_ids=False)
         overlap = set(self.clients) & set(self.unseen_clients)
         if overlap:
             raise ConfigError("data.unseen_clients", f"clients {sorted(overlap)} are also training clients")
+        if self.population is not None:
+            self._check_population()
+
+    def _check_population(self) -> None:
+        if self.source != "synthetic":
+            raise ConfigError("data.population", f"needs data.source 'synthetic' (it is '{self.source}'): a population's "
+                                                 "RSUs are generated on first use")
+        for key, default in (("clients", SEEN_RSU_CLIENTS), ("unseen_clients", UNSEEN_RSU_CLIENTS), ("vehicle_clients", 0)):
+            if getattr(self, key) != default:
+                raise ConfigError(f"data.{key}", "is set together with data.population, which defines the clients; "
+                                                 f"drop data.{key} or data.population")
 
 
 @dataclass(frozen=True)
@@ -138,6 +190,7 @@ class FLConfig:
     stragglers: StragglerConfig = field(default_factory=StragglerConfig)  # simulated clock + policy
     # a client failing more than this share of the rounds it was asked to train (or every one) fails the trial
     max_client_failure_share: float = ranged("[0, 1]", 0.5)
+    privacy: PrivacyConfig = field(default_factory=PrivacyConfig)  # client-level DP and secure aggregation
 
     def __post_init__(self) -> None:
         check_fields(self, "fl")
@@ -186,6 +239,13 @@ class RuntimeConfig:
     max_restarts: int = ranged("[0, 1000]", 3)  # restarts of a dead client actor (it is restored from the last checkpoint)
     checkpoint_every: int = ranged("[1, 100000]", 1)  # rounds between a trial's round checkpoints
     max_concurrent_fits: int | None = ranged("[1, 10000]", None)  # clients training at once (None: as many as their reserved CPUs)
+    # clients hosted by one client actor: 1 (one actor per RSU, the paper's system model), N, or
+    # "auto" (as many actors as the trial's CPU or GPU slots); hosted clients keep their shard,
+    # model and personal state in that actor across rounds (actors.hosting)
+    clients_per_actor: int | Literal["auto"] = ranged("[1, 1000000]", 1)
+    # built clients an actor keeps at most; more hosted clients are parked as their state (a
+    # population's memory stays what its recently sampled clients use) and rebuilt when sampled again
+    live_clients_per_actor: int = ranged("[1, 1000000]", 64)
     inject: FaultInjection = field(default_factory=FaultInjection)
 
     def __post_init__(self) -> None:

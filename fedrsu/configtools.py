@@ -192,7 +192,9 @@ def coerce(tp: Any, value: Any, key: str, rng: Range | None = None, build: bool 
                 errors.append(exc)
         if len(errors) == 1:
             raise errors[0]
-        raise ConfigError(key, f"value {value!r} matches none of {_type_name(tp)}")
+        wants = [_expectation(e, key) for e in errors]
+        wants[1:] = [w.removeprefix("must be ") for w in wants[1:]]
+        raise ConfigError(key, f"{' or '.join(wants)}, got {_brief(value)}")
     if origin is Literal:
         allowed = get_args(tp)
         if value not in allowed:
@@ -250,8 +252,10 @@ def range_table(cls: type, prefix: str = "") -> list[tuple[str, str, str]]:
     return rows
 
 
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+def _expectation(err: ConfigError, key: str) -> str:
+    """What one alternative of a union expects: ``must be an integer in [1, 10]`` of its error's message."""
+    text = str(err).removeprefix(f"config key '{key}': ").removeprefix(f"option '{key}': ")
+    return text.rsplit(", got ", 1)[0]
 
 
 def to_dict(obj: Any) -> Any:

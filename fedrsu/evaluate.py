@@ -8,6 +8,8 @@
   :func:`improved_ratio`.
 Local learning has no global model: seen metrics use each client's own model; unseen
 metrics average, over the clients' models, each model's union metrics on unseen clients.
+A population evaluates its fixed, seeded subset of seen clients (``plan.seen``, from
+``data.population.eval_clients``) and averages Local's unseen metrics over their models only.
 """
 from __future__ import annotations
 
@@ -49,7 +51,8 @@ def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: Client
         out.update(_zero_flow(S.SEEN, list(per_client.values())))
         if unseen:
             model_means = []
-            for _, p in sorted(executor.personal_params(list(plan.population)).items()):
+            owners = plan.population if plan.unseen_models is None else plan.unseen_models
+            for _, p in sorted(executor.personal_params(list(owners)).items()):
                 if p is not None:
                     res = _ok(executor.evaluate(unseen, p, personal=False))
                     model_means.append(union([r.sums for r in res.values()]).means())

@@ -20,7 +20,9 @@ import torch
 from fedrsu import params as P
 from fedrsu.algorithm import Algorithm, ClientContext, ClientPhase
 from fedrsu.config import TrainConfig
+from fedrsu.execution import CLIENT_CALLS
 from fedrsu.local import LocalTask, planned_steps, train_local
+from fedrsu.privacy.upload import ClientSession, client_stage
 from fedrsu.seeding import stable_seed
 from fedrsu.wire import ClientUpdate
 
@@ -47,6 +49,7 @@ class FLClient:
         self._personal_module: torch.nn.Module | None = None
         self.state: dict[str, Any] = {}
         self.last_global: P.Params | None = None
+        self._privacy: ClientSession | None = None  # this round's fl.privacy session (never checkpointed)
 
     # ------------------------------------------------------------------ training
     @property
@@ -122,6 +125,8 @@ class FLClient:
         if self.algorithm.upload == "global":
             source = ctx.upload if ctx.upload is not None else P.get_params(self.model)
             upload = {k: v for k, v in source.items() if k not in ctx.exclude_keys}
+            if self._privacy is not None:  # fl.privacy: the clipped / noised / masked update replaces the weights
+                upload = self._privacy.upload(round_idx, params or self.last_global or {}, upload, ctx.extras)
         mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
         return ClientUpdate(
             client_id=self.client_id, params=upload, num_samples=self.num_train, steps=ctx.steps,
@@ -160,3 +165,33 @@ class FLClient:
         self.state = copy.deepcopy(dict(st["state"]))
         self.last_global = st.get("last_global")
         self._personal_module = None
+
+    # ------------------------------------------------------------------ the evaluated model, as weights
+    def evaluated_params(self, params: P.Params | None) -> P.Params:
+        """All weights of the model this client's personalised metrics score (:meth:`eval_module` of ``params``):
+        FedPer / FedRep's received body with this client's head, +FT's fine-tuned model. A run logs it as the
+        client's model; called through an executor's ``client_call`` (registered in ``CLIENT_CALLS``)."""
+        return P.get_params(self.eval_module(params, personal=True))
+
+    # ------------------------------------------------------------------ fl.privacy
+    def privacy_step(self, stage: str, payload: Any) -> Any:
+        """One stage of this round's privacy protocol (:func:`fedrsu.privacy.upload.client_stage`: the DP
+        announcement, secure aggregation's keys, shares and unmasking); keys and seeds stay in this client.
+        Called through an executor's ``client_call`` (registered in ``CLIENT_CALLS``)."""
+        self._privacy, reply = client_stage(self._privacy, self.client_id, self.num_train, stage, payload)
+        return reply
+
+
+    # ------------------------------------------------------------------ a host parking this client
+    def round_session(self) -> Any:
+        """What this client holds for the round in progress and never checkpoints (the privacy protocol's keys
+        and seeds): a process that parks the client between calls keeps it and hands it back with
+        :meth:`resume_session` (``actors.client_actor``)."""
+        return self._privacy
+
+    def resume_session(self, session: Any) -> None:
+        self._privacy = session
+
+
+CLIENT_CALLS.add(FLClient.evaluated_params.__name__)
+CLIENT_CALLS.add(FLClient.privacy_step.__name__)

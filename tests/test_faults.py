@@ -52,6 +52,34 @@ def test_actor_death_mid_round_costs_that_update_only_and_the_actor_is_restored(
         assert [h["participation/arrived"] for h in exp.history] == [2, 1, 2]
 
 
+def test_killing_an_actor_that_hosts_several_clients_costs_that_round_only_their_updates(ray_local):
+    from actors.launch import local_server
+
+    clients = [FAST, SLOW, "dair_v2x/yizhuang06", "dair_v2x/yizhuang08"]
+    cfg = small(data={"clients": clients}, fl={"algorithm": "ditto", "rounds": 3},
+                # both clients of the first actor crash it in round 1 (whichever of them it runs first): the
+                # other one's fit then meets a dead or restarting actor
+                runtime={"clients_per_actor": 2, "inject": {"crash": {FAST: [1], "dair_v2x/yizhuang06": [1]}}})
+    with local_server(cfg) as exp:
+        ex = exp.executor
+        hosted = [[s.client_id for s in group] for group in ex.host_specs]
+        assert hosted == [[FAST, "dair_v2x/yizhuang06"], [SLOW, "dair_v2x/yizhuang08"]]  # round-robin
+        exp.step()
+        ckpt = exp.checkpoint()
+        exp.step()  # the first actor dies in a fit: both clients it hosts lose their update, the others' arrive
+        rec = exp.last_record
+        assert sorted(rec.arrived) == sorted(hosted[1])
+        assert set(rec.dropped) == set(hosted[0]) and all(r.startswith("actor died") for r in rec.dropped.values())
+        assert sorted(ex.restores) == sorted(hosted[0])  # both came back with their checkpointed state
+        states = ex.get_client_states()
+        for cid in hosted[0]:
+            for k, v in personal(ckpt["clients"], cid).items():
+                assert np.array_equal(personal(states, cid)[k], v), (cid, k)
+        exp.step()
+        assert sorted(exp.last_record.arrived) == sorted(clients) and exp.last_record.dropped == {}
+        assert [h["participation/arrived"] for h in exp.history] == [4, 2, 4]
+
+
 def test_a_round_where_every_client_dies_stops_the_run_and_keeps_the_checkpoint(ray_local):
     from actors.launch import local_server
 
@@ -98,3 +126,35 @@ def test_a_client_whose_data_cannot_load_stops_the_run_before_it_starts(ray_loca
         with local_server(cfg):
             pass
     assert FAST in str(err.value) and SLOW in str(err.value) and str(tmp_path) in str(err.value)
+
+
+def test_hosted_clients_miss_the_deadline_and_resume_from_a_checkpoint_in_fresh_actors(ray_local):
+    """Two clients on one actor that keeps one built at a time: the slow one misses the real round deadline
+    and is rolled back; a checkpoint taken then restores into new actors and the run continues exactly as
+    one that was never interrupted."""
+    from actors.launch import local_server
+
+    hosted = {"clients_per_actor": 2, "live_clients_per_actor": 1}
+    cfg = small(fl={"algorithm": "ditto", "rounds": 3},
+                runtime={**hosted, "round_timeout_s": 6.0, "inject": {"delay_s": {SLOW: 4.0}}})
+    with local_server(cfg) as exp:
+        assert len(exp.executor.hosts) == 1 and not exp.executor.preload
+        exp.step()
+        assert exp.last_record.arrived == [FAST] and exp.last_record.dropped[SLOW].startswith("late")
+        exp.executor.wait_idle()
+        ckpt = exp.checkpoint()
+        assert "personal" in ckpt["clients"][FAST]["state"] and "personal" not in ckpt["clients"][SLOW]["state"]
+    steady = small(fl={"algorithm": "ditto", "rounds": 3}, runtime=hosted)  # no delay: both arrive from round 1
+    with local_server(steady) as exp:
+        exp.restore(ckpt)
+        exp.run()
+        resumed = exp.state.params
+    with local_server(steady) as exp:
+        exp.restore(ckpt)
+        exp.step()
+        again = exp.checkpoint()
+    with local_server(steady) as exp:
+        exp.restore(again)
+        exp.run()
+        for k, v in resumed.items():
+            np.testing.assert_allclose(exp.state.params[k], v, rtol=1e-6, atol=1e-7, err_msg=k)

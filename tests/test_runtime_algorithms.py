@@ -1,9 +1,13 @@
 """Every registered algorithm runs through the Ray executor (client actors) and gives, for one
-seed, the metrics of the in-process executor; the simulated straggler clock drops the same
+seed, the weights and metrics of the in-process executor, with one client per actor and with
+actors hosting several clients (``runtime.clients_per_actor``; parked and rebuilt between calls
+when ``runtime.live_clients_per_actor`` is 1); the simulated straggler clock drops the same
 clients on both. One set of client actors serves every algorithm (actor reuse, a test tool in
 ``bench/tools/actor_reuse.py``: each run reconfigures them), so the test pays the actors' start-up once."""
+import functools
 import math
 
+import numpy as np
 import pytest
 
 from fedrsu.algorithms import algorithm_names, build_algorithm
@@ -17,10 +21,23 @@ pytestmark = pytest.mark.slow
 CLIENTS = ["dair_v2x/yizhuang02", "ips300/PC1"]
 
 
-def small(algorithm: str, **fl):
+def small(algorithm: str, runtime: dict | None = None, **fl):
     return tiny_config(data={"clients": CLIENTS, "unseen_clients": [], "num_points": 64},
                        train={"max_local_steps": 1, "batch_size": 2}, eval={"max_pairs": 1, "batch_size": 1},
-                       fl={"algorithm": algorithm, "rounds": 2, **fl})
+                       fl={"algorithm": algorithm, "rounds": 2, **fl}, runtime=runtime or {})
+
+
+@functools.lru_cache(maxsize=None)
+def in_process_run(name: str):
+    """The in-process reference run of ``small(name)``: its metric history and final global weights."""
+    exp = in_process_experiment(small(name))
+    return exp.run(), exp.state.params
+
+
+def assert_same_params(a, b) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-7, err_msg=k)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +53,7 @@ def actors(ray_local):
     placement = create_placement(res)
     executor = ReusableActorsExecutor(plan_clients(cfg, build_algorithm("central")), cfg, res.client_cpus,
                                       res.torch_threads, placement)
-    yield list(executor.actors.values())
+    yield list(executor.hosts)
     executor.close()
     remove_placement_group(placement.group)
 
@@ -59,13 +76,30 @@ def assert_same_metrics(local: list[dict], remote: list[dict]) -> None:
 def test_algorithm_on_ray_equals_in_process(actors, name):
     from bench.tools.actor_reuse import reusing_local_server
 
-    cfg = small(name)
-    local = in_process_experiment(cfg).run()
-    with reusing_local_server(cfg, actors) as exp:
+    local, params = in_process_run(name)
+    with reusing_local_server(small(name), actors) as exp:
         remote = exp.run()
-        assert len(exp.executor.info) == len(exp.plan.specs)  # one actor per client spec
+        assert len(exp.executor.hosts) == len(exp.executor.info) == len(exp.plan.specs)  # one actor per client spec
+        assert_same_params(params, exp.state.params)
     assert_same_metrics(local, remote)
     assert "seen/epe3d" in remote[-1] and math.isfinite(remote[-1]["seen/epe3d"])
+
+
+@pytest.mark.parametrize("name", algorithm_names())
+def test_algorithm_with_actors_hosting_several_clients_equals_in_process(actors, name):
+    """Two clients per actor, and each actor keeps one built at a time: every call of the other one
+    rebuilds it from its parked state. Same weights and metrics as one client per actor."""
+    from bench.tools.actor_reuse import reusing_local_server
+
+    local, params = in_process_run(name)
+    cfg = small(name, runtime={"clients_per_actor": 2, "live_clients_per_actor": 1})
+    with reusing_local_server(cfg, actors) as exp:
+        remote = exp.run()
+        ex = exp.executor
+        assert len(ex.hosts) == math.ceil(len(exp.plan.specs) / 2) and not ex.preload
+        assert {i["hosted"] for i in ex.info.values()} <= {1, 2} and len(ex.info) == len(exp.plan.specs)
+        assert_same_params(params, exp.state.params)
+    assert_same_metrics(local, remote)
 
 
 def test_simulated_stragglers_drop_the_same_clients_on_ray(actors):

@@ -110,7 +110,7 @@ def test_bundles_are_matched_and_packed_by_cpu_gpu_and_memory():
 
 
 def test_object_store_is_sized_from_the_largest_trials_uploads(tmp_path):
-    from actors.launch import num_client_actors
+    from actors.launch import num_clients
     from actors.resources import model_bytes
     from actors.sweep_driver import DEFAULT_OBJECT_STORE, object_store_bytes
     from fedrsu.grid import load_grid
@@ -120,7 +120,7 @@ def test_object_store_is_sized_from_the_largest_trials_uploads(tmp_path):
     grid = load_grid(write_grid(tmp_path / "g.yaml", {"model.backbone": ["flownet3d", "pointpwc"]},
                                 model={"preset": "paper"}))
     big = next(t.config for t in grid.trials() if t.config.model.backbone == "pointpwc")
-    need = 3 * num_client_actors(big) * model_bytes(big)
+    need = 3 * num_clients(big) * model_bytes(big)
     assert object_store_bytes(grid) >= max(need, DEFAULT_OBJECT_STORE) > 0
     tiny = load_grid(write_grid(tmp_path / "t.yaml", {"seed": [0]}))
     assert object_store_bytes(tiny) == DEFAULT_OBJECT_STORE  # the floor

@@ -15,14 +15,17 @@ import numpy as np
 ROUNDS = 5
 
 
-def workload_config():
+def workload_config(clients_per_actor: int | str = 1):
+    """The workload's config; ``clients_per_actor``: fedrsu's ``runtime.clients_per_actor`` (1: an actor
+    per client, ``auto``: an actor per core hosting its share of the clients)."""
     from fedrsu.config import config_from_dict
     from fedrsu.catalog import RSU_CLIENTS
 
     return config_from_dict({
         "data": {"clients": list(RSU_CLIENTS), "unseen_clients": [], "num_points": 512},
         "model": {"backbone": "flownet3d", "preset": "tiny"}, "train": {"batch_size": 2},
-        "fl": {"algorithm": "fedavg", "rounds": ROUNDS, "eval_every": 1000}, "runtime": {"torch_threads": 1},
+        "fl": {"algorithm": "fedavg", "rounds": ROUNDS, "eval_every": 1000},
+        "runtime": {"torch_threads": 1, "clients_per_actor": clients_per_actor},
     })
 
 

@@ -33,7 +33,7 @@ from fedrsu.config import ExperimentConfig
 from fedrsu.experiment import Experiment
 from fedrsu.plan import ClientPlan, ClientSpec
 
-from actors.client_actor import RSUClientProcess
+from actors.client_actor import ClientHostProcess
 from actors.launch import local_server, trial_resources
 from actors.placement import Placement
 from actors.ray_executor import RayExecutor
@@ -42,11 +42,12 @@ from actors.resources import TrialResources
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 
-class ReconfigurableClientProcess(RSUClientProcess):
-    def reconfigure(self, spec: ClientSpec, cfg: ExperimentConfig, torch_threads: int) -> None:
-        """Become a fresh client of another run in this same process (no new worker, no imports)."""
-        self._configure(spec, cfg, torch_threads)
-        self.restored = True
+class ReconfigurableClientProcess(ClientHostProcess):
+    def reconfigure(self, specs: tuple[ClientSpec, ...], cfg: ExperimentConfig, torch_threads: int,
+                    preload: bool = True) -> None:
+        """Become a fresh host of other clients of another run in this same process (no new worker, no imports)."""
+        self._configure(specs, cfg, torch_threads, preload)
+        self.restored = set(self.specs)
 
 
 ReconfigurableClientActor = ray.remote(ReconfigurableClientProcess)
@@ -60,34 +61,34 @@ class ReusableActorsExecutor(RayExecutor):
 
 class ReusingExecutor(RayExecutor):
     """A RayExecutor on running :data:`ReconfigurableClientActor` actors (the first
-    ``len(plan.specs)`` of ``actors``), reconfigured for this run; :meth:`close` leaves them running."""
+    ``len(self.host_specs)`` of ``actors``), reconfigured for this run; :meth:`close` leaves them running."""
 
     def __init__(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                 actors: list[ray.actor.ActorHandle], client_gpus: float = 0.0):
+                 actors: list[ray.actor.ActorHandle], client_gpus: float = 0.0, hosts: int | None = None):
         self._pool = list(actors)
-        super().__init__(plan, cfg, client_cpus, torch_threads, placement=None, client_gpus=client_gpus)
+        super().__init__(plan, cfg, client_cpus, torch_threads, placement=None, client_gpus=client_gpus, hosts=hosts)
 
     def _start_actors(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
-                      placement: Placement | None) -> dict[str, ray.actor.ActorHandle]:
-        if len(self._pool) < len(plan.specs):
-            raise ValueError(f"{len(self._pool)} actors to reuse for {len(plan.specs)} client specs")
-        self._configs = {s.client_id: (s, cfg, torch_threads) for s in plan.specs}
-        actors = {s.client_id: a for s, a in zip(plan.specs, self._pool)}
-        ray.get([a.reconfigure.remote(*self._configs[c]) for c, a in actors.items()])  # fresh clients of this run
-        return actors
+                      placement: Placement | None) -> list[ray.actor.ActorHandle]:
+        if len(self._pool) < len(self.host_specs):
+            raise ValueError(f"{len(self._pool)} actors to reuse for {len(self.host_specs)} client actors")
+        self._configs = [(group, cfg, torch_threads, self.preload) for group in self.host_specs]
+        hosts = self._pool[: len(self.host_specs)]
+        ray.get([a.reconfigure.remote(*conf) for a, conf in zip(hosts, self._configs)])  # fresh clients of this run
+        return hosts
 
-    def _restore(self, client_id: str, state: Any) -> ray.ObjectRef:
-        self.actors[client_id].reconfigure.remote(*self._configs[client_id])  # a restart undid it
-        return super()._restore(client_id, state)
+    def _on_host_restarted(self, host: int) -> None:
+        self.hosts[host].reconfigure.remote(*self._configs[host])  # a restart undid it; runs before the restores
 
     def close(self) -> None:
         """Forget the actors; they keep running for the next run (their owner kills them)."""
+        self.hosts.clear()
         self.actors.clear()
 
 
 def reusable_local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0):
     """``actors.launch.local_server`` whose client actors are reconfigurable: pass
-    ``list(exp.executor.actors.values())`` to :func:`reusing_local_server` before leaving it."""
+    ``list(exp.executor.hosts)`` to :func:`reusing_local_server` before leaving it."""
     return local_server(cfg, res, ready_timeout_s, executor_class=ReusableActorsExecutor)
 
 
@@ -100,7 +101,7 @@ def reusing_local_server(cfg: ExperimentConfig, actors: list[ray.actor.ActorHand
     exp = None
     try:
         exp = Experiment(cfg, lambda plan, c: ReusingExecutor(plan, c, res.client_cpus, res.torch_threads, actors,
-                                                              client_gpus=res.client_gpus))
+                                                              client_gpus=res.client_gpus, hosts=res.num_clients))
         yield exp
     finally:
         if exp is not None:

@@ -22,3 +22,20 @@ def descendants(root: int) -> list[int]:
             out.append(child)
             todo.append(child)
     return out
+
+
+def tree_memory_mib(root: int) -> dict[str, float]:
+    """Resident (RSS) and proportional (PSS: shared pages split between the processes sharing them)
+    memory of ``root`` and all its descendants, in MiB; PSS does not count shared memory twice."""
+    rss = pss = 0
+    for pid in [root, *descendants(root)]:
+        try:
+            with open(f"/proc/{pid}/smaps_rollup") as fh:
+                for line in fh:
+                    if line.startswith("Rss:"):
+                        rss += int(line.split()[1])
+                    elif line.startswith("Pss:"):
+                        pss += int(line.split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # exited while we looked
+    return {"rss": rss / 1024, "pss": pss / 1024}

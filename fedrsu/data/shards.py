@@ -33,7 +33,7 @@ class ShardError(ValueError):
     """A shard file is unreadable or violates the shard schema."""
 
     def __init__(self, path: str | Path, message: str, row: int | None = None, column: str | None = None):
-        self.path, self.row, self.column = str(path), row, column
+        self.path, self.row, self.column, self.detail = str(path), row, column, message
         where = f"shard '{path}'"
         if row is not None:
             where += f" row {row}"
@@ -200,11 +200,11 @@ def _list_array(kind: str, arrays: list[np.ndarray | None]) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array(offsets), values, type=_ARROW_TYPES[kind], mask=mask)
 
 
-def _write_atomically(path: Path, write: Callable[[str], None]) -> None:
+def write_atomically(path: Path, write: Callable[[str], None]) -> None:
     """Call ``write(tmp)`` on a temp file beside ``path``, flush it to disk, then rename it over
     ``path``: a reader sees the old file or the whole new one, never a part."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".parquet", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
@@ -232,8 +232,17 @@ def write_shard(
     Every pair is checked first (:func:`check_pair`); a bad one raises :class:`ShardError` naming
     ``path``, the pair's row and the field, and nothing is written (an existing file stays as it was).
     """
-    pairs = list(pairs)
     path = Path(path)
+    table = shard_table(path, pairs, client=client, split=split, meta=meta)
+    write_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=64))
+    return path
+
+
+def shard_table(path: Path, pairs: Iterable[ScenePair], *, client: str, split: str,
+                meta: dict[str, Any] | None = None) -> pa.Table:
+    """The shard of ``pairs`` as an Arrow table (any shard file format's content); every pair is
+    checked first (:func:`check_pair`), a bad one raises :class:`ShardError` naming ``path``."""
+    pairs = list(pairs)
     if split not in SPLITS:
         raise ValueError(f"unknown split '{split}'; expected one of {SPLITS}")
     for row, pair in enumerate(pairs):
@@ -246,9 +255,7 @@ def write_shard(
         values = [getattr(p, spec.name) for p in pairs]
         if spec.required or any(v is not None for v in values):
             columns[spec.name] = _list_array(spec.kind, values)
-    table = pa.table(columns).replace_schema_metadata(_metadata(client, split, meta))
-    _write_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=64))
-    return path
+    return pa.table(columns).replace_schema_metadata(_metadata(client, split, meta))
 
 
 def _metadata(client: str, split: str, meta: dict[str, Any] | None) -> dict[bytes, bytes]:
@@ -314,7 +321,10 @@ def _read_column(path: Path, spec: ColumnSpec, col: pa.ChunkedArray) -> _Column:
     want = _ARROW_TYPES[kind]
     if not col.type.equals(want):
         raise ShardError(path, f"has type {col.type}, expected {want}", column=name)
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if isinstance(col, pa.ChunkedArray):  # one chunk as it is: a memory-mapped shard's values stay in the mapping
+        arr = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+    else:
+        arr = col
     if arr.null_count and spec.required:
         raise ShardError(path, f"is null: every pair needs {name}; {_FIX}", row=_first_null(arr), column=name)
     nulls = _numpy(arr.is_null())
@@ -448,7 +458,7 @@ def merge_shards(parts: Iterable[str | Path], path: str | Path, *, client: str, 
                         for n, f in zip(names, fields)]
                 writer.write_table(pa.Table.from_arrays(cols, schema=schema), row_group_size=64)
 
-    _write_atomically(Path(path), write)
+    write_atomically(Path(path), write)
     return Path(path)
 
 

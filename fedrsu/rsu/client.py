@@ -1,9 +1,14 @@
 """The RSU client: its shard(s) as a scene-flow task, its test split, a backbone.
 
 A Ray actor (``actors.client_actor``) wraps exactly :class:`RSUClient`; the in-process
-executor (:mod:`fedrsu.in_process`) uses it directly.
+executor (:mod:`fedrsu.in_process`) uses it directly. A client of a population
+(``data.population``) is cheap to construct: its pairs are sequences that generate and map its
+shard on first access (:mod:`fedrsu.data.training.population`), so a host may construct every
+configured client up front and pay data only for those that train or evaluate.
 """
 from __future__ import annotations
+
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -14,6 +19,7 @@ from fedrsu.algorithms import build_algorithm
 from fedrsu.config import ExperimentConfig
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import collate, sample_pair
+from fedrsu.data.training.population import chain_pairs, population_pairs
 from fedrsu.data.training.sources import load_client_data
 from fedrsu.device import resolve_device
 from fedrsu.fl_client import FLClient
@@ -27,27 +33,37 @@ from fedrsu.wire import EvalResult
 
 
 class RSUClient(FLClient):
-    """An RSU: its shard(s) as a scene-flow task, its test split, a backbone."""
+    """An RSU: its shard(s) as a scene-flow task, its test split, a backbone.
 
-    def __init__(self, spec: ClientSpec, cfg: ExperimentConfig, algorithm: Algorithm | None = None):
+    ``model``: the module to train in, shared by the clients one process hosts (every call loads
+    the weights it trains from first, so no client's weights live in it between calls); a new
+    backbone when not given."""
+
+    def __init__(self, spec: ClientSpec, cfg: ExperimentConfig, algorithm: Algorithm | None = None,
+                 model: torch.nn.Module | None = None):
         if cfg.runtime.torch_threads:
             torch.set_num_threads(cfg.runtime.torch_threads)
         self.spec = spec
         self.cfg = cfg
-        train_pairs: list[ScenePair] = []
-        for source in spec.train_sources:
-            data = load_client_data(cfg.data, source)
-            for pair in data.train:
-                if source not in spec.multimodal_sources:
-                    pair.static_prob = pair.static_valid = None
-                train_pairs.append(pair)
+        if cfg.data.population is not None:  # virtual RSUs: nothing is read until a pair is needed
+            train_pairs: Sequence[ScenePair] = chain_pairs(
+                [population_pairs(cfg.data, s, "train", s in spec.multimodal_sources) for s in spec.train_sources])
+            self.test_pairs: Sequence[ScenePair] = population_pairs(cfg.data, spec.eval_source, "test") if spec.eval_source else []
+        else:
+            train_pairs = []
+            for source in spec.train_sources:
+                data = load_client_data(cfg.data, source)
+                for pair in data.train:
+                    if source not in spec.multimodal_sources:
+                        pair.static_prob = pair.static_valid = None
+                    train_pairs.append(pair)
+            self.test_pairs = load_client_data(cfg.data, spec.eval_source, need_train=False).test if spec.eval_source else []
         self.train_pairs = train_pairs
-        self.test_pairs: list[ScenePair] = load_client_data(cfg.data, spec.eval_source, need_train=False).test if spec.eval_source else []
         if cfg.eval.max_pairs is not None:
             self.test_pairs = self.test_pairs[: cfg.eval.max_pairs]
         self.device = resolve_device(cfg.runtime.device)
         task = SceneFlowTask(train_pairs, cfg.data.num_points, cfg.loss, self.device) if train_pairs else None
-        super().__init__(spec.client_id, build_model(cfg).to(self.device), task,
+        super().__init__(spec.client_id, model if model is not None else build_model(cfg).to(self.device), task,
                          algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams), cfg.train, cfg.seed)
 
     @torch.no_grad()

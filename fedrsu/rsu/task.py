@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -20,9 +20,10 @@ from fedrsu.losses import self_supervised_loss
 
 @dataclass
 class SceneFlowTask:
-    """A :class:`fedrsu.local.LocalTask` over a client's training pairs."""
+    """A :class:`fedrsu.local.LocalTask` over a client's training pairs (a list, or a sequence
+    that decodes each pair when indexed: a population client's memory-mapped shard)."""
 
-    pairs: list[ScenePair]
+    pairs: Sequence[ScenePair]
     n_points: int
     loss_cfg: LossConfig
     device: torch.device = torch.device("cpu")  # where batches go (the model's device)

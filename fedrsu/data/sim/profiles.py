@@ -152,6 +152,14 @@ def _build() -> dict[str, SensorProfile]:
 _PROFILES: dict[str, SensorProfile] | None = None
 
 
+def virtual_profile(client_id: str, rsu: str) -> SensorProfile:
+    """``client_id``'s profile as installed at another RSU ``rsu`` (a population's virtual RSU):
+    the same devices, the mounting jittered for ``rsu`` as each catalogue RSU's is for itself."""
+    info = client_info(client_id)
+    _, mount, _ = _lidar_and_mount(info.dataset, info.name)
+    return replace(sensor_profile(client_id), mount=_jitter(mount, rsu, info.vehicle))
+
+
 def sensor_profile(client_id: str) -> SensorProfile:
     """The Table 1 profile of ``client_id`` (mount position/yaw are placed later by the scene)."""
     global _PROFILES

@@ -30,7 +30,7 @@ from fedrsu.data.pairs import ScenePair
 from fedrsu.data.sim import lidar, visibility
 from fedrsu.data.sim.camera import PinholeCamera, camera_for, point_static_probability, render, shade
 from fedrsu.data.sim.geometry import Box, apply, inverse, points_in_boxes
-from fedrsu.data.sim.profiles import SensorProfile, sensor_profile
+from fedrsu.data.sim.profiles import SensorProfile, sensor_profile, virtual_profile
 from fedrsu.data.sim.scene import ActorMeshes, FrameScene, build_frame_scene
 from fedrsu.data.sim.traffic import DT, Region, Track, ego_footprint, ego_trajectory, simulate_traffic
 from fedrsu.data.sim.world import CAR, World, build_world, site_index, world_key
@@ -158,14 +158,15 @@ class _Frame:
 class _Sequence:
     """One traffic draw at one client, rendered frame by frame."""
 
-    def __init__(self, client_id: str, split: str, index: int, n_frames: int, seed: int, preset: SizePreset, threads: int):
+    def __init__(self, client_id: str, split: str, index: int, n_frames: int, seed: int, preset: SizePreset, threads: int,
+                 rsu: str | None = None):
         self.client_id, self.seed, self.preset, self.threads = client_id, seed, preset, threads
         self.key = (seed, client_id, split, index)
         self.moving = client_info(client_id).vehicle
         self.rays: np.ndarray | None = None  # mask of the sweep's rays this sequence keeps (lidar.ray_subset)
         self.dropped: np.ndarray | None = None  # rays without a return, the same in every frame
         self.labelled = split != "train"  # self-supervised training splits carry no labels
-        self.profile: SensorProfile = sensor_profile(client_id)
+        self.profile: SensorProfile = sensor_profile(client_id) if rsu is None else virtual_profile(client_id, rsu)
         if preset.azimuth_decimation > 1:
             lidar_spec = replace(self.profile.lidar, azimuth_step_deg=self.profile.lidar.azimuth_step_deg * preset.azimuth_decimation)
             self.profile = replace(self.profile, lidar=lidar_spec)
@@ -205,7 +206,7 @@ class _Sequence:
             rays = lidar.sweep_rays(spec, world_from_sensor)
             return _FixedView(rays, lidar.object_distances(self._static_scene(), rays, self.threads))
 
-        view = _fixed_view(("lidar", self.client_id, self.seed, spec), make)
+        view = _fixed_view(("lidar", self.client_id, self.seed, spec, self.profile.mount), make)
         candidates = visibility.lidar_candidates(spec, world_from_sensor, self.tracks, k)
         return view.rays, lidar.object_distances(scene, view.rays, self.threads, view.static, candidates)
 
@@ -218,7 +219,7 @@ class _Sequence:
             rays = camera.rays(pose).reshape(-1, 6)
             return _FixedView(rays, shade(self._static_scene(), rays, camera.height, self.threads))
 
-        view = _fixed_view(("camera", self.client_id, self.seed, camera.width), make)
+        view = _fixed_view(("camera", self.client_id, self.seed, camera.width, self.profile.mount), make)
         pixels = visibility.camera_candidates(camera, pose, self.tracks, k)
         return render(scene, camera, view.rays, rng, self.threads, base=view.static, pixels=pixels)
 
@@ -269,20 +270,22 @@ class _Sequence:
 
 
 def synthesize_pairs(client_id: str, split: str, n_pairs: int, *, seed: int = 0, size: str = "smoke",
-                     threads: int = 1) -> list[ScenePair]:
+                     threads: int = 1, rsu: str | None = None) -> list[ScenePair]:
     """Deterministic pairs ``{split}-000000 ...`` of one client and split.
 
     Training pairs carry no labels; evaluation pairs carry flow, tracked masks and classes;
     image clients' training pairs carry ``static_prob``/``static_valid`` (RSU-SF's camera data
     exists for training only, as ``train_cam``). ``threads`` is the
-    ray-casting thread count (1 inside parallel workers; results do not depend on it).
+    ray-casting thread count (1 inside parallel workers; results do not depend on it). ``rsu``
+    installs ``client_id``'s sensors at another (virtual) RSU: its own mounting jitter
+    (:func:`~fedrsu.data.sim.profiles.virtual_profile`).
     """
     preset = size_preset(size)
     client_info(client_id)
     out: list[ScenePair] = []
     for start in range(0, n_pairs, PAIRS_PER_SEQUENCE):
         count = min(PAIRS_PER_SEQUENCE, n_pairs - start)
-        seq = _Sequence(client_id, split, start // PAIRS_PER_SEQUENCE, count + 1, seed, preset, threads)
+        seq = _Sequence(client_id, split, start // PAIRS_PER_SEQUENCE, count + 1, seed, preset, threads, rsu)
         prev = seq.frame(0)
         for k in range(count):
             nxt = seq.frame(k + 1)

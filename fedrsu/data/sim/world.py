@@ -379,6 +379,8 @@ def build_world(key: str, seed: int) -> World:
         world = _junction_world(rng, "crossroads", ((2, 3), (1, 2, 3)), buildings=12, parked=3, n_sites=1)
     else:
         raise ValueError(f"no world for key '{key}'")
+    if len(_WORLDS) >= 16:  # bounded: a population's clients each have a world seed of their own
+        _WORLDS.clear()
     _WORLDS[(key, seed)] = world
     return world
 

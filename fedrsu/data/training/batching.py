@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -134,7 +134,7 @@ def collate(samples: list[dict[str, np.ndarray]]) -> Batch:
 
 
 def iterate_batches(
-    pairs: list[ScenePair], batch_size: int, n_points: int, rng: np.random.Generator, shuffle: bool = True
+    pairs: Sequence[ScenePair], batch_size: int, n_points: int, rng: np.random.Generator, shuffle: bool = True
 ) -> Iterator[Batch]:
     """One pass over ``pairs`` (an epoch), sampling ``n_points`` per cloud."""
     order = rng.permutation(len(pairs)) if shuffle else np.arange(len(pairs))

@@ -42,7 +42,7 @@ def synthetic_root(cfg: DataConfig) -> Path:
     return base / "synthetic" / GENERATOR_VERSION / cfg.synthetic_size / f"seed{cfg.seed}"
 
 
-def _check_size(cfg: DataConfig) -> None:
+def check_synthetic_size(cfg: DataConfig) -> None:
     if cfg.synthetic_size not in synthetic.SIZES:
         from fedrsu.configtools import ConfigError
 
@@ -54,7 +54,7 @@ def ensure_synthetic_shards(cfg: DataConfig, client_id: str) -> dict[str, Path]:
 
     This is how a client actor gets its data: born where the client runs, cached on that node.
     """
-    _check_size(cfg)
+    check_synthetic_size(cfg)
     paths = {}
     for job in jobs_for([client_id], cfg.synthetic_size, cfg.seed, synthetic_root(cfg)):
         if not job.path.exists():
@@ -65,7 +65,7 @@ def ensure_synthetic_shards(cfg: DataConfig, client_id: str) -> dict[str, Path]:
 
 def ensure_synthetic_dataset(cfg: DataConfig, client_ids: list[str] | tuple[str, ...], workers: int | None = None) -> list[Job]:
     """Generate every missing synthetic shard of ``client_ids`` in parallel (a driver-side warm-up)."""
-    _check_size(cfg)
+    check_synthetic_size(cfg)
     jobs = jobs_for(client_ids, cfg.synthetic_size, cfg.seed, synthetic_root(cfg))
     generate_many(jobs, workers)
     return jobs

@@ -6,8 +6,9 @@ where it lives). ``clients_per_actor: N`` packs the clients into ``ceil(clients 
 or whole GPUs when the clients get GPUs), at most one per client. A hosting actor keeps each hosted
 client's shard, model and personal state across rounds, exactly as a one-client actor does.
 
-Clients go to hosts round-robin in plan order (client ``i`` to host ``i % hosts``), so the training
-clients, and therefore a round's sampled clients, spread evenly over the hosts.
+When the hosts build their clients at start (:func:`preloads`), clients go to hosts round-robin in plan
+order (client ``i`` to host ``i % hosts``), so the training clients spread evenly over them; otherwise a client
+gets its host when it is first used (``actors.ray_executor.RayExecutor._assign``), every host holding every spec.
 """
 from __future__ import annotations
 

@@ -109,10 +109,10 @@ def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
         own = placement.group
     # the client actors start now, next to the server's process instead of after it
     plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams))
-    groups = host_groups(plan, res.num_clients)
-    clients = start_hosts(ClientHostActor, groups, cfg, res.client_cpus, res.torch_threads, placement,
-                          client_gpus=res.client_gpus, client_memory=res.client_memory,
-                          preload=preloads(cfg, len(plan.specs), len(groups)))
+    preload = preloads(cfg, len(plan.specs), res.num_clients)
+    clients = start_hosts(ClientHostActor, host_groups(plan, res.num_clients, preload), cfg, res.client_cpus,
+                          res.torch_threads, placement, client_gpus=res.client_gpus, client_memory=res.client_memory,
+                          preload=preload)
     opts = {"num_cpus": res.server_cpus, "scheduling_strategy": placement.strategy(placement.server_bundle)}
     if res.server_gpus > 0:
         opts["num_gpus"] = res.server_gpus

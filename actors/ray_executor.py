@@ -67,9 +67,14 @@ def start_hosts(actor_class: Any, host_specs: list[tuple[ClientSpec, ...]], cfg:
     return hosts
 
 
-def host_groups(plan: ClientPlan, hosts: int | None) -> list[tuple[ClientSpec, ...]]:
-    """The clients of each of ``hosts`` actors (None: one per client spec), :func:`~actors.hosting.assign_hosts`."""
-    return [group for group in assign_hosts(list(plan.specs), hosts or len(plan.specs)) if group]
+def host_groups(plan: ClientPlan, hosts: int | None, preload: bool = True) -> list[tuple[ClientSpec, ...]]:
+    """The client specs each of ``hosts`` actors gets (None: one actor per client spec): its clients,
+    :func:`~actors.hosting.assign_hosts`; or, when the actors build their clients on first use (not
+    ``preload``), every spec: a client then lives on the actor it is first sent to."""
+    n = hosts or len(plan.specs)
+    if not preload:
+        return [tuple(plan.specs)] * min(n, len(plan.specs))
+    return [group for group in assign_hosts(list(plan.specs), n) if group]
 
 
 class RayExecutor:
@@ -88,9 +93,18 @@ class RayExecutor:
         self.timeout_s = cfg.runtime.round_timeout_s
         self._started = started
         self.client_gpus, self.client_memory = client_gpus, client_memory
-        self.host_specs = host_groups(plan, hosts)
-        self.host_of = {s.client_id: h for h, group in enumerate(self.host_specs) for s in group}
-        self.preload = preloads(cfg, len(plan.specs), len(self.host_specs))
+        n_hosts = min(hosts or len(plan.specs), len(plan.specs))
+        self.preload = preloads(cfg, len(plan.specs), n_hosts)
+        self.host_specs = host_groups(plan, n_hosts, self.preload)
+        self._all_ids = [s.client_id for s in plan.specs]
+        # which actor holds each client: fixed round-robin when the actors build their clients at start;
+        # else given on first use (:meth:`_assign`), to the actor with the least of that call's work
+        self.host_of: dict[str, int] = ({s.client_id: h for h, group in enumerate(self.host_specs) for s in group}
+                                        if self.preload else {})
+        self.host_clients: list[set[str]] = [set() for _ in self.host_specs]
+        for cid, h in self.host_of.items():
+            self.host_clients[h].add(cid)
+        self._pinned: set[str] = set(self.host_of)  # clients whose state lives on their actor (see _assign)
         # clients training at once (actors.resources.fit_window): as many as the CPUs reserved for
         # the client actors (2 on a 2-core laptop, all when each has its own CPU), or with GPU shares
         # the GPU slots they hold (client_gpus 0.25 on 1 GPU: 4 at once); one per actor at a time
@@ -103,15 +117,18 @@ class RayExecutor:
         self._restore_point: dict[str, Any] = {}
         self._recovering: set[str] = set()  # clients whose actor died or restarted and that still need their state
         self._restarted_hosts: set[int] = set()  # hosts that came back and were not prepared yet
-        self.info: dict[str, dict[str, Any]] = {}
+        self.info: dict[str, dict[str, Any]] = {}  # per client with an actor: where it runs
+        self.host_info: dict[int, dict[str, Any]] = {}  # per actor
         self.hosts: list[ray.actor.ActorHandle] = self._start_actors(plan, cfg, client_cpus, torch_threads, placement)
         self.actors: dict[str, ray.actor.ActorHandle] = {cid: self.hosts[h] for cid, h in self.host_of.items()}
+        self._rep = {f"<actor {h}>": h for h in range(len(self.hosts))}  # keys of calls to an actor itself
         self.refresh_info()
         if self._start_errors:
             self.close()
             raise ClientStartError(f"client actors failed to start: {self._start_errors}")
         for h, group in enumerate(self.host_specs):  # once per run: which device each actor took
-            log.info(device_line(host_label(group), self.info[group[0].client_id]))
+            label = host_label(group) if self.preload else f"actor {h} (its clients as they are first used)"
+            log.info(device_line(label, self.host_info[h]))
 
     def _start_actors(self, plan: ClientPlan, cfg: ExperimentConfig, client_cpus: float, torch_threads: int,
                       placement: Placement | None) -> list[ray.actor.ActorHandle]:
@@ -132,35 +149,64 @@ class RayExecutor:
         return self.hosts[host].set_states.remote(states)
 
     def client_ids(self) -> list[str]:
-        return list(self.actors)
+        return list(self._all_ids)
+
+    def _host_index(self, key: str) -> int:
+        """The actor of client ``key``, or of an actor's own call (:meth:`_hosts_call`)."""
+        return self._rep[key] if key in self._rep else self.host_of[key]
+
+    def _assign(self, client_ids: list[str], pin: bool = False) -> None:
+        """Give the clients of one call their actors. A client that has state on its actor (``pinned``:
+        it trained, took a protocol step or got a checkpointed state) stays there; the others go where
+        this call's clients spread evenly over the actors (fewest first), and ``pin`` fixes them there.
+        An unpinned client is at its initial state, so any actor can build it (once a run's clients are
+        all pinned, e.g. every client is built at start, nothing moves)."""
+        free = [c for c in client_ids if c not in self._pinned and c not in self._rep]
+        if not free:
+            return
+        load = [0] * len(self.hosts)
+        for c in client_ids:
+            if c in self._pinned:
+                load[self.host_of[c]] += 1
+        for c in free:
+            h = min(range(len(load)), key=lambda i: (load[i], i))
+            load[h] += 1
+            old = self.host_of.get(c)
+            if old != h:
+                if old is not None:
+                    self.host_clients[old].discard(c)
+                self.host_of[c] = h
+                self.host_clients[h].add(c)
+                self.actors[c] = self.hosts[h]
+            if pin:
+                self._pinned.add(c)
 
     def _hosts_call(self, submit: Callable[[int, ray.actor.ActorHandle], ray.ObjectRef]) -> dict[int, Any]:
         """One call per host (``submit(index, actor)``); results by host index, failures as the
         :class:`ClientFailure` of its first client."""
         self._recover(list(self._recovering))
-        reps = {group[0].client_id: h for h, group in enumerate(self.host_specs)}
-        got = self._call(list(reps), lambda c: submit(reps[c], self.hosts[reps[c]]), recover=False)
-        return {reps[c]: v for c, v in got.items()}
+        got = self._call(list(self._rep), lambda c: submit(self._rep[c], self.hosts[self._rep[c]]), recover=False)
+        return {self._rep[c]: v for c, v in got.items()}
 
     def refresh_info(self) -> dict[str, dict[str, Any]]:
         """Ask every actor where it runs (node, pid, restarted, GPU ids, device); dead ones keep their last answer."""
         self._start_errors = {}
         for h, v in self._hosts_call(lambda h, a: a.ready.remote()).items():
-            for spec in self.host_specs[h]:
-                cid = spec.client_id
-                if isinstance(v, ClientFailure):
-                    self._start_errors[cid] = v.reason
-                    continue
-                self.info[cid] = {**{k: x for k, x in v.items() if k not in ("clients", "hosted")}, "client_id": cid,
-                                  "host": h, "hosted": len(v["hosted"]), **v["clients"].get(cid, {})}
+            if isinstance(v, ClientFailure):
+                self._start_errors.update({c: v.reason for c in self.host_clients[h]} or {f"actor {h}": v.reason})
+                continue
+            self.host_info[h] = {k: x for k, x in v.items() if k not in ("clients", "hosted")}
+            for cid in self.host_clients[h]:
+                self.info[cid] = {**self.host_info[h], "client_id": cid, "host": h, "hosted": len(self.host_clients[h]),
+                                  **v["clients"].get(cid, {})}
         return self.info
 
     # ------------------------------------------------------------------ faults
     def _host_lost(self, cid: str) -> None:
         """``cid``'s actor died or came back restarted: every client it hosts needs its state again."""
-        h = self.host_of[cid]
+        h = self._host_index(cid)
         self._restarted_hosts.add(h)
-        self._recovering.update(s.client_id for s in self.host_specs[h])
+        self._recovering.update(self.host_clients[h])
 
     def _recover(self, client_ids: Iterable[str], wait_s: float = RESTART_WAIT_S) -> None:
         """Wait for the restarted actors among those of ``client_ids`` and restore those clients'
@@ -210,15 +256,18 @@ class RayExecutor:
         return ClientFailure(cid, f"{type(cause).__name__}: {_first_line(cause)}")
 
     def _call(self, client_ids: Iterable[str], submit: Callable[[str], ray.ObjectRef],
-              timeout_s: float | None = None, window: int | None = None, recover: bool = True) -> dict[str, Any]:
+              timeout_s: float | None = None, window: int | None = None, recover: bool = True,
+              pin: bool = False) -> dict[str, Any]:
         """Recover restarted actors, submit one call per client, gather the results by client;
-        failures as :class:`ClientFailure`. With a ``window`` (fits), at most that many calls are in
+        failures as :class:`ClientFailure`; ``pin``: the call changes the clients' state (:meth:`_assign`).
+        With a ``window`` (fits), at most that many calls are in
         flight and at most one per actor, the next one as soon as one finishes; without, all go at
         once (an actor runs its queue in order). Work not done after ``timeout_s`` is cancelled and
         reported late."""
         queue = list(client_ids)
         if not queue:
             return {}
+        self._assign(queue, pin)
         if recover:
             self._recover(queue)
         end = None if timeout_s is None else time.monotonic() + timeout_s
@@ -229,13 +278,13 @@ class RayExecutor:
         while queue or inflight:
             while queue and len(inflight) < limit:
                 taken = set(busy.values())
-                cid = next((c for c in queue if self.host_of[c] not in taken), None) if window else queue[0]
+                cid = next((c for c in queue if self._host_index(c) not in taken), None) if window else queue[0]
                 if cid is None:
                     break
                 queue.remove(cid)
                 refs[cid] = submit(cid)
                 inflight.append(refs[cid])
-                busy[refs[cid]] = self.host_of[cid]
+                busy[refs[cid]] = self._host_index(cid)
             remaining = None if end is None else max(0.0, end - time.monotonic())
             ready, inflight = ray.wait(inflight, num_returns=1 if queue else len(inflight), timeout=remaining)
             for ref in ready:
@@ -284,7 +333,7 @@ class RayExecutor:
         # as many actors as training slots or fewer: each actor gets its whole queue at once and runs it
         # back to back; more actors than slots: at most a window's worth at once, one per actor
         window = self.window if len(self.hosts) > self.window else None
-        got = self._call(self._longest_first(client_ids), submit, self.timeout_s, window)
+        got = self._call(self._longest_first(client_ids), submit, self.timeout_s, window, pin=True)
         for cid, r in got.items():
             if isinstance(r, ClientUpdate):
                 self._fit_s[cid] = r.train_time_s
@@ -313,25 +362,28 @@ class RayExecutor:
     def client_call(self, client_ids, method, args=None, timeout_s=None):
         check_client_call(method)
         args = args or {}
-        got = self._call(client_ids, lambda c: self.actors[c].client_call.remote(c, method, tuple(args.get(c, ()))), timeout_s)
+        got = self._call(client_ids, lambda c: self.actors[c].client_call.remote(c, method, tuple(args.get(c, ()))), timeout_s,
+                         pin=True)
         return {cid: got[cid] for cid in client_ids if cid in got}
 
     def get_client_states(self):
         """Every client's state; this becomes the restore point of restarted actors. A client
         whose actor cannot answer keeps its previous restore point (it lost what came after)."""
-        for got in self._hosts_call(lambda h, a: a.get_states.remote()).values():
-            if not isinstance(got, ClientFailure):
-                self._restore_point.update(got)
-        return {cid: self._restore_point.get(cid) for cid in self.actors}
+        for h, got in self._hosts_call(lambda h, a: a.get_states.remote()).items():
+            if not isinstance(got, ClientFailure):  # an actor that built a client before it moved keeps a stale copy
+                self._restore_point.update({c: st for c, st in got.items() if self.host_of.get(c) == h})
+        return {cid: self._restore_point.get(cid) for cid in self._all_ids}
 
     def set_client_states(self, states) -> None:
         self._restore_point.update(states)
         self._recovering -= set(states)  # the states being set are the restore
         by_host: dict[int, dict[str, Any]] = {}
+        self._assign([c for c, st in states.items() if st is not None], pin=True)  # one never used keeps no actor
+        states = {c: st for c, st in states.items() if c in self.host_of}
         for cid, st in states.items():
             by_host.setdefault(self.host_of[cid], {})[cid] = st
         got = self._hosts_call(lambda h, a: a.set_states.remote(by_host.get(h, {})))
-        failed = {self.host_specs[h][0].client_id: f.reason for h, f in got.items() if isinstance(f, ClientFailure)}
+        failed = {f"actor {h}": f.reason for h, f in got.items() if isinstance(f, ClientFailure)}
         if failed:
             raise RuntimeError(f"could not restore client states: {failed}")
 

@@ -32,7 +32,7 @@ def test_a_200_client_population_on_hosting_actors_equals_in_process(ray_local, 
     with local_server(cfg) as exp:
         ex = exp.executor
         assert 1 <= len(ex.hosts) <= 2 and not ex.preload  # 201 clients on 2 cores, built when first used
-        assert sum(len(g) for g in ex.host_specs) == len(exp.plan.specs) == 201
+        assert len(exp.plan.specs) == 201 and not ex.host_of  # a client gets its actor when it is first used
         got = exp.run()
         built = {c for c, info in ex.refresh_info().items() if "num_train" in info}
         models = final_models(exp)  # a personalising run keeps its evaluated subset's models, not 200
@@ -43,5 +43,11 @@ def test_a_200_client_population_on_hosting_actors_equals_in_process(ray_local, 
     assert [m["participants"] for m in got] == [m["participants"] for m in expected]
     for key in ("train/loss", "seen/epe3d", "unseen/epe3d"):
         assert got[-1][key] == pytest.approx(expected[-1][key], rel=1e-5), key
-    # at most live_clients_per_actor stay built per actor; every built one was asked to train or evaluate
+    # at most live_clients_per_actor stay built per actor; every built one was asked to train or evaluate, and
+    # each round's new clients went to the actor with the fewest of that round's clients
     assert len(built) <= 8 * len(ex.host_specs) and built <= asked | set(exp.plan.seen) | set(exp.plan.unseen)
+    assert set(ex.host_of) == asked | set(exp.plan.seen) | set(exp.plan.unseen)
+    if len(ex.hosts) == 2:
+        for m in got:
+            per_actor = [sum(1 for c in m["participants"]["asked"] if ex.host_of[c] == h) for h in (0, 1)]
+            assert abs(per_actor[0] - per_actor[1]) <= max(2, len(m["participants"]["asked"]) // 10), per_actor

@@ -97,7 +97,8 @@ def test_algorithm_with_actors_hosting_several_clients_equals_in_process(actors,
         remote = exp.run()
         ex = exp.executor
         assert len(ex.hosts) == math.ceil(len(exp.plan.specs) / 2) and not ex.preload
-        assert {i["hosted"] for i in ex.info.values()} <= {1, 2} and len(ex.info) == len(exp.plan.specs)
+        info = ex.refresh_info()  # clients get their actor when first used: all of them have been by now
+        assert {i["hosted"] for i in info.values()} <= {1, 2} and len(info) == len(exp.plan.specs)
         assert_same_params(params, exp.state.params)
     assert_same_metrics(local, remote)
 

@@ -529,7 +529,7 @@ def describe_dry_run(grid: GridSpec, cpus: list[float], gpus: list[float] | None
                      f"in {len(r['bundles']) - 1} bundles, clients train {r['fit_window']} at a time; "
                      f"{r['concurrent']} at once")
     store = object_store_bytes(grid)
-    lines.append(f"object store of a local Ray: {store / MiB:.0f} MiB ({OBJECT_STORE_COPIES} copies x client actors x "
+    lines.append(f"object store of a local Ray: {store / MiB:.0f} MiB ({OBJECT_STORE_COPIES} copies x clients x "
                  f"model bytes of the largest trial; at least {DEFAULT_OBJECT_STORE / MiB:.0f} MiB, at most "
                  f"{OBJECT_STORE_RAM_SHARE:.0%} of RAM); memory is checked against nodes only with --address or a run")
     return "\n".join(lines)

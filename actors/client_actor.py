@@ -169,10 +169,11 @@ class ClientHostProcess:
     def ready(self) -> dict[str, Any]:
         """Where this actor runs: node, process, threads, and its GPU: the ids and share Ray
         assigned, ``CUDA_VISIBLE_DEVICES``, and the device its clients train on (``auto`` falling
-        back to the CPU shows here); ``clients``: each built client's training and test pairs."""
+        back to the CPU shows here); ``clients``: each built client's training and test pairs; ``specs``: how
+        many client specs it holds (all of a population's, which it builds on first use)."""
         ctx = ray.get_runtime_context()
         return {"clients": {cid: {"num_train": c.num_train, "num_test": len(c.test_pairs)} for cid, c in self.clients.items()},
-                "hosted": list(self.specs), "node_id": ctx.get_node_id(), "pid": os.getpid(),
+                "specs": len(self.specs), "node_id": ctx.get_node_id(), "pid": os.getpid(),
                 "restarted": bool(self.restarts), "torch_threads": torch.get_num_threads(),
                 "gpu_ids": list(ray.get_gpu_ids()), "gpu_share": float(ctx.get_assigned_resources().get("GPU", 0.0)),
                 "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),

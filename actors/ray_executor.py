@@ -195,7 +195,7 @@ class RayExecutor:
             if isinstance(v, ClientFailure):
                 self._start_errors.update({c: v.reason for c in self.host_clients[h]} or {f"actor {h}": v.reason})
                 continue
-            self.host_info[h] = {k: x for k, x in v.items() if k not in ("clients", "hosted")}
+            self.host_info[h] = {k: x for k, x in v.items() if k != "clients"}
             for cid in self.host_clients[h]:
                 self.info[cid] = {**self.host_info[h], "client_id": cid, "host": h, "hosted": len(self.host_clients[h]),
                                   **v["clients"].get(cid, {})}

@@ -30,7 +30,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from multiprocessing import Pool
 from pathlib import Path
@@ -39,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from tools.proctree import tree_memory_mib  # noqa: E402
+from tools.proctree import wait_sampling_memory  # noqa: E402
 
 CORES = os.cpu_count() or 1
 SAMPLED = 100
@@ -147,18 +146,7 @@ def measure(count: int, rounds: int) -> dict:
     env.pop("RAY_ADDRESS", None)
     proc = subprocess.Popen([sys.executable, __file__, "--child", str(count), "--rounds", str(rounds), "--out", out],
                             env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    peak = {"rss": 0.0, "pss": 0.0}
-
-    def sample() -> None:
-        while proc.poll() is None:
-            m = tree_memory_mib(proc.pid)
-            peak.update({k: max(peak[k], m[k]) for k in peak})
-            time.sleep(0.5)
-
-    sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
-    _, err = proc.communicate()
-    sampler.join()
+    err, peak = wait_sampling_memory(proc)
     if proc.returncode != 0:
         raise RuntimeError(f"population of {count} failed (exit {proc.returncode}):\n{err[-3000:]}")
     report = json.loads(Path(out).read_text())

@@ -20,7 +20,6 @@ import os
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -31,7 +30,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench" / "flower"))
 sys.path.insert(0, str(REPO / "bench"))
 
-from tools.proctree import descendants  # noqa: E402
+from tools.proctree import wait_sampling_memory  # noqa: E402
 
 VENV = REPO / "build" / "flower-venv"
 WORK = REPO / "build" / "vs_flower"
@@ -50,37 +49,16 @@ def ensure_flower_venv() -> Path:
     return python
 
 
-def tree_rss_mib(root: int) -> float:
-    """Resident memory of ``root`` and all its descendants (MiB)."""
-    total = 0
-    for pid in [root, *descendants(root)]:
-        try:
-            with open(f"/proc/{pid}/statm") as fh:
-                total += int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-        except (OSError, ValueError, IndexError):
-            continue  # exited while we looked
-    return total / 1024**2
-
-
 def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float]:
     """(wall seconds from launch to exit, peak resident memory of the process tree in MiB)."""
     t0 = time.perf_counter()
     with open(log, "w") as fh:
         proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO)
-        peak = [0.0]
-
-        def sample() -> None:
-            while proc.poll() is None:
-                peak[0] = max(peak[0], tree_rss_mib(proc.pid))
-                time.sleep(0.5)
-
-        sampler = threading.Thread(target=sample, daemon=True)
-        sampler.start()
-        rc = proc.wait()
-        sampler.join()
+        _, peak = wait_sampling_memory(proc)
+        rc = proc.returncode
     if rc != 0:
         raise RuntimeError(f"{cmd[1]} failed (exit {rc}); see {log}")
-    return time.perf_counter() - t0, peak[0]
+    return time.perf_counter() - t0, peak["rss"]
 
 
 def evaluate(params: dict[str, np.ndarray]) -> dict[str, float]:

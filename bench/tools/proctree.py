@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import threading
+import time
 
 
 def descendants(root: int) -> list[int]:
@@ -39,3 +42,21 @@ def tree_memory_mib(root: int) -> dict[str, float]:
         except (OSError, ValueError, IndexError):
             continue  # exited while we looked
     return {"rss": rss / 1024, "pss": pss / 1024}
+
+
+def wait_sampling_memory(proc: subprocess.Popen, interval_s: float = 0.5) -> tuple[str | None, dict[str, float]]:
+    """Wait for ``proc`` (``proc.communicate()``: its captured stderr, if piped) while sampling
+    :func:`tree_memory_mib` of its process tree every ``interval_s``; (stderr, peak RSS and PSS in MiB)."""
+    peak = {"rss": 0.0, "pss": 0.0}
+
+    def sample() -> None:
+        while proc.poll() is None:
+            m = tree_memory_mib(proc.pid)
+            peak.update({k: max(peak[k], m[k]) for k in peak})
+            time.sleep(interval_s)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    _, err = proc.communicate()
+    sampler.join()
+    return err, peak

@@ -1,6 +1,6 @@
 """Round checkpoints on disk: the directory a Tune trial reports with ``tune.Checkpoint``.
 
-``state.pkl`` holds :meth:`fedrsu.experiment.Experiment.checkpoint` (global weights, server
+``state.pkl`` holds :meth:`fedrsu.fl.experiment.Experiment.checkpoint` (global weights, server
 optimizer and hook state, every client's personal state, RNG states, metric history, config);
 ``meta.json`` holds what the trial needs before it restores (next round, its MLflow run id).
 The state is a pickle: load only checkpoints from your own Tune storage, as Tune itself does.
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fedrsu.experiment import CheckpointError
+from fedrsu.fl.experiment import CheckpointError
 
 STATE_FILE = "state.pkl"
 META_FILE = "meta.json"

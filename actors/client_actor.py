@@ -5,7 +5,7 @@ client it is for.
 A host of a large run (a population, more than :data:`~actors.hosting.PRELOAD_MAX_CLIENTS` clients)
 builds a client when it is first used and keeps at most ``runtime.live_clients_per_actor`` of them live: the least recently used one is parked as its state (``RSUClient.get_state``: the
 algorithm state and the weights it last received) and rebuilt from it when used again, which gives the
-same results as keeping it (every call seeds its own random streams, :func:`fedrsu.fl_client.phase_rng`, and
+same results as keeping it (every call seeds its own random streams, :func:`fedrsu.fl.client.phase_rng`, and
 loads the weights it trains from first). For the same reason the hosted clients share one backbone
 module: what persists of a client is its state, never the module's weights (``tests/test_runtime_algorithms.py``
 checks every algorithm against one client per process).
@@ -31,16 +31,16 @@ from typing import Any, Callable
 import ray
 import torch
 
-from fedrsu.algorithms import build_algorithm
-from fedrsu.model import build_model
+from fedrsu.fl.algorithms import build_algorithm
+from fedrsu.sceneflow.model import build_model
 from fedrsu.rsu.client import RSUClient
 from fedrsu.config import ExperimentConfig
-from fedrsu.device import describe, resolve_device
-from fedrsu.execution import check_client_call
-from fedrsu.rng_state import rng_state, set_rng_state
-from fedrsu.tuning.o3d import load_open3d
-from fedrsu.tuning.memory import release_memory_soon, reuse_freed_memory
-from fedrsu.plan import ClientSpec
+from fedrsu.common.device import describe, resolve_device
+from fedrsu.fl.execution import check_client_call
+from fedrsu.common.rng_state import rng_state, set_rng_state
+from fedrsu.common.tuning.o3d import load_open3d
+from fedrsu.common.tuning.memory import release_memory_soon, reuse_freed_memory
+from fedrsu.fl.plan import ClientSpec
 
 
 CANCEL_POLL_S = 0.05
@@ -207,7 +207,7 @@ class ClientHostProcess:
         return self._ready_client(client_id).personal_params()
 
     def client_call(self, client_id: str, method: str, args: tuple):
-        """An extension's client step (``fedrsu.execution.CLIENT_CALLS``), e.g. secure aggregation."""
+        """An extension's client step (``fedrsu.fl.execution.CLIENT_CALLS``), e.g. secure aggregation."""
         check_client_call(method)
         return getattr(self._ready_client(client_id), method)(*args)
 

@@ -14,10 +14,11 @@ from typing import Iterator
 import ray
 from ray.util.placement_group import PlacementGroup, placement_group, remove_placement_group
 
-from fedrsu.algorithms import build_algorithm
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ExperimentConfig
-from fedrsu.experiment import Experiment
-from fedrsu.plan import plan_clients
+from fedrsu.fl.experiment import Experiment
+from fedrsu.sceneflow.model import initial_model
+from fedrsu.fl.plan import plan_clients
 
 from actors.client_actor import ClientHostActor
 from actors.hosting import host_count, preloads
@@ -136,7 +137,8 @@ def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
     try:
         exp = Experiment(cfg, lambda plan, c: executor_class(plan, c, res.client_cpus, res.torch_threads, placement,
                                                              client_gpus=res.client_gpus, client_memory=res.client_memory,
-                                                             hosts=res.num_clients))
+                                                             hosts=res.num_clients),
+                         initial_model)
         yield exp
     finally:
         if exp is not None:

@@ -19,7 +19,7 @@ from typing import Any, Mapping, Sequence
 
 from ray import cloudpickle, tune
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 
 SHOWN_METRICS = (S.TRAIN_LOSS, S.SEEN_EPE3D, S.UNSEEN_EPE3D, S.pfl_mean("epe3d"))
 DONE, RUNNING, PENDING, FAILED = "TERMINATED", "RUNNING", "PENDING", "ERROR"

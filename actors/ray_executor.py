@@ -23,11 +23,11 @@ from typing import Any, Callable, Iterable, Mapping
 import ray
 from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError, RayError, RayTaskError, TaskCancelledError
 
-from fedrsu.execution import check_client_call
-from fedrsu.wire import Distribution
+from fedrsu.fl.execution import check_client_call
+from fedrsu.fl.wire import Distribution
 from fedrsu.config import ExperimentConfig
-from fedrsu.wire import ClientFailure, ClientUpdate, EvalResult
-from fedrsu.plan import ClientPlan, ClientSpec
+from fedrsu.fl.wire import ClientFailure, ClientUpdate, EvalResult
+from fedrsu.fl.plan import ClientPlan, ClientSpec
 
 from actors.client_actor import ClientHostActor, NotRestored, device_line, host_label
 from actors.hosting import assign_hosts, preloads

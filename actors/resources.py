@@ -204,7 +204,7 @@ def trial_copies(bundles: list[dict[str, float]], nodes: list[Node]) -> int:
 def _model_bytes(backbone: str, preset: str, options: str) -> int:
     import torch
 
-    from fedrsu.backbones import build_backbone
+    from fedrsu.sceneflow.backbones import build_backbone
 
     with torch.device("meta"):  # shapes only: no weights are allocated or initialised
         model = build_backbone(backbone, preset, **json.loads(options))

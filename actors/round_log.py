@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from fedrsu.round import RoundRecord
+from fedrsu.fl.round import RoundRecord
 
 
 def record_dict(record: RoundRecord, restored: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:

@@ -7,11 +7,12 @@ from typing import Any
 
 import ray
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 from fedrsu.config import ExperimentConfig
-from fedrsu.experiment import Experiment
-from fedrsu.fl_client import FLClient
-from fedrsu.wire import ClientFailure
+from fedrsu.fl.experiment import Experiment
+from fedrsu.sceneflow.model import initial_model
+from fedrsu.fl.client import FLClient
+from fedrsu.fl.wire import ClientFailure
 
 from actors.placement import Placement
 from actors.ray_executor import RayExecutor
@@ -63,7 +64,8 @@ class ServerActor:
         self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement,
                                                                client_gpus=res.client_gpus,
                                                                client_memory=res.client_memory, hosts=res.num_clients,
-                                                               started=clients))
+                                                               started=clients),
+                              initial_model)
 
     def info(self) -> dict[str, Any]:
         ex = self.exp.executor

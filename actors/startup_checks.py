@@ -7,7 +7,7 @@ was created (which then stays RUNNING and hides the finished sweeps in the repor
 - ``--storage``: a local directory that can be created and written (a probe file), or a URI
   that pyarrow's filesystems take (``s3://``, ``gs://``, ``file://``...) under which a probe
   object can be written and deleted (:class:`Storage` is how the sweep reads and writes there);
-- the tracking URI (:mod:`fedrsu.tracking_store`, shared with the report): an ``http(s)`` server
+- the tracking URI (:mod:`fedrsu.common.tracking_store`, shared with the report): an ``http(s)`` server
   answers MLflow's health endpoint within a short timeout; an existing SQLite file is a readable
   MLflow store, a new one can be created; a ``file:`` store is a directory or can be created;
 - the sweep's own state directory is new: :func:`claim_sweep_dir` creates it exclusively, so
@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 
 from fedrsu.config import ConfigError
-from fedrsu.tracking_store import TIMEOUT_S as TRACKING_TIMEOUT_S, check_tracking_store
+from fedrsu.common.tracking_store import TIMEOUT_S as TRACKING_TIMEOUT_S, check_tracking_store
 
 REMOTE_STORAGE_SCHEMES = ("s3", "gs", "gcs", "abfs", "abfss", "hdfs", "viewfs")
 
@@ -156,7 +156,7 @@ def check_storage(storage: "str | Path | Storage") -> Path | str:
 
 def check_tracking(uri: str, timeout_s: float = TRACKING_TIMEOUT_S) -> None:
     """Fail fast when the sweep cannot write to its tracking store; a new store may be created
-    (:func:`fedrsu.tracking_store.check_tracking_store`, the same check the report makes before it reads)."""
+    (:func:`fedrsu.common.tracking_store.check_tracking_store`, the same check the report makes before it reads)."""
     check_tracking_store(uri, create=True, timeout_s=timeout_s)
 
 

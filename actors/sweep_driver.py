@@ -41,12 +41,12 @@ import ray
 from ray import tune
 from ray.tune.logger import JsonLoggerCallback
 
-from fedrsu import tracking_schema as S
-from fedrsu.algorithms import build_algorithm
+from fedrsu.common import tracking_schema as S
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ConfigError
 from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_data
-from fedrsu.grid import GridSpec, fingerprint, load_grid
-from fedrsu.plan import plan_clients
+from fedrsu.runs.grid import GridSpec, fingerprint, load_grid
+from fedrsu.fl.plan import plan_clients
 
 from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors, num_clients
 from actors.progress import SweepProgress

@@ -8,7 +8,7 @@ A trial's child run survives interruption: a restored trial passes the run id it
 its checkpoint (or found by its trial-id tag, ``actors.trial``), so ``--resume`` never
 creates a second run per trial. Metric steps re-logged after a restore are resolved by
 :func:`metric_history` (latest value per step wins). Metric keys, tags and artifact paths are
-those of :mod:`fedrsu.tracking_schema`; reading runs back is ``dashboards.store``'s job.
+those of :mod:`fedrsu.common.tracking_schema`; reading runs back is ``dashboards.store``'s job.
 
 What MLflow itself understands is written too: every run carries the code that wrote it
 (``mlflow.source.name``, and ``mlflow.source.git.commit`` / ``.branch`` / ``.dirty`` when the code is a
@@ -36,9 +36,9 @@ import numpy as np
 from mlflow.entities import Dataset, DatasetInput, InputTag, Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
-from fedrsu import tracking_schema as S
-from fedrsu.configtools import flatten
-from fedrsu.tracking_schema import client_metrics, client_table_csv, model_artifact
+from fedrsu.common import tracking_schema as S
+from fedrsu.common.configtools import flatten
+from fedrsu.common.tracking_schema import client_metrics, client_table_csv, model_artifact
 
 MAX_PARAM_LEN = 6000
 DIGEST_CHUNK = 1 << 20  # a shard's digest reads its size, first and last MiB (cheap on any shard size)
@@ -94,7 +94,7 @@ def prepare_experiment(tracking_uri: str, name: str, artifact_root: str | Path |
 
 
 def parent_tags(tags: Mapping[str, str]) -> dict[str, str]:
-    """A parent run's tags: the scale preset under :data:`~fedrsu.tracking_schema.TAG_SCALE_PRESET` (a caller's
+    """A parent run's tags: the scale preset under :data:`~fedrsu.common.tracking_schema.TAG_SCALE_PRESET` (a caller's
     ``preset`` is the scale preset here; on trial runs ``preset`` is the model preset), the kind and the source."""
     out = dict(tags)
     if S.TAG_PRESET in out:
@@ -230,7 +230,7 @@ class TrialRun:
         return bool(run.inputs and run.inputs.dataset_inputs)
 
     def log_datasets(self, datasets: list[tuple[Dataset, str]]) -> None:
-        """Dataset inputs, each with its context (``train``/``test``) as :data:`~fedrsu.tracking_schema.TAG_DATASET_CONTEXT`."""
+        """Dataset inputs, each with its context (``train``/``test``) as :data:`~fedrsu.common.tracking_schema.TAG_DATASET_CONTEXT`."""
         if datasets:
             self.client.log_inputs(self.run_id, [DatasetInput(d, [InputTag(S.TAG_DATASET_CONTEXT, ctx)]) for d, ctx in datasets])
 
@@ -240,7 +240,7 @@ class TrialRun:
             self.client.log_text(self.run_id, text, path)
 
     def record_error(self, reason: str, deterministic: bool) -> None:
-        """Why the trial failed (:data:`~fedrsu.tracking_schema.TAG_ERROR`) and whether a retry would repeat it."""
+        """Why the trial failed (:data:`~fedrsu.common.tracking_schema.TAG_ERROR`) and whether a retry would repeat it."""
         self.set_tags({S.TAG_ERROR: reason[: S.MAX_TAG_LEN], S.TAG_ERROR_DETERMINISTIC: str(deterministic).lower()})
 
     def finish(self, status: str = "FINISHED") -> None:
@@ -309,9 +309,9 @@ def _signature(pc_example: Mapping[str, np.ndarray], flow: np.ndarray):
 
 
 def build_module(model_config: Any, params: Mapping[str, np.ndarray]):
-    """The trial's backbone (``fedrsu.backbones``) with ``params`` loaded, in eval mode, on the CPU."""
-    from fedrsu.backbones import build_backbone
-    from fedrsu.params import set_params
+    """The trial's backbone (``fedrsu.sceneflow.backbones``) with ``params`` loaded, in eval mode, on the CPU."""
+    from fedrsu.sceneflow.backbones import build_backbone
+    from fedrsu.common.params import set_params
 
     module = build_backbone(model_config.backbone, model_config.preset, **dict(model_config.options or {}))
     set_params(module, params)
@@ -322,8 +322,8 @@ def log_pytorch_models(tracking_uri: str, experiment_id: str, run_id: str, model
                        models: Mapping[str, Mapping[str, np.ndarray]], input_example: Mapping[str, np.ndarray] | None = None,
                        step: int = 0) -> dict[str, str]:
     """Each of ``models`` (``global`` / ``client/<id>`` -> weights) as an MLflow PyTorch model of the run, named
-    :func:`~fedrsu.tracking_schema.mlflow_model_name` (``runs:/<run>/model`` is the global model): the backbone
-    module itself, so ``mlflow.pytorch.load_model`` returns a backbone that ``fedrsu.backbones`` defines, called as
+    :func:`~fedrsu.common.tracking_schema.mlflow_model_name` (``runs:/<run>/model`` is the global model): the backbone
+    module itself, so ``mlflow.pytorch.load_model`` returns a backbone that ``fedrsu.sceneflow.backbones`` defines, called as
     ``model(pc1, pc2)[-1]`` -> flow. Signature: named tensors ``pc1``, ``pc2`` (B, N, 3) -> ``flow`` (B, N, 3);
     input example: ``input_example`` (or :func:`example_pair`). Returns ``{name: model id}``."""
     import mlflow.pytorch
@@ -427,9 +427,9 @@ def shard_datasets(data_cfg: Any) -> list[tuple[Dataset, str]]:
 def log_sweep_results(tracking_uri: str, parent_run_id: str, table: str, summary: Mapping[str, Any],
                       report_dir: str | Path | None = None) -> dict[str, float]:
     """The parent run's record of a finished (or stopped) sweep: the comparison table
-    (:data:`~fedrsu.tracking_schema.COMPARISON_TABLE`), the summary as JSON and as ``sweep/*`` metrics (trials,
+    (:data:`~fedrsu.common.tracking_schema.COMPARISON_TABLE`), the summary as JSON and as ``sweep/*`` metrics (trials,
     finished, failed, wall time, best final seen epe3d of the finished trials) and the report directory under
-    :data:`~fedrsu.tracking_schema.REPORT_DIR`. Returns the metrics."""
+    :data:`~fedrsu.common.tracking_schema.REPORT_DIR`. Returns the metrics."""
     client = MlflowClient(tracking_uri)
     parent = client.get_run(parent_run_id)
     children = client.search_runs([parent.info.experiment_id], S.tag_filter(S.TAG_PARENT_RUN, parent_run_id), max_results=5000)

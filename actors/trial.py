@@ -33,10 +33,10 @@ import ray
 from ray import tune
 from ray.exceptions import RayActorError, RayTaskError
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 from fedrsu.config import ConfigError, ExperimentConfig
-from fedrsu.experiment import CheckpointError
-from fedrsu.round import FAULT_PREFIXES, ClientFailures, ClientFailuresError
+from fedrsu.fl.experiment import CheckpointError
+from fedrsu.fl.round import FAULT_PREFIXES, ClientFailures, ClientFailuresError
 
 from actors.checkpoint_store import load_checkpoint, save_checkpoint
 from actors.launch import start_server
@@ -95,7 +95,7 @@ class DeterministicTrialError(RuntimeError):
 
 
 class NoRetryOnDeterministicErrors(tune.Callback):
-    """Driver-side: a trial that reports :data:`~fedrsu.tracking_schema.FAULT_NO_RETRY` gets
+    """Driver-side: a trial that reports :data:`~fedrsu.common.tracking_schema.FAULT_NO_RETRY` gets
     ``max_failures = 0``, so the :class:`DeterministicTrialError` it raises next is not retried
     (Tune handles a trial's results in order, the error after its last result)."""
 

@@ -14,10 +14,10 @@ import statistics
 
 import torch
 
-from fedrsu.algorithms import algorithm_names
+from fedrsu.fl.algorithms import algorithm_names
 from fedrsu.config import config_from_dict
-from fedrsu.in_process import in_process_experiment
-from fedrsu.round import run_round
+from fedrsu.runs.in_process import in_process_experiment
+from fedrsu.fl.round import run_round
 
 CLIENTS = ["dair_v2x/yizhuang02", "ips300/PC1"]
 

@@ -8,7 +8,7 @@
    forward + backward counted by ``torch.utils.flop_counter``, twice: as the published network
    computes them (every 1x1 convolution on every neighbour; the *model* share, the usual
    model-FLOP utilisation) and as fedrsu executes them (first layers evaluated per point and
-   gathered, :mod:`fedrsu.backbones.layers`; the *executed* share). The step time is the same
+   gathered, :mod:`fedrsu.sceneflow.backbones.layers`; the *executed* share). The step time is the same
    for both: only the numerator differs. Each configuration runs in its own child process, so
    memory figures do not leak into each other.
 2. Accuracy: each backbone trained centrally for ``--train-steps`` steps on synthetic RSU-SF
@@ -44,16 +44,17 @@ from typing import get_args, get_type_hints
 import numpy as np
 import torch
 
-from fedrsu.backbones import backbone_names, backbone_spec, build_backbone
-from fedrsu.backbones.layers import use_fused_kernels
-from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
+from fedrsu.sceneflow.backbones import backbone_names, backbone_spec, build_backbone
+from fedrsu.sceneflow.backbones.layers import use_fused_kernels
+from fedrsu.sceneflow.baselines import NearestNeighbourFlow, ZeroFlow
 from fedrsu.config import LossConfig
-from fedrsu.configtools import ConfigError
+from fedrsu.common.configtools import ConfigError
 from fedrsu.data.sim.synthetic import synthesize_pairs
 from fedrsu.data.training.batching import collate, iterate_batches, sample_pair
-from fedrsu.losses import self_supervised_loss, supervised_epe_loss
-from fedrsu.tuning.memory import reuse_freed_memory
-from fedrsu.metrics import MetricSums, pair_metrics
+from fedrsu.sceneflow.losses import self_supervised_loss, supervised_epe_loss
+from fedrsu.common.tuning.memory import reuse_freed_memory
+from fedrsu.fl.metric_sums import MetricSums
+from fedrsu.sceneflow.metrics import pair_metrics
 
 TRAIN_CLIENTS = ("dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "dair_v2x/yizhuang08", "ips300/PC1")
 
@@ -366,7 +367,7 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--child", nargs=5, metavar=("NAME", "PRESET", "N", "BATCH", "REPS"))
     args = ap.parse_args()
-    reuse_freed_memory()  # the heap policy of fedrsu's client actors (fedrsu.tuning.memory)
+    reuse_freed_memory()  # the heap policy of fedrsu's client actors (fedrsu.common.tuning.memory)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.child:

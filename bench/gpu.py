@@ -42,17 +42,18 @@ import gpu_data  # noqa: E402  (bench/ is sys.path[0] when run as a script)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from fedrsu import ops  # noqa: E402
-from fedrsu import tracking_schema as S  # noqa: E402
-from fedrsu.algorithms import algorithm_names  # noqa: E402
-from fedrsu.backbones import backbone_names, build_backbone  # noqa: E402
+from fedrsu.sceneflow import ops
+from fedrsu.common import tracking_schema as S
+from fedrsu.fl.algorithms import algorithm_names  # noqa: E402
+from fedrsu.sceneflow.backbones import backbone_names, build_backbone  # noqa: E402
 from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, client_info  # noqa: E402
 from fedrsu.config import LossConfig, config_from_dict  # noqa: E402
 from fedrsu.data.shards import read_shard, shard_path  # noqa: E402
 from fedrsu.data.training.batching import collate, iterate_batches, sample_pair  # noqa: E402
-from fedrsu.in_process import in_process_experiment  # noqa: E402
-from fedrsu.losses import chamfer_loss, self_supervised_loss  # noqa: E402
-from fedrsu.metrics import MetricSums, pair_metrics  # noqa: E402
+from fedrsu.runs.in_process import in_process_experiment  # noqa: E402
+from fedrsu.sceneflow.losses import chamfer_loss, self_supervised_loss  # noqa: E402
+from fedrsu.fl.metric_sums import MetricSums  # noqa: E402
+from fedrsu.sceneflow.metrics import pair_metrics  # noqa: E402
 
 SECTIONS = ("ops", "backbones", "fl", "central")
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}

@@ -6,7 +6,7 @@ generated here (``python bench/gpu.py --make-data``) and carried to it: ``DIR/<s
 git-ignored, so name the folder in the device tool's ``carry`` (about 27 MiB for the defaults).
 
 Reading needs pyarrow only: the generator loads open3d only when it builds a scene, so the RSU
-client imports without it, and :mod:`fedrsu.ops` searches CPU tensors densely there.
+client imports without it, and :mod:`fedrsu.sceneflow.ops` searches CPU tensors densely there.
 """
 from __future__ import annotations
 

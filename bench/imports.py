@@ -13,7 +13,7 @@ import json
 import subprocess
 import sys
 
-MODULES = ("fedrsu.config", "fedrsu.grid", "fedrsu.algorithms", "fedrsu.round", "fedrsu.experiment",
+MODULES = ("fedrsu.config", "fedrsu.runs.grid", "fedrsu.fl.algorithms", "fedrsu.fl.round", "fedrsu.fl.experiment",
            "fedrsu.rsu.client", "fedrsu.data.training.sources", "actors.client_actor")
 HEAVY = ("torch", "open3d", "cv2", "pyarrow", "ray", "mlflow")
 PROBE = """

@@ -20,8 +20,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from fedrsu import ops
-from fedrsu.losses import chamfer_loss
+from fedrsu.sceneflow import ops
+from fedrsu.sceneflow.losses import chamfer_loss
 
 
 def lidar_like(n: int, rng: np.random.Generator) -> np.ndarray:

@@ -40,7 +40,7 @@ CLIP, BUFFER_CLIP = 0.25, 1.0
 
 def smoke_config(**overrides):
     """The smoke sweep's FedAvg trial (full participation), with dotted-key overrides."""
-    from fedrsu.grid import load_grid
+    from fedrsu.runs.grid import load_grid
 
     trial = next(t for t in load_grid(REPO / "sweeps" / "smoke.yaml").trials()
                  if t.axes == {"fl.algorithm": "fedavg", "fl.participation": 1.0})
@@ -48,16 +48,16 @@ def smoke_config(**overrides):
 
 
 def round_bytes(m) -> float:
-    from fedrsu import tracking_schema as S
+    from fedrsu.common import tracking_schema as S
 
     return sum(float(m.get(k, 0.0)) for k in (S.COMM_BYTES_UP, S.COMM_BYTES_DOWN, S.COMM_PRIVACY_BYTES_UP,
                                               S.COMM_PRIVACY_BYTES_DOWN))
 
 
 def secagg_vs_plain(rounds: int) -> dict[str, float]:
-    from fedrsu import tracking_schema as S
+    from fedrsu.common import tracking_schema as S
     from fedrsu.catalog import RSU_CLIENTS
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     over = {"data.clients": list(RSU_CLIENTS), "data.unseen_clients": [], "fl.rounds": rounds, "fl.eval_every": 1000}
     runs = {"plain": in_process_experiment(smoke_config(**over)),
@@ -82,7 +82,7 @@ def secagg_vs_plain(rounds: int) -> dict[str, float]:
 def tiny_model_size() -> int:
     import numpy as np
 
-    from fedrsu.model import initial_params
+    from fedrsu.sceneflow.model import initial_params
 
     return int(sum(v.size for v in initial_params(smoke_config()).values() if np.issubdtype(v.dtype, np.floating)))
 
@@ -97,7 +97,7 @@ class Dropping:
         return getattr(self.inner, name)
 
     def fit(self, round_idx, client_ids, distribution, max_steps):
-        from fedrsu.wire import ClientFailure
+        from fedrsu.fl.wire import ClientFailure
 
         out = self.inner.fit(round_idx, client_ids, distribution, max_steps)
         return {c: ClientFailure(c, "actor died: bench") if c in self.drop else u for c, u in out.items()}
@@ -106,13 +106,13 @@ class Dropping:
 def protocol_growth(ns: tuple[int, ...], dim: int, rounds: int = 3) -> list[dict[str, float]]:
     import numpy as np
 
-    from fedrsu import tracking_schema as S
-    from fedrsu.algorithms import build_algorithm
+    from fedrsu.common import tracking_schema as S
+    from fedrsu.fl.algorithms import build_algorithm
     from fedrsu.config import TrainConfig
-    from fedrsu.privacy.config import PrivacyConfig, SecAggConfig
-    from fedrsu.privacy.server import PrivateAggregation
-    from fedrsu.quadratic import QuadraticFederation, QuadraticTask
-    from fedrsu.round import run_round
+    from fedrsu.config.privacy import PrivacyConfig, SecAggConfig
+    from fedrsu.fl.privacy.server import PrivateAggregation
+    from fedrsu.fl.quadratic import QuadraticFederation, QuadraticTask
+    from fedrsu.fl.round import run_round
 
     out = []
     for n in ns:
@@ -139,8 +139,8 @@ def protocol_growth(ns: tuple[int, ...], dim: int, rounds: int = 3) -> list[dict
 
 
 def epsilon_sweep(epsilons: tuple[float, ...]) -> list[dict[str, float]]:
-    from fedrsu import tracking_schema as S
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.common import tracking_schema as S
+    from fedrsu.runs.in_process import in_process_experiment
 
     settings = [("no DP", {}), ("clip only (z = 0)", {"noise_multiplier": 0.0})]
     settings += [(f"eps {e:g}", {"target_epsilon": float(e)}) for e in epsilons]

@@ -90,16 +90,16 @@ class IdealRound:
     def __init__(self, cfg):
         import torch
 
-        from fedrsu.algorithms import build_algorithm
-        from fedrsu.model import build_model, initial_params
+        from fedrsu.fl.algorithms import build_algorithm
+        from fedrsu.sceneflow.model import build_model, initial_params
         from fedrsu.rsu.client import RSUClient
-        from fedrsu.tuning.memory import reuse_freed_memory
-        from fedrsu.params import trainable_keys
-        from fedrsu.plan import plan_clients
-        from fedrsu.server_opt import ServerOptimizer
+        from fedrsu.common.tuning.memory import reuse_freed_memory
+        from fedrsu.common.params import trainable_keys
+        from fedrsu.fl.plan import plan_clients
+        from fedrsu.fl.server_opt import ServerOptimizer
 
         torch.set_num_threads(1)
-        reuse_freed_memory()  # the client actors' heap policy (fedrsu.tuning.memory)
+        reuse_freed_memory()  # the client actors' heap policy (fedrsu.common.tuning.memory)
         self.algo = build_algorithm("fedavg")
         self.params = initial_params(cfg)
         self.clients = [RSUClient(s, cfg, self.algo) for s in plan_clients(cfg, self.algo).specs]
@@ -167,7 +167,7 @@ def memory_config(**runtime):
 
 
 def startup_and_memory() -> dict[str, float]:
-    from fedrsu.round import run_round
+    from fedrsu.fl.round import run_round
     from tools.actor_reuse import reusable_local_server, reusing_local_server
 
     cfg = memory_config()

@@ -66,9 +66,9 @@ def _generate(job: tuple) -> None:
 def pregenerate(cfg) -> tuple[int, float]:
     """Generate the shards the run will read (the sampled clients' training splits, the evaluated
     clients' test splits); (shards made, seconds)."""
-    from fedrsu.algorithms import build_algorithm
-    from fedrsu.participation import sample_clients
-    from fedrsu.plan import plan_clients
+    from fedrsu.fl.algorithms import build_algorithm
+    from fedrsu.fl.participation import sample_clients
+    from fedrsu.fl.plan import plan_clients
 
     plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm))
     train = sorted({c for r in range(cfg.fl.rounds) for c in
@@ -84,11 +84,11 @@ def aggregation_seconds(cfg, updates: int = SAMPLED) -> float:
     """FedAvg's aggregation and server step over ``updates`` uploads of the model (median of 3)."""
     import numpy as np
 
-    from fedrsu.algorithms import build_algorithm
-    from fedrsu.model import build_model, initial_params
-    from fedrsu.params import trainable_keys
-    from fedrsu.server_opt import ServerOptimizer
-    from fedrsu.wire import ClientUpdate
+    from fedrsu.fl.algorithms import build_algorithm
+    from fedrsu.sceneflow.model import build_model, initial_params
+    from fedrsu.common.params import trainable_keys
+    from fedrsu.fl.server_opt import ServerOptimizer
+    from fedrsu.fl.wire import ClientUpdate
 
     alg = build_algorithm("fedavg")
     params = initial_params(cfg)

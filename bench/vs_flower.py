@@ -62,8 +62,8 @@ def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float]:
 
 
 def evaluate(params: dict[str, np.ndarray]) -> dict[str, float]:
-    from fedrsu.evaluate import evaluate_models
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.fl.evaluate import evaluate_models
+    from fedrsu.runs.in_process import in_process_experiment
     from workload import workload_config
 
     exp = in_process_experiment(workload_config())

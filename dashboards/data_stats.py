@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fedrsu.catalog import ALL_CLIENT_IDS, VEHICLE_CLIENTS
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 from fedrsu.config import ExperimentConfig
 from fedrsu.data.training.sources import ensure_synthetic_dataset, synthetic_root
 from fedrsu.data.training.statistics import ClientStat, client_stats, plot_data_properties, sample_stats

@@ -3,7 +3,7 @@
 ``RSUClient.evaluate`` samples each test pair's points once from a seed of (data seed,
 client, pair index), capped at ``eval.max_pairs`` pairs; :func:`eval_sample` draws the same
 points, so a report's picture or reference row is scored on exactly what the runs were.
-The zero-flow reference (f = 0, :class:`fedrsu.baselines.ZeroFlow`) is the "everything is
+The zero-flow reference (f = 0, :class:`fedrsu.sceneflow.baselines.ZeroFlow`) is the "everything is
 static" answer: its epe3d is the mean true motion, the bar a learnt model must clear.
 """
 from __future__ import annotations
@@ -11,13 +11,14 @@ from __future__ import annotations
 import numpy as np
 
 from fedrsu.catalog import client_info
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 from fedrsu.config import ExperimentConfig
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import sample_pair
 from fedrsu.data.training.sources import load_client_data
-from fedrsu.metrics import MetricSums, pair_metrics
-from fedrsu.seeding import stable_seed
+from fedrsu.fl.metric_sums import MetricSums
+from fedrsu.sceneflow.metrics import pair_metrics
+from fedrsu.common.seeding import stable_seed
 
 
 def eval_pairs(cfg: ExperimentConfig, client_id: str) -> list[ScenePair]:

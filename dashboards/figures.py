@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from mlflow.tracking import MlflowClient
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 
 from dashboards.paper_tables import SCALE, Labeller, group_runs
 from dashboards.runs import Sweep

@@ -17,9 +17,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mlflow.tracking import MlflowClient
 
-from fedrsu import params as P
-from fedrsu import tracking_schema as S
-from fedrsu.backbones import build_backbone
+from fedrsu.common import params as P
+from fedrsu.common import tracking_schema as S
+from fedrsu.sceneflow.backbones import build_backbone
 from fedrsu.config import ExperimentConfig
 from fedrsu.catalog import client_info
 

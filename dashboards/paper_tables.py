@@ -20,9 +20,9 @@ from collections import defaultdict
 from functools import lru_cache
 from typing import Callable
 
-from fedrsu import tracking_schema as S
-from fedrsu.evaluate import improved_ratio
-from fedrsu.metrics import personalized_summary
+from fedrsu.common import tracking_schema as S
+from fedrsu.fl.evaluate import improved_ratio
+from fedrsu.fl.metric_sums import personalized_summary
 
 from dashboards.runs import Sweep, TrialRecord
 from dashboards.table_model import Cell, Table
@@ -38,8 +38,8 @@ REPEAT_NOTE = ("† participation does not apply to this method (pooled data, or
 @lru_cache(maxsize=None)
 def _entry(algorithm: str):
     """The registry entry of ``algorithm``; None for a name this checkout does not register."""
-    from fedrsu.algorithms import algorithm_entry
-    from fedrsu.configtools import ConfigError
+    from fedrsu.fl.algorithms import algorithm_entry
+    from fedrsu.common.configtools import ConfigError
 
     try:
         return algorithm_entry(algorithm)
@@ -62,7 +62,7 @@ def method_order(algorithm: str) -> tuple[int, int]:
 @lru_cache(maxsize=None)
 def participation_free(algorithm: str) -> bool:
     """Central (one pooled client) and Local (no communication) do not depend on participation."""
-    from fedrsu.algorithms import build_algorithm
+    from fedrsu.fl.algorithms import build_algorithm
 
     try:
         alg = build_algorithm(algorithm, {})

@@ -4,7 +4,7 @@ MODEL is one of
 
 * a weights file as a run logs it (``model/global.npz``, ``model/client/<id>.npz``: the
   backbone's state dict as arrays), with the run's config to rebuild the backbone
-  (:func:`fedrsu.model.build_model`): ``--config config.yaml`` (the run's ``config.yaml``
+  (:func:`fedrsu.sceneflow.model.build_model`): ``--config config.yaml`` (the run's ``config.yaml``
   artifact), ``--run RUN_ID`` (read from the MLflow store at ``--tracking-uri``), or a
   ``config.yaml`` found beside the file (a run's artifact directory);
 * an MLflow model URI (``runs:/<id>/model``, ``models:/...``) or a local MLflow model directory:
@@ -27,7 +27,7 @@ indices, and the ground truth when given) and ``<pair>_flow.png``, the paper's F
 black, source + flow blue where epe3d < 0.3 m, red elsewhere; a zero-flow panel beside it).
 With ground truth it prints epe3d, accs, accr and outliers on all points and on the moving
 points, next to zero flow. Bad input gives one ``error:`` line and exit status 2
-(:mod:`fedrsu.cli_errors`); ``--verbose`` adds the traceback.
+(:mod:`fedrsu.common.cli_errors`); ``--verbose`` adds the traceback.
 
 MLflow and the dashboards' figure code are imported inside functions only: this module is a
 command-line entry point (the ``core-knows-no-ray`` contract names it).
@@ -49,16 +49,16 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import torch
 
-from fedrsu import params as P
-from fedrsu import tracking_schema as S
-from fedrsu.cli_errors import UsageError, check_out_dir, run_cli
+from fedrsu.common import params as P
+from fedrsu.common import tracking_schema as S
+from fedrsu.common.cli_errors import UsageError, check_out_dir, run_cli
 from fedrsu.config import ExperimentConfig, config_from_dict, load_config
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import ray_consistent_indices, sample_indices, split_indices
-from fedrsu.device import DEVICES, DeviceError, describe, resolve_device
-from fedrsu.metrics import METRIC_NAMES, dynamic_mask, pair_metrics
-from fedrsu.model import build_model
-from fedrsu.precision import autocast
+from fedrsu.common.device import DEVICES, DeviceError, describe, resolve_device
+from fedrsu.sceneflow.metrics import METRIC_NAMES, dynamic_mask, pair_metrics
+from fedrsu.sceneflow.model import build_model
+from fedrsu.common.precision import autocast
 
 URI_RE = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:/")  # runs:/..., models:/..., s3://..., file:/...
 CONFIG_SEARCH_DEPTH = 4  # parents of a weights file searched for the run's config.yaml (model/client/<a>/<b>.npz)

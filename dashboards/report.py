@@ -11,7 +11,7 @@ picture and the dataset statistics.
 start-up); the output says which sweep each section shows. Bad input (an ``--out`` that is a file or
 cannot be written, a tracking URI that is no MLflow store, a missing experiment or sweep) is one
 ``error: ...`` line and exit status 2, checked before anything is written; ``--verbose`` adds the
-traceback (:mod:`fedrsu.cli_errors`).
+traceback (:mod:`fedrsu.common.cli_errors`).
 """
 from __future__ import annotations
 
@@ -25,9 +25,9 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from fedrsu import tracking_schema as S
-from fedrsu.cli_errors import check_out_dir, run_cli
-from fedrsu.tracking_store import check_tracking_store
+from fedrsu.common import tracking_schema as S
+from fedrsu.common.cli_errors import check_out_dir, run_cli
+from fedrsu.common.tracking_store import check_tracking_store
 
 from dashboards.figures import convergence_figure, per_client_figure
 from dashboards.page import FigureRef, Section, html_page, markdown_page

@@ -18,9 +18,9 @@ from typing import Any
 import yaml
 from mlflow.tracking import MlflowClient
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 from fedrsu.config import ExperimentConfig, config_from_dict
-from fedrsu.tracking_store import READ_FIX
+from fedrsu.common.tracking_store import READ_FIX
 
 from dashboards.store import child_runs, search_all
 
@@ -61,7 +61,7 @@ class TrialRecord:
     start_time: int = 0
 
     def setting(self, tag: str, default: str) -> str:
-        """A setting tag, else the config param it mirrors (``fedrsu.tracking_schema.TAG_PARAMS``)."""
+        """A setting tag, else the config param it mirrors (``fedrsu.common.tracking_schema.TAG_PARAMS``)."""
         return self.tags.get(tag) or self.params.get(S.TAG_PARAMS[tag], default)
 
     @property
@@ -116,7 +116,7 @@ class TrialRecord:
 
     def config_dict(self) -> dict[str, Any]:
         """The trial's config rebuilt from its flattened params (values parsed as Python literals)."""
-        from fedrsu.configtools import set_dotted
+        from fedrsu.common.configtools import set_dotted
 
         out: dict[str, Any] = {}
         for key, raw in self.params.items():

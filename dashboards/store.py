@@ -1,7 +1,7 @@
 """Reading an MLflow store: paged run searches, metric histories and logged artifacts.
 
 The reading side of what ``actors.tracking`` writes, without importing ``actors`` (or Ray):
-the names come from :mod:`fedrsu.tracking_schema`, the store is read with ``MlflowClient``.
+the names come from :mod:`fedrsu.common.tracking_schema`, the store is read with ``MlflowClient``.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Iterable
 import numpy as np
 from mlflow.tracking import MlflowClient
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 
 
 def search_all(client: MlflowClient, exp_ids: list[str], filter_string: str, order_by: list[str] | None = None) -> Iterable:
@@ -42,18 +42,18 @@ def read_text_artifact(client: MlflowClient, run_id: str, path: str) -> str:
 
 
 def client_table(client: MlflowClient, run_id: str) -> dict[str, dict[str, float]]:
-    """The run's :data:`~fedrsu.tracking_schema.CLIENT_TABLE` as ``{id: {metric: value}}``."""
+    """The run's :data:`~fedrsu.common.tracking_schema.CLIENT_TABLE` as ``{id: {metric: value}}``."""
     return S.read_client_table(read_text_artifact(client, run_id, S.CLIENT_TABLE))
 
 
 def client_failures(client: MlflowClient, run_id: str) -> dict[str, dict]:
-    """The run's :data:`~fedrsu.tracking_schema.CLIENT_FAILURES_TABLE`: per client, rounds asked, failed, late,
+    """The run's :data:`~fedrsu.common.tracking_schema.CLIENT_FAILURES_TABLE`: per client, rounds asked, failed, late,
     which rounds failed and the last reason."""
     return S.read_client_failures(read_text_artifact(client, run_id, S.CLIENT_FAILURES_TABLE))
 
 
 def dropped_clients(client: MlflowClient, run_id: str) -> list[dict]:
-    """The run's :data:`~fedrsu.tracking_schema.DROPPED_TABLE`: every (round, client) that did not arrive, and why."""
+    """The run's :data:`~fedrsu.common.tracking_schema.DROPPED_TABLE`: every (round, client) that did not arrive, and why."""
     return S.read_dropped_table(read_text_artifact(client, run_id, S.DROPPED_TABLE))
 
 
@@ -73,7 +73,7 @@ def logged_models(tags: dict[str, str]) -> list[str]:
 
 def load_pytorch_model(tracking_uri: str, run_id: str, name: str = S.GLOBAL_MODEL):
     """A logged model as its backbone module (``mlflow.pytorch.load_model`` of
-    :func:`~fedrsu.tracking_schema.model_uri`): ``model(pc1, pc2)[-1]`` is the predicted flow."""
+    :func:`~fedrsu.common.tracking_schema.model_uri`): ``model(pc1, pc2)[-1]`` is the predicted flow."""
     import mlflow
     import mlflow.pytorch
 

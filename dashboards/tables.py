@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from mlflow.tracking import MlflowClient
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 
 from dashboards import store
 

@@ -134,8 +134,8 @@ def _check_cluster_options(parser: argparse.ArgumentParser, args) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Parse, then run; every error is one ``error:`` line (exit 2 for bad input, 1 for a bug,
-    130 for Ctrl+C), with the traceback only under ``--verbose`` (:mod:`fedrsu.cli_errors`)."""
-    from fedrsu.cli_errors import run_cli
+    130 for Ctrl+C), with the traceback only under ``--verbose`` (:mod:`fedrsu.common.cli_errors`)."""
+    from fedrsu.common.cli_errors import run_cli
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -165,7 +165,7 @@ def _record_on_parent_run(result, table: str) -> None:
 
 
 def _run(args) -> int:
-    from fedrsu.grid import load_grid
+    from fedrsu.runs.grid import load_grid
 
     grid = load_grid(args.grid, args.overrides or (), args.preset)
     if grid.dropped_note():  # grid points that would repeat another trial exactly
@@ -191,7 +191,7 @@ def _run(args) -> int:
     print(f"\nsweep '{result.grid.name}': {result.finished}/{result.num_trials} trials finished in {result.wall_s:.1f} s "
           f"(MLflow experiment '{result.grid.experiment}', parent run {result.parent_run_id}; Tune state {result.path})")
     uri = result.tracking_uri
-    from fedrsu import tracking_schema as S
+    from fedrsu.common import tracking_schema as S
 
     print(f"open the MLflow UI:  mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000, then "
           f"http://127.0.0.1:5000/{S.ui_runs_path(result.experiment_id)}")

@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 
 from fedrsu.config import ExperimentConfig, config_from_dict
-from fedrsu.configtools import deep_merge
+from fedrsu.common.configtools import deep_merge
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # test support shared with the benches: ``bench.tools`` (e.g. actor_reuse)

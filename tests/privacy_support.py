@@ -6,14 +6,14 @@ from typing import Any
 
 import numpy as np
 
-from fedrsu.algorithms import build_algorithm
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import TrainConfig
-from fedrsu.execution import InProcessExecutor
-from fedrsu.privacy.config import PrivacyConfig
-from fedrsu.privacy.server import PrivateAggregation
-from fedrsu.quadratic import QuadraticFederation, QuadraticTask
-from fedrsu.round import run_round
-from fedrsu.wire import ClientFailure, ClientUpdate
+from fedrsu.fl.execution import InProcessExecutor
+from fedrsu.config.privacy import PrivacyConfig
+from fedrsu.fl.privacy.server import PrivateAggregation
+from fedrsu.fl.quadratic import QuadraticFederation, QuadraticTask
+from fedrsu.fl.round import run_round
+from fedrsu.fl.wire import ClientFailure, ClientUpdate
 
 SGD = TrainConfig(optimizer="sgd", lr=0.1, batch_size=1, local_epochs=1.0)
 
@@ -55,7 +55,7 @@ def quadratic(n: int = 4, dim: int = 6, samples: list[int] | None = None, seed: 
 
 
 def privacy(data: dict | None = None) -> PrivacyConfig:
-    from fedrsu.configtools import from_dict
+    from fedrsu.common.configtools import from_dict
 
     return from_dict(PrivacyConfig, data or {}, "fl.privacy")
 

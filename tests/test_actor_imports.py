@@ -1,4 +1,4 @@
-"""What training processes import: open3d through fedrsu.tuning.o3d (no Dash/Plotly; the viewer still loads on use), no OpenCV, no pandas."""
+"""What training processes import: open3d through fedrsu.common.tuning.o3d (no Dash/Plotly; the viewer still loads on use), no OpenCV, no pandas."""
 import subprocess
 import sys
 
@@ -22,7 +22,7 @@ def test_client_code_imports_open3d_without_the_web_viewer(tmp_path):
     pair = ScenePair("p0", np.ones((5, 3), np.float32), np.ones((6, 3), np.float32), flow=np.zeros((5, 3), np.float32),
                      tracked1=np.array([1, 0, 1, 1, 0], bool))
     path = write_shard(tmp_path / "s.parquet", [pair], client="c", split="test")
-    got = _run("import sys, actors.client_actor, fedrsu.rsu.client, fedrsu.ops, fedrsu.data.sim.scene\n"
+    got = _run("import sys, actors.client_actor, fedrsu.rsu.client, fedrsu.sceneflow.ops, fedrsu.data.sim.scene\n"
                "from fedrsu.data.shards import read_shard\n"
                f"s = read_shard({str(path)!r})\n"
                "assert s.pairs[0].tracked1.tolist() == [True, False, True, True, False], s.pairs[0].tracked1\n"
@@ -32,7 +32,7 @@ def test_client_code_imports_open3d_without_the_web_viewer(tmp_path):
 
 def test_the_viewer_loads_on_first_use_and_works():
     got = _run("import sys\n"
-               "from fedrsu.tuning.o3d import open3d as o3d\n"
+               "from fedrsu.common.tuning.o3d import open3d as o3d\n"
                "pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector([[0, 0, 0], [1, 1, 1]]))\n"
                "fig = o3d.visualization.get_plotly_fig([pcd])\n"
                "print('dash' in sys.modules, type(fig).__name__, len(fig.data[0].x))\n"
@@ -41,7 +41,7 @@ def test_the_viewer_loads_on_first_use_and_works():
 
 
 def test_models_and_losses_import_without_open3d():
-    """open3d is loaded by the first CPU neighbour search (fedrsu.tuning.o3d.load_open3d), not
+    """open3d is loaded by the first CPU neighbour search (fedrsu.common.tuning.o3d.load_open3d), not
     by importing the math: with open3d unimportable, the models, losses and ops still import."""
     got = _run("import sys\n"
                "class NoOpen3d:\n"
@@ -49,11 +49,11 @@ def test_models_and_losses_import_without_open3d():
                "        if name == 'open3d' or name.startswith('open3d.'):\n"
                "            raise ImportError('open3d is blocked in this test')\n"
                "sys.meta_path.insert(0, NoOpen3d())\n"
-               "import fedrsu.backbones, fedrsu.losses, fedrsu.ops\n"
-               "from fedrsu.backbones import build_backbone\n"
+               "import fedrsu.sceneflow.backbones, fedrsu.sceneflow.losses, fedrsu.sceneflow.ops\n"
+               "from fedrsu.sceneflow.backbones import build_backbone\n"
                "build_backbone('flowstep3d', 'tiny')\n"
                "try:\n"
-               "    import torch; fedrsu.ops.knn(torch.zeros(1, 4, 3), torch.zeros(1, 4, 3), 1)\n"
+               "    import torch; fedrsu.sceneflow.ops.knn(torch.zeros(1, 4, 3), torch.zeros(1, 4, 3), 1)\n"
                "except ImportError as exc:\n"
                "    print('search-needs-open3d', 'open3d' in sys.modules)\n")
     assert got == ["search-needs-open3d", "False"]

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.algorithms import algorithm_entry, algorithm_names, build_algorithm
-from fedrsu.model import build_model, initial_params
+from fedrsu.fl.algorithms import algorithm_entry, algorithm_names, build_algorithm
+from fedrsu.sceneflow.model import build_model, initial_params
 from fedrsu.config import ConfigError, config_from_dict
-from fedrsu.in_process import in_process_experiment
+from fedrsu.runs.in_process import in_process_experiment
 
 TIMING = ("time/",)
 
@@ -127,7 +127,7 @@ def test_invalid_hparam_values_name_the_key():
 
 
 def test_algorithms_module_lists_hyperparameters(capsys):
-    from fedrsu.algorithms.__main__ import main
+    from fedrsu.fl.algorithms.__main__ import main
 
     main()
     out = capsys.readouterr().out

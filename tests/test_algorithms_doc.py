@@ -1,13 +1,13 @@
-"""docs/ALGORITHMS.md's algorithm table is the registry's (``python -m fedrsu.algorithms --markdown``)."""
+"""docs/ALGORITHMS.md's algorithm table is the registry's (``python -m fedrsu.fl.algorithms --markdown``)."""
 from pathlib import Path
 
 import pytest
 
-from fedrsu.algorithms import algorithm_entry, algorithm_names
-from fedrsu.algorithms.__main__ import doc_table, main, markdown_table, with_table
+from fedrsu.fl.algorithms import algorithm_entry, algorithm_names
+from fedrsu.fl.algorithms.__main__ import doc_table, main, markdown_table, with_table
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "ALGORITHMS.md"
-REGENERATE = "python -m fedrsu.algorithms --markdown --write docs/ALGORITHMS.md"
+REGENERATE = "python -m fedrsu.fl.algorithms --markdown --write docs/ALGORITHMS.md"
 
 
 def test_doc_table_is_generated_from_the_registry():

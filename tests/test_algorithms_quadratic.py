@@ -1,13 +1,13 @@
 """Algorithms on quadratic client objectives with known answers, through the real client
-phases, local loop and round loop (fedrsu.quadratic)."""
+phases, local loop and round loop (fedrsu.fl.quadratic)."""
 import numpy as np
 import pytest
 import torch
 
-from fedrsu.algorithms import build_algorithm
-from fedrsu.algorithms.pfedgraph import graph_weights, project_to_simplex
+from fedrsu.fl.algorithms import build_algorithm
+from fedrsu.fl.algorithms.pfedgraph import graph_weights, project_to_simplex
 from fedrsu.config import TrainConfig
-from fedrsu.quadratic import QuadraticFederation, QuadraticTask, global_optimum
+from fedrsu.fl.quadratic import QuadraticFederation, QuadraticTask, global_optimum
 
 SGD = TrainConfig(optimizer="sgd", lr=0.05, batch_size=1, local_epochs=1.0)
 
@@ -64,7 +64,7 @@ def test_fednova_removes_the_objective_inconsistency_of_unequal_steps():
 
 
 def test_fednova_solver_norm_for_momentum_matches_the_paper():
-    from fedrsu.algorithms.fednova import solver_norm
+    from fedrsu.fl.algorithms.fednova import solver_norm
 
     rho, tau = 0.9, 5
     a = [sum(rho**j for j in range(t + 1)) for t in range(tau)]  # weights of each gradient in the final iterate

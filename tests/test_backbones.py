@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.backbones import backbone_names, backbone_spec, build_backbone, count_parameters
-from fedrsu.backbones.__main__ import rows
+from fedrsu.sceneflow.backbones import backbone_names, backbone_spec, build_backbone, count_parameters
+from fedrsu.sceneflow.backbones.__main__ import rows
 from fedrsu.config import LossConfig
-from fedrsu.configtools import ConfigError
-from fedrsu.losses import self_supervised_loss
+from fedrsu.common.configtools import ConfigError
+from fedrsu.sceneflow.losses import self_supervised_loss
 from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 ALL = [(name, preset) for name in backbone_names() for preset in backbone_spec(name).presets]
@@ -97,7 +97,7 @@ def test_cli_lists_every_backbone_and_preset_with_its_count():
     table = {(r.backbone, r.preset): r for r in rows()}
     assert set(table) == set(ALL)
     assert table[("flowstep3d", "paper")].parameters == count_parameters(build_backbone("flowstep3d", "paper"))
-    out = subprocess.run([sys.executable, "-m", "fedrsu.backbones"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-m", "fedrsu.sceneflow.backbones"], capture_output=True, text=True, check=True).stdout
     for name, preset in ALL:
         assert any(line.split()[:2] == [name, preset] for line in out.splitlines())
     assert "688,215" in out and "7,719,340" in out and "1,230,595" in out

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 from fedrsu.catalog import ALL_CLIENT_IDS
-from fedrsu.cli_errors import UsageError, bad_input_message, run_cli
+from fedrsu.common.cli_errors import UsageError, bad_input_message, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 GARBAGE = bytes(range(256)) * 64  # 16 KiB that is no SQLite file

@@ -1,4 +1,4 @@
-"""A client that keeps failing fails its run, with its reason: the rule (fedrsu.round.ClientFailures), the
+"""A client that keeps failing fails its run, with its reason: the rule (fedrsu.fl.round.ClientFailures), the
 round loop and the experiment (its tally survives a restore), and real Tune trials tracked in MLflow (the
 trial ends FAILED with the reason in its run, the comparison table and the failure tables; a client
 failing 1 of 3 rounds does not fail it; a deterministic error is not retried)."""
@@ -8,17 +8,18 @@ import math
 import numpy as np
 import pytest
 
-from fedrsu import tracking_schema as S
-from fedrsu.algorithms import build_algorithm
+from fedrsu.common import tracking_schema as S
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ConfigError, TrainConfig
-from fedrsu.execution import InProcessExecutor
-from fedrsu.experiment import Experiment
-from fedrsu.fl_client import FLClient
-from fedrsu.quadratic import QuadraticModel, QuadraticTask
-from fedrsu.round import AllClientsFailed, ClientFailures, ClientFailuresError, ServerState, run_round
-from fedrsu.server_opt import ServerOptimizer
-from fedrsu import params as P
-from fedrsu.wire import ClientFailure
+from fedrsu.fl.execution import InProcessExecutor
+from fedrsu.fl.experiment import Experiment
+from fedrsu.sceneflow.model import initial_model
+from fedrsu.fl.client import FLClient
+from fedrsu.fl.quadratic import QuadraticModel, QuadraticTask
+from fedrsu.fl.round import AllClientsFailed, ClientFailures, ClientFailuresError, ServerState, run_round
+from fedrsu.fl.server_opt import ServerOptimizer
+from fedrsu.common import params as P
+from fedrsu.fl.wire import ClientFailure
 
 from conftest import tiny_config, tiny_config_dict
 
@@ -186,13 +187,13 @@ def test_an_experiment_fails_on_its_failing_client_and_the_tally_survives_a_rest
     from fedrsu.config import config_from_dict
 
     cfg = config_from_dict(small_dict(fl={"rounds": 4}))
-    exp = Experiment(cfg, without_training_data(SLOW))
+    exp = Experiment(cfg, without_training_data(SLOW), initial_model)
     m = exp.step()
     reason = exp.last_record.dropped[SLOW]
     assert m[S.PARTICIPATION_FAILED] == 1 and m[S.PARTICIPANTS]["dropped"] == {SLOW: reason}
     assert sorted(m[S.PARTICIPANTS]["asked"]) == sorted([FAST, SLOW])
     ckpt = exp.checkpoint()
-    resumed = Experiment(cfg, without_training_data(SLOW))
+    resumed = Experiment(cfg, without_training_data(SLOW), initial_model)
     resumed.restore(ckpt)
     assert resumed.client_failures().rows() == exp.client_failures().rows()
     with pytest.raises(ClientFailuresError, match=rf"client '{SLOW}' failed 2 of the 2 rounds .*rounds 0, 1") as err:
@@ -205,7 +206,7 @@ def test_an_experiment_fails_on_its_failing_client_and_the_tally_survives_a_rest
 def planned(cfg_dict):
     from actors.launch import node_cpus, trial_resources
     from actors.trial import PlannedTrial
-    from fedrsu.grid import trial_config
+    from fedrsu.runs.grid import trial_config
 
     cfg = trial_config(cfg_dict, {})
     return PlannedTrial(cfg, trial_resources(cfg, node_cpus()))

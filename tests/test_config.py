@@ -1,8 +1,8 @@
 """Config loading: unknown keys and bad values fail naming the key."""
 import pytest
 
-from fedrsu.algorithms import build_algorithm
-from fedrsu.backbones import build_backbone
+from fedrsu.fl.algorithms import build_algorithm
+from fedrsu.sceneflow.backbones import build_backbone
 from fedrsu.config import ConfigError, ExperimentConfig, config_from_dict, load_config, parse_override
 
 

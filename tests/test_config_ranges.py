@@ -11,9 +11,9 @@ import pytest
 
 from fedrsu import config as C
 from fedrsu.config import ConfigError, LossConfig, TrainConfig, apply_overrides, config_from_dict
-from fedrsu.configtools import Range, range_table
-from fedrsu.grid import load_grid
-from fedrsu.stragglers import LatencyProfile
+from fedrsu.common.configtools import Range, range_table
+from fedrsu.runs.grid import load_grid
+from fedrsu.config.stragglers import LatencyProfile
 
 from conftest import tiny_config_dict
 

@@ -3,14 +3,15 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu import params as P
-from fedrsu.algorithm import ServerOptSpec, sample_weighted_mean
-from fedrsu.backbones import build_backbone
+from fedrsu.common import params as P
+from fedrsu.fl.algorithm import ServerOptSpec, sample_weighted_mean
+from fedrsu.sceneflow.backbones import build_backbone
 from fedrsu.config import LossConfig, TrainConfig
-from fedrsu.wire import ClientUpdate
-from fedrsu.losses import self_supervised_loss
-from fedrsu.metrics import MetricSums, pair_metrics, point_metrics, union
-from fedrsu.server_opt import ServerOptimizer
+from fedrsu.fl.wire import ClientUpdate
+from fedrsu.sceneflow.losses import self_supervised_loss
+from fedrsu.fl.metric_sums import MetricSums, union
+from fedrsu.sceneflow.metrics import pair_metrics, point_metrics
+from fedrsu.fl.server_opt import ServerOptimizer
 
 
 def test_point_metrics_hand_case():

@@ -47,7 +47,7 @@ def test_tracking_schema_imports_only_the_standard_library():
     out = _run(BLOCK + """
 before = set(sys.modules)
 sys.meta_path.insert(0, Block({"ray", "mlflow", "torch", "numpy", "open3d", "actors", "dashboards"}))
-import fedrsu.tracking_schema as S
+import fedrsu.common.tracking_schema as S
 new = {m.split(".")[0] for m in set(sys.modules) - before}
 assert new <= {"fedrsu"} | set(sys.stdlib_module_names), new
 print(S.client_metric("dair_v2x/yizhuang02", "epe3d"))

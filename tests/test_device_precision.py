@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.algorithm import ClientContext, sq_distance
-from fedrsu.algorithms import algorithm_names
-from fedrsu.checkpoint_weights import WeightRef, expand_weights, pool_weights
+from fedrsu.fl.algorithm import ClientContext, sq_distance
+from fedrsu.fl.algorithms import algorithm_names
+from fedrsu.fl.checkpoint_weights import WeightRef, expand_weights, pool_weights
 from fedrsu.config import ConfigError, TrainConfig
-from fedrsu.device import DeviceError, resolve_device
-from fedrsu.in_process import in_process_experiment
-from fedrsu.local import train_local
-from fedrsu.precision import LossScaler, autocast
+from fedrsu.common.device import DeviceError, resolve_device
+from fedrsu.runs.in_process import in_process_experiment
+from fedrsu.fl.local import train_local
+from fedrsu.common.precision import LossScaler, autocast
 from fedrsu.rsu.client import RSUClient
-from fedrsu.plan import ClientSpec
+from fedrsu.fl.plan import ClientSpec
 from tests.conftest import tiny_config
 
 
@@ -117,9 +117,9 @@ def test_hooks_build_their_tensors_on_the_models_device():
 
 
 def test_the_loop_trains_where_the_model_is_with_the_torch_optimizer_there():
-    from fedrsu.algorithm import model_device
-    from fedrsu.local import make_optimizer
-    from fedrsu.tuning.optim import Adam
+    from fedrsu.fl.algorithm import model_device
+    from fedrsu.fl.local import make_optimizer
+    from fedrsu.common.tuning.optim import Adam
 
     model = torch.nn.Linear(2, 2)
     assert model_device(model) == torch.device("cpu")

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from fedrsu.config import config_from_dict
-from fedrsu.evaluate import client_metrics, improved_ratio
-from fedrsu.in_process import in_process_experiment
+from fedrsu.fl.evaluate import client_metrics, improved_ratio
+from fedrsu.runs.in_process import in_process_experiment
 
 SEEN = ["dair_v2x/yizhuang02", "ips300/PC1"]
 
@@ -57,8 +57,8 @@ def test_personalised_run_against_local_gives_an_improved_ratio():
 def test_zero_flow_reference_is_logged_and_does_not_depend_on_the_model():
     """Every evaluation also scores zero flow on the same test points (the comparison table's reference row):
     the same numbers for a global model (FedAvg) and for each client's own models (Local)."""
-    from fedrsu import tracking_schema as S
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.common import tracking_schema as S
+    from fedrsu.runs.in_process import in_process_experiment
     from tests.conftest import tiny_config
 
     got = {}

@@ -3,7 +3,7 @@ client misses the wall-clock round deadline and its work is cancelled."""
 import numpy as np
 import pytest
 
-from fedrsu.round import AllClientsFailed
+from fedrsu.fl.round import AllClientsFailed
 
 from conftest import tiny_config
 

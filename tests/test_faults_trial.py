@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from fedrsu.in_process import in_process_experiment
-from fedrsu.grid import trial_config
+from fedrsu.runs.in_process import in_process_experiment
+from fedrsu.runs.grid import trial_config
 
 from conftest import tiny_config_dict
 

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from fedrsu.data.training.sources import load_client_data
-from fedrsu.in_process import in_process_experiment
-from fedrsu.participation import clients_per_round, sample_clients
-from fedrsu.plan import CENTRAL_ID
+from fedrsu.runs.in_process import in_process_experiment
+from fedrsu.fl.participation import clients_per_round, sample_clients
+from fedrsu.fl.plan import CENTRAL_ID
 
 from conftest import TINY_CLIENTS, tiny_config
 

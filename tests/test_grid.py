@@ -6,7 +6,7 @@ import yaml
 
 from fedrsu.config import ConfigError
 from fedrsu.catalog import DAIR_CLIENTS, SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS
-from fedrsu.grid import available_presets, fingerprint, load_grid
+from fedrsu.runs.grid import available_presets, fingerprint, load_grid
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEPS = REPO / "sweeps"
@@ -307,7 +307,7 @@ def test_a_dropped_trial_would_have_repeated_its_twin_and_a_kept_one_differs(tmp
     """On real in-process runs (two rounds): Central at 0.6 gives exactly Central at 1.0's metrics; Local at 0.6
     does not give Local at 1.0's (only the sampled clients train), so it is kept."""
     from conftest import tiny_config
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     def history(alg: str, participation: float) -> list[dict]:
         exp = in_process_experiment(tiny_config(fl={"algorithm": alg, "rounds": 2, "participation": participation},

@@ -1,4 +1,4 @@
-"""The layer order of the core (docs/ARCHITECTURE.md, "Layers") holds, and breaking it is caught.
+"""The floors of the core (docs/ARCHITECTURE.md, "The folder map") hold, and breaking one is caught.
 
 The contracts live in pyproject.toml (``[tool.importlinter]``) and are checked by
 import-linter on the static import graph (lazy imports inside functions count too). A
@@ -45,14 +45,42 @@ def contract_name(contract_id: str) -> str:
     return next(c["name"] for c in contracts if c["id"] == contract_id)
 
 
-@pytest.mark.parametrize("module, wrong_import, contract_id", [
-    ("fedrsu/config.py", "import fedrsu.experiment", "fl-stack"),
-    ("fedrsu/round.py", "import fedrsu.data.training.sources", "fl-knows-no-scene-flow"),
-    ("fedrsu/experiment.py", "from fedrsu.rsu.client import RSUClient", "server-knows-no-client"),
+WRONG_IMPORTS = [
+    ("fedrsu/config/schema.py", "import fedrsu.fl.experiment", "floors"),  # a lower floor imports a higher one
+    ("fedrsu/fl/round.py", "import fedrsu.data.training.sources", "floors"),  # the FL engine knows no data
+    ("fedrsu/fl/local.py", "import fedrsu.sceneflow.ops", "floors"),  # ... and no scene flow
+    ("fedrsu/sceneflow/losses.py", "from fedrsu.fl.algorithm import Algorithm", "floors"),  # scene flow knows no FL
+    ("fedrsu/common/params.py", "import fedrsu.catalog", "floors"),  # the foundations import nothing of fedrsu
+    ("fedrsu/fl/algorithm.py", "import fedrsu.fl.round", "fl-engine"),
+    ("fedrsu/fl/participation.py", "import cv2", "fl-knows-no-sensors"),
+    ("fedrsu/fl/experiment.py", "from fedrsu.fl.client import FLClient", "server-knows-no-client"),
     ("fedrsu/data/sim/lidar.py", "import fedrsu.data.rsusf.layout", "sim-vs-release"),
-    ("fedrsu/losses.py", "from fedrsu.algorithm import Algorithm", "scene-flow-knows-no-fl"),
+    ("fedrsu/data/shards.py", "import fedrsu.data.training.batching", "data-by-job"),
+    ("fedrsu/data/pairs.py", "import fedrsu.data.sim.world", "shared-data-formats"),
+    ("fedrsu/fl/round.py", "import ray", "core-knows-no-ray"),
     ("dashboards/tables.py", "import actors.tracking", "dashboards-read-mlflow-only"),
-])
+]
+
+
+def test_every_contract_has_a_wrong_import_that_breaks_it():
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    assert {c["id"] for c in contracts} == {case[2] for case in WRONG_IMPORTS}
+
+
+def test_the_folders_are_the_floors_and_say_so():
+    """``ls fedrsu`` shows the floors (at most 15 entries), and every package says its job in its docstring."""
+    entries = [p for p in (ROOT / "fedrsu").iterdir() if p.name != "__pycache__"]
+    assert len(entries) <= 15, sorted(p.name for p in entries)
+    floors = {layer for c in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+              if c["id"] == "floors" for row in c["layers"] for layer in row.split(" | ")}
+    folders = {f"fedrsu.{p.name}" for p in entries if p.is_dir()}
+    assert folders <= floors, folders - floors  # every folder is a floor of the layered contract
+    for init in (ROOT / "fedrsu").rglob("__init__.py"):
+        doc = init.read_text().lstrip()
+        assert doc.startswith('"""') and len(doc.split('"""')[1].strip()) > 40, f"{init} says nothing of its job"
+
+
+@pytest.mark.parametrize("module, wrong_import, contract_id", WRONG_IMPORTS)
 def test_a_wrong_import_breaks_its_contract(tmp_path, module, wrong_import, contract_id):
     contract = contract_name(contract_id)
     project = copy_project(tmp_path)
@@ -76,8 +104,8 @@ BLOCKED = textwrap.dedent("""
             return None
 
     sys.meta_path.insert(0, Block())
-    import fedrsu.config, fedrsu.grid, fedrsu.round, fedrsu.algorithms, fedrsu.quadratic, fedrsu.experiment
-    from fedrsu.grid import load_grid
+    import fedrsu.config, fedrsu.runs.grid, fedrsu.fl.round, fedrsu.fl.algorithms, fedrsu.fl.quadratic, fedrsu.fl.experiment
+    from fedrsu.runs.grid import load_grid
     grid = load_grid("sweeps/paper_gfl.yaml", preset="laptop")
     assert len(grid.trials()) > 1
     loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("open3d", "cv2", "pyarrow", "fedrsu"))
@@ -94,7 +122,7 @@ def test_the_lower_floors_import_without_open3d_opencv_and_pyarrow():
 
 def test_config_and_grid_load_without_torch():
     """``--dry-run``, the grid tests and the dashboards' config parsing pay for no tensor library."""
-    probe = "import sys, fedrsu.config, fedrsu.grid; print(sorted(m for m in ('torch', 'open3d', 'cv2', 'pyarrow') if m in sys.modules))"
+    probe = "import sys, fedrsu.config, fedrsu.runs.grid; print(sorted(m for m in ('torch', 'open3d', 'cv2', 'pyarrow') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "[]", out.stdout

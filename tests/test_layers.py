@@ -14,8 +14,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fedrsu import ops
-from fedrsu.backbones.layers import NeighbourhoodMLP, use_fused_kernels
+from fedrsu.sceneflow import ops
+from fedrsu.sceneflow.backbones.layers import NeighbourhoodMLP, use_fused_kernels
 
 
 def reference(layer: NeighbourhoodMLP, xyz, feat, centres, idx, centre_feat):
@@ -96,7 +96,7 @@ def test_textbook_path_computes_the_same_model_with_more_flops():
     """The switch the throughput bench counts FLOPs with: same outputs and gradients, the published work."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from fedrsu.backbones import build_backbone
+    from fedrsu.sceneflow.backbones import build_backbone
 
     torch.manual_seed(0)
     model = build_backbone("flowstep3d", "tiny").eval()
@@ -130,7 +130,7 @@ def test_backbone_trains_the_same_with_fused_kernels_on_and_off(name):
     In float64: the paths are the same function, but in float32 a tiny preset's coarse levels
     (a few points, so batch statistics of a handful of rows) magnify rounding to ~1e-3 in some
     gradients, while in float64 both agree to ~1e-11."""
-    from fedrsu.backbones import build_backbone
+    from fedrsu.sceneflow.backbones import build_backbone
 
     torch.manual_seed(0)
     fused = build_backbone(name, "tiny", fused=True).double().train()
@@ -162,7 +162,7 @@ def test_backbone_trains_the_same_with_fused_kernels_on_and_off(name):
 
 
 def test_fused_default_comes_from_the_environment(monkeypatch):
-    from fedrsu.backbones import build_backbone
+    from fedrsu.sceneflow.backbones import build_backbone
 
     monkeypatch.setenv("FEDRSU_FUSED", "0")
     assert not any(m.fused for m in build_backbone("flownet3d", "tiny").modules() if isinstance(m, NeighbourhoodMLP))
@@ -173,7 +173,7 @@ def test_fused_default_comes_from_the_environment(monkeypatch):
 
 
 def test_neighbour_max_pool_matches_torch_max_values_rows_and_gradient():
-    from fedrsu.backbones.layers import max_over_neighbours, max_with_rows
+    from fedrsu.sceneflow.backbones.layers import max_over_neighbours, max_with_rows
 
     g = torch.Generator().manual_seed(3)
     x = torch.randn(2, 7, 5, 3, generator=g)

@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from fedrsu.config import LossConfig
-from fedrsu.configtools import ConfigError
-from fedrsu.losses import chamfer_loss, default_iteration_weights, self_supervised_loss, supervised_epe_loss
+from fedrsu.common.configtools import ConfigError
+from fedrsu.sceneflow.losses import chamfer_loss, default_iteration_weights, self_supervised_loss, supervised_epe_loss
 from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 

@@ -1,4 +1,4 @@
-"""The training heap policy (fedrsu.tuning.memory) and open3d's thread budget (fedrsu.tuning.o3d), each in a
+"""The training heap policy (fedrsu.common.tuning.memory) and open3d's thread budget (fedrsu.common.tuning.o3d), each in a
 fresh interpreter so that the process-wide settings are the ones under test."""
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 
 HEAP_PROBE = textwrap.dedent("""
     import json, numpy as np
-    from fedrsu.tuning import memory
+    from fedrsu.common.tuning import memory
     out = {"policy": memory.reuse_freed_memory()}
     a = np.ones(40 * 2**20 // 8); a.sum(); del a          # 40 MiB: above glibc's largest mmap threshold
     out["free_after_big_free"] = memory.free_heap_bytes()
@@ -45,8 +45,8 @@ THREAD_PROBE = textwrap.dedent("""
     import json, os, torch
     torch.set_num_threads(1)
     mask = sorted(os.sched_getaffinity(0))
-    from fedrsu import ops
-    from fedrsu.tuning.o3d import load_open3d
+    from fedrsu.sceneflow import ops
+    from fedrsu.common.tuning.o3d import load_open3d
     load_open3d()  # what importing open3d starts is not the search's pool
     before = len(os.listdir("/proc/self/task"))
     x = torch.randn(2, 4096, 3)

@@ -2,9 +2,8 @@
 import numpy as np
 import pytest
 
-from fedrsu.metrics import (
-    METRIC_NAMES, REL_EPS, MetricSums, client_mean, dynamic_mask, pair_metrics, personalized_summary, point_metrics, union,
-)
+from fedrsu.fl.metric_sums import MetricSums, client_mean, personalized_summary, union
+from fedrsu.sceneflow.metrics import METRIC_NAMES, REL_EPS, dynamic_mask, pair_metrics, point_metrics
 
 
 def test_thresholds_are_strict_and_use_absolute_or_relative_error():

@@ -34,7 +34,7 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from conftest import tiny_config, write_grid
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 
 pytestmark = pytest.mark.slow
 
@@ -64,7 +64,7 @@ def store(tmp_path_factory):
     """In-process runs (FedAvg, Local and the personalised ones) logged through ``TrialRun`` into a fresh SQLite store."""
     from actors.tracking import TrialRun, prepare_experiment, shard_example, start_parent_run
     from actors.trial import log_shard_inputs, trial_tags
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     root = tmp_path_factory.mktemp("mlflow_models")
     uri = S.default_tracking_uri(root)
@@ -105,13 +105,13 @@ def check_model(uri: str, run_id: str, name: str, cfg, weights) -> None:
 
     from actors.tracking import build_module
     from dashboards.store import load_pytorch_model
-    from fedrsu.backbones import build_backbone
+    from fedrsu.sceneflow.backbones import build_backbone
 
     mlflow.set_tracking_uri(uri)
     model_uri = S.model_uri(run_id, name)
     module = mlflow.pytorch.load_model(model_uri)
     assert type(module) is type(build_backbone(cfg.model.backbone, cfg.model.preset))
-    assert type(module).__module__.startswith("fedrsu.backbones.")
+    assert type(module).__module__.startswith("fedrsu.sceneflow.backbones.")
     batch = synthetic_batch(cfg)
     with torch.no_grad():
         flow = module(batch.pc1, batch.pc2)[-1]
@@ -167,10 +167,10 @@ def test_personalised_client_models_score_as_the_clients_did(store):
     import mlflow
     import mlflow.pytorch
 
-    from fedrsu import params as P
-    from fedrsu.algorithm import head_keys
-    from fedrsu.algorithms import build_algorithm
-    from fedrsu.plan import plan_clients
+    from fedrsu.common import params as P
+    from fedrsu.fl.algorithm import head_keys
+    from fedrsu.fl.algorithms import build_algorithm
+    from fedrsu.fl.plan import plan_clients
     from fedrsu.rsu.client import RSUClient
 
     mlflow.set_tracking_uri(store.uri)
@@ -198,7 +198,7 @@ def test_client_actors_build_the_personalised_models_the_in_process_run_logged(s
     """The same FedPer run with its clients as Ray actors (the server actor's path): each client actor builds its
     evaluated model through the executor's ``client_call``, with the weights the in-process run logged."""
     from actors.launch import local_server
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     run_id, cfg, logged = store.runs["fedper"]
     with local_server(cfg) as exp:

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu import ops
+from fedrsu.sceneflow import ops
 from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 

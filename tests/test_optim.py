@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from fedrsu.config import TrainConfig
-from fedrsu.local import torch_optimizer
-from fedrsu.tuning.optim import SGD, Adam
+from fedrsu.fl.local import torch_optimizer
+from fedrsu.common.tuning.optim import SGD, Adam
 
 
 def _problem(seed: int):
@@ -44,7 +44,7 @@ CASES = {
     "sgd_momentum_wd": (lambda ps: SGD(ps, lr=0.05, momentum=0.9, weight_decay=0.01),
                         lambda ps: torch.optim.SGD(ps, lr=0.05, momentum=0.9, weight_decay=0.01)),
 }
-# what the local loop uses on a GPU (fedrsu.local.torch_optimizer): torch's fused Adam and
+# what the local loop uses on a GPU (fedrsu.fl.local.torch_optimizer): torch's fused Adam and
 # foreach SGD, checked on the CPU against the same references
 CASES["adam_fused"] = (lambda ps: Adam(ps, lr=3e-3, weight_decay=0.1), lambda ps: torch_optimizer(ps, TrainConfig(lr=3e-3, weight_decay=0.1)))
 CASES["sgd_foreach"] = (lambda ps: SGD(ps, lr=0.05, momentum=0.9),
@@ -79,10 +79,10 @@ def test_local_training_never_imports_the_compiler_stack():
     """A client's local round (model, loss, optimizer, gradient clipping) leaves torch._dynamo unimported."""
     code = (
         "import sys, numpy as np, torch\n"
-        "from fedrsu.backbones import build_backbone\n"
+        "from fedrsu.sceneflow.backbones import build_backbone\n"
         "from fedrsu.config import TrainConfig, LossConfig\n"
-        "from fedrsu.local import make_optimizer\n"
-        "from fedrsu.losses import self_supervised_loss\n"
+        "from fedrsu.fl.local import make_optimizer\n"
+        "from fedrsu.sceneflow.losses import self_supervised_loss\n"
         "m = build_backbone('flowstep3d', 'tiny')\n"
         "opt = make_optimizer(list(m.parameters()), TrainConfig(grad_clip=1.0))\n"
         "pc1 = torch.randn(1, 128, 3); pc2 = pc1 + 0.1\n"

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from fedrsu.algorithms import build_algorithm
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import TrainConfig
-from fedrsu.participation import clients_per_round, sample_clients
-from fedrsu.quadratic import QuadraticFederation, QuadraticTask
+from fedrsu.fl.participation import clients_per_round, sample_clients
+from fedrsu.fl.quadratic import QuadraticFederation, QuadraticTask
 
 POP = [f"c{i}" for i in range(7)]
 

@@ -4,13 +4,13 @@ from pathlib import Path
 
 import pytest
 
-from fedrsu.algorithms import build_algorithm
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.catalog import check_client_ids, client_info
 from fedrsu.catalog import population as P
 from fedrsu.config import ConfigError, config_from_dict
 from fedrsu.data.preflight import check_client_data, needs_from_specs
-from fedrsu.grid import load_grid
-from fedrsu.plan import CENTRAL_ID, plan_clients
+from fedrsu.runs.grid import load_grid
+from fedrsu.fl.plan import CENTRAL_ID, plan_clients
 
 REPO = Path(__file__).resolve().parents[1]
 

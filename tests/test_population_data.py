@@ -5,14 +5,14 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from fedrsu.algorithms import build_algorithm
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.catalog import client_info
 from fedrsu.config import config_from_dict
 from fedrsu.data.mapped import open_mapped_shard, write_mapped_shard
 from fedrsu.data.shards import ShardError, shard_table
 from fedrsu.data.sim.synthetic import synthesize_pairs
 from fedrsu.data.training.population import client_seed, population_pairs, population_shard_path
-from fedrsu.plan import plan_clients
+from fedrsu.fl.plan import plan_clients
 from fedrsu.rsu.client import RSUClient
 
 

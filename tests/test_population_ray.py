@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fedrsu.config import config_from_dict
-from fedrsu.in_process import in_process_experiment
+from fedrsu.runs.in_process import in_process_experiment
 
 pytestmark = pytest.mark.slow
 
@@ -23,7 +23,7 @@ def population_cfg(cache: str, **runtime):
 def test_a_200_client_population_on_hosting_actors_equals_in_process(ray_local, tmp_path):
     from actors.launch import local_server
     from actors.server_actor import final_models
-    from fedrsu import tracking_schema as S
+    from fedrsu.common import tracking_schema as S
 
     cache = str(tmp_path)
     local = in_process_experiment(population_cfg(cache))

@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from fedrsu.config import config_from_dict
-from fedrsu.in_process import in_process_experiment
+from fedrsu.runs.in_process import in_process_experiment
 
 
 def test_a_200_client_population_runs_two_rounds_and_generates_only_what_it_uses(tmp_path):

@@ -11,11 +11,11 @@ import pytest
 import yaml
 
 from conftest import tiny_config
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.shards import write_shard
 from fedrsu.data.training.batching import sample_pair
-from fedrsu.in_process import in_process_experiment
+from fedrsu.runs.in_process import in_process_experiment
 from dashboards.predict import main, sample_for_model
 
 AV2_PAIR = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "av2_sceneflow_val_pair" / "av2_pair_derived.npz"
@@ -159,8 +159,8 @@ def test_a_run_in_a_real_mlflow_store(trained, tmp_path, capsys, monkeypatch):
     import mlflow
     import mlflow.pytorch
 
-    from fedrsu import params as P
-    from fedrsu.model import build_model
+    from fedrsu.common import params as P
+    from fedrsu.sceneflow.model import build_model
 
     module = build_model(trained["cfg"])
     P.set_params(module, trained["params"])

@@ -10,7 +10,7 @@ import yaml
 
 from conftest import TINY_CLIENTS, TINY_UNSEEN, tiny_config_dict
 from fedrsu.config import DataConfig
-from fedrsu.configtools import ConfigError
+from fedrsu.common.configtools import ConfigError
 from fedrsu.data.preflight import ClientNeed, DataPreflightError, check_client_data, require_client_data
 from fedrsu.data.training.sources import ensure_synthetic_dataset, synthetic_root
 

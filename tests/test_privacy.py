@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.model import build_model
+from fedrsu.sceneflow.model import build_model
 from fedrsu.data.training.sources import load_client_data
-from fedrsu.metrics import MetricSums
-from fedrsu.wire import ClientFailure, ClientUpdate, EvalResult
+from fedrsu.fl.metric_sums import MetricSums
+from fedrsu.fl.wire import ClientFailure, ClientUpdate, EvalResult
 
 from conftest import tiny_config
 

@@ -6,10 +6,10 @@ import dp_accounting as dpa
 import numpy as np
 import pytest
 
-from fedrsu.configtools import ConfigError
-from fedrsu.privacy import accountant
-from fedrsu.privacy.upload import VECTOR_KEY, buffer_mask
-from fedrsu.quadratic import vector
+from fedrsu.common.configtools import ConfigError
+from fedrsu.fl.privacy import accountant
+from fedrsu.fl.privacy.upload import VECTOR_KEY, buffer_mask
+from fedrsu.fl.quadratic import vector
 
 from conftest import tiny_config, write_grid
 from privacy_support import FaultyClient, privacy, quadratic, run_private, uploads
@@ -58,8 +58,8 @@ def test_fixed_size_sampling_uses_the_without_replacement_event_and_amplifies():
 
 def test_the_accountant_counts_the_clients_the_sampler_draws():
     """The event's sample size is what ``sample_clients`` draws (over-selection included), every round."""
-    from fedrsu.participation import clients_per_round, sample_clients
-    from fedrsu.privacy.server import PrivateAggregation
+    from fedrsu.fl.participation import clients_per_round, sample_clients
+    from fedrsu.fl.privacy.server import PrivateAggregation
 
     ids = [f"pop/{i:05d}" for i in range(40)]
     for part, over in ((0.25, 1.0), (0.25, 1.3), (0.6, 1.8), (1.0, 1.0)):
@@ -135,7 +135,7 @@ def test_dp_without_noise_is_fedavg_on_the_lidar_model():
     """Through the Experiment with RSU clients (equal sample counts here, so DP's equal weights are FedAvg's).
     One round: Adam's steps on near-zero gradients turn float rounding into lr-sized differences later on
     (the quadratic test above checks several rounds)."""
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     def final(**fl):
         exp = in_process_experiment(tiny_config(fl={"rounds": 1, **fl}))
@@ -187,7 +187,7 @@ def test_adaptive_clipping_moves_the_clip_norm_towards_the_quantile():
 
 # --------------------------------------------------------------------------- the budget
 def _experiment(**dp):
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     return in_process_experiment(tiny_config(fl={"rounds": 6, "privacy": {"dp": {"mode": "central", **dp}}},
                                              eval={"max_pairs": 1}, train={"max_local_steps": 1}))
@@ -229,8 +229,8 @@ def test_adaptive_clip_norm_and_epsilon_continue_after_a_restore():
 # --------------------------------------------------------------------------- configuration
 @pytest.mark.parametrize("algorithm", ["scaffold", "local", "central", "fednova", "feddyn", "pfedgraph"])
 def test_algorithms_that_do_not_average_uploads_are_refused(algorithm):
-    from fedrsu.experiment import private_aggregation
-    from fedrsu.algorithms import build_algorithm
+    from fedrsu.fl.experiment import private_aggregation
+    from fedrsu.fl.algorithms import build_algorithm
 
     cfg = tiny_config(fl={"algorithm": algorithm, "privacy": {"dp": {"mode": "central", "noise_multiplier": 1.0}}})
     with pytest.raises(ConfigError, match=f"fl.algorithm '{algorithm}'") as err:
@@ -256,7 +256,7 @@ def test_bad_privacy_config_names_the_key(dp, key):
 
 
 def test_privacy_keys_are_grid_axes(tmp_path):
-    from fedrsu.grid import load_grid
+    from fedrsu.runs.grid import load_grid
 
     grid = load_grid(write_grid(tmp_path / "g.yaml", {"fl.privacy.dp.noise_multiplier": [0.5, 1.0],
                                                       "fl.privacy.secagg.enabled": [False, True]},

@@ -6,11 +6,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fedrsu.privacy.quantize import dequantize, quantize, ring_scale
-from fedrsu.privacy.secagg import SecAggClient, SecAggError, SecAggServer
-from fedrsu.privacy.upload import MASKED_KEY, update_vector
-from fedrsu.quadratic import vector
-from fedrsu.stragglers import LatencyProfile, StragglerConfig
+from fedrsu.fl.privacy.quantize import dequantize, quantize, ring_scale
+from fedrsu.fl.privacy.secagg import SecAggClient, SecAggError, SecAggServer
+from fedrsu.fl.privacy.upload import MASKED_KEY, update_vector
+from fedrsu.fl.quadratic import vector
+from fedrsu.config.stragglers import LatencyProfile, StragglerConfig
 
 from conftest import tiny_config
 from privacy_support import FaultyClient, drop_after_fit, privacy, quadratic, run_private, uploads
@@ -221,7 +221,7 @@ def test_secagg_with_central_dp_adds_the_noise_to_the_unmasked_sum():
 
 
 def test_secagg_on_the_lidar_model_is_fedavg_within_the_quantisation_step():
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     def one_round(**fl):
         exp = in_process_experiment(tiny_config(fl={"rounds": 1, **fl}, eval={"max_pairs": 1}))
@@ -270,7 +270,7 @@ def test_secagg_with_clients_parked_between_its_stages_on_a_hosting_actor(ray_lo
     client from its parked state, and its round session (keys, seeds) travels with it. Same weights as
     secure aggregation in process."""
     from actors.launch import local_server
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     cfg = tiny_config(data={"clients": ["dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "ips300/PC1"],
                             "unseen_clients": [], "num_points": 64},

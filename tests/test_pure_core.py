@@ -23,7 +23,7 @@ def test_fedrsu_imports_and_runs_with_ray_and_mlflow_blocked(tmp_path):
             if name != "fedrsu.sweep":
                 importlib.import_module(name)
         from fedrsu.config import config_from_dict
-        from fedrsu.in_process import in_process_experiment
+        from fedrsu.runs.in_process import in_process_experiment
         cfg = config_from_dict({"data": {"clients": ["ips300/PC1"], "unseen_clients": [], "num_points": 128},
                                 "fl": {"rounds": 1}, "train": {"batch_size": 2}})
         metrics = in_process_experiment(cfg).run()[-1]

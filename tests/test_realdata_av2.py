@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu import ops
-from fedrsu.backbones import backbone_names, build_backbone
-from fedrsu.baselines import NearestNeighbourFlow, ZeroFlow
-from fedrsu.metrics import pair_metrics
+from fedrsu.sceneflow import ops
+from fedrsu.sceneflow.backbones import backbone_names, build_backbone
+from fedrsu.sceneflow.baselines import NearestNeighbourFlow, ZeroFlow
+from fedrsu.sceneflow.metrics import pair_metrics
 from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 PAIR = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "av2_sceneflow_val_pair" / "av2_pair_derived.npz"

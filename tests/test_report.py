@@ -28,7 +28,7 @@ def record_run(uri: str, exp_id: str, parent: str, cfg, name: str, grid: str) ->
     """Run one experiment in process and log it the way ``actors.trial.fedrsu_trial`` does."""
     from actors.tracking import TrialRun
     from actors.trial import trial_tags
-    from fedrsu.in_process import in_process_experiment
+    from fedrsu.runs.in_process import in_process_experiment
 
     run = TrialRun(uri, exp_id, parent, name, tags=trial_tags(cfg, grid, name), params=cfg.to_dict())
     run.log_dict(cfg.to_dict(), "config.yaml")
@@ -48,7 +48,7 @@ def record_run(uri: str, exp_id: str, parent: str, cfg, name: str, grid: str) ->
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     from actors.tracking import prepare_experiment, start_parent_run
-    from fedrsu.tracking_schema import default_tracking_uri
+    from fedrsu.common.tracking_schema import default_tracking_uri
 
     root = tmp_path_factory.mktemp("report_store")
     uri = default_tracking_uri(root)
@@ -85,8 +85,8 @@ def mean_std(values):
 
 
 def test_trial_run_artifacts_and_summary(store):
-    from fedrsu.tracking_schema import read_client_table
-    from fedrsu.evaluate import client_metrics
+    from fedrsu.common.tracking_schema import read_client_table
+    from fedrsu.fl.evaluate import client_metrics
 
     uri, ids, root = store
     client = MlflowClient(uri)
@@ -127,10 +127,10 @@ def test_generalization_table_matches_the_runs(store, report):
 def test_zero_flow_reference_is_scored_on_the_evaluation_points():
     """The reference row re-draws the evaluation's points: a model whose output layer is zero, evaluated
     by the real client code, gives exactly the same metrics."""
-    from fedrsu import params as P
-    from fedrsu.model import build_model
+    from fedrsu.common import params as P
+    from fedrsu.sceneflow.model import build_model
     from fedrsu.rsu.client import RSUClient
-    from fedrsu.plan import ClientSpec
+    from fedrsu.fl.plan import ClientSpec
 
     from dashboards.evaluation_points import zero_flow_metrics
 

@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from fedrsu.algorithms import algorithm_names, build_algorithm
-from fedrsu.in_process import in_process_experiment
-from fedrsu.plan import plan_clients
+from fedrsu.fl.algorithms import algorithm_names, build_algorithm
+from fedrsu.runs.in_process import in_process_experiment
+from fedrsu.fl.plan import plan_clients
 
 from conftest import tiny_config
 

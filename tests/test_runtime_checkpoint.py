@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from fedrsu.config import ConfigError
-from fedrsu.experiment import CheckpointError
-from fedrsu.in_process import in_process_experiment
+from fedrsu.fl.experiment import CheckpointError
+from fedrsu.runs.in_process import in_process_experiment
 
 from conftest import tiny_config
 

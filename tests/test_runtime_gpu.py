@@ -113,7 +113,7 @@ def test_object_store_is_sized_from_the_largest_trials_uploads(tmp_path):
     from actors.launch import num_clients
     from actors.resources import model_bytes
     from actors.sweep_driver import DEFAULT_OBJECT_STORE, object_store_bytes
-    from fedrsu.grid import load_grid
+    from fedrsu.runs.grid import load_grid
 
     from conftest import write_grid
 

@@ -2,13 +2,13 @@
 import numpy as np
 import pytest
 
-from fedrsu.wire import Distribution
-from fedrsu.model import build_model, initial_params
+from fedrsu.fl.wire import Distribution
+from fedrsu.sceneflow.model import build_model, initial_params
 from fedrsu.config import ConfigError
-from fedrsu.wire import ClientUpdate
-from fedrsu.in_process import in_process_experiment
-from fedrsu.plan import plan_clients
-from fedrsu.algorithms import build_algorithm
+from fedrsu.fl.wire import ClientUpdate
+from fedrsu.runs.in_process import in_process_experiment
+from fedrsu.fl.plan import plan_clients
+from fedrsu.fl.algorithms import build_algorithm
 
 from conftest import tiny_config
 

@@ -16,7 +16,7 @@ from fedrsu.data.pairs import ScenePair
 from fedrsu.data.shards import (SCHEMA_VERSION, NoTrainingPairsError, PairError, ShardError, check_pair, merge_shards,
                                 read_shard, write_shard)
 from fedrsu.data.training.sources import load_client_data
-from fedrsu.plan import ClientSpec
+from fedrsu.fl.plan import ClientSpec
 from fedrsu.rsu.client import RSUClient
 
 from conftest import tiny_config

@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
-from fedrsu.algorithms import build_algorithm
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ConfigError, TrainConfig, config_from_dict
-from fedrsu.quadratic import QuadraticFederation, QuadraticTask
-from fedrsu.stragglers import LatencyProfile, StragglerConfig, client_timing, plan_round
+from fedrsu.fl.quadratic import QuadraticFederation, QuadraticTask
+from fedrsu.config.stragglers import LatencyProfile, StragglerConfig
+from fedrsu.fl.stragglers import client_timing, plan_round
 
 FAST, SLOW, OFF = "dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "dair_v2x/yizhuang08"
 MB = 1_000_000  # bytes of the model, both ways

@@ -143,7 +143,7 @@ def test_a_parent_run_of_a_sweep_that_failed_to_start_is_closed_as_failed(tmp_pa
 
     from actors.sweep_driver import _close_parent
     from actors.tracking import prepare_experiment, start_parent_run
-    from fedrsu import tracking_schema as S
+    from fedrsu.common import tracking_schema as S
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     exp = prepare_experiment(uri, "startup", artifact_root=tmp_path / "art")

@@ -1,7 +1,7 @@
 """The tracking schema spells the MLflow names runs have always had (renaming one orphans old runs)."""
 import pytest
 
-from fedrsu import tracking_schema as S
+from fedrsu.common import tracking_schema as S
 
 
 def test_metric_keys():
@@ -47,7 +47,7 @@ def test_tags_and_artifacts():
 
 
 def test_round_record_metrics_keys():
-    from fedrsu.round import RoundRecord
+    from fedrsu.fl.round import RoundRecord
 
     rec = RoundRecord(round=0, sampled=["a", "b"], arrived=["a"], dropped={"b": "late"}, loss=1.0,
                       loss_parts={"chamfer": 0.7, "smoothness": 0.3}, bytes_down=10, bytes_up=4, client_steps={"a": 2},

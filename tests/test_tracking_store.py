@@ -9,8 +9,8 @@ import sqlite3
 import pytest
 
 from actors.startup_checks import check_tracking
-from fedrsu.configtools import ConfigError
-from fedrsu.tracking_store import TrackingStoreError, check_tracking_store
+from fedrsu.common.configtools import ConfigError
+from fedrsu.common.tracking_store import TrackingStoreError, check_tracking_store
 
 
 def _free_port() -> int:

@@ -1,8 +1,8 @@
-"""Is each trick of :mod:`fedrsu.tuning` still needed? One test per trick, each measuring the
+"""Is each trick of :mod:`fedrsu.common.tuning` still needed? One test per trick, each measuring the
 cost the trick works around in a fresh interpreter (no fedrsu tuning applied) and failing, with
 the module that can go, once the libraries no longer have that cost. The guard tests (the trick
 still works) are ``tests/test_optim.py``, ``tests/test_actor_imports.py`` and
-``tests/test_memory.py``; ``fedrsu/tuning/__init__.py`` is the index."""
+``tests/test_memory.py``; ``fedrsu/common/tuning/__init__.py`` is the index."""
 from __future__ import annotations
 
 import json
@@ -42,12 +42,12 @@ OPTIM = """
 
 
 def test_torch_optim_still_imports_the_compiler_stack():
-    """fedrsu.tuning.optim exists because torch.optim pulls torch._dynamo into every training
+    """fedrsu.common.tuning.optim exists because torch.optim pulls torch._dynamo into every training
     process (~1-1.5 s CPU, ~60 MiB). The probe notes the first phase of an Adam step that does."""
     got = probe(OPTIM)
-    assert not got["import"], "torch._dynamo is imported by `import torch` itself: fedrsu.tuning.optim no longer saves it"
+    assert not got["import"], "torch._dynamo is imported by `import torch` itself: fedrsu.common.tuning.optim no longer saves it"
     assert got["step"], ("torch.optim no longer imports torch._dynamo (Adam construction, zero_grad, step()): "
-                         f"{got}; fedrsu.tuning.optim can go (use torch.optim in fedrsu.local)")
+                         f"{got}; fedrsu.common.tuning.optim can go (use torch.optim in fedrsu.fl.local)")
 
 
 VIEWER = """
@@ -58,17 +58,17 @@ VIEWER = """
 
 
 def test_plain_open3d_import_still_loads_the_web_viewer():
-    """fedrsu.tuning.o3d defers open3d's Plotly/Dash viewer (~0.35 s, ~25 MiB per process)."""
+    """fedrsu.common.tuning.o3d defers open3d's Plotly/Dash viewer (~0.35 s, ~25 MiB per process)."""
     got = probe(VIEWER)
     assert got["dash"] or got["plotly"], (f"`import open3d` no longer loads Dash/Plotly ({got}): the viewer proxy of "
-                                          "fedrsu.tuning.o3d can go")
+                                          "fedrsu.common.tuning.o3d can go")
 
 
 POOL = """
     import json, os, sys
     import numpy as np
     if sys.argv[1:] == ["narrowed"]:
-        from fedrsu.tuning.o3d import load_open3d
+        from fedrsu.common.tuning.o3d import load_open3d
         o3c = load_open3d().core
     else:
         import open3d
@@ -85,7 +85,7 @@ POOL = """
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="a pool larger than the budget needs at least 2 CPUs")
 def test_open3d_pool_still_ignores_omp_num_threads():
-    """fedrsu.tuning.o3d imports open3d with the CPU mask narrowed to ``OMP_NUM_THREADS``
+    """fedrsu.common.tuning.o3d imports open3d with the CPU mask narrowed to ``OMP_NUM_THREADS``
     because open3d's TBB pool takes one thread per CPU of the mask and ignores that variable.
     The probe counts the threads a kNN search starts with a budget of one thread: plain open3d
     (the reason) against fedrsu's import (the guard's case, here as the control). A 2-CPU
@@ -94,14 +94,14 @@ def test_open3d_pool_still_ignores_omp_num_threads():
     narrowed = probe(POOL, "narrowed", env={"OMP_NUM_THREADS": "1"})
     assert narrowed["new_threads"] == 0, f"the guard itself no longer works: {narrowed}"
     assert plain["new_threads"] >= 1, (f"open3d's thread pool now honours OMP_NUM_THREADS=1 ({plain}): the CPU-mask "
-                                       "narrowing in fedrsu.tuning.o3d (_import_open3d) can go")
+                                       "narrowing in fedrsu.common.tuning.o3d (_import_open3d) can go")
 
 
 HEAP = """
     import json, resource, sys
     import numpy as np
     if sys.argv[1:] == ["reuse"]:
-        from fedrsu.tuning.memory import reuse_freed_memory
+        from fedrsu.common.tuning.memory import reuse_freed_memory
         assert reuse_freed_memory()
     n = 64 * 2**20 // 8  # 64 MiB: above glibc's largest dynamic mmap threshold (32 MiB)
     a = np.ones(n); a.sum(); del a  # the first allocation faults its pages in either way
@@ -113,7 +113,7 @@ HEAP = """
 
 
 def test_glibc_still_unmaps_large_freed_blocks():
-    """fedrsu.tuning.memory keeps freed memory in the heap because glibc hands every block
+    """fedrsu.common.tuning.memory keeps freed memory in the heap because glibc hands every block
     above its mmap threshold back to the OS on free, so the next one faults its pages in again.
     20 cycles of a 64 MiB buffer: minor page faults with glibc's default policy and with
     ``reuse_freed_memory()`` (measured on a 2-core machine: ~10,900 vs 0-1)."""
@@ -122,4 +122,4 @@ def test_glibc_still_unmaps_large_freed_blocks():
     # at least one fault per 2 MiB (a transparent huge page) of each cycle: 20 * 32
     assert default["faults"] >= 20 * 32 and default["faults"] >= 10 * (reuse["faults"] + 1), (
         f"glibc no longer returns large freed blocks to the OS (minor faults over 20 x 64 MiB: default "
-        f"{default['faults']}, reuse_freed_memory {reuse['faults']}): fedrsu.tuning.memory can go")
+        f"{default['faults']}, reuse_freed_memory {reuse['faults']}): fedrsu.common.tuning.memory can go")

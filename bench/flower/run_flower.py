@@ -44,7 +44,7 @@ _SHAPES: dict[str, tuple] = {}
 def from_record(record: ArrayRecord) -> dict[str, np.ndarray]:
     """Back to named arrays in the model's shapes (Flower's Array turns 0-d buffers into shape (1,))."""
     if not _SHAPES:
-        from fedrsu.model import initial_params
+        from fedrsu.sceneflow.model import initial_params
 
         _SHAPES.update({k: v.shape for k, v in initial_params(workload_config()).items()})
     return {k: a.numpy().reshape(_SHAPES[k]) for k, a in record.items()}
@@ -54,10 +54,10 @@ def rsu_client(pid: int):
     if pid not in _CLIENTS:
         import torch
 
-        from fedrsu.algorithms import build_algorithm
+        from fedrsu.fl.algorithms import build_algorithm
         from fedrsu.rsu.client import RSUClient
-        from fedrsu.tuning.memory import reuse_freed_memory
-        from fedrsu.plan import plan_clients
+        from fedrsu.common.tuning.memory import reuse_freed_memory
+        from fedrsu.fl.plan import plan_clients
 
         torch.set_num_threads(1)
         reuse_freed_memory()  # the heap policy fedrsu's client actors use: same training speed on both sides
@@ -100,7 +100,7 @@ class TimedFedAvg(FedAvg):
         return super().configure_train(server_round, arrays, config, grid)
 
     def aggregate_train(self, server_round, replies):
-        from fedrsu.params import weighted_average
+        from fedrsu.common.params import weighted_average
 
         valid, _ = self._check_and_log_replies(replies, is_train=True)
         contents = sorted((m.content for m in valid), key=lambda c: c["metrics"]["pid"])
@@ -118,7 +118,7 @@ STATE: dict = {}
 
 @server_app.main()
 def main_server(grid: Grid, context: Context) -> None:
-    from fedrsu.model import initial_params
+    from fedrsu.sceneflow.model import initial_params
 
     n = len(workload_config().data.clients)
     strategy = TimedFedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=n, min_available_nodes=n)

@@ -30,8 +30,9 @@ import ray
 import ray.cloudpickle
 
 from fedrsu.config import ExperimentConfig
-from fedrsu.experiment import Experiment
-from fedrsu.plan import ClientPlan, ClientSpec
+from fedrsu.fl.experiment import Experiment
+from fedrsu.sceneflow.model import initial_model
+from fedrsu.fl.plan import ClientPlan, ClientSpec
 
 from actors.client_actor import ClientHostProcess
 from actors.launch import local_server, trial_resources
@@ -101,7 +102,8 @@ def reusing_local_server(cfg: ExperimentConfig, actors: list[ray.actor.ActorHand
     exp = None
     try:
         exp = Experiment(cfg, lambda plan, c: ReusingExecutor(plan, c, res.client_cpus, res.torch_threads, actors,
-                                                              client_gpus=res.client_gpus, hosts=res.num_clients))
+                                                              client_gpus=res.client_gpus, hosts=res.num_clients),
+                         initial_model)
         yield exp
     finally:
         if exp is not None:

@@ -1,4 +1,4 @@
-"""The RSU-SF client catalogue: names, order and roles of the 21 clients.
+"""The RSU-SF client catalogue: names, order and roles of the 21 clients; imports only ``fedrsu.common``.
 
 Order and names follow the paper's Table 1 and the reference implementation's registry
 (``datasets/__init__.py``): DAIR-V2X yizhuang02/06/08/09/10/13/16 (clients 0-6), LUMPI
@@ -76,7 +76,7 @@ def client_info(client_id: str, population: _pop.PopulationLike | None = None) -
 def check_client_ids(ids: tuple[str, ...] | list[str], key: str, population_ids: bool = True) -> None:
     """Raise ConfigError naming ``key`` for an unknown or duplicated client id. A well-formed
     population id (``pop/00042``, ``pop/u0003``) passes unless ``population_ids`` is False."""
-    from fedrsu.configtools import ConfigError
+    from fedrsu.common.configtools import ConfigError
 
     seen: set[str] = set()
     for cid in ids:

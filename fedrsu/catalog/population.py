@@ -15,7 +15,7 @@ import re
 from itertools import accumulate
 from typing import Mapping, Protocol
 
-from fedrsu.seeding import stable_seed
+from fedrsu.common.seeding import stable_seed
 
 PREFIX = "pop/"
 SEEN_DIGITS, UNSEEN_DIGITS = 5, 4

@@ -1,4 +1,6 @@
-"""RSU-SF data, split by job: ``sim/`` simulates a roadside sensor world (the synthetic RSU-SF:
+"""RSU-SF data; imports ``config``, ``catalog`` and ``common``, never the FL engine or scene flow.
+
+Split by job: ``sim/`` simulates a roadside sensor world (the synthetic RSU-SF:
 Table 1 sensor profiles, ray-cast LiDAR, rendered camera frames, box ground truth), ``rsusf/``
 converts the released RSU-SF tree into shards, and ``training/`` serves a client's pairs at
 training time (reading its shards or generating its synthetic shard on first use, sampling and

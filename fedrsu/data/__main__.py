@@ -8,7 +8,7 @@
 
 Bad input (an option, a path, a shard) is one ``error: ...`` line and exit status 2, checked before
 anything is written; any other error is one ``error: internal error: ...`` line and exit status 1;
-``--verbose`` adds the traceback (:mod:`fedrsu.cli_errors`).
+``--verbose`` adds the traceback (:mod:`fedrsu.common.cli_errors`).
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from fedrsu.catalog import ALL_CLIENT_IDS, BY_ID
-from fedrsu.cli_errors import UsageError, check_in_dir, check_out_dir, run_cli
+from fedrsu.common.cli_errors import UsageError, check_in_dir, check_out_dir, run_cli
 from fedrsu.data.optical_flow import DEFAULT_ALPHA
 from fedrsu.data.sim.synthetic import SIZES
 

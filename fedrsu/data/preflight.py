@@ -9,7 +9,7 @@ the fixes: convert the release (``python -m fedrsu.data convert --src ROOT --dst
 (``--set data.source=synthetic``).
 
 Pure: no Ray, no MLflow, and no FL plan. The caller says which clients a run reads and which
-of them must train (``fedrsu.plan.plan_clients`` knows; see :func:`needs_from_specs`). Only
+of them must train (``fedrsu.fl.plan.plan_clients`` knows; see :func:`needs_from_specs`). Only
 Parquet footers are read (schema, metadata, row counts), so a check of a paper grid takes
 milliseconds per shard. Synthetic data is generated where the client runs and needs no check.
 """
@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fedrsu.config import DataConfig
-from fedrsu.configtools import ConfigError
+from fedrsu.common.configtools import ConfigError
 from fedrsu.data.shards import COLUMNS, ShardError, read_shard_schema, shard_path
 from fedrsu.data.training.sources import EVAL_SPLITS
 
@@ -64,7 +64,7 @@ class DataPreflightError(ConfigError):
 
 
 def needs_from_specs(specs: Iterable) -> list[ClientNeed]:
-    """The shards that a plan's client specs read (duck-typed ``fedrsu.plan.ClientSpec``: a client
+    """The shards that a plan's client specs read (duck-typed ``fedrsu.fl.plan.ClientSpec``: a client
     that pools several sources trains on each of them; ``eval_source`` is read for its test split)."""
     train: dict[str, bool] = {}
     evaluate: dict[str, bool] = {}

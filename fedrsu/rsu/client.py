@@ -1,7 +1,7 @@
 """The RSU client: its shard(s) as a scene-flow task, its test split, a backbone.
 
 A Ray actor (``actors.client_actor``) wraps exactly :class:`RSUClient`; the in-process
-executor (:mod:`fedrsu.in_process`) uses it directly. A client of a population
+executor (:mod:`fedrsu.runs.in_process`) uses it directly. A client of a population
 (``data.population``) is cheap to construct: its pairs are sequences that generate and map its
 shard on first access (:mod:`fedrsu.data.training.population`), so a host may construct every
 configured client up front and pay data only for those that train or evaluate.
@@ -13,23 +13,24 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from fedrsu import params as P
-from fedrsu.algorithm import Algorithm
-from fedrsu.algorithms import build_algorithm
+from fedrsu.common import params as P
+from fedrsu.fl.algorithm import Algorithm
+from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ExperimentConfig
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import collate, sample_pair
 from fedrsu.data.training.population import chain_pairs, population_pairs
 from fedrsu.data.training.sources import load_client_data
-from fedrsu.device import resolve_device
-from fedrsu.fl_client import FLClient
-from fedrsu.metrics import MetricSums, pair_metrics
-from fedrsu.model import build_model
-from fedrsu.plan import ClientSpec
-from fedrsu.precision import autocast
+from fedrsu.common.device import resolve_device
+from fedrsu.fl.client import FLClient
+from fedrsu.fl.metric_sums import MetricSums
+from fedrsu.sceneflow.metrics import pair_metrics
+from fedrsu.sceneflow.model import build_model
+from fedrsu.fl.plan import ClientSpec
+from fedrsu.common.precision import autocast
 from fedrsu.rsu.task import SceneFlowTask
-from fedrsu.seeding import stable_seed
-from fedrsu.wire import EvalResult
+from fedrsu.common.seeding import stable_seed
+from fedrsu.fl.wire import EvalResult
 
 
 class RSUClient(FLClient):

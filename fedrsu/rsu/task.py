@@ -15,12 +15,12 @@ import torch
 from fedrsu.config import LossConfig
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import iterate_batches
-from fedrsu.losses import self_supervised_loss
+from fedrsu.sceneflow.losses import self_supervised_loss
 
 
 @dataclass
 class SceneFlowTask:
-    """A :class:`fedrsu.local.LocalTask` over a client's training pairs (a list, or a sequence
+    """A :class:`fedrsu.fl.local.LocalTask` over a client's training pairs (a list, or a sequence
     that decodes each pair when indexed: a population client's memory-mapped shard)."""
 
     pairs: Sequence[ScenePair]

@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fedrsu.catalog import CLIENTS, client_info
-from fedrsu.seeding import rng_for
+from fedrsu.common.seeding import rng_for
 
 
 @dataclass(frozen=True)

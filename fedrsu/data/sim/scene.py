@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from fedrsu.tuning.o3d import load_open3d
+from fedrsu.common.tuning.o3d import load_open3d
 
 from fedrsu.data.sim.geometry import rot_z
 from fedrsu.data.sim.traffic import Track

@@ -34,7 +34,7 @@ from fedrsu.data.sim.profiles import SensorProfile, sensor_profile, virtual_prof
 from fedrsu.data.sim.scene import ActorMeshes, FrameScene, build_frame_scene
 from fedrsu.data.sim.traffic import DT, Region, Track, ego_footprint, ego_trajectory, simulate_traffic
 from fedrsu.data.sim.world import CAR, World, build_world, site_index, world_key
-from fedrsu.seeding import rng_for, stable_seed
+from fedrsu.common.seeding import rng_for, stable_seed
 
 __all__ = ["CLASS_NAMES", "DT", "SIZES", "SizePreset", "box_flow", "splits_for", "stable_seed", "synthesize_pairs"]
 

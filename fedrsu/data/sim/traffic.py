@@ -16,7 +16,7 @@ import numpy as np
 
 from fedrsu.data.sim.geometry import Box, rot_z, se3
 from fedrsu.data.sim.world import CAR, CYCLIST, PEDESTRIAN, World
-from fedrsu.seeding import rng_for
+from fedrsu.common.seeding import rng_for
 
 DT = 0.1  # s between frames (10 Hz, paper Sec. IV-A)
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fedrsu.data.sim.geometry import Box, Mesh, box_mesh, merge_meshes, prism_mesh, rot_z, se3, transform_mesh
-from fedrsu.seeding import rng_for
+from fedrsu.common.seeding import rng_for
 
 LANE_WIDTH = 3.5
 SIDEWALK = 3.0

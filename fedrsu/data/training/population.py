@@ -15,14 +15,14 @@ from typing import Sequence
 
 from fedrsu.catalog import client_info
 from fedrsu.config import DataConfig
-from fedrsu.configtools import to_dict
+from fedrsu.common.configtools import to_dict
 from fedrsu.data.mapped import MappedShard, PairView, open_mapped_shard, write_mapped_shard
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.shards import ShardError
 from fedrsu.data.sim.generate import GENERATOR_VERSION, Job, shard_meta
 from fedrsu.data.sim.synthetic import synthesize_pairs
 from fedrsu.data.training.sources import check_synthetic_size, synthetic_root
-from fedrsu.seeding import stable_seed
+from fedrsu.common.seeding import stable_seed
 
 __all__ = ["PopulationPairs", "chain_pairs", "client_seed", "ensure_population_shard", "population_pairs", "population_recipe",
            "population_shard_path"]

@@ -44,7 +44,7 @@ def synthetic_root(cfg: DataConfig) -> Path:
 
 def check_synthetic_size(cfg: DataConfig) -> None:
     if cfg.synthetic_size not in synthetic.SIZES:
-        from fedrsu.configtools import ConfigError
+        from fedrsu.common.configtools import ConfigError
 
         raise ConfigError("data.synthetic_size", f"unknown size '{cfg.synthetic_size}'; known: {sorted(synthetic.SIZES)}")
 

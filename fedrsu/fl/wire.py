@@ -1,0 +1,62 @@
+"""The wire types: what crosses between the server and a client, in either direction.
+
+Down: a :class:`Distribution` (the round's shared weights, per-client weights, small
+extras). Up: a :class:`ClientUpdate` (weights and numbers, never points), a
+:class:`ClientFailure` with its reason, or an :class:`EvalResult` of metric sums.
+Weights are ``dict[str, numpy.ndarray]`` (:mod:`fedrsu.common.params`), so they pass through
+Ray's object store without copies; nothing here knows the task a client trains on.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+from fedrsu.common import params as P
+from fedrsu.fl.metric_sums import MetricSums
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """What goes down: weights shared by all (one ``ray.put``) and/or per-client weights."""
+
+    shared: P.Params | None
+    per_client: Mapping[str, P.Params] = field(default_factory=dict)
+    extras: Mapping[str, P.Params] = field(default_factory=dict)  # shared, small
+
+    def params_for(self, client_id: str) -> P.Params:
+        return self.per_client.get(client_id, self.shared)  # type: ignore[return-value]
+
+
+@dataclass
+class ClientUpdate:
+    """What a client uploads after local training: weights and numbers, never points.
+
+    ``loss_parts`` holds the mean of each named term of the task's loss over the round
+    (for scene flow ``chamfer`` and ``smoothness``; a quadratic task has none).
+    """
+
+    client_id: str
+    params: P.Params | None
+    num_samples: int  # size of the local training set (FedAvg weight N_k)
+    steps: int  # optimizer steps taken this round, all phases (FedNova's tau_k)
+    loss: float
+    loss_parts: dict[str, float] = field(default_factory=dict)
+    extras: dict[str, P.Params] = field(default_factory=dict)
+    train_time_s: float = 0.0
+
+    @property
+    def nbytes(self) -> int:
+        return P.nbytes(self.params) + sum(P.nbytes(v) for v in self.extras.values())
+
+
+@dataclass
+class ClientFailure:
+    client_id: str
+    reason: str
+
+
+@dataclass
+class EvalResult:
+    client_id: str
+    sums: MetricSums
+    zero_flow: MetricSums | None = None  # the same test points scored for a zero-flow prediction

@@ -1,0 +1,611 @@
+"""Neighbour search, sampling, grouping and interpolation on batched point clouds.
+
+Indices come from open3d's KD-tree search (``open3d.core.nns``) on CPU tensors, or from
+a dense (chunked) torch search on CUDA tensors (and on CPU tensors with
+``FEDRSU_CPU_SEARCH=dense``, :func:`set_cpu_search`), always without gradient. Distances and features
+are then gathered in torch, so gradients are exact: a min / top-k back-propagates only
+through the selected neighbour, exactly as through a dense distance matrix. open3d is
+imported by the first CPU search (:func:`fedrsu.common.tuning.o3d.load_open3d`), not with this
+module, so importing the models and losses loads none of it.
+
+The semantics follow the CUDA ops of the reference code (PointNet++ as used by
+FlowNet3D, Liu et al. CVPR 2019, FlowStep3D, Kittenplon et al. CVPR 2021, and FedRSU):
+
+- ``knn``: the k nearest reference points, nearest first.
+- ``ball_query``: the *first* k reference points in index order with squared distance
+  strictly below r^2, padded with the first hit, index 0 when there is none.
+- Sampling: one farthest-point ordering (deterministic, starting at index 0) or one
+  random ordering per cloud; deeper levels are its prefixes. Farthest-point sampling of
+  an FPS-ordered set returns that set's prefix, so this equals the nested FPS calls of
+  the published networks.
+- ``three_nn_interpolate``: inverse-distance weights 1/d over the 3 nearest, d clamped
+  at 1e-10 and the weights normalised.
+
+Ties: the ball query and FPS are defined by index order, so every path returns the same
+indices (FPS: argmax ties go to the lowest index, as numpy's argmax). kNN among exactly
+equidistant points (e.g. duplicates) is not: open3d orders them its own way, the dense
+search by index within the selected k; the neighbour *distances* are the same on all paths.
+
+Farthest-point sampling on CUDA is one Triton kernel (one program per cloud, the running
+minimum distance kept on chip, the m samples looped inside), else a CUDA-graph replay of the
+torch loop, else the plain loop; :func:`fps_backend` says which (``FEDRSU_FPS`` forces one).
+
+Float32 distance maths loses precision at LiDAR coordinates (~2e-4 m^2 at 40 m for the
+|a|^2+|b|^2-2ab trick); :func:`centre_clouds` moves a pair to its pc1 centroid first.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import warnings
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from fedrsu.common.tuning.o3d import load_open3d
+
+SAMPLING_METHODS = ("fps", "random")
+# query x reference entries per chunk of the dense search: each chunk holds two float32 (or a
+# float32 and an int32) tensors of that many entries, 2 x 64 MiB on the CPU, 2 x 256 MiB on a
+# GPU; B=32 x 8192 x 8192 (2^31 entries) is then 32 chunks of 256 query rows
+_DENSE_CHUNK = 1 << 24
+_DENSE_CHUNK_CUDA = 1 << 26
+_log = logging.getLogger(__name__)
+CPU_SEARCHES = ("open3d", "dense")
+_CPU_SEARCH_ENV = "FEDRSU_CPU_SEARCH"  # "dense": CPU searches without open3d (default "open3d")
+_CPU_SEARCH: list[str] = []  # set_cpu_search's choice, over the environment's
+
+
+def set_cpu_search(name: str | None) -> str:
+    """Search CPU tensors with ``"open3d"`` (KD-tree, the default) or ``"dense"`` (the GPU path's
+    torch search: for a machine without open3d, or as a reference); None: back to
+    ``FEDRSU_CPU_SEARCH``'s choice. Returns the previous setting (None: it was unset)."""
+    if name is not None and name not in CPU_SEARCHES:
+        raise ValueError(f"CPU search must be one of {CPU_SEARCHES}, got {name!r}")
+    previous = _CPU_SEARCH[0] if _CPU_SEARCH else None
+    _CPU_SEARCH[:] = [] if name is None else [name]
+    return previous
+
+
+def cpu_search_backend() -> str:
+    """How :func:`knn` and :func:`ball_query` search CPU tensors: ``"open3d"`` or ``"dense"``."""
+    name = _CPU_SEARCH[0] if _CPU_SEARCH else os.environ.get(_CPU_SEARCH_ENV, "open3d")
+    if name not in CPU_SEARCHES:
+        raise ValueError(f"{_CPU_SEARCH_ENV}={name!r}: must be one of {', '.join(CPU_SEARCHES)}")
+    return name
+
+
+def _open3d_core() -> Any | None:
+    """``open3d.core`` for a CPU search, or None when the dense search is chosen."""
+    if cpu_search_backend() == "dense":
+        return None
+    try:
+        return load_open3d().core
+    except ImportError as exc:
+        raise ImportError(f"{exc}; CPU neighbour searches need open3d, or {_CPU_SEARCH_ENV}=dense "
+                          "(fedrsu.sceneflow.ops.set_cpu_search) for the slower dense torch search") from exc
+
+
+def _as_numpy(x: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().to(torch.float32).cpu().numpy())
+
+
+def _check_clouds(name: str, query: torch.Tensor, ref: torch.Tensor) -> None:
+    if query.dim() != 3 or ref.dim() != 3 or query.shape[-1] != 3 or ref.shape[-1] != 3:
+        raise ValueError(f"{name}: expected (B, M, 3) and (B, N, 3) clouds, got {tuple(query.shape)} and {tuple(ref.shape)}")
+    if query.shape[0] != ref.shape[0]:
+        raise ValueError(f"{name}: batch sizes differ ({query.shape[0]} vs {ref.shape[0]})")
+
+
+def _dense_sq_dist(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Exact squared distances (B, M, N) from coordinate differences, ``(dx*dx + dy*dy) + dz*dz``.
+
+    One elementwise op at a time (no fused multiply-add, no (B, M, N, 3) temporary): the
+    float32 rounding of numpy's CPU re-check, on any device.
+    """
+    d = query[..., 0:1] - ref[..., 0].unsqueeze(1)
+    d.mul_(d)
+    t = torch.empty_like(d)
+    for c in (1, 2):
+        torch.sub(query[..., c:c + 1], ref[..., c].unsqueeze(1), out=t)
+        t.mul_(t)
+        d.add_(t)
+    return d
+
+
+def _row_chunks(query: torch.Tensor, n_ref: int) -> list[slice]:
+    chunk = _DENSE_CHUNK_CUDA if query.is_cuda else _DENSE_CHUNK
+    step = max(1, chunk // max(1, n_ref * query.shape[0]))
+    return [slice(s, s + step) for s in range(0, query.shape[1], step)]
+
+
+def _nearest_first(d: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the ``k`` smallest entries of each row of ``d``, nearest first; equal
+    distances among the selected in index order (argmin's lowest index for ``k`` = 1)."""
+    if k == 1:
+        return d.argmin(-1, keepdim=True)
+    vals, idx = d.topk(k, dim=-1, largest=False, sorted=True)
+    idx, perm = idx.sort(-1)  # index order, then a stable sort by distance: ties by index
+    vals = vals.gather(-1, perm)
+    perm = vals.sort(dim=-1, stable=True).indices
+    return idx.gather(-1, perm)
+
+
+@torch.no_grad()
+def knn_dense(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+    """Brute-force :func:`knn` in torch (any device); the reference for tests and the GPU path."""
+    _check_clouds("knn", query, ref)
+    q, r = query.float(), ref.float()
+    out = torch.empty(*q.shape[:2], k, dtype=torch.long, device=q.device)
+    for s in _row_chunks(q, r.shape[1]):
+        out[:, s] = _nearest_first(_dense_sq_dist(q[:, s], r), k)
+    return out
+
+
+@torch.no_grad()
+def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (B, M, k) of the ``k`` nearest ``ref`` points of each ``query`` point, nearest first.
+
+    query: (B, M, 3); ref: (B, N, 3); ``k`` must be <= N.
+    """
+    _check_clouds("knn", query, ref)
+    B, M, _ = query.shape
+    N = ref.shape[1]
+    if not 1 <= k <= N:
+        raise ValueError(f"knn: k={k} must be in 1..{N} (the number of reference points)")
+    o3c = None if query.is_cuda else _open3d_core()
+    if o3c is None:
+        return knn_dense(query, ref, k)
+    out = np.empty((B, M, k), dtype=np.int64)
+    for b in range(B):
+        nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(_as_numpy(ref[b])))
+        nns.knn_index()
+        idx, _ = nns.knn_search(o3c.Tensor(_as_numpy(query[b])), k)
+        out[b] = idx.numpy()
+    return torch.from_numpy(out)
+
+
+def _first_k_per_row(rows: np.ndarray, cols: np.ndarray, n_rows: int, n_cols: int, k: int) -> np.ndarray:
+    """(n_rows, k) table of the ``k`` smallest ``cols`` of each row, padded with the row's first, 0 if empty."""
+    key = np.sort(rows.astype(np.int64) * n_cols + cols)
+    rows, cols = key // n_cols, key % n_cols
+    counts = np.bincount(rows, minlength=n_rows)
+    starts = np.cumsum(counts) - counts
+    pos = np.arange(len(key)) - starts[rows]
+    sel = pos < k
+    out = np.full((n_rows, k), -1, dtype=np.int64)
+    out[rows[sel], pos[sel]] = cols[sel]
+    first = np.where(counts > 0, out[:, 0], 0)
+    return np.where(out < 0, first[:, None], out)
+
+
+@torch.no_grad()
+def ball_query_dense(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """Brute-force :func:`ball_query` in torch (any device); the reference for tests and the GPU path."""
+    _check_clouds("ball_query", query, ref)
+    q, r = query.float(), ref.float()
+    B, M, N = q.shape[0], q.shape[1], r.shape[1]
+    r2 = float(np.float32(radius) * np.float32(radius))  # float32 r^2, as the CPU re-check
+    kk = min(k, N)
+    ar = torch.arange(N, dtype=torch.int32, device=q.device)  # int32 candidates: half an int64 chunk
+    out = torch.empty(B, M, k, dtype=torch.long, device=q.device)
+    for s in _row_chunks(q, N):
+        d2 = _dense_sq_dist(q[:, s], r)
+        cand = torch.where(d2 < r2, ar, N)
+        del d2
+        first_k = cand.topk(kk, dim=-1, largest=False, sorted=True).values.long()
+        del cand
+        head = torch.where(first_k[..., :1] < N, first_k[..., :1], 0)
+        out[:, s, :kk] = torch.where(first_k < N, first_k, head)
+        if kk < k:
+            out[:, s, kk:] = head
+    return out
+
+
+@torch.no_grad()
+def ball_query(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """Indices (B, M, k): the first ``k`` ``ref`` points (in index order) with d^2 < radius^2.
+
+    Slots beyond the hits repeat the first hit; a query without hits gets index 0 (the
+    PointNet++ CUDA kernel's behaviour). Candidates come from an open3d radius search and
+    are re-checked with the exact float32 difference formula, so the output equals
+    :func:`ball_query_dense`.
+    """
+    _check_clouds("ball_query", query, ref)
+    if radius <= 0 or k < 1:
+        raise ValueError(f"ball_query: radius must be > 0 and k >= 1, got radius={radius}, k={k}")
+    o3c = None if query.is_cuda else _open3d_core()
+    if o3c is None:
+        return ball_query_dense(query, ref, radius, k)
+    B, M, _ = query.shape
+    N = ref.shape[1]
+    r2 = np.float32(radius) * np.float32(radius)
+    out = np.empty((B, M, k), dtype=np.int64)
+    for b in range(B):
+        q, r = _as_numpy(query[b]), _as_numpy(ref[b])
+        nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(r))
+        search_r = float(radius) * (1 + 1e-5) + 1e-6
+        nns.fixed_radius_index(search_r)
+        idx, _, splits = nns.fixed_radius_search(o3c.Tensor(q), search_r, False)
+        cols = idx.numpy().astype(np.int64)
+        rows = np.repeat(np.arange(M), np.diff(splits.numpy()))
+        diff = q[rows] - r[cols]
+        keep = ((diff * diff).sum(1, dtype=np.float32)) < r2
+        out[b] = _first_k_per_row(rows[keep], cols[keep], M, N, k)
+    return torch.from_numpy(out)
+
+
+def batch_rows(idx: torch.Tensor, n: int) -> torch.Tensor:
+    """Indices ``idx`` (B, ...) into clouds of ``n`` points as flat rows of the (B * n, C) view."""
+    B = idx.shape[0]
+    return (idx + (torch.arange(B, device=idx.device) * n).view(B, *([1] * (idx.dim() - 1)))).reshape(-1)
+
+
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Rows of ``x`` (B, N, C) at ``idx`` (B, ...) -> (B, ..., C). Differentiable in ``x``.
+
+    Rows are copied whole (``index_select`` on the flattened batch), which is about twice as
+    fast as an element-wise ``torch.gather`` forward and backward.
+    """
+    B, N, C = x.shape
+    return x.reshape(B * N, C).index_select(0, batch_rows(idx, N)).view(*idx.shape, C)
+
+
+def group(xyz: torch.Tensor, centres: torch.Tensor, idx: torch.Tensor, feat: torch.Tensor | None = None) -> torch.Tensor:
+    """Grouped neighbourhoods (B, M, k, 3 [+C]): ``[xyz_j - centre_i, feat_j]`` for j in ``idx`` (B, M, k)."""
+    rel = gather(xyz, idx) - centres.unsqueeze(2)
+    return rel if feat is None else torch.cat([rel, gather(feat, idx)], -1)
+
+
+def nearest_distance(src: torch.Tensor, dst: torch.Tensor, squared: bool = True) -> torch.Tensor:
+    """Distance (B, M) from each ``src`` point to its nearest ``dst`` point (gradient to both)."""
+    idx = knn(src, dst, 1)[..., 0]
+    diff = src - gather(dst, idx)
+    d2 = (diff * diff).sum(-1)
+    return d2 if squared else torch.sqrt(d2 + 1e-12)
+
+
+def three_nn_weights(dst_xyz: torch.Tensor, src_xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Neighbours (B, D, 3) of ``dst_xyz`` in ``src_xyz`` and their normalised inverse-distance weights."""
+    k = min(3, src_xyz.shape[1])
+    idx = knn(dst_xyz, src_xyz, k)
+    d = torch.sqrt(((dst_xyz.unsqueeze(2) - gather(src_xyz, idx)) ** 2).sum(-1) + 1e-20).clamp_min(1e-10)
+    w = 1.0 / d
+    return idx, w / w.sum(-1, keepdim=True)
+
+
+def interpolate(src_feat: torch.Tensor, idx: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted sum (B, D, C) of ``src_feat`` (B, S, C) rows at ``idx`` (B, D, k) with ``weights`` (B, D, k)."""
+    return (gather(src_feat, idx) * weights.unsqueeze(-1)).sum(2)
+
+
+def three_nn_interpolate(dst_xyz: torch.Tensor, src_xyz: torch.Tensor, src_feat: torch.Tensor) -> torch.Tensor:
+    """Inverse-distance interpolation of ``src_feat`` (B, S, C) at ``dst_xyz`` (B, D, 3) from 3 neighbours."""
+    return interpolate(src_feat, *three_nn_weights(dst_xyz, src_xyz))
+
+
+def _fps_numpy(xyz: np.ndarray, m: int) -> np.ndarray:
+    """FPS of every cloud at once on coordinate planes (3, B, N) with preallocated buffers."""
+    B, N, _ = xyz.shape
+    planes = np.ascontiguousarray(xyz.transpose(2, 0, 1))
+    out = np.zeros((B, m), dtype=np.int64)
+    dist = np.full((B, N), np.inf, dtype=np.float32)
+    d, t = np.empty((B, N), dtype=np.float32), np.empty((B, N), dtype=np.float32)
+    rows, far = np.arange(B), np.zeros(B, dtype=np.int64)
+    for i in range(1, m):
+        centre = planes[:, rows, far]  # (3, B)
+        np.subtract(planes[0], centre[0][:, None], out=d)
+        np.multiply(d, d, out=d)
+        for c in (1, 2):
+            np.subtract(planes[c], centre[c][:, None], out=t)
+            np.multiply(t, t, out=t)
+            d += t
+        np.minimum(dist, d, out=dist)
+        far = dist.argmax(1)
+        out[:, i] = far
+    return out
+
+
+def _fps_loop(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """The FPS loop in torch: 7 launches per sample, no host synchronisation (so it can be captured).
+
+    Same float32 arithmetic as :func:`_fps_numpy` (``(dx*dx + dy*dy) + dz*dz``, one op at a
+    time) and ``torch.argmax``'s first maximum, so it returns numpy's indices on any device.
+    """
+    B, N, _ = xyz.shape
+    planes = xyz.detach().float().permute(2, 0, 1).contiguous()  # (3, B, N)
+    order = torch.zeros(m, B, dtype=torch.long, device=xyz.device)  # row i: the i-th sample of every cloud
+    dist = torch.full((B, N), float("inf"), device=xyz.device)
+    diff, d = torch.empty_like(planes), torch.empty_like(dist)
+    for i in range(1, m):
+        centre = planes.gather(2, order[i - 1].view(1, B, 1).expand(3, B, 1))
+        torch.sub(planes, centre, out=diff)
+        diff.mul_(diff)
+        torch.add(diff[0], diff[1], out=d)
+        d.add_(diff[2])
+        torch.minimum(dist, d, out=dist)
+        torch.argmax(dist, 1, out=order[i])
+    return order.t().contiguous()
+
+
+@torch.no_grad()
+def farthest_point_order_torch(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """:func:`farthest_point_order` as a plain torch loop (any device; the last CUDA fallback)."""
+    return _fps_loop(xyz, m)
+
+
+# --------------------------------------------------------------------------- FPS on CUDA
+
+FPS_BACKENDS = ("triton", "cuda-graph", "torch-loop")
+_FPS_ENV = "FEDRSU_FPS"  # force a CUDA FPS backend (one of FPS_BACKENDS) or "auto"
+_TRITON_MAX_BLOCK = 8192  # points a program keeps in registers; larger clouds loop over tiles in global memory
+_FPS_STATE: dict[str, Any] = {"backend": None, "why": {}}
+_TRITON_KERNEL: list[Any] = []
+
+
+def _build_triton_kernel() -> Any:
+    """The Triton FPS kernel (compiled per BLOCK / tiling on first launch).
+
+    One program per cloud: the cloud and its running minimum distance stay in registers
+    (``ONE_TILE``: N <= BLOCK) or in a global scratch row swept tile by tile; the loop over
+    the m samples runs inside the kernel. The argmax is a max followed by the lowest index
+    attaining it, so ties go to the lowest index as in numpy.
+    """
+    import triton
+    import triton.language as tl
+
+    @triton.jit
+    def fps_kernel(xyz_ptr, out_ptr, dist_ptr, N, M, BLOCK: tl.constexpr, ONE_TILE: tl.constexpr):
+        b = tl.program_id(0).to(tl.int64)
+        pts = xyz_ptr + b * N * 3
+        out = out_ptr + b * M
+        offs = tl.arange(0, BLOCK)
+        far = tl.full([], 0, tl.int32)
+        tl.store(out, far.to(tl.int64))
+        if ONE_TILE:
+            valid = offs < N
+            x = tl.load(pts + offs * 3, mask=valid, other=0.0)
+            y = tl.load(pts + offs * 3 + 1, mask=valid, other=0.0)
+            z = tl.load(pts + offs * 3 + 2, mask=valid, other=0.0)
+            dist = tl.where(valid, float("inf"), -1.0)  # padding lanes never win
+            for i in range(1, M):
+                cx = tl.load(pts + far * 3)
+                cy = tl.load(pts + far * 3 + 1)
+                cz = tl.load(pts + far * 3 + 2)
+                dx = x - cx
+                d = dx * dx
+                dy = y - cy
+                d = d + dy * dy
+                dz = z - cz
+                d = d + dz * dz
+                dist = tl.minimum(dist, d)
+                best = tl.max(dist, axis=0)
+                far = tl.min(tl.where(dist == best, offs, BLOCK), axis=0)
+                tl.store(out + i, far.to(tl.int64))
+        else:
+            scratch = dist_ptr + b * N  # filled with +inf by the caller
+            for i in range(1, M):
+                cx = tl.load(pts + far * 3)
+                cy = tl.load(pts + far * 3 + 1)
+                cz = tl.load(pts + far * 3 + 2)
+                best_v = tl.full([], -1.0, tl.float32)
+                best_i = tl.full([], 0, tl.int32)
+                for start in range(0, N, BLOCK):
+                    idx = start + offs
+                    valid = idx < N
+                    x = tl.load(pts + idx * 3, mask=valid, other=0.0)
+                    y = tl.load(pts + idx * 3 + 1, mask=valid, other=0.0)
+                    z = tl.load(pts + idx * 3 + 2, mask=valid, other=0.0)
+                    dx = x - cx
+                    d = dx * dx
+                    dy = y - cy
+                    d = d + dy * dy
+                    dz = z - cz
+                    d = d + dz * dz
+                    dd = tl.minimum(tl.load(scratch + idx, mask=valid, other=-1.0), d)
+                    tl.store(scratch + idx, dd, mask=valid)
+                    tile_best = tl.max(dd, axis=0)
+                    tile_far = tl.min(tl.where(dd == tile_best, idx, N), axis=0)
+                    take = tile_best > best_v  # strictly greater: an earlier tile keeps a tie
+                    best_i = tl.where(take, tile_far, best_i)
+                    best_v = tl.where(take, tile_best, best_v)
+                far = best_i
+                tl.store(out + i, far.to(tl.int64))
+                tl.debug_barrier()
+
+    return fps_kernel
+
+
+def _fps_triton(xyz: torch.Tensor, m: int, kernel: Any = None) -> torch.Tensor:
+    """FPS by the Triton kernel (a CUDA tensor; a CPU tensor under ``TRITON_INTERPRET=1``)."""
+    if kernel is None:
+        if not _TRITON_KERNEL:
+            _TRITON_KERNEL.append(_build_triton_kernel())
+        kernel = _TRITON_KERNEL[0]
+    B, N, _ = xyz.shape
+    x = xyz.detach().float().contiguous()
+    out = torch.empty(B, m, dtype=torch.long, device=x.device)
+    block = min(1 << max(0, N - 1).bit_length(), _TRITON_MAX_BLOCK)
+    one_tile = block >= N
+    scratch = x.new_empty(1) if one_tile else torch.full((B, N), float("inf"), device=x.device)
+    warps = 4 if block <= 1024 else 8 if block <= 4096 else 16
+    # no fused multiply-add: the kernel rounds like numpy, so it picks the same points
+    kernel[(B,)](x, out, scratch, N, m, BLOCK=block, ONE_TILE=one_tile, num_warps=warps, enable_fp_fusion=False)
+    return out
+
+
+class _CapturedFPS:
+    """The torch FPS loop captured once as a CUDA graph for one (B, N, m, device); replayed per call."""
+
+    def __init__(self, B: int, N: int, m: int, device: torch.device):
+        self.xyz = torch.zeros(B, N, 3, device=device)
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side), torch.autocast("cuda", enabled=False):
+            _fps_loop(self.xyz, m)  # warm-up outside the capture
+        torch.cuda.current_stream(device).wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph), torch.autocast("cuda", enabled=False):
+            self.out = _fps_loop(self.xyz, m)
+
+    def __call__(self, xyz: torch.Tensor) -> torch.Tensor:
+        self.xyz.copy_(xyz)
+        self.graph.replay()
+        return self.out.clone()
+
+
+_GRAPHS: dict[tuple, _CapturedFPS] = {}
+_MAX_GRAPHS = 32  # distinct shapes kept (an epoch's last, smaller batch is one more)
+
+
+def _fps_graph(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    B, N, _ = xyz.shape
+    if m == 1:
+        return torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
+    key = (B, N, m, xyz.device)
+    if key not in _GRAPHS:
+        if len(_GRAPHS) >= _MAX_GRAPHS:
+            _GRAPHS.pop(next(iter(_GRAPHS)))
+        _GRAPHS[key] = _CapturedFPS(B, N, m, xyz.device)
+    return _GRAPHS[key](xyz.detach().float())
+
+
+_FPS_IMPLS: dict[str, Callable[[torch.Tensor, int], torch.Tensor]] = {
+    "triton": _fps_triton, "cuda-graph": _fps_graph, "torch-loop": _fps_loop}
+
+
+def _fps_self_check(impl: Callable[[torch.Tensor, int], torch.Tensor], device: torch.device) -> None:
+    """Raise unless ``impl`` returns numpy's FPS on a small cloud with duplicates on ``device``."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 700, 3, generator=g) * 5
+    x[:, 350:] = x[:, :350]  # duplicates: ties once every point is chosen
+    x[1] = x[1].round()  # integer grid: many exactly equal distances
+    big = torch.randn(1, _TRITON_MAX_BLOCK + 300, 3, generator=g) * 20  # more points than one Triton tile
+    for cloud, m in ((x, 500), (big, 64)):
+        want = torch.from_numpy(_fps_numpy(_as_numpy(cloud), m))
+        got = impl(cloud.to(device), m).cpu()
+        if not torch.equal(got, want):
+            raise RuntimeError(f"returned other indices than the CPU path ({int((got != want).sum())} of {want.numel()} "
+                               f"differ at B,N,m={tuple(cloud.shape[:2]) + (m,)})")
+
+
+def fps_disagreement(backend: str, device: torch.device | str) -> str | None:
+    """None if CUDA FPS ``backend`` returns the CPU path's indices on clouds full of ties and
+    duplicates on ``device``, else what went wrong (the check :func:`fps_backend` runs first)."""
+    device = torch.device(device)
+    try:
+        with torch.cuda.device(device) if device.type == "cuda" else contextlib.nullcontext():
+            _fps_self_check(_FPS_IMPLS[backend], device)
+    except Exception as exc:  # noqa: BLE001 -- reported, not raised
+        return f"{type(exc).__name__}: {exc}"[:300]
+    return None
+
+
+def _select_fps_backend(device: torch.device) -> str:
+    forced = os.environ.get(_FPS_ENV, "auto")
+    if forced != "auto" and forced not in FPS_BACKENDS:
+        raise ValueError(f"{_FPS_ENV}={forced!r}: must be auto or one of {', '.join(FPS_BACKENDS)}")
+    candidates = FPS_BACKENDS if forced == "auto" else (forced,)
+    why: dict[str, str] = {}
+    for name in candidates[:-1] if forced == "auto" else ():
+        problem = fps_disagreement(name, device)  # any failure (no triton, compile error, capture error) falls back
+        if problem is None:
+            return _announce(name, why)
+        why[name] = problem
+    return _announce(candidates[-1], why)
+
+
+def _announce(name: str, why: dict[str, str]) -> str:
+    _FPS_STATE["backend"], _FPS_STATE["why"] = name, why
+    if why:
+        reasons = "; ".join(f"{k} unavailable ({v})" for k, v in why.items())
+        warnings.warn(f"fedrsu.sceneflow.ops: farthest-point sampling on CUDA uses {name}: {reasons}", RuntimeWarning, stacklevel=4)
+    else:
+        _log.info("farthest-point sampling on CUDA uses %s", name)
+    return name
+
+
+def fps_backend(device: torch.device | str | None = None) -> str:
+    """Which FPS implementation runs on ``device``: ``"numpy"`` on the CPU; on CUDA (the default
+    when one is visible) ``"triton"``, ``"cuda-graph"`` or ``"torch-loop"``, chosen at first use."""
+    device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return _cuda_fps_backend(device) if device.type == "cuda" else "numpy"
+
+
+def _cuda_fps_backend(device: torch.device) -> str:
+    if _FPS_STATE["backend"] is None:
+        _select_fps_backend(device)
+    return _FPS_STATE["backend"]
+
+
+def fps_fallback_reasons() -> dict[str, str]:
+    """Why the CUDA backends before :func:`fps_backend`'s were not taken (empty when none failed)."""
+    return dict(_FPS_STATE["why"])
+
+
+def _fps_cuda(xyz: torch.Tensor, m: int, backend: str | None) -> torch.Tensor:
+    name = backend or _cuda_fps_backend(xyz.device)
+    try:
+        with torch.cuda.device(xyz.device) if xyz.is_cuda else contextlib.nullcontext():  # kernels launch on xyz's GPU
+            return _FPS_IMPLS[name](xyz, m)
+    except Exception as exc:  # noqa: BLE001 -- e.g. a shape the kernel failed to compile for
+        if backend is not None or name == "torch-loop":
+            raise
+        nxt = FPS_BACKENDS[FPS_BACKENDS.index(name) + 1]
+        _announce(nxt, {**_FPS_STATE["why"], name: f"{type(exc).__name__} at B,N,m={tuple(xyz.shape[:2]) + (m,)}: {exc}"[:300]})
+        return _fps_cuda(xyz, m, None)
+
+
+@torch.no_grad()
+def farthest_point_order(xyz: torch.Tensor, m: int, backend: str | None = None) -> torch.Tensor:
+    """Indices (B, m) of farthest-point sampling, starting at index 0 like the CUDA kernel.
+
+    Every prefix of the result is itself the FPS of that size, so nested levels are slices.
+    ``backend`` picks a CUDA implementation (:data:`FPS_BACKENDS`) instead of :func:`fps_backend`'s.
+    """
+    B, N, _ = xyz.shape
+    if not 1 <= m <= N:
+        raise ValueError(f"farthest_point_order: m={m} must be in 1..{N}")
+    if xyz.is_cuda:
+        return _fps_cuda(xyz, m, backend)
+    return torch.from_numpy(_fps_numpy(_as_numpy(xyz), m))
+
+
+def random_order(batch: int, n: int, generator: torch.Generator | None = None, m: int | None = None) -> torch.Tensor:
+    """One random ordering per cloud (B, m or n); nested sampling levels are its prefixes."""
+    m = n if m is None else m
+    return torch.stack([torch.randperm(n, generator=generator)[:m] for _ in range(batch)])
+
+
+def check_sampling(method: str) -> str:
+    """``method`` if it is a known sampling method, else a ValueError naming the known ones."""
+    if method not in SAMPLING_METHODS:
+        raise ValueError(f"unknown sampling method '{method}'; known: {', '.join(SAMPLING_METHODS)}")
+    return method
+
+
+_EVAL_SEED = 0x5F3D  # fixed generator for random sampling outside training: reproducible evaluation
+
+
+def sample_order(xyz: torch.Tensor, m: int, method: str = "fps", training: bool = True) -> torch.Tensor:
+    """Indices (B, m) of one sampling order per cloud: ``"fps"`` or ``"random"``.
+
+    ``"random"`` draws from torch's global RNG while training (seeded by the caller) and
+    from a fixed generator otherwise, so evaluation is reproducible.
+    """
+    if method == "fps":
+        return farthest_point_order(xyz, m)
+    check_sampling(method)
+    gen = None if training else torch.Generator().manual_seed(_EVAL_SEED)
+    return random_order(xyz.shape[0], xyz.shape[1], gen, m).to(xyz.device)
+
+
+def centre_clouds(pc1: torch.Tensor, pc2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Shift each pair to the centroid of its pc1 (computed in float64): (pc1, pc2, centre (B, 1, 3)).
+
+    Flow is translation invariant, so it is unchanged; add ``centre`` back to recover positions.
+    """
+    centre = pc1.double().mean(1, keepdim=True)
+    return (pc1.double() - centre).to(pc1.dtype), (pc2.double() - centre).to(pc2.dtype), centre.to(pc1.dtype)

@@ -7,6 +7,9 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 STAMP = $(VENV)/.fedrsu-installed-$(TORCH_BUILD)
 # which torch build: auto (CUDA when `nvidia-smi -L` lists a GPU, else CPU), or force cpu / cuda
 TORCH ?= auto
+# test workers (pytest-xdist): the suite's Ray and subprocess tests wait on process start-ups more than they
+# compute, so two workers on two cores finish in about 2/3 of the time; TEST_WORKERS=0 runs it in this process
+TEST_WORKERS ?= 2
 TORCH_BUILD := $(if $(filter auto,$(TORCH)),$(shell nvidia-smi -L 2>/dev/null | grep -q GPU && echo cuda || echo cpu),$(TORCH))
 CPU_INDEX := https://download.pytorch.org/whl/cpu
 
@@ -41,10 +44,10 @@ smoke: setup
 	$(BIN)/python -m fedrsu.sweep --grid sweeps/smoke.yaml
 
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not slow"
 
 bench: setup
 	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -50,6 +50,12 @@ class NotRestored(RuntimeError):
     """The actor was restarted after a failure and has not received its checkpointed state yet."""
 
 
+class ClientStartFailed(RuntimeError):
+    """The actor could not build its clients (their data or model, or the device, failed to load): raised by
+    every call, with the error in one line. A plain exception, so it crosses Ray as itself even when the error
+    behind it would not unpickle in the caller; the executor maps it to an ``error`` cause."""
+
+
 def cancelled() -> bool:
     """True when Ray cancelled the task this actor is running (``ray.cancel``)."""
     return bool(ray.get_runtime_context().is_canceled())
@@ -112,7 +118,11 @@ class ClientHostProcess:
 
     def __init__(self, specs: tuple[ClientSpec, ...], cfg: ExperimentConfig, torch_threads: int, preload: bool = True):
         reuse_freed_memory()  # training reuses its freed heap; release_memory_soon() trims after each call
-        self._configure(specs, cfg, torch_threads, preload)
+        self.start_error: str | None = None
+        try:
+            self._configure(specs, cfg, torch_threads, preload)
+        except Exception as exc:  # noqa: BLE001 - raised by every call as ClientStartFailed (see that class)
+            self.start_error = f"{type(exc).__name__}: {' '.join(str(exc).split())[:2000]}"
         with warnings.catch_warnings():  # Ray 2.60 reads its own deprecated actor_id property here
             warnings.simplefilter("ignore", DeprecationWarning)
             self.restarts = int(ray.get_runtime_context().was_current_actor_reconstructed)
@@ -161,7 +171,12 @@ class ClientHostProcess:
         self.clients.move_to_end(client_id)
         return client
 
+    def _started(self) -> None:
+        if self.start_error is not None:
+            raise ClientStartFailed(self.start_error)
+
     def _ready_client(self, client_id: str) -> RSUClient:
+        self._started()
         if client_id not in self.restored:
             raise NotRestored(f"client '{client_id}' was restarted and waits for its checkpointed state")
         return self._client(client_id)
@@ -171,6 +186,7 @@ class ClientHostProcess:
         assigned, ``CUDA_VISIBLE_DEVICES``, and the device its clients train on (``auto`` falling
         back to the CPU shows here); ``clients``: each built client's training and test pairs; ``specs``: how
         many client specs it holds (all of a population's, which it builds on first use)."""
+        self._started()
         ctx = ray.get_runtime_context()
         return {"clients": {cid: {"num_train": c.num_train, "num_test": len(c.test_pairs)} for cid, c in self.clients.items()},
                 "specs": len(self.specs), "node_id": ctx.get_node_id(), "pid": os.getpid(),
@@ -214,6 +230,7 @@ class ClientHostProcess:
     def get_states(self) -> dict[str, Any]:
         """The state of every hosted client that was built (parked ones included) and is restored;
         the process RNG state rides along (each call reseeds its own streams)."""
+        self._started()
         states = {cid: c.get_state() for cid, c in self.clients.items() if cid in self.restored}
         states.update({cid: st for cid, st in self.parked.items() if cid in self.restored})
         rng = rng_state()
@@ -221,6 +238,7 @@ class ClientHostProcess:
 
     def set_state(self, client_id: str, state) -> None:
         """Load a client's checkpointed state (``None``: its initial state) and accept its work again."""
+        self._started()
         if client_id not in self.specs:
             raise KeyError(f"client '{client_id}' is not hosted by this actor")
         if state is not None:

@@ -24,12 +24,11 @@ import ray
 from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError, RayError, RayTaskError, TaskCancelledError
 
 from fedrsu.fl.execution import check_client_call
-from fedrsu.fl.wire import Distribution
 from fedrsu.config import ExperimentConfig
-from fedrsu.fl.wire import ClientFailure, ClientUpdate, EvalResult
+from fedrsu.fl.wire import ClientFailure, ClientUpdate, Distribution, EvalResult, FailureCause
 from fedrsu.fl.plan import ClientPlan, ClientSpec
 
-from actors.client_actor import ClientHostActor, NotRestored, device_line, host_label
+from actors.client_actor import ClientHostActor, ClientStartFailed, NotRestored, device_line, host_label
 from actors.hosting import assign_hosts, preloads
 from actors.placement import Placement
 from actors.resources import fit_window
@@ -41,7 +40,13 @@ RESTART_POLL_S = 0.5
 
 
 class ClientStartError(RuntimeError):
-    """A client actor could not start (its data or model failed to load)."""
+    """Client actors could not start; ``failures``: each one's :class:`ClientFailure`. ``deterministic``:
+    every one raised in its own constructor (its data or model failed to load), so a retry would too."""
+
+    def __init__(self, message: str, failures: dict[str, ClientFailure] | None = None):
+        super().__init__(message)  # args == (message,): pickles (and crosses Ray) with its attributes
+        self.failures = dict(failures or {})
+        self.deterministic = bool(self.failures) and all(f.deterministic for f in self.failures.values())
 
 
 def _first_line(exc: BaseException) -> str:
@@ -125,7 +130,8 @@ class RayExecutor:
         self.refresh_info()
         if self._start_errors:
             self.close()
-            raise ClientStartError(f"client actors failed to start: {self._start_errors}")
+            reasons = {c: f.reason for c, f in self._start_errors.items()}
+            raise ClientStartError(f"client actors failed to start: {reasons}", self._start_errors)
         for h, group in enumerate(self.host_specs):  # once per run: which device each actor took
             label = host_label(group) if self.preload else f"actor {h} (its clients as they are first used)"
             log.info(device_line(label, self.host_info[h]))
@@ -190,10 +196,10 @@ class RayExecutor:
 
     def refresh_info(self) -> dict[str, dict[str, Any]]:
         """Ask every actor where it runs (node, pid, restarted, GPU ids, device); dead ones keep their last answer."""
-        self._start_errors = {}
+        self._start_errors: dict[str, ClientFailure] = {}
         for h, v in self._hosts_call(lambda h, a: a.ready.remote()).items():
             if isinstance(v, ClientFailure):
-                self._start_errors.update({c: v.reason for c in self.host_clients[h]} or {f"actor {h}": v.reason})
+                self._start_errors.update({c: v for c in self.host_clients[h]} or {f"actor {h}": v})
                 continue
             self.host_info[h] = {k: x for k, x in v.items() if k != "clients"}
             for cid in self.host_clients[h]:
@@ -239,21 +245,25 @@ class RayExecutor:
             todo = again
 
     def _failure(self, cid: str, exc: BaseException, late: bool = False) -> ClientFailure:
+        """The :class:`ClientFailure` of ``cid``'s call that raised ``exc`` (or, ``late``, missed the deadline):
+        the one place where a failure's cause is decided."""
         if late:
-            return ClientFailure(cid, f"late: no update within the {self.timeout_s:g} s round deadline (cancelled)")
-        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        if "creation task" in str(exc) and lines:  # __init__ raised (its error may not even unpickle here)
-            return ClientFailure(cid, f"actor failed to start: {lines[-1][:500]}")
+            return ClientFailure(cid, f"late: no update within the {self.timeout_s:g} s round deadline (cancelled)",
+                                 FailureCause.LATE)
+        if isinstance(exc, RayTaskError) and isinstance(exc.cause, ClientStartFailed):  # its clients could not load
+            return ClientFailure(cid, f"actor failed to start: {str(exc.cause)[:2000]}", FailureCause.ERROR)
+        if isinstance(exc, RayActorError) and exc.actor_init_failed:  # its process failed while starting
+            return ClientFailure(cid, f"actor failed to start: {_first_line(exc)}", FailureCause.FAULT)
         if isinstance(exc, RayActorError):
             self._host_lost(cid)
-            return ClientFailure(cid, f"actor died: {_first_line(exc)}")
+            return ClientFailure(cid, f"actor died: {_first_line(exc)}", FailureCause.FAULT)
         if isinstance(exc, RayTaskError) and isinstance(exc.cause, NotRestored):
             self._host_lost(cid)
-            return ClientFailure(cid, f"actor restarted: {_first_line(exc.cause)}")
+            return ClientFailure(cid, f"actor restarted: {_first_line(exc.cause)}", FailureCause.FAULT)
         if isinstance(exc, TaskCancelledError):
-            return ClientFailure(cid, "cancelled")
+            return ClientFailure(cid, "cancelled", FailureCause.FAULT)
         cause = exc.cause if isinstance(exc, RayTaskError) and exc.cause is not None else exc
-        return ClientFailure(cid, f"{type(cause).__name__}: {_first_line(cause)}")
+        return ClientFailure(cid, f"{type(cause).__name__}: {_first_line(cause)}", FailureCause.ERROR)
 
     def _call(self, client_ids: Iterable[str], submit: Callable[[str], ray.ObjectRef],
               timeout_s: float | None = None, window: int | None = None, recover: bool = True,

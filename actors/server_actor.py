@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import ray
@@ -49,11 +50,25 @@ def final_models(exp: Experiment) -> dict[str, Any]:
     return {S.GLOBAL_MODEL: exp.state.params, **personal}
 
 
+@dataclass
+class StepReport:
+    """One round, as the server actor reports it to its trial."""
+
+    metrics: dict[str, Any]  # the round's flat metrics (and its participants entry)
+    record: dict[str, Any]  # its participation record (actors.round_log.record_dict)
+    tables: dict[str, str]  # the run's client-failure and dropped-client tables so far (artifact path -> CSV)
+    done: bool  # the run is over (every round ran, or its round protocol ended it): the trial stops here
+
+
 @ray.remote
 class ServerActor:
     """The trial's server: its client actors take the CPU, GPU and memory of ``res``'s client
     bundles; ``clients``: those actors, started by the caller (``actors.launch.start_server``), else
-    started here. Each client's device is logged once when they have started (``fedrsu.clients``)."""
+    started here. Each client's device is logged once when they have started (``fedrsu.clients``).
+
+    A run that cannot start (bad data, a client actor that cannot start, a config its algorithm refuses)
+    does not fail this actor's construction: the error is kept and raised by every call, so the trial
+    gets it as the exception it is (with its ``deterministic`` flag), not as a text."""
 
     def __init__(self, cfg: ExperimentConfig, res: TrialResources, placement: Placement | None = None,
                  clients: list[Any] | None = None):
@@ -61,11 +76,20 @@ class ServerActor:
         # fedrsu's per-round and per-client lines (also in MLflow: rounds/round_NNNN.json) only when asked
         logging.getLogger("fedrsu").setLevel(logging.INFO if os.environ.get(VERBOSE_ENV, "") not in ("", "0")
                                              else logging.WARNING)
-        self.exp = Experiment(cfg, lambda plan, c: RayExecutor(plan, c, res.client_cpus, res.torch_threads, placement,
-                                                               client_gpus=res.client_gpus,
-                                                               client_memory=res.client_memory, hosts=res.num_clients,
-                                                               started=clients),
-                              initial_model)
+        self._exp: Experiment | None = None
+        self._start_error: Exception | None = None
+        try:
+            self._exp = Experiment(cfg, lambda plan, c: RayExecutor(
+                plan, c, res.client_cpus, res.torch_threads, placement, client_gpus=res.client_gpus,
+                client_memory=res.client_memory, hosts=res.num_clients, started=clients), initial_model)
+        except Exception as exc:  # noqa: BLE001 - raised by every call (see the class doc)
+            self._start_error = exc
+
+    @property
+    def exp(self) -> Experiment:
+        if self._start_error is not None:
+            raise self._start_error
+        return self._exp
 
     def info(self) -> dict[str, Any]:
         ex = self.exp.executor
@@ -76,15 +100,17 @@ class ServerActor:
         return self.exp.done
 
     def step(self) -> dict[str, Any]:
-        return self.step_record()[0]
+        return self.step_report().metrics
 
-    def step_record(self) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Run the next round; its metrics and its participation record (logged here too)."""
+    def step_report(self) -> StepReport:
+        """Run the next round; its metrics, participation record (logged here too), the failure tables and
+        whether the run is done."""
         before = len(self.exp.executor.restores)
         metrics = self.exp.step()
         record = self.exp.last_record
         log.info(summary_line(record))
-        return metrics, record_dict(record, self.exp.executor.restores[before:])
+        return StepReport(metrics, record_dict(record, self.exp.executor.restores[before:]),
+                          self.exp.failures.tables(), self.exp.done)
 
     def last_record(self):
         return self.exp.last_record
@@ -105,4 +131,5 @@ class ServerActor:
         return final_models(self.exp)
 
     def close(self) -> None:
-        self.exp.close()
+        if self._exp is not None:
+            self._exp.close()

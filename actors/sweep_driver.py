@@ -285,9 +285,12 @@ def find_sweep(storage: "Path | str | Storage", grid_name: str) -> Storage:
 
 
 def _completed(result, trials) -> bool:
-    """A trial is complete once its last round was reported."""
-    i = (result.config or {}).get(INDEX_KEY)
-    return isinstance(i, int) and int((result.metrics or {}).get(S.ROUND, -1)) + 1 >= trials[i].config.fl.rounds
+    """A trial is complete once it reported its run done (every round, or its round protocol ended it early);
+    a trial of a sweep started before that report existed, once it reported its last round."""
+    metrics, i = result.metrics or {}, (result.config or {}).get(INDEX_KEY)
+    if metrics.get(S.RUN_DONE):
+        return True
+    return isinstance(i, int) and int(metrics.get(S.ROUND, -1)) + 1 >= trials[i].config.fl.rounds
 
 
 def _point_sampler(points: list[dict[str, Any]], key: str):
@@ -334,141 +337,205 @@ def _new_tuner(grid: GridSpec, planned: list[PlannedTrial], sweep: dict[str, Any
     )
 
 
-def run_sweep(
-    grid_path: str | Path,
-    *,
-    overrides: list[str] | tuple[str, ...] | None = None,
-    preset: str | None = None,
-    address: str | None = None,
-    tracking_uri: str | None = None,
-    storage: str | Path | None = None,
-    project_dir: str | Path | None = None,
-    max_concurrent: int | None = None,
-    max_failures: int = 1,
-    num_cpus: int | None = None,
-    object_store_memory: int | None = None,
-    resume: bool | str | Path = False,
-    progress_interval_s: float = 10.0,
-    verbose: int = 0,
-    console_verbose: bool = False,
-    tune_loggers: bool = False,
-) -> SweepResult:
-    """Run the grid (or, with ``resume``, continue its latest sweep or the sweep directory given).
+@dataclass(frozen=True)
+class SweepOptions:
+    """What the caller of :func:`run_sweep` (or ``python -m fedrsu.sweep``) asked for."""
+
+    grid_path: str | Path
+    overrides: list[str] | tuple[str, ...] | None = None
+    preset: str | None = None
+    address: str | None = None
+    tracking_uri: str | None = None
+    storage: str | Path | None = None
+    project_dir: str | Path | None = None
+    max_concurrent: int | None = None
+    max_failures: int = 1
+    num_cpus: int | None = None
+    object_store_memory: int | None = None
+    resume: bool | str | Path = False
+    progress_interval_s: float = 10.0
+    verbose: int = 0
+    console_verbose: bool = False
+
+    def check(self) -> None:
+        """Options that are wrong on their own (before anything is read or started)."""
+        if self.max_concurrent is not None and self.max_concurrent < 1:
+            raise ConfigError("--max-concurrent", f"must be at least 1, got {self.max_concurrent} (leave it out to run "
+                                                  "as many trials at once as the cluster holds)")
+        if self.max_failures < -1:
+            raise ConfigError("--max-failures", f"must be -1 (retry forever), 0 or more, got {self.max_failures}")
+
+    @property
+    def project(self) -> Path:
+        return Path(self.project_dir or os.getcwd()).resolve()
+
+
+@dataclass
+class ResolvedSweep:
+    """What will run: the expanded grid, its tracking store, and the Tune experiment directory
+    (``storage`` / ``name``); ``state``: the stored record of the sweep being resumed (None: a new sweep)."""
+
+    grid: GridSpec
+    tracking_uri: str
+    storage: Storage
+    name: str
+    state: SweepState | None
+
+    @property
+    def exp_dir(self) -> Storage:
+        return self.storage.child(self.name)
+
+
+def _resumed_dir(opts: SweepOptions, storage: Storage) -> Storage:
+    """The directory of the sweep ``--resume`` continues: the latest of the grid, or the one named."""
+    if opts.resume is True:
+        return find_sweep(storage, load_grid(opts.grid_path, opts.overrides or (), opts.preset).name)
+    if storage.remote and not is_uri(str(opts.resume)):  # a sweep name under a remote --storage
+        return storage.child(str(opts.resume).strip("/"))
+    return open_storage(opts.resume)
+
+
+def resolve_sweep(opts: SweepOptions) -> ResolvedSweep:
+    """Load (or, resuming, reload and match) the grid, check its data, storage and tracking store; nothing
+    is started and nothing is written. A resumed sweep reuses its stored overrides and preset unless new
+    ones are given, and must expand to the same trials (same fingerprint)."""
+    storage = open_storage(opts.storage if opts.storage else opts.project / "ray_results")
+    if not opts.resume:
+        grid = load_grid(opts.grid_path, opts.overrides or (), opts.preset)
+        resolved = ResolvedSweep(grid, opts.tracking_uri or S.default_tracking_uri(opts.project), storage, "", None)
+        preflight(grid)
+        check_storage(storage)
+    else:
+        exp_dir = _resumed_dir(opts, storage)
+        state = SweepState.load(exp_dir)
+        grid = load_grid(opts.grid_path, state.overrides if opts.overrides is None else opts.overrides,
+                         opts.preset or state.preset)
+        if fingerprint(grid.trials()) != state.fingerprint:
+            raise ConfigError("--resume", f"grid {opts.grid_path} (with overrides {list(grid.overrides)}) no longer expands "
+                                          f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
+        if opts.tracking_uri and opts.tracking_uri != state.tracking_uri:
+            raise ConfigError("--tracking-uri", f"the sweep in {exp_dir} tracks to {state.tracking_uri}, not {opts.tracking_uri}")
+        resolved = ResolvedSweep(grid, state.tracking_uri, exp_dir.parent, exp_dir.name, state)
+        preflight(grid)
+        if resolved.storage.remote:
+            check_storage(resolved.storage)
+    check_tracking(resolved.tracking_uri)  # before Ray starts and before any MLflow run exists
+    return resolved
+
+
+Nodes = tuple[list[float], list[float] | None, list[float] | None]  # CPUs, GPUs, memory of each node
+
+
+def plan_trials(sweep: ResolvedSweep, here: Nodes) -> list[TrialResources]:
+    """Each trial's resources, derived once and passed to every trial; a resumed trial keeps the bundles it was
+    planned with. Raises before anything is created when this cluster cannot place a trial."""
+    state = sweep.state
+    planned_for = (state.node_cpus, state.node_gpus, state.node_memory) if state else here
+    resources = trial_plan(sweep.grid, *planned_for)
+    for t, res in zip(sweep.grid.trials(), resources):
+        if copies_that_fit(res.bundles[1:], *here) < 1:
+            raise ResourceError(f"trial {t.name} reserves {_totals(res)} in {res.num_clients + 1} bundles "
+                                f"(planned for nodes {planned_for[0]} CPUs, {planned_for[1]} GPUs), which this "
+                                f"cluster ({here[0]} CPUs, {here[1]} GPUs) cannot place")
+    return resources
+
+
+def open_parent_run(sweep: ResolvedSweep, here: Nodes, opts: SweepOptions) -> SweepState:
+    """The sweep's MLflow parent run (RUNNING from here on): a new one, with the sweep's state file written,
+    or the resumed sweep's, reopened."""
+    if sweep.state is not None:
+        reopen_parent_run(sweep.tracking_uri, sweep.state.parent_run_id)
+        return sweep.state
+    grid, trials = sweep.grid, sweep.grid.trials()
+    exp_id = prepare_experiment(sweep.tracking_uri, grid.experiment, artifact_root=opts.project / "mlartifacts")
+    preset_name = grid.preset.name if grid.preset else S.NO_PRESET
+    parent = start_parent_run(
+        sweep.tracking_uri, exp_id, f"sweep-{sweep.name}",
+        tags={S.TAG_GRID: grid.name, **grid.tags, S.TAG_NUM_TRIALS: str(len(trials)),
+              S.TAG_PRESET: preset_name, S.TAG_TUNE_PATH: sweep.exp_dir.uri},
+        params={"grid": grid.path, "overrides": list(grid.overrides), "axes": grid.axes,
+                "exclude": list(grid.exclude), "preset": preset_name})
+    state = SweepState(grid_path=str(Path(opts.grid_path).resolve()), grid_name=grid.name,
+                       preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
+                       fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
+                       tracking_uri=sweep.tracking_uri, experiment_id=exp_id, parent_run_id=parent,
+                       node_cpus=here[0], node_gpus=here[1], node_memory=here[2])
+    try:
+        state.save(sweep.exp_dir)
+    except BaseException as exc:
+        _close_parent(sweep.tracking_uri, parent, "FAILED", exc)
+        raise
+    return state
+
+
+def make_tuner(sweep: ResolvedSweep, state: SweepState, resources: list[TrialResources], opts: SweepOptions) -> tune.Tuner:
+    """A new Tune experiment of the sweep's trials, or the resumed one restored."""
+    if sweep.state is not None:
+        return tune.Tuner.restore(sweep.exp_dir.path, _trainable(), resume_unfinished=True, resume_errored=True,
+                                  restart_errored=False, storage_filesystem=sweep.storage.fs)
+    trials = sweep.grid.trials()
+    progress = SweepProgress(sweep.grid.name, [t.name for t in trials], [t.config.fl.rounds for t in trials], INDEX_KEY,
+                             interval_s=opts.progress_interval_s, actors=[r.num_clients + 1 for r in resources])
+    shared = {"grid": sweep.grid.name, "tracking_uri": sweep.tracking_uri, "experiment_id": state.experiment_id,
+              "parent_run_id": state.parent_run_id}
+    planned = [PlannedTrial(t.config, res) for t, res in zip(trials, resources)]
+    return _new_tuner(sweep.grid, planned, shared, sweep.name, sweep.storage, opts.max_concurrent, opts.max_failures,
+                      [progress, NoRetryOnDeterministicErrors(), JsonLoggerCallback()],
+                      opts.verbose)  # result.json: what Tune's ResultGrid reads back (CSV/TensorBoard only if asked)
+
+
+def sweep_result(results, sweep: ResolvedSweep, state: SweepState, wall_s: float) -> SweepResult:
+    """The outcome of a Tune run; closes the parent run with it (KILLED when Ctrl+C stopped trials)."""
+    trials = sweep.grid.trials()
+    errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
+    finished = sum(1 for r in results if r.error is None and _completed(r, trials))
+    interrupted = finished + len(errors) < len(trials)  # Ctrl+C: Tune stops (and counts as terminated) running trials
+    from mlflow.tracking import MlflowClient
+
+    status = "KILLED" if interrupted else ("FAILED" if errors else "FINISHED")
+    MlflowClient(sweep.tracking_uri).set_terminated(state.parent_run_id, status=status)
+    return SweepResult(sweep.grid, sweep.tracking_uri, state.experiment_id, state.parent_run_id, len(trials), errors,
+                       wall_s, sweep.exp_dir.uri, interrupted, finished)
+
+
+def run_sweep(grid_path: str | Path, *, tune_loggers: bool = False, **options: Any) -> SweepResult:
+    """Run the grid (or, with ``resume``, continue its latest sweep or the sweep directory given); ``options``
+    are :class:`SweepOptions`' fields.
 
     A resumed sweep reuses the stored overrides and preset unless new ones are given; the
     grid must still expand to the same trials (same fingerprint), else nothing runs.
     ``verbose``: Tune's own output level; ``console_verbose``: also the actors' and Ray's lines
     (:func:`console`); ``tune_loggers``: Tune's CSV/JSON/TensorBoard files per trial.
     """
-    with console(console_verbose, tune_loggers, verbose):
-        return _run_sweep(grid_path, overrides=overrides, preset=preset, address=address, tracking_uri=tracking_uri,
-                          storage=storage, project_dir=project_dir, max_concurrent=max_concurrent,
-                          max_failures=max_failures, num_cpus=num_cpus, object_store_memory=object_store_memory,
-                          resume=resume, progress_interval_s=progress_interval_s, verbose=verbose,
-                          console_verbose=console_verbose)
+    opts = SweepOptions(grid_path, **options)
+    with console(opts.console_verbose, tune_loggers, opts.verbose):
+        return _run_sweep(opts)
 
 
-def _run_sweep(grid_path, *, overrides, preset, address, tracking_uri, storage, project_dir, max_concurrent,
-               max_failures, num_cpus, object_store_memory, resume, progress_interval_s, verbose,
-               console_verbose) -> SweepResult:
+def _run_sweep(opts: SweepOptions) -> SweepResult:
     t0 = time.perf_counter()
-    if max_concurrent is not None and max_concurrent < 1:
-        raise ConfigError("--max-concurrent", f"must be at least 1, got {max_concurrent} (leave it out to run as many "
-                                              "trials at once as the cluster holds)")
-    if max_failures < -1:
-        raise ConfigError("--max-failures", f"must be -1 (retry forever), 0 or more, got {max_failures}")
-    project = Path(project_dir or os.getcwd()).resolve()
-    storage_path = open_storage(storage if storage else project / "ray_results")
-    state: SweepState | None = None
-    if resume:
-        if resume is True:
-            exp_dir = find_sweep(storage_path, load_grid(grid_path, overrides or (), preset).name)
-        else:
-            exp_dir = open_storage(resume)
-            if storage_path.remote and not is_uri(str(resume)):  # a sweep name under a remote --storage
-                exp_dir = storage_path.child(str(resume).strip("/"))
-        state = SweepState.load(exp_dir)
-        grid = load_grid(grid_path, state.overrides if overrides is None else overrides, preset or state.preset)
-        if fingerprint(grid.trials()) != state.fingerprint:
-            raise ConfigError("--resume", f"grid {grid_path} (with overrides {list(grid.overrides)}) no longer expands to the "
-                                          f"trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
-        if tracking_uri and tracking_uri != state.tracking_uri:
-            raise ConfigError("--tracking-uri", f"the sweep in {exp_dir} tracks to {state.tracking_uri}, not {tracking_uri}")
-        tracking_uri = state.tracking_uri
-        preflight(grid)
-        storage_path, name = exp_dir.parent, exp_dir.name
-        if storage_path.remote:
-            check_storage(storage_path)
-    else:
-        grid = load_grid(grid_path, overrides or (), preset)
-        tracking_uri = tracking_uri or S.default_tracking_uri(project)
-        preflight(grid)
-        check_storage(storage_path)
-        name = ""
-    check_tracking(tracking_uri)  # before Ray starts and before any MLflow run exists
-    if not resume:
-        name = claim_sweep_dir(storage_path, f"{grid.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    trials = grid.trials()
+    opts.check()
+    sweep = resolve_sweep(opts)
+    if sweep.state is None:
+        sweep.name = claim_sweep_dir(sweep.storage, f"{sweep.grid.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
-    started = connect_ray(address, num_cpus, object_store_memory or object_store_bytes(grid), console_verbose)
-    parent_open: str | None = None  # a parent run this call made RUNNING and has not closed yet
+    started = connect_ray(opts.address, opts.num_cpus, opts.object_store_memory or object_store_bytes(sweep.grid),
+                          opts.console_verbose)
+    state: SweepState | None = None  # once set, the parent run is RUNNING until sweep_result closes it
     try:
         here = (node_cpus(), node_gpus(), node_memory())
-        planned_for = (state.node_cpus, state.node_gpus, state.node_memory) if state else here  # a resumed trial
-        resources = trial_plan(grid, *planned_for)  # keeps its bundles; derived once, passed to every trial
-        for t, res in zip(trials, resources):
-            if copies_that_fit(res.bundles[1:], *here) < 1:
-                raise ResourceError(f"trial {t.name} reserves {_totals(res)} in {res.num_clients + 1} bundles "
-                                    f"(planned for nodes {planned_for[0]} CPUs, {planned_for[1]} GPUs), which this "
-                                    f"cluster ({here[0]} CPUs, {here[1]} GPUs) cannot place")
-        if state is None:
-            exp_id = prepare_experiment(tracking_uri, grid.experiment, artifact_root=project / "mlartifacts")
-            preset_name = grid.preset.name if grid.preset else S.NO_PRESET
-            parent = start_parent_run(
-                tracking_uri, exp_id, f"sweep-{name}",
-                tags={S.TAG_GRID: grid.name, **grid.tags, S.TAG_NUM_TRIALS: str(len(trials)),
-                      S.TAG_PRESET: preset_name, S.TAG_TUNE_PATH: storage_path.child(name).uri},
-                params={"grid": grid.path, "overrides": list(grid.overrides), "axes": grid.axes,
-                        "exclude": list(grid.exclude), "preset": preset_name})
-            parent_open = parent
-            state = SweepState(grid_path=str(Path(grid_path).resolve()), grid_name=grid.name,
-                               preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
-                               fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
-                               tracking_uri=tracking_uri, experiment_id=exp_id, parent_run_id=parent,
-                               node_cpus=here[0], node_gpus=here[1], node_memory=here[2])
-            state.save(storage_path.child(name))
-        else:
-            reopen_parent_run(tracking_uri, state.parent_run_id)
-            parent_open = state.parent_run_id
-        progress = SweepProgress(grid.name, [t.name for t in trials], [t.config.fl.rounds for t in trials], INDEX_KEY,
-                                 interval_s=progress_interval_s, actors=[r.num_clients + 1 for r in resources])
-        sweep = {"grid": grid.name, "tracking_uri": tracking_uri, "experiment_id": state.experiment_id,
-                 "parent_run_id": state.parent_run_id}
-        if resume:
-            tuner = tune.Tuner.restore(storage_path.child(name).path, _trainable(), resume_unfinished=True,
-                                       resume_errored=True, restart_errored=False, storage_filesystem=storage_path.fs)
-        else:
-            planned = [PlannedTrial(t.config, res) for t, res in zip(trials, resources)]
-            tuner = _new_tuner(grid, planned, sweep, name, storage_path, max_concurrent, max_failures,
-                               [progress, NoRetryOnDeterministicErrors(), JsonLoggerCallback()],
-                               verbose)  # result.json: what Tune's ResultGrid reads back (CSV/TensorBoard only if asked)
-        results = tuner.fit()
-        errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
-        finished = sum(1 for r in results if r.error is None and _completed(r, trials))
-        interrupted = finished + len(errors) < len(trials)  # Ctrl+C: Tune stops (and counts as terminated) running trials
-        from mlflow.tracking import MlflowClient
-
-        status = "KILLED" if interrupted else ("FAILED" if errors else "FINISHED")
-        MlflowClient(tracking_uri).set_terminated(state.parent_run_id, status=status)
-        parent_open = None
-        return SweepResult(grid, tracking_uri, state.experiment_id, state.parent_run_id, len(trials), errors,
-                           time.perf_counter() - t0, storage_path.child(name).uri, interrupted, finished)
+        resources = plan_trials(sweep, here)
+        state = open_parent_run(sweep, here, opts)
+        results = make_tuner(sweep, state, resources, opts).fit()
+        outcome = sweep_result(results, sweep, state, time.perf_counter() - t0)
+        state = None
+        return outcome
     except BaseException as exc:
-        if parent_open is not None:  # a sweep that fails to start (or run) leaves no RUNNING parent run
-            _close_parent(tracking_uri, parent_open, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED", exc)
-        elif not resume:
-            _drop_if_empty(storage_path.child(name))
+        if state is not None:  # a sweep that fails to start (or run) leaves no RUNNING parent run
+            _close_parent(sweep.tracking_uri, state.parent_run_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED", exc)
+        elif sweep.state is None:
+            _drop_if_empty(sweep.exp_dir)
         raise
     finally:
         if started:
@@ -535,6 +602,6 @@ def describe_dry_run(grid: GridSpec, cpus: list[float], gpus: list[float] | None
     return "\n".join(lines)
 
 
-__all__ = ["run_sweep", "SweepResult", "SweepState", "describe_dry_run", "plan_resources", "trial_plan",
+__all__ = ["run_sweep", "SweepOptions", "SweepResult", "SweepState", "describe_dry_run", "plan_resources", "trial_plan",
            "copies_that_fit", "connect_ray", "find_sweep", "object_store_bytes", "ResourceError", "INDEX_KEY",
            "STATE_FILE", "Storage", "open_storage", "console", "preflight"]

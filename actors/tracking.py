@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import hashlib
 import json
 import logging
 import math
@@ -41,7 +40,6 @@ from fedrsu.common.configtools import flatten
 from fedrsu.common.tracking_schema import client_metrics, client_table_csv, model_artifact
 
 MAX_PARAM_LEN = 6000
-DIGEST_CHUNK = 1 << 20  # a shard's digest reads its size, first and last MiB (cheap on any shard size)
 PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the checkout this code runs from
 
 
@@ -282,21 +280,11 @@ def example_pair(model_config: Any, n_points: int, pair: Mapping[str, np.ndarray
 
 
 def shard_example(data_cfg: Any) -> dict[str, np.ndarray]:
-    """:func:`example_pair` of the first test pair of the trial's shards on this node, sampled as the clients
-    sample it (``data.num_points`` per cloud, centred); a random pair when no test shard is here."""
-    from fedrsu.data.shards import read_shard
-    from fedrsu.data.training.batching import sample_pair
+    """:func:`example_pair` of the run's first test pair on this node, sampled as the clients sample it
+    (:func:`fedrsu.data.training.manifest.example_pair`); a random pair when no test shard is here."""
+    from fedrsu.data.training.manifest import example_pair as data_example
 
-    for _, split, path, _ in shard_files(data_cfg):
-        if split != "test" or not path.exists():
-            continue
-        try:
-            pairs = read_shard(path).pairs
-        except Exception:  # noqa: BLE001 - an example is a convenience; the trial's own reads report bad shards
-            continue
-        if pairs:
-            return example_pair(None, data_cfg.num_points, sample_pair(pairs[0], data_cfg.num_points, np.random.default_rng(0)))
-    return example_pair(None, data_cfg.num_points)
+    return example_pair(None, data_cfg.num_points, data_example(data_cfg))
 
 
 def _signature(pc_example: Mapping[str, np.ndarray], flow: np.ndarray):
@@ -352,78 +340,28 @@ def log_pytorch_models(tracking_uri: str, experiment_id: str, run_id: str, model
 
 
 # --------------------------------------------------------------------------- dataset inputs
-def file_digest(path: str | Path) -> str:
-    """A cheap content digest of a shard file: its size, first and last MiB (16 hex digits)."""
-    path = Path(path)
-    h = hashlib.sha256()
-    size = path.stat().st_size
-    h.update(str(size).encode())
-    with path.open("rb") as f:
-        h.update(f.read(DIGEST_CHUNK))
-        if size > DIGEST_CHUNK:
-            f.seek(max(DIGEST_CHUNK, size - DIGEST_CHUNK))
-            h.update(f.read(DIGEST_CHUNK))
-    return h.hexdigest()[:16]
-
-
-def shard_files(data_cfg: Any) -> list[tuple[str, str, Path, dict[str, Any]]]:
-    """``(client, split, path, recipe)`` of every shard the trial's clients read: training clients' train and test
-    shards, unseen clients' test shards. Synthetic shards are named by their cache path and generator recipe
-    (``recipe`` non-empty: a shard not on this node is still identified by it); converted shards by their path."""
-    from fedrsu.data.shards import shard_path
-    from fedrsu.data.training.sources import EVAL_SPLITS, GENERATOR_VERSION, synthetic_root
-
-    seen, unseen = list(data_cfg.clients), list(getattr(data_cfg, "unseen_clients", []) or [])
-    out = []
-    if data_cfg.source == "synthetic":
-        from fedrsu.data.sim.generate import jobs_for
-
-        for job in jobs_for(seen + unseen, data_cfg.synthetic_size, data_cfg.seed, synthetic_root(data_cfg)):
-            if job.client_id in unseen and job.split == "train":
-                continue
-            recipe = {"generator": f"fedrsu.synthetic/{GENERATOR_VERSION}", "size": job.size, "seed": job.seed,
-                      "pairs": job.n_pairs}
-            out.append((job.client_id, "test" if job.split in EVAL_SPLITS else job.split, job.path, recipe))
-        return out
-    root = Path(data_cfg.shard_dir).expanduser().resolve()
-    for cid in seen + unseen:
-        if cid in seen:
-            out.append((cid, "train", shard_path(root, cid, "train"), {}))
-        test = next((p for p in (shard_path(root, cid, s) for s in EVAL_SPLITS) if p.exists()), None)
-        if test is not None:
-            out.append((cid, "test", test, {}))
-    return out
-
-
 def shard_datasets(data_cfg: Any) -> list[tuple[Dataset, str]]:
-    """The trial's shards as MLflow datasets (:func:`shard_files`; name ``<client>/<split>``, source the shard's path,
-    digest :func:`file_digest`, or of the synthetic recipe for a shard this node does not hold), each with its
-    context (the split). Nothing is uploaded. A population of virtual RSUs is one dataset, ``population``, named
-    by its recipe (generator, size, data seed, population config): its clients' shards are made where and when
-    they are first needed."""
-    if getattr(data_cfg, "population", None) is not None:
-        from fedrsu.data.training.population import population_recipe
+    """The trial's shard manifest (:func:`fedrsu.data.training.manifest.shard_manifest`) as MLflow datasets:
+    name ``<client>/<split>``, source the shard's path, the entry's digest, each with its context (the split).
+    Nothing is uploaded. A population of virtual RSUs is one dataset, ``population``, named by its recipe."""
+    from fedrsu.data.training.manifest import shard_manifest
 
-        recipe = population_recipe(data_cfg)
-        digest = hashlib.sha256(json.dumps(recipe, sort_keys=True, default=str).encode()).hexdigest()[:16]
-        return [(Dataset(S.dataset_name("population", "all"), digest, S.DATASET_SOURCE_TYPE,
+    manifest = shard_manifest(data_cfg)
+    if manifest.population is not None:
+        recipe = manifest.population
+        return [(Dataset(S.dataset_name("population", "all"), manifest.population_digest(), S.DATASET_SOURCE_TYPE,
                          json.dumps({"recipe": recipe}, default=str), profile=json.dumps(recipe, default=str)), "train")]
     out = []
-    for cid, split, path, recipe in shard_files(data_cfg):
-        exists = path.exists()
-        profile: dict[str, Any] = {"client": cid, "split": split, **recipe}
-        if exists:
-            digest = file_digest(path)
-            profile["bytes"] = path.stat().st_size
-        else:
-            digest = hashlib.sha256(json.dumps([cid, split, recipe], sort_keys=True).encode()).hexdigest()[:16]
-        source = json.dumps({"uri": path.as_uri()})
-        out.append((Dataset(S.dataset_name(cid, split), digest, S.DATASET_SOURCE_TYPE, source, profile=json.dumps(profile)),
-                    split))
+    for e in manifest.entries:
+        profile: dict[str, Any] = {"client": e.client, "split": e.split, **e.recipe}
+        if e.present:
+            profile["bytes"] = e.path.stat().st_size
+        source = json.dumps({"uri": e.path.as_uri()})
+        out.append((Dataset(S.dataset_name(e.client, e.split), e.digest(), S.DATASET_SOURCE_TYPE, source,
+                            profile=json.dumps(profile)), e.split))
     return out
 
 
-# --------------------------------------------------------------------------- the parent run, after the sweep
 def log_sweep_results(tracking_uri: str, parent_run_id: str, table: str, summary: Mapping[str, Any],
                       report_dir: str | Path | None = None) -> dict[str, float]:
     """The parent run's record of a finished (or stopped) sweep: the comparison table

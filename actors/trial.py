@@ -15,7 +15,9 @@ models (``runs:/<run id>/model``; Local and personalised algorithms: each client
 and, once, the client shards as dataset inputs (``actors.tracking``).
 
 Every round also rewrites the run's client-failure and dropped-client tables
-(``client_failures.csv``, ``dropped_clients.csv``). A failed trial's run ends FAILED with its
+(``client_failures.csv``, ``dropped_clients.csv``) from the server's tally (part of its checkpoint).
+The trial runs rounds until the server says the run is done (:class:`TrialLoop`), so a run that its
+round protocol ends early (``fl.privacy.dp.on_target: stop``) ends here at the same round as in process. A failed trial's run ends FAILED with its
 reason in the ``fedrsu.error`` tag; a failure that a retry would repeat (bad config, bad data,
 a client failing every round: :func:`failure_of`) is raised as :class:`DeterministicTrialError`
 right after a result flagged ``fault/no_retry``, which :class:`NoRetryOnDeterministicErrors`
@@ -36,7 +38,7 @@ from ray.exceptions import RayActorError, RayTaskError
 from fedrsu.common import tracking_schema as S
 from fedrsu.config import ConfigError, ExperimentConfig
 from fedrsu.fl.experiment import CheckpointError
-from fedrsu.fl.round import FAULT_PREFIXES, ClientFailures, ClientFailuresError
+from fedrsu.fl.round import ClientFailuresError
 
 from actors.checkpoint_store import load_checkpoint, save_checkpoint
 from actors.launch import start_server
@@ -117,19 +119,19 @@ def _last_line(text: str) -> str:
 
 
 def failure_of(exc: BaseException) -> tuple[str, bool]:
-    """``(reason in one line, deterministic)`` of the exception that ends a trial. Deterministic: a
-    config or checkpoint error, a client-failure verdict or an all-clients failure whose failures were all
-    errors of the clients' own code, and a server actor whose construction raised (its clients' data or
-    model could not load) unless a client actor died while starting."""
+    """``(reason in one line, deterministic)`` of the exception that ends a trial. Deterministic: a config or
+    checkpoint error, and an error that says so itself (``deterministic``: a client-failure verdict, an
+    all-clients failure or a client start failure whose failures were all errors of the clients' own code).
+    A server actor whose process failed while starting is a runtime fault (it keeps the errors of its own
+    start, :class:`~actors.server_actor.ServerActor`)."""
     cause = _cause(exc)
     if isinstance(cause, (ConfigError, CheckpointError)):
         return f"{type(cause).__name__}: {cause}", True
     flag = getattr(cause, "deterministic", None)
-    if isinstance(flag, bool):  # ClientFailuresError, AllClientsFailed
+    if isinstance(flag, bool):  # ClientFailuresError, AllClientsFailed, ClientStartError
         return f"{type(cause).__name__}: {cause}", flag
-    if isinstance(cause, RayActorError) and getattr(cause, "actor_init_failed", False):
-        line = _last_line(str(cause))
-        return f"the server actor failed to start: {line}", not any(f"'{p}" in line for p in FAULT_PREFIXES)
+    if isinstance(cause, RayActorError) and cause.actor_init_failed:
+        return f"the server actor failed to start: {_last_line(str(cause))}", False
     return f"{type(cause).__name__}: {_last_line(str(cause)) or type(cause).__name__}", False
 
 
@@ -146,16 +148,86 @@ def open_trial_run(sweep: dict[str, Any], cfg: ExperimentConfig, trial_name: str
     return run
 
 
+class TrialLoop:
+    """One trial's rounds on its server actor, until the server says the run is done (the one run loop:
+    ``Experiment.done``): each round logged to MLflow, reported to Tune, checkpointed every
+    ``runtime.checkpoint_every`` rounds and after the last."""
+
+    def __init__(self, server: Any, run: TrialRun, cfg: ExperimentConfig, meta: dict[str, str]):
+        self.server, self.run, self.cfg, self.meta = server, run, cfg, meta
+        self.tables: dict[str, str] = {}  # the failure tables of the last round (the server's tally)
+
+    def start(self, restored) -> int:
+        """Start (or, from ``restored``, continue) the run; the round it starts at."""
+        info = ray.get(self.server.info.remote())
+        start = 0
+        if restored is not None:
+            ray.get(self.server.restore.remote(restored.state))
+            start = restored.state["round"]
+        self.run.log_metrics({S.TIME_STARTUP_S: info["startup_s"], S.FAULT_RESUMED_FROM_ROUND: start}, step=start)
+        log_shard_inputs(self.run, self.cfg)  # the clients have their shards now (synthetic ones generated on this node)
+        return start
+
+    def rounds(self) -> dict[str, Any] | None:
+        """Every round left; the last one's metrics (None when none was left)."""
+        metrics, done = None, ray.get(self.server.done.remote())
+        while not done:
+            report = ray.get(self.server.step_report.remote())
+            metrics, done, self.tables = report.metrics, report.done, report.tables
+            r = metrics[S.ROUND]
+            self.run.log_metrics(metrics, step=r)
+            self.run.log_dict(report.record, S.round_artifact(r))
+            self.run.log_tables(report.tables)
+            reported = {**numeric_metrics(metrics), **({S.RUN_DONE: 1.0} if done else {})}
+            if done or (r + 1) % self.cfg.runtime.checkpoint_every == 0:
+                state = ray.get(self.server.checkpoint.remote())
+                with tempfile.TemporaryDirectory() as d:
+                    save_checkpoint(d, state, {"mlflow_run_id": self.run.run_id, **self.meta})
+                    tune.report(reported, checkpoint=tune.Checkpoint.from_directory(d))
+            else:
+                tune.report(reported)
+        return metrics
+
+    def finish(self, metrics: dict[str, Any]) -> None:
+        """Summary, per-client table and final model(s) as npz and as MLflow PyTorch models."""
+        models = ray.get(self.server.final_models.remote())
+        self.run.log_final(metrics, models, model_config=self.cfg.model, input_example=shard_example(self.cfg.data))
+
+    def fail(self, exc: Exception) -> None:
+        """Record why the trial ends (and the failure tables) in its run. A deterministic failure is raised
+        here as :class:`DeterministicTrialError` (after the result that stops its retry); the caller
+        re-raises any other."""
+        reason, deterministic = failure_of(exc)
+        verdict = _cause(exc)
+        tables = self.tables
+        if isinstance(verdict, ClientFailuresError) and verdict.failures is not None:
+            tables = verdict.failures.tables()  # includes the round that failed the trial
+        try:
+            self.run.record_error(reason, deterministic)
+            if tables:
+                self.run.log_tables(tables)
+        except Exception as record_exc:  # noqa: BLE001 - the trial's own error is the one to raise
+            print(f"fedrsu: could not record the trial's error in MLflow: {record_exc}", file=sys.stderr)
+        if not deterministic:
+            return
+        tune.report({S.FAULT_NO_RETRY: 1.0})
+        raise DeterministicTrialError(reason) from exc
+
+
+def _restored_checkpoint():
+    if (ckpt := tune.get_checkpoint()) is None:
+        return None
+    with ckpt.as_directory() as d:
+        return load_checkpoint(d)
+
+
 def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     sweep = tune_config[SWEEP_KEY]
     planned: PlannedTrial = tune_config[TRIAL_KEY]
     cfg, res = planned.config, planned.resources
     ctx = tune.get_context()
     trial_name, trial_id = ctx.get_trial_name(), ctx.get_trial_id()
-    restored = None
-    if (ckpt := tune.get_checkpoint()) is not None:
-        with ckpt.as_directory() as d:
-            restored = load_checkpoint(d)
+    restored = _restored_checkpoint()
     handle, start_error = None, None
     try:  # the server and its client actors start while the MLflow run is prepared
         handle = start_server(cfg, res, name=server_actor_name(trial_id))
@@ -167,54 +239,19 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
         if handle is not None:
             handle.stop()  # a reused trainable process must not keep this trial's actors
         raise
-    failures = ClientFailures.from_history(restored.state.get("history", []) if restored else [],
-                                           cfg.fl.max_client_failure_share, cfg.fl.rounds)
+    loop = TrialLoop(handle.actor if handle else None, run, cfg, {"trial_id": trial_id, "trial": trial_name})
     status = "FAILED"
     try:
         if start_error is not None:
             raise start_error
-        server = handle.actor
-        info = ray.get(server.info.remote())
-        start = 0
-        if restored is not None:
-            ray.get(server.restore.remote(restored.state))
-            start = restored.state["round"]
-        run.log_metrics({S.TIME_STARTUP_S: info["startup_s"], S.FAULT_RESUMED_FROM_ROUND: start}, step=start)
-        log_shard_inputs(run, cfg)  # the clients have their shards now (synthetic ones generated on this node)
-        metrics = None
-        for r in range(start, cfg.fl.rounds):
-            metrics, record = ray.get(server.step_record.remote())
-            run.log_metrics(metrics, step=metrics[S.ROUND])
-            run.log_dict(record, S.round_artifact(metrics[S.ROUND]))
-            failures.add(metrics[S.ROUND], metrics[S.PARTICIPANTS]["asked"], metrics[S.PARTICIPANTS]["dropped"])
-            run.log_tables(failures.tables())
-            last = r + 1 == cfg.fl.rounds
-            if last or (r + 1) % cfg.runtime.checkpoint_every == 0:
-                state = ray.get(server.checkpoint.remote())
-                with tempfile.TemporaryDirectory() as d:
-                    save_checkpoint(d, state, {"mlflow_run_id": run.run_id, "trial_id": trial_id, "trial": trial_name})
-                    tune.report(numeric_metrics(metrics), checkpoint=tune.Checkpoint.from_directory(d))
-            else:
-                tune.report(numeric_metrics(metrics))
-        if metrics is not None:  # summary, per-client table and final model(s) as npz and as MLflow PyTorch models
-            models = ray.get(server.final_models.remote())
-            run.log_final(metrics, models, model_config=cfg.model, input_example=shard_example(cfg.data))
+        loop.start(restored)
+        metrics = loop.rounds()
+        if metrics is not None:
+            loop.finish(metrics)
         status = "FINISHED"
     except Exception as exc:
-        reason, deterministic = failure_of(exc)
-        verdict = _cause(exc)
-        if isinstance(verdict, ClientFailuresError) and verdict.failures is not None:
-            failures = verdict.failures  # includes the round that failed the trial
-        try:
-            run.record_error(reason, deterministic)
-            if failures.clients or failures.drops:
-                run.log_tables(failures.tables())
-        except Exception as record_exc:  # noqa: BLE001 - the trial's own error is the one to raise
-            print(f"fedrsu: could not record the trial's error in MLflow: {record_exc}", file=sys.stderr)
-        if not deterministic:
-            raise
-        tune.report({S.FAULT_NO_RETRY: 1.0})
-        raise DeterministicTrialError(reason) from exc
+        loop.fail(exc)
+        raise
     finally:
         run.finish(status)
         if handle is not None:

@@ -42,7 +42,7 @@ import gpu_data  # noqa: E402  (bench/ is sys.path[0] when run as a script)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from fedrsu.sceneflow import ops
+from fedrsu.sceneflow import fps, ops
 from fedrsu.common import tracking_schema as S
 from fedrsu.fl.algorithms import algorithm_names  # noqa: E402
 from fedrsu.sceneflow.backbones import backbone_names, build_backbone  # noqa: E402
@@ -209,17 +209,17 @@ def ops_section(device: torch.device, n: int, batch: int, reps: int) -> tuple[di
         (lambda: ops.ball_query_dense(d1[:, :centres], d1, 1.5, 64))
     row(f"ball r=1.5 k=64 {centres}->{n}", lambda: ops.ball_query(pc1[:, :centres], pc1, 1.5, 64), bq_dev, exact, "dense")
     if on_gpu:
-        for name in ops.FPS_BACKENDS:
+        for name in fps.FPS_BACKENDS:
             def fps_check(h, d, name=name):
                 ok, note = exact(h, d)
-                problem = ops.fps_disagreement(name, device)  # clouds full of ties and duplicates
+                problem = fps.fps_disagreement(name, device)  # clouds full of ties and duplicates
                 return ok and problem is None, note + ("; ties and duplicates too" if problem is None else f"; ties: {problem}")
 
-            row(f"FPS {n}->{n // 2}", lambda: ops.farthest_point_order(pc1, n // 2),
-                lambda name=name: ops.farthest_point_order(d1, n // 2, backend=name), fps_check, name)
+            row(f"FPS {n}->{n // 2}", lambda: fps.farthest_point_order(pc1, n // 2),
+                lambda name=name: fps.farthest_point_order(d1, n // 2, backend=name), fps_check, name)
     else:
-        row(f"FPS {n}->{n // 2}", lambda: ops.farthest_point_order(pc1, n // 2),
-            lambda: ops.farthest_point_order_torch(d1, n // 2), exact, "torch-loop")
+        row(f"FPS {n}->{n // 2}", lambda: fps.farthest_point_order(pc1, n // 2),
+            lambda: fps.farthest_point_order_torch(d1, n // 2), exact, "torch-loop")
     flow = torch.randn(batch, n, 3, generator=torch.Generator().manual_seed(2)) * 0.1
 
     def chamfer(a, b, f):
@@ -238,7 +238,7 @@ def ops_section(device: torch.device, n: int, batch: int, reps: int) -> tuple[di
 
     row(f"Chamfer fwd+bwd {n}", chamfer(pc1, pc2, flow), chamfer(d1, d2, flow.to(device)), chamfer_check, "dense")
     table(f"ops at {n} points, batch {batch}: host CPU ({cpu_name} search, numpy FPS) vs {device} "
-          f"(best of {reps}; FPS on CUDA: {ops.fps_backend(device) if on_gpu else 'n/a'})",
+          f"(best of {reps}; FPS on CUDA: {fps.fps_backend(device) if on_gpu else 'n/a'})",
           ["op", "device path", "host CPU ms", f"{device.type} ms", "speedup", "check"], rows)
     out["ops_check_passed"] = ok_all
     return out, ok_all
@@ -623,14 +623,14 @@ def main(argv: list[str] | None = None) -> None:
     reserve_central = args.central_s + 20.0 if "central" in args.sections else 0.0
     made = gpu_data.ensure(args.data_dir, data_plan(args))
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} torch threads"
-    fps = ops.fps_backend(device) if device.type == "cuda" else "numpy"
+    fps_name = fps.fps_backend(device) if device.type == "cuda" else "numpy"
     print(f"device {device} ({name}); torch {torch.__version__}, CUDA {torch.version.cuda}; FPS on CUDA: "
-          f"{fps if device.type == 'cuda' else 'n/a'}{'' if not ops.fps_fallback_reasons() else f' {ops.fps_fallback_reasons()}'}; "
+          f"{fps_name if device.type == 'cuda' else 'n/a'}{'' if not fps.fps_fallback_reasons() else f' {fps.fps_fallback_reasons()}'}; "
           f"CPU search: {ops.cpu_search_backend()}; sections {','.join(args.sections)}"
           + (f"; generated {len(made)} shards" if made else ""))
     head: dict[str, Any] = {"bench": "gpu", "device": name, "device_type": device.type, "torch": torch.__version__,
-                            "cuda": torch.version.cuda, "fps_backend": fps, "cpu_search": ops.cpu_search_backend(),
-                            "fps_fallback_reasons": ops.fps_fallback_reasons(), "tf32": args.tf32, "quick": args.quick,
+                            "cuda": torch.version.cuda, "fps_backend": fps_name, "cpu_search": ops.cpu_search_backend(),
+                            "fps_fallback_reasons": fps.fps_fallback_reasons(), "tf32": args.tf32, "quick": args.quick,
                             "sections": args.sections}
     if "ops" in args.sections:
         h, _ = ops_section(device, args.ops_points, args.ops_batch, args.reps)

@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from fedrsu.sceneflow import ops
+from fedrsu.sceneflow import fps, ops
 from fedrsu.sceneflow.losses import chamfer_loss
 
 
@@ -104,7 +104,7 @@ def main() -> None:
         cases = {
             "knn k=16": (lambda: ops.knn(q, r, 16), lambda: _cdist_knn(q, r, 16)),
             "ball r=1.5 k=64": (lambda: ops.ball_query(q, q, 1.5, 64), lambda: _cdist_ball(q, q, 1.5, 64)),
-            "fps N->N/2": (lambda: ops.farthest_point_order(q, n // 2), lambda: ops.farthest_point_order_torch(q, n // 2)),
+            "fps N->N/2": (lambda: fps.farthest_point_order(q, n // 2), lambda: fps.farthest_point_order_torch(q, n // 2)),
             "3-NN interp N/4->N, 64 ch": (lambda: ops.three_nn_interpolate(q, q[:, : n // 4], feat),
                                           lambda: _cdist_interp(q, q[:, : n // 4], feat)),
         }

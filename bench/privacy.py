@@ -97,10 +97,10 @@ class Dropping:
         return getattr(self.inner, name)
 
     def fit(self, round_idx, client_ids, distribution, max_steps):
-        from fedrsu.fl.wire import ClientFailure
+        from fedrsu.fl.wire import ClientFailure, FailureCause
 
         out = self.inner.fit(round_idx, client_ids, distribution, max_steps)
-        return {c: ClientFailure(c, "actor died: bench") if c in self.drop else u for c, u in out.items()}
+        return {c: ClientFailure(c, "actor died: bench", FailureCause.FAULT) if c in self.drop else u for c, u in out.items()}
 
 
 def protocol_growth(ns: tuple[int, ...], dim: int, rounds: int = 3) -> list[dict[str, float]]:
@@ -127,7 +127,7 @@ def protocol_growth(ns: tuple[int, ...], dim: int, rounds: int = 3) -> list[dict
         recs: dict[str, list] = {k: [] for k in runs}
         for _ in range(rounds):  # alternate, so both see the same machine load
             for name, (fed, ex, mech) in runs.items():
-                recs[name].append(run_round(fed.state, fed.algorithm, ex, ids, seed=0, participation=1.0, privacy=mech))
+                recs[name].append(run_round(fed.state, fed.algorithm, ex, ids, seed=0, participation=1.0, protocol=mech))
         tp, ts = (statistics.median(r.duration_s for r in recs[k]) for k in ("plain", "secagg"))
         extra = statistics.median(s.duration_s - p.duration_s for s, p in zip(recs["secagg"], recs["plain"]))
         bp, bs = (round_bytes(recs[k][-1].metrics()) for k in ("plain", "secagg"))
@@ -158,7 +158,7 @@ def epsilon_sweep(epsilons: tuple[float, ...]) -> list[dict[str, float]]:
         exp.close()
         last = hist[-1]
         out.append({"setting": label, "epsilon": last.get(S.PRIVACY_EPSILON, math.nan),
-                    "noise_multiplier": exp.privacy.noise_multiplier if exp.privacy else 0.0,
+                    "noise_multiplier": getattr(exp.protocol, "noise_multiplier", 0.0),
                     # a diverged model scores no finite epe3d (the metric is left out): NaN here
                     "seen_epe3d": last.get(S.SEEN_EPE3D, math.nan), "unseen_epe3d": last.get(S.UNSEEN_EPE3D, math.nan),
                     "zero_flow_seen_epe3d": last.get(S.zero_flow_metric(S.SEEN, "epe3d"), math.nan),

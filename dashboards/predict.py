@@ -54,7 +54,7 @@ from fedrsu.common import tracking_schema as S
 from fedrsu.common.cli_errors import UsageError, check_out_dir, run_cli
 from fedrsu.config import ExperimentConfig, config_from_dict, load_config
 from fedrsu.data.pairs import ScenePair
-from fedrsu.data.training.batching import ray_consistent_indices, sample_indices, split_indices
+from fedrsu.data.training.batching import pair_centre, pair_indices
 from fedrsu.common.device import DEVICES, DeviceError, describe, resolve_device
 from fedrsu.sceneflow.metrics import METRIC_NAMES, dynamic_mask, pair_metrics
 from fedrsu.sceneflow.model import build_model
@@ -183,23 +183,11 @@ def load_pair(path: str | Path, row: int | None = None, pair_id: str | None = No
                      "give an RSU-SF .npy sample, a shard .parquet (with --row/--pair-id) or an .npz with pc1/pc2")
 
 
-def pair_indices(pair: ScenePair, n_points: int, rng: np.random.Generator,
-                 tracked_share: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """The point indices :func:`~fedrsu.data.training.batching.sample_pair` draws from ``rng``
-    (the same draws in the same order, so the same points)."""
-    if tracked_share > 0 and pair.tracked1 is not None and pair.tracked2 is not None:
-        return (split_indices(pair.tracked1, n_points, tracked_share, rng, replace_tracked=False),
-                split_indices(pair.tracked2, n_points, tracked_share, rng, replace_tracked=True))
-    if pair.ray1 is not None and pair.ray2 is not None:
-        return ray_consistent_indices(pair.ray1, pair.ray2, n_points, rng)
-    return sample_indices(len(pair.pc1), n_points, rng), sample_indices(len(pair.pc2), n_points, rng)
-
-
 def sample_for_model(pair: ScenePair, n_points: int, seed: int, tracked_share: float = 0.0) -> dict[str, np.ndarray]:
-    """``n_points`` per cloud, centred on pc1's centroid as in evaluation, with the indices and the centre."""
-    rng = np.random.default_rng(seed)
-    i1, i2 = pair_indices(pair, n_points, rng, tracked_share)
-    centre = pair.pc1.mean(axis=0, dtype=np.float64).astype(np.float32)
+    """``n_points`` per cloud, centred on pc1's centroid as in evaluation (the same rule,
+    :func:`~fedrsu.data.training.batching.pair_indices`), with the indices and the centre."""
+    i1, i2 = pair_indices(pair, n_points, np.random.default_rng(seed), tracked_share)
+    centre = pair_centre(pair)
     out = {"pc1": pair.pc1[i1] - centre, "pc2": pair.pc2[i2] - centre, "idx1": i1, "idx2": i2, "centre": centre}
     if pair.flow is not None:
         out["flow"] = pair.flow[i1]

@@ -21,10 +21,16 @@ TINY_UNSEEN = ["campus/rsu1"]
 
 @pytest.fixture(scope="session", autouse=True)
 def synthetic_cache(tmp_path_factory) -> str:
-    """Every test (and every Ray worker started from it) generates shards into a temp cache."""
-    path = str(tmp_path_factory.mktemp("fedrsu_cache"))
-    os.environ["FEDRSU_CACHE"] = path
-    return path
+    """Every test (and every Ray worker started from it) generates shards into one temp cache, shared by the
+    pytest-xdist workers of a run (a shard is written to a temp file and renamed: concurrent writers of the
+    same shard write the same bytes)."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the run's base, above each worker's own
+    path = root / "fedrsu_cache"
+    path.mkdir(exist_ok=True)
+    os.environ["FEDRSU_CACHE"] = str(path)
+    return str(path)
 
 
 def tiny_config_dict(**sections: Any) -> dict[str, Any]:
@@ -65,3 +71,4 @@ def ray_local():
                  log_to_driver=False)
     yield ray
     ray.shutdown()
+

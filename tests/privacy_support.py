@@ -11,9 +11,10 @@ from fedrsu.config import TrainConfig
 from fedrsu.fl.execution import InProcessExecutor
 from fedrsu.config.privacy import PrivacyConfig
 from fedrsu.fl.privacy.server import PrivateAggregation
+from fedrsu.fl.protocol import PROTOCOL_STEP
 from fedrsu.fl.quadratic import QuadraticFederation, QuadraticTask
 from fedrsu.fl.round import run_round
-from fedrsu.fl.wire import ClientFailure, ClientUpdate
+from fedrsu.fl.wire import ClientFailure, ClientUpdate, FailureCause
 
 SGD = TrainConfig(optimizer="sgd", lr=0.1, batch_size=1, local_epochs=1.0)
 
@@ -36,9 +37,10 @@ class RecordingExecutor(InProcessExecutor):
 
     def client_call(self, client_ids, method, args=None, timeout_s=None):
         out = super().client_call(client_ids, method, args, timeout_s)
-        if method == "privacy_step":
-            stage = next(iter(args.values()))[0] if args else ""
-            self.stages.append((stage, {c: a[1] for c, a in (args or {}).items()}, out))
+        if method == PROTOCOL_STEP:
+            requests = {c: a[0] for c, a in (args or {}).items()}
+            stage = next(iter(requests.values())).stage if requests else ""
+            self.stages.append((stage, requests, out))
         return out
 
 
@@ -62,11 +64,11 @@ def privacy(data: dict | None = None) -> PrivacyConfig:
 
 def run_private(fed: QuadraticFederation, cfg: PrivacyConfig | None, rounds: int = 1, participation: float = 1.0,
                 stragglers=None, total_rounds: int | None = None):
-    """``rounds`` rounds of ``fed`` through ``run_round`` with ``cfg``'s mechanism (None: plain)."""
+    """``rounds`` rounds of ``fed`` through ``run_round`` with ``cfg``'s mechanism as its protocol (None: plain)."""
     mech = None if cfg is None else PrivateAggregation(cfg, len(fed.tasks), participation, total_rounds or rounds,
                                                        fed.seed, stragglers.sampling_factor if stragglers else 1.0)
     return [run_round(fed.state, fed.algorithm, fed.executor, list(fed.tasks), seed=fed.seed,
-                      participation=participation, stragglers=stragglers, privacy=mech) for _ in range(rounds)]
+                      participation=participation, stragglers=stragglers, protocol=mech) for _ in range(rounds)]
 
 
 class FaultyClient:
@@ -78,18 +80,19 @@ class FaultyClient:
     def __getattr__(self, name):
         return getattr(self.client, name)
 
-    def privacy_step(self, stage, payload):
-        return self.alter(self.client, stage, self.client.privacy_step(stage, payload))
+    def protocol_step(self, request):
+        return self.alter(self.client, request.stage, self.client.protocol_step(request))
 
 
-def drop_after_fit(fed: QuadraticFederation, clients: set[str], reason: str = "late: no update within the deadline"):
+def drop_after_fit(fed: QuadraticFederation, clients: set[str], reason: str = "late: no update within the deadline",
+                   cause: FailureCause = FailureCause.LATE):
     """Make ``clients`` fail after training (after the protocol's key stages), as a missed deadline or a dead
     actor does on Ray: their masked inputs never arrive."""
     fit = fed.executor.fit
 
     def dropping(round_idx, client_ids, distribution, max_steps):
         out = fit(round_idx, client_ids, distribution, max_steps)
-        return {c: ClientFailure(c, reason) if c in clients else u for c, u in out.items()}
+        return {c: ClientFailure(c, reason, cause) if c in clients else u for c, u in out.items()}
 
     fed.executor.fit = dropping
 

@@ -19,7 +19,7 @@ from fedrsu.fl.quadratic import QuadraticModel, QuadraticTask
 from fedrsu.fl.round import AllClientsFailed, ClientFailures, ClientFailuresError, ServerState, run_round
 from fedrsu.fl.server_opt import ServerOptimizer
 from fedrsu.common import params as P
-from fedrsu.fl.wire import ClientFailure
+from fedrsu.fl.wire import ClientFailure, FailureCause
 
 from conftest import tiny_config, tiny_config_dict
 
@@ -29,12 +29,14 @@ DIED = "actor died: The actor died unexpectedly before finishing this task."
 LATE = "late: no update within the 6 s round deadline (cancelled)"
 
 
-def tally(rounds: int, share: float, failed_in: dict[str, list[int]], reason: str = ERROR, asked=("a", "b")):
-    """Feed ``rounds`` rounds in which every client of ``asked`` trains and fails in its rounds of ``failed_in``;
-    returns the tally and the round whose check raised (None if none did)."""
+def tally(rounds: int, share: float, failed_in: dict[str, list[int]], reason: str = ERROR, asked=("a", "b"),
+          cause: FailureCause = FailureCause.ERROR):
+    """Feed ``rounds`` rounds in which every client of ``asked`` trains and fails (with ``cause``) in its rounds of
+    ``failed_in``; returns the tally and the round whose check raised (None if none did)."""
     t = ClientFailures(share, rounds)
     for r in range(rounds):
-        t.add(r, list(asked), {c: reason for c, rs in failed_in.items() if r in rs})
+        failed = [c for c, rs in failed_in.items() if r in rs]
+        t.add(r, list(asked), {c: reason for c in failed}, {c: cause.value for c in failed})
         try:
             t.check(r)
         except ClientFailuresError as err:
@@ -83,16 +85,16 @@ def test_a_one_round_run_fails_when_a_client_failed_its_only_round():
 
 
 def test_runtime_faults_count_but_are_not_deterministic_deadline_misses_do_not_count():
-    _, at, err = tally(5, 0.5, {"b": [0, 1]}, reason=DIED)
+    _, at, err = tally(5, 0.5, {"b": [0, 1]}, reason=DIED, cause=FailureCause.FAULT)
     assert at == 1 and not err.deterministic and DIED in str(err)
-    t, at, _ = tally(4, 0.5, {"b": [0, 1, 2, 3]}, reason=LATE)
+    t, at, _ = tally(4, 0.5, {"b": [0, 1, 2, 3]}, reason=LATE, cause=FailureCause.LATE)
     assert at is None and t.rows()[1]["late"] == 4 and t.rows()[1]["failed"] == 0
 
 
 def test_clients_not_asked_to_train_are_not_counted_and_every_drop_is_tabled():
     t = ClientFailures(0.5, 3)
-    t.add(0, ["a", "b"], {"b": ERROR, "c": "unavailable in round 0"})
-    t.add(1, ["a", "c"], {"c": LATE})
+    t.add(0, ["a", "b"], {"b": ERROR, "c": "unavailable in round 0"}, {"b": S.CAUSE_ERROR, "c": S.CAUSE_NOT_TRAINED})
+    t.add(1, ["a", "c"], {"c": LATE}, {"c": S.CAUSE_LATE})
     t.check(1)  # b failed 1 of 1 with a round left, c was late: nothing yet
     assert [r["client"] for r in t.rows()] == ["a", "b", "c"] and t.rows()[2]["asked"] == 1
     assert t.drop_rows() == [{"round": 0, "client": "b", "cause": S.CAUSE_ERROR, "reason": ERROR},
@@ -195,7 +197,11 @@ def test_an_experiment_fails_on_its_failing_client_and_the_tally_survives_a_rest
     ckpt = exp.checkpoint()
     resumed = Experiment(cfg, without_training_data(SLOW), initial_model)
     resumed.restore(ckpt)
-    assert resumed.client_failures().rows() == exp.client_failures().rows()
+    assert resumed.failures.rows() == exp.failures.rows() and "failures" in ckpt
+    old_format = {k: v for k, v in ckpt.items() if k != "failures"}  # a checkpoint of format 3 has no tally
+    again = Experiment(cfg, without_training_data(SLOW), initial_model)
+    again.restore({**old_format, "format": 3})
+    assert [r["failed"] for r in again.failures.rows()] == [r["failed"] for r in exp.failures.rows()]
     with pytest.raises(ClientFailuresError, match=rf"client '{SLOW}' failed 2 of the 2 rounds .*rounds 0, 1") as err:
         resumed.step()
     assert reason in str(err.value) and err.value.deterministic
@@ -297,7 +303,7 @@ def test_a_deterministic_failure_is_not_retried(ray_local, tmp_path):
     trials = {"nodata": planned(small_dict(data={"source": "shards", "shard_dir": str(tmp_path / "none")}, fl={"rounds": 2}))}
     results, runs, *_ = run_trials(tmp_path, trials, max_failures=1, callbacks=[NoRetryOnDeterministicErrors()])
     result, run = results["nodata"], runs["nodata"]
-    assert isinstance(result.error, DeterministicTrialError) and "the server actor failed to start" in str(result.error)
+    assert isinstance(result.error, DeterministicTrialError) and "ClientStartError: client actors failed to start" in str(result.error)
     assert (Path(result.path) / "error.txt").read_text().count("Failure #") == 1  # one attempt, no retry
     assert run.info.status == "FAILED" and run.data.tags[S.TAG_ERROR_DETERMINISTIC] == "true"
-    assert run.data.tags[S.TAG_ERROR].startswith("the server actor failed to start") and str(tmp_path / "none") in run.data.tags[S.TAG_ERROR]
+    assert run.data.tags[S.TAG_ERROR].startswith("ClientStartError: client actors failed to start") and str(tmp_path / "none") in run.data.tags[S.TAG_ERROR]

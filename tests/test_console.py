@@ -106,7 +106,7 @@ def test_a_sweep_console_has_no_forwarded_actor_lines(tmp_path):
     import subprocess
 
     repo = Path(__file__).resolve().parents[1]
-    base = tiny_config_dict(fl={"rounds": 1}, runtime={"client_cpus": 0.2, "torch_threads": 1})
+    base = tiny_config_dict(fl={"rounds": 1}, runtime={"clients_per_actor": "auto", "torch_threads": 1})
     grid = tmp_path / "g.yaml"
     grid.write_text(yaml.safe_dump({"name": "quiet", "experiment": "fedrsu-test", "base": base,
                                     "grid": {"fl.algorithm": ["fedavg"]}}))

@@ -1,9 +1,10 @@
-"""The sweep's console when it runs on a cluster that is already up (``--address``, and ``ray job submit``):
-fedrsu's progress and table only; the actors' lines that Ray forwards to the driver (``(ServerActor pid=...)``,
-Tune's checkpoint lines) only with ``--verbose``; no colour codes when the output is not a terminal.
+"""A sweep on a cluster that is already up: ``ray job submit --working-dir . -- python -m fedrsu.sweep`` runs the
+smoke sweep as a Ray job, and the sweep's console (``--address``, and ``ray job submit``) shows fedrsu's progress
+and table only; the actors' lines that Ray forwards to the driver (``(ServerActor pid=...)``, Tune's checkpoint
+lines) only with ``--verbose``; no colour codes when the output is not a terminal.
 
-Against a real ``ray start --head`` cluster on loopback (the ``head_node`` fixture of ``test_job_submit``: 2 CPUs,
-a 200 MB object store), with a one-trial, one-round tiny sweep."""
+Against one real ``ray start --head`` cluster on loopback for the module (``head_node``: 2 CPUs, a 200 MB object
+store, token authentication; cluster_support.py); the console checks with a one-trial, one-round tiny sweep."""
 from __future__ import annotations
 
 import json
@@ -17,17 +18,23 @@ import pytest
 import yaml
 
 from conftest import tiny_config_dict
-from test_job_submit import _submit_when_agent_ready, head_node  # noqa: F401 - the one-node cluster fixture
+from cluster_support import head_cluster, submit_when_agent_ready
 
 REPO = Path(__file__).resolve().parents[1]
 ESC = "\x1b["
 FORWARDED = re.compile(r"\((ServerActor|ClientHost\w*|RSUClient\w*|_?[Tt]rainable\w*|fedrsu_trial\w*|\w+Actor) pid=")
-pytestmark = [pytest.mark.slow, pytest.mark.cluster]
+pytestmark = [pytest.mark.slow, pytest.mark.cluster, pytest.mark.xdist_group("cluster")]
+
+
+@pytest.fixture(scope="module")
+def head_node():
+    with head_cluster() as head:
+        yield head
 
 
 def _grid(tmp: Path) -> Path:
     base = tiny_config_dict(fl={"rounds": 1}, data={"num_points": 64}, train={"max_local_steps": 1},
-                            eval={"max_pairs": 1}, runtime={"client_cpus": 0.2, "torch_threads": 1})
+                            eval={"max_pairs": 1}, runtime={"clients_per_actor": "auto", "torch_threads": 1})
     path = tmp / "quiet.yaml"
     path.write_text(yaml.safe_dump({"name": "quiet", "experiment": "fedrsu-quiet", "base": base,
                                     "grid": {"fl.algorithm": ["fedavg"]}}))
@@ -64,7 +71,7 @@ def _sweep(head: dict, project: Path, *extra: str) -> str:
     return out
 
 
-def test_a_sweep_on_a_running_cluster_shows_no_forwarded_actor_lines(head_node):  # noqa: F811 - the fixture
+def test_a_sweep_on_a_running_cluster_shows_no_forwarded_actor_lines(head_node):
     _assert_quiet(_sweep(head_node, head_node["tmp"] / "p1"))
     # the same sweep as a Ray job: the job's driver output, as `ray job submit` streams it back
     tmp = head_node["tmp"]
@@ -75,15 +82,40 @@ def test_a_sweep_on_a_running_cluster_shows_no_forwarded_actor_lines(head_node):
            head_node["address"], "--working-dir", str(REPO), "--runtime-env-json", json.dumps(runtime_env), "--", "python", "-m", "fedrsu.sweep", "--grid",
            str(_grid(tmp)), "--tracking-uri", f"sqlite:///{tmp / 'job.db'}", "--storage", str(tmp / "job-results"),
            "--progress-interval", "1"]
-    job = _submit_when_agent_ready(cmd, head_node["env"])
+    job = submit_when_agent_ready(cmd, head_node["env"])
     out = job.stdout + job.stderr
     assert job.returncode == 0 and "succeeded" in out, out[-4000:]
     _assert_quiet(out)
 
 
-def test_verbose_forwards_the_actor_lines_without_colour_codes(head_node):  # noqa: F811 - the fixture
+def test_verbose_forwards_the_actor_lines_without_colour_codes(head_node):
     """The lines the default console hides are there: ``--verbose`` forwards the server actor's round lines."""
     loud = _sweep(head_node, head_node["tmp"] / "p2", "--verbose")
     assert "(ServerActor pid=" in loud and "round 0: sampled" in loud, loud[-4000:]
     coloured = [ln for ln in loud.splitlines() if ESC in ln]
     assert not coloured, coloured[:5]  # forwarded lines, fedrsu's and Ray's own ("Connected to Ray cluster ...")
+
+
+def test_smoke_sweep_runs_as_a_ray_job(head_node):
+    from mlflow.tracking import MlflowClient
+
+    tmp = head_node["tmp"]
+    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    runtime_env = {"env_vars": {"FEDRSU_CACHE": str(tmp / "cache")}}
+    cmd = [sys.executable, "-m", "ray.scripts.scripts", "job", "submit", "--address", head_node["address"], "--working-dir",
+           str(REPO), "--runtime-env-json", json.dumps(runtime_env), "--", "python", "-m", "fedrsu.sweep", "--grid",
+           "sweeps/smoke.yaml", "--tracking-uri", uri, "--storage", str(tmp / "results"), "--set", "fl.rounds=1",
+           "--set", "fl.algorithm=fedavg"]
+    out = submit_when_agent_ready(cmd, head_node["env"])
+    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+    assert "succeeded" in out.stdout + out.stderr
+    assert "seen epe3d" in out.stdout and "mlflow ui --backend-store-uri" in out.stdout
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name("fedrsu-smoke")
+    runs = client.search_runs([exp.experiment_id])
+    parents = [r for r in runs if r.data.tags.get("fedrsu.kind") == "sweep"]
+    children = [r for r in runs if r.data.tags.get("fedrsu.kind") == "trial"]
+    assert len(parents) == 1 and len(children) == 2
+    assert {c.data.tags["mlflow.parentRunId"] for c in children} == {parents[0].info.run_id}
+    assert sorted(c.data.tags["participation"] for c in children) == ["full", "partial"]
+    assert all(c.info.status == "FINISHED" and "seen/epe3d" in c.data.metrics for c in children)

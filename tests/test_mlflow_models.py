@@ -217,7 +217,8 @@ def test_client_actors_build_the_personalised_models_the_in_process_run_logged(s
 
 
 def test_source_tags_datasets_and_tag_names(store):
-    from actors.tracking import file_digest, shard_files
+    from fedrsu.data.digests import shard_fingerprint
+    from fedrsu.data.training.manifest import shard_manifest
 
     client = MlflowClient(store.uri)
     exp = client.get_experiment(store.exp_id)
@@ -234,13 +235,13 @@ def test_source_tags_datasets_and_tag_names(store):
         run = client.get_run(run_id)
         assert run.data.tags[S.TAG_PRESET] == cfg.model.preset  # on a trial run: the model preset
         inputs = run.inputs.dataset_inputs
-        expected = {S.dataset_name(c, split): (p, split) for c, split, p, _ in shard_files(cfg.data)}
+        expected = {S.dataset_name(e.client, e.split): (e.path, e.split) for e in shard_manifest(cfg.data).entries}
         assert {i.dataset.name for i in inputs} == set(expected) and len(inputs) == len(expected)
         assert {n.rsplit("/", 1)[0] for n in expected if n.endswith("/train")} == set(cfg.data.clients)
         assert {n.rsplit("/", 1)[0] for n in expected if n.endswith("/test")} >= set(cfg.data.unseen_clients)
         for i in inputs:
             path, split = expected[i.dataset.name]
-            assert path.exists() and i.dataset.digest == file_digest(path)
+            assert path.exists() and i.dataset.digest == shard_fingerprint(path)
             assert json.loads(i.dataset.source) == {"uri": path.as_uri()} and i.dataset.source_type == "local"
             assert {t.key: t.value for t in i.tags} == {S.TAG_DATASET_CONTEXT: split}
             assert json.loads(i.dataset.profile)["bytes"] == path.stat().st_size

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from fedrsu.sceneflow import ops
+from fedrsu.sceneflow import fps, ops
 from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 
@@ -86,14 +86,14 @@ def test_ball_query_pads_with_the_first_hit_and_uses_zero_without_hits():
 
 def test_farthest_point_order_equals_the_loop_and_nests():
     x, _ = _clouds(4, 2, 400, 1)
-    order = ops.farthest_point_order(x, 100)
+    order = fps.farthest_point_order(x, 100)
     for b in range(2):
         assert order[b].tolist() == _fps_loops(x[b].numpy().astype(np.float64), 100)
-    assert torch.equal(ops.farthest_point_order(x, 30), order[:, :30])
-    assert torch.equal(ops.farthest_point_order_torch(x, 100), order)
+    assert torch.equal(fps.farthest_point_order(x, 30), order[:, :30])
+    assert torch.equal(fps.farthest_point_order_torch(x, 100), order)
     # FPS of an FPS-ordered set returns its prefix: the nested levels of the published networks
     sub = ops.gather(x, order)
-    assert torch.equal(ops.farthest_point_order(sub, 40), torch.arange(40).expand(2, 40))
+    assert torch.equal(fps.farthest_point_order(sub, 40), torch.arange(40).expand(2, 40))
 
 
 def test_random_order_is_a_permutation_prefix_and_reproducible_outside_training():
@@ -229,7 +229,7 @@ def test_the_dense_cpu_search_is_a_switch_and_open3d_stays_the_default(monkeypat
     monkeypatch.setattr(ops, "load_open3d", missing)
     with pytest.raises(ImportError, match="FEDRSU_CPU_SEARCH=dense"):  # without open3d: an error, not a slow fallback
         ops.knn(q, r, 4)
-    monkeypatch.setattr(ops, "_CPU_SEARCH", [])
+    monkeypatch.setattr(ops._STATE, "cpu_search", None)
     assert ops.set_cpu_search("dense") is None and torch.equal(ops.knn(q, r, 4), ops.knn_dense(q, r, 4))
     assert ops.set_cpu_search(None) == "dense" and ops.cpu_search_backend() == "open3d"
     with pytest.raises(ValueError, match="CPU search"):
@@ -239,13 +239,13 @@ def test_the_dense_cpu_search_is_a_switch_and_open3d_stays_the_default(monkeypat
 @pytest.mark.parametrize("n,m", [(700, 500), (33, 33), (1, 1), (257, 64)])
 def test_torch_fps_loop_equals_numpy_with_ties_and_duplicates(n, m):
     x = _tied_clouds(16, 3, n)
-    want = ops.farthest_point_order(x, m)
-    assert torch.equal(ops.farthest_point_order_torch(x, m), want)
-    assert torch.equal(ops._fps_loop(x, m), want)
+    want = fps.farthest_point_order(x, m)
+    assert torch.equal(fps.farthest_point_order_torch(x, m), want)
+    assert torch.equal(fps._fps_loop(x, m), want)
     same = torch.zeros(2, n, 3)  # every distance equal: argmax ties go to index 0, as numpy's
-    assert torch.equal(ops._fps_loop(same, m), ops.farthest_point_order(same, m))
+    assert torch.equal(fps._fps_loop(same, m), fps.farthest_point_order(same, m))
     if n >= 2:
-        assert ops.farthest_point_order(same, m)[:, 1:].eq(0).all()
+        assert fps.farthest_point_order(same, m)[:, 1:].eq(0).all()
 
 
 def test_torch_argmax_takes_the_first_maximum():
@@ -261,16 +261,16 @@ def test_triton_fps_kernel_equals_numpy_in_the_interpreter():
 
     code = (
         "import torch\n"
-        "from fedrsu import ops\n"
-        "k = ops._build_triton_kernel()\n"
+        "from fedrsu.sceneflow import fps\n"
+        "k = fps._build_triton_kernel()\n"
         "g = torch.Generator().manual_seed(0)\n"
         "x = torch.randn(2, 150, 3, generator=g) * 4\n"
         "x[:, 75:] = x[:, :75]\n"
         "x[0] = x[0].round()\n"
-        "want = ops.farthest_point_order(x, 120)\n"
-        "assert torch.equal(ops._fps_triton(x, 120, kernel=k), want), 'one tile'\n"
-        "ops._TRITON_MAX_BLOCK = 32\n"
-        "assert torch.equal(ops._fps_triton(x, 120, kernel=k), want), 'tiled'\n"
+        "want = fps.farthest_point_order(x, 120)\n"
+        "assert torch.equal(fps._fps_triton(x, 120, kernel=k), want), 'one tile'\n"
+        "fps._TRITON_MAX_BLOCK = 32\n"
+        "assert torch.equal(fps._fps_triton(x, 120, kernel=k), want), 'tiled'\n"
         "print('ok')\n"
     )
     env = {**__import__("os").environ, "TRITON_INTERPRET": "1"}
@@ -279,8 +279,8 @@ def test_triton_fps_kernel_equals_numpy_in_the_interpreter():
 
 
 def test_fps_backend_selection_self_checks_falls_back_and_says_why(monkeypatch):
-    monkeypatch.setitem(ops._FPS_STATE, "backend", None)
-    monkeypatch.setitem(ops._FPS_STATE, "why", {})
+    monkeypatch.setattr(fps._STATE, "backend", None)
+    monkeypatch.setattr(fps._STATE, "why", {})
     monkeypatch.delenv("FEDRSU_FPS", raising=False)
 
     def wrong(xyz, m):
@@ -289,21 +289,21 @@ def test_fps_backend_selection_self_checks_falls_back_and_says_why(monkeypatch):
     def broken(xyz, m):
         raise RuntimeError("no graphs here")
 
-    monkeypatch.setitem(ops._FPS_IMPLS, "triton", wrong)
-    monkeypatch.setitem(ops._FPS_IMPLS, "cuda-graph", broken)
+    monkeypatch.setitem(fps._FPS_IMPLS, "triton", wrong)
+    monkeypatch.setitem(fps._FPS_IMPLS, "cuda-graph", broken)
     with pytest.warns(RuntimeWarning, match="uses torch-loop"):
-        assert ops._select_fps_backend(torch.device("cpu")) == "torch-loop"
-    why = ops.fps_fallback_reasons()
+        assert fps._select_fps_backend(torch.device("cpu")) == "torch-loop"
+    why = fps.fps_fallback_reasons()
     assert "other indices than the CPU path" in why["triton"] and "no graphs here" in why["cuda-graph"]
-    assert ops.fps_backend("cpu") == "numpy"
+    assert fps.fps_backend("cpu") == "numpy"
     # a backend that passes the self-check but fails on a later shape hands over to the next one
-    monkeypatch.setitem(ops._FPS_STATE, "backend", "cuda-graph")
+    monkeypatch.setattr(fps._STATE, "backend", "cuda-graph")
     x = _tied_clouds(17, 2, 90)
     with pytest.warns(RuntimeWarning, match="uses torch-loop"):
-        assert torch.equal(ops._fps_cuda(x, 40, None), ops.farthest_point_order(x, 40))
-    assert ops._FPS_STATE["backend"] == "torch-loop"
+        assert torch.equal(fps._fps_cuda(x, 40, None), fps.farthest_point_order(x, 40))
+    assert fps._STATE.backend == "torch-loop"
     monkeypatch.setenv("FEDRSU_FPS", "cuda-graph")
-    assert ops._select_fps_backend(torch.device("cpu")) == "cuda-graph"  # forced: no self-check, no fallback
+    assert fps._select_fps_backend(torch.device("cpu")) == "cuda-graph"  # forced: no self-check, no fallback
     monkeypatch.setenv("FEDRSU_FPS", "fast")
     with pytest.raises(ValueError, match="FEDRSU_FPS"):
-        ops._select_fps_backend(torch.device("cpu"))
+        fps._select_fps_backend(torch.device("cpu"))

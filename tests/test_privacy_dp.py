@@ -97,7 +97,7 @@ def test_buffers_can_have_their_own_clip_norm():
         cfg = privacy({"dp": {"mode": "central", "clip_norm": 0.05, "buffer_clip_norm": buffer_clip,
                               "noise_multiplier": 0.0}})
         run_private(fed, cfg)
-        spec = next(p for stage, payloads, _ in fed.executor.stages if stage == "begin" for p in payloads.values())
+        spec = next(p.spec for stage, payloads, _ in fed.executor.stages if stage == "begin" for p in payloads.values())
         assert spec.buffer_keys == {"body.seen"}
         mask = buffer_mask(spec, fed.state.params)
         for up in uploads(fed.executor).values():
@@ -109,7 +109,7 @@ def test_buffers_can_have_their_own_clip_norm():
 
 def _forget(client, stage, reply):
     """Lose the privacy session after the announcement: the client then uploads its plain weights."""
-    client._privacy = None
+    client._session = None
     return reply
 
 
@@ -128,7 +128,7 @@ def test_dp_without_noise_and_with_a_huge_clip_is_fedavg():
     np.testing.assert_allclose(vector(dp.state.params), vector(plain.state.params), rtol=1e-6, atol=1e-6)
     assert not np.allclose(vector(plain.state.params), 0)  # it moved
     assert [r.arrived for r in drecs] == [r.arrived for r in recs]
-    assert drecs[-1].privacy["privacy/epsilon"] == math.inf and drecs[-1].privacy["privacy/noise_std"] == 0
+    assert drecs[-1].protocol["privacy/epsilon"] == math.inf and drecs[-1].protocol["privacy/noise_std"] == 0
 
 
 def test_dp_without_noise_is_fedavg_on_the_lidar_model():
@@ -157,7 +157,7 @@ def test_central_noise_has_the_configured_scale():
     mech_cfg = privacy({"dp": {"mode": "central", "clip_norm": 1e-6, "noise_multiplier": 2.0, "seeded_noise": True}})
     (rec,) = run_private(fed, mech_cfg)
     step = vector(fed.state.params) - start  # (sum of 4 updates of norm 1e-6 + N(0, (2 * 1e-6)^2)) / 4
-    assert rec.privacy["privacy/noise_std"] == pytest.approx(2e-6)
+    assert rec.protocol["privacy/noise_std"] == pytest.approx(2e-6)
     assert np.std(step) == pytest.approx(2e-6 / 4, rel=0.05)
 
 
@@ -169,7 +169,7 @@ def test_local_dp_noises_each_update_before_it_leaves():
         delta = up[VECTOR_KEY][:-1].astype(np.float64)
         assert np.linalg.norm(delta) > 10 * 0.01  # clipped to 0.01, then noise of std 0.01 on 2000 coordinates
         assert np.std(delta) == pytest.approx(0.01, rel=0.1)
-    assert rec.privacy["privacy/epsilon"] == pytest.approx(accountant.epsilon(1.0, 3, 3, 1, 1e-5, local=True))
+    assert rec.protocol["privacy/epsilon"] == pytest.approx(accountant.epsilon(1.0, 3, 3, 1, 1e-5, local=True))
 
 
 def test_adaptive_clipping_moves_the_clip_norm_towards_the_quantile():
@@ -177,9 +177,9 @@ def test_adaptive_clipping_moves_the_clip_norm_towards_the_quantile():
     cfg = privacy({"dp": {"mode": "central", "clip_norm": 1e-3, "noise_multiplier": 0.5, "adaptive_clip": True,
                           "target_quantile": 0.5, "clip_lr": 0.5, "seeded_noise": True}})
     recs = run_private(fed, cfg, rounds=4)
-    clips = [r.privacy["privacy/clip_norm"] for r in recs]
+    clips = [r.protocol["privacy/clip_norm"] for r in recs]
     assert clips[0] == 1e-3 and all(b > a for a, b in zip(clips, clips[1:]))  # every update was clipped: C grows
-    assert recs[0].privacy["privacy/unclipped_share"] == pytest.approx(0.0, abs=0.2)
+    assert recs[0].protocol["privacy/unclipped_share"] == pytest.approx(0.0, abs=0.2)
     for up in uploads(fed.executor, 0).values():
         assert up[VECTOR_KEY][-1] == 0.0 and up[VECTOR_KEY][-2] == 1.0  # the indicator b, after the weight
     assert fed.state.hook_state["privacy"]["clip_norm"] > clips[-1]  # checkpointed with the server's hook state
@@ -205,8 +205,8 @@ def test_run_stops_when_the_budget_would_be_spent():
 
 def test_target_epsilon_derives_the_noise_multiplier():
     exp = _experiment(target_epsilon=5.0)
-    assert exp.privacy.noise_multiplier == pytest.approx(accountant.calibrate_noise(5.0, 1e-5, 3, 3, 6))
-    assert exp.privacy.epsilon(6) <= 5.0
+    assert exp.protocol.noise_multiplier == pytest.approx(accountant.calibrate_noise(5.0, 1e-5, 3, 3, 6))
+    assert exp.protocol.epsilon(6) <= 5.0
     exp.close()
 
 
@@ -223,18 +223,18 @@ def test_adaptive_clip_norm_and_epsilon_continue_after_a_restore():
     m = again.step()
     again.close()
     assert m["round"] == 2 and m["privacy/clip_norm"] == clip
-    assert m["privacy/epsilon"] == pytest.approx(again.privacy.epsilon(3)) and m["privacy/epsilon"] > first[-1]["privacy/epsilon"]
+    assert m["privacy/epsilon"] == pytest.approx(again.protocol.epsilon(3)) and m["privacy/epsilon"] > first[-1]["privacy/epsilon"]
 
 
 # --------------------------------------------------------------------------- configuration
 @pytest.mark.parametrize("algorithm", ["scaffold", "local", "central", "fednova", "feddyn", "pfedgraph"])
 def test_algorithms_that_do_not_average_uploads_are_refused(algorithm):
-    from fedrsu.fl.experiment import private_aggregation
+    from fedrsu.fl.experiment import round_protocol
     from fedrsu.fl.algorithms import build_algorithm
 
     cfg = tiny_config(fl={"algorithm": algorithm, "privacy": {"dp": {"mode": "central", "noise_multiplier": 1.0}}})
     with pytest.raises(ConfigError, match=f"fl.algorithm '{algorithm}'") as err:
-        private_aggregation(cfg, build_algorithm(algorithm), 3)
+        round_protocol(cfg, build_algorithm(algorithm), 3)
     assert err.value.key == "fl.privacy.dp.mode"
 
 
@@ -267,3 +267,27 @@ def test_privacy_keys_are_grid_axes(tmp_path):
     with pytest.raises(ConfigError, match="fl.algorithm 'scaffold'"):
         load_grid(write_grid(tmp_path / "bad.yaml", {"fl.algorithm": ["fedavg", "scaffold"]},
                              fl={"privacy": {"secagg": {"enabled": True}}}))
+
+
+@pytest.mark.slow
+def test_a_tune_sweep_stops_at_the_budget_where_the_in_process_run_does(ray_local, tmp_path):
+    """The one run loop: the Tune trial asks the server whether the run is done, as the in-process run does."""
+    from mlflow.tracking import MlflowClient
+
+    from actors.sweep_driver import run_sweep
+    from conftest import write_grid
+    from dashboards.tables import child_runs
+    from fedrsu.runs.in_process import in_process_experiment
+
+    dp = {"mode": "central", "noise_multiplier": 4.0, "target_epsilon": 3.4, "on_target": "stop", "clip_norm": 0.1}
+    sections = {"fl": {"rounds": 6, "privacy": {"dp": dp}}, "eval": {"max_pairs": 1}, "train": {"max_local_steps": 1}}
+    result = run_sweep(write_grid(tmp_path / "dp.yaml", {"fl.algorithm": ["fedavg"]}, **sections), project_dir=tmp_path)
+    assert result.errors == [] and result.finished == 1
+    exp = in_process_experiment(tiny_config(**sections))
+    hist = exp.run()
+    exp.close()
+    (child,) = child_runs(result.tracking_uri, result.parent_run_id)
+    logged = MlflowClient(result.tracking_uri).get_metric_history(child.info.run_id, "privacy/epsilon")
+    assert [m.step for m in logged] == [h["round"] for h in hist] == [0, 1]  # 6 rounds asked, stopped before the 3rd
+    assert [m.value for m in logged] == pytest.approx([h["privacy/epsilon"] for h in hist]) and logged[-1].value <= 3.4
+    assert child.data.metrics["summary/rounds"] == 2.0 and child.info.status == "FINISHED"

@@ -10,6 +10,7 @@ from fedrsu.fl.privacy.quantize import dequantize, quantize, ring_scale
 from fedrsu.fl.privacy.secagg import SecAggClient, SecAggError, SecAggServer
 from fedrsu.fl.privacy.upload import MASKED_KEY, update_vector
 from fedrsu.fl.quadratic import vector
+from fedrsu.fl.wire import FailureCause
 from fedrsu.config.stragglers import LatencyProfile, StragglerConfig
 
 from conftest import tiny_config
@@ -144,12 +145,12 @@ def test_secagg_round_is_fedavg_and_the_server_sees_only_masked_updates():
     recs = run_private(sec, privacy(SECAGG), rounds=3)
     step = 50.0 * sum(samples) / (2**31 - 1 - 5)  # the finest scale of a coordinate of a round's sum
     np.testing.assert_allclose(vector(sec.state.params), vector(plain.state.params), atol=10 * step)
-    assert recs[-1].privacy["comm/privacy_bytes_up"] > 0 and recs[-1].privacy["time/privacy_s"] > 0
+    assert recs[-1].protocol["comm/privacy_bytes_up"] > 0 and recs[-1].protocol["time/privacy_s"] > 0
     # what the server received: for each client a uniform-looking ring vector, never its update
     ex = sec.executor
     received = uploads(ex)
     start = {k: np.asarray(v) for k, v in ex._clients["c0"].last_global.items()}
-    spec = next(p for stage, payloads, _ in ex.stages if stage == "begin" for p in payloads.values())
+    spec = next(p.spec for stage, payloads, _ in ex.stages if stage == "begin" for p in payloads.values())
     for c, up in received.items():
         assert set(up) == {MASKED_KEY} and up[MASKED_KEY].dtype == np.uint32
         seen = up[MASKED_KEY].astype(np.float64)
@@ -206,7 +207,7 @@ def test_clients_missing_the_deadline_after_sharing_keys_leave_the_survivors_fed
 
 def test_too_few_survivors_fail_the_round():
     fed = quadratic(n=3)  # t = 2: one survivor's sum would be its update
-    drop_after_fit(fed, {"c1", "c2"}, "actor died: test")
+    drop_after_fit(fed, {"c1", "c2"}, "actor died: test", FailureCause.FAULT)
     with pytest.raises(SecAggError, match="1 masked input\\(s\\) arrived, fewer than the threshold 2"):
         run_private(fed, privacy(SECAGG))
 
@@ -217,7 +218,7 @@ def test_secagg_with_central_dp_adds_the_noise_to_the_unmasked_sum():
     cfg = privacy({**SECAGG, "dp": {"mode": "central", "clip_norm": 1e-6, "noise_multiplier": 3.0, "seeded_noise": True}})
     (rec,) = run_private(fed, cfg)
     assert np.std(vector(fed.state.params) - start) == pytest.approx(3e-6 / 4, rel=0.05)
-    assert rec.privacy["privacy/epsilon"] > 0 and set(uploads(fed.executor)["c0"]) == {MASKED_KEY}
+    assert rec.protocol["privacy/epsilon"] > 0 and set(uploads(fed.executor)["c0"]) == {MASKED_KEY}
 
 
 def test_secagg_on_the_lidar_model_is_fedavg_within_the_quantisation_step():
@@ -258,7 +259,7 @@ def test_secagg_survives_a_killed_client_actor_mid_round(ray_local):
     plain, plain_params, _ = first_round()
     rec, params, after = first_round(privacy={"secagg": {"enabled": True}})
     assert rec.arrived == plain.arrived == [a, b] and rec.dropped[c].startswith("actor died")
-    assert rec.privacy["comm/privacy_bytes_up"] > 0
+    assert rec.protocol["comm/privacy_bytes_up"] > 0
     for k, v in plain_params.items():
         np.testing.assert_allclose(params[k], v, atol=2e-5, rtol=1e-6, err_msg=k)
     assert after.arrived == [a, b, c]  # restored, it takes part in the next round's protocol

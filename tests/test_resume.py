@@ -21,8 +21,9 @@ ROUNDS = 5
 
 
 def write_grid(path: Path) -> Path:
-    base = tiny_config_dict(fl={"rounds": ROUNDS}, data={"num_points": 128})
-    base.pop("runtime")
+    # two client actors (one per core) host the four clients: what is tested is the sweep's resume, not the actors
+    base = tiny_config_dict(fl={"rounds": ROUNDS}, data={"num_points": 128}, runtime={"clients_per_actor": "auto"})
+    base["runtime"].pop("torch_threads")
     path.write_text(yaml.safe_dump({"name": "resumable", "experiment": "fedrsu-resume", "base": base,
                                     "grid": {"fl.algorithm": ["fedavg", "local"]}}))
     return path

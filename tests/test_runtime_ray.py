@@ -24,9 +24,9 @@ def _run_on_ray(cfg):
     try:
         history, records = [], []
         while not ray.get(handle.actor.done.remote()):
-            metrics, record = ray.get(handle.actor.step_record.remote())
-            history.append(metrics)
-            records.append(record)
+            report = ray.get(handle.actor.step_report.remote())
+            history.append(report.metrics)
+            records.append(report.record)
         info = ray.get(handle.actor.info.remote())
         puts = ray.get(handle.actor.weight_puts.remote())
         return history, info, puts, records

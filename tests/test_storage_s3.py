@@ -84,7 +84,7 @@ def test_sweep_and_resume_with_storage_on_s3(s3, tmp_path):
     from mlflow.tracking import MlflowClient
 
     env, client = s3
-    base = tiny_config_dict(fl={"rounds": 1}, runtime={"client_cpus": 0.2, "torch_threads": 1})
+    base = tiny_config_dict(fl={"rounds": 1}, runtime={"clients_per_actor": "auto", "torch_threads": 1})
     grid = tmp_path / "g.yaml"
     grid.write_text(yaml.safe_dump({"name": "s3", "experiment": "fedrsu-test", "base": base,
                                     "grid": {"fl.algorithm": ["fedavg"]}}))

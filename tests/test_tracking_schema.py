@@ -51,14 +51,16 @@ def test_round_record_metrics_keys():
 
     rec = RoundRecord(round=0, sampled=["a", "b"], arrived=["a"], dropped={"b": "late"}, loss=1.0,
                       loss_parts={"chamfer": 0.7, "smoothness": 0.3}, bytes_down=10, bytes_up=4, client_steps={"a": 2},
-                      duration_s=0.1, client_bytes_down={"a": 10}, client_bytes_up={"a": 4})
+                      duration_s=0.1, client_bytes_down={"a": 10}, client_bytes_up={"a": 4},
+                      causes={"b": "not trained"})
     assert set(rec.metrics()) == {
         "comm/client/a/bytes_down", "comm/client/a/bytes_up", "train/loss", "train/chamfer", "train/smoothness",
         "participation/sampled", "participation/arrived", "participation/dropped", "participation/partial",
         "participation/failed", "comm/bytes_down", "comm/bytes_up", "time/round_s", "time/sim_round_s", "time/sim_clock_s"}
     assert rec.metrics()["participation/dropped"] == 1 and rec.metrics()["train/chamfer"] == 0.7
     assert rec.metrics()["participation/failed"] == 0  # b was dropped before training: not asked, so not failed
-    assert rec.asked == ["a"] and rec.failed == {} and rec.participants() == {"asked": ["a"], "dropped": {"b": "late"}}
+    assert rec.asked == ["a"] and rec.failed == {} and rec.participants() == {"asked": ["a"], "dropped": {"b": "late"},
+                                                                             "causes": {"b": "not trained"}}
 
 
 def test_failure_names_and_tables():

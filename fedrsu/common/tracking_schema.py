@@ -136,6 +136,7 @@ TIME_PRIVACY_S = metric(TIME, "privacy_s")
 # fault/*: the round a restored trial continued from; the flag a trial reports just before a deterministic failure
 FAULT_RESUMED_FROM_ROUND = metric(FAULT, "resumed_from_round")
 FAULT_NO_RETRY = metric(FAULT, "no_retry")  # 1: the error that follows would repeat on a retry (actors.trial)
+RUN_DONE = "run_done"  # 1 in a trial's last report to Tune: its run is over (every round, or its round protocol ended it)
 
 # summary/*: whole-run figures logged once after the last round
 SUMMARY_BEST_SEEN_EPE3D = metric(SUMMARY, "best_seen_epe3d")

@@ -22,7 +22,7 @@ from fedrsu.fl.algorithm import Algorithm, ClientContext, ClientPhase
 from fedrsu.config import TrainConfig
 from fedrsu.fl.execution import CLIENT_CALLS
 from fedrsu.fl.local import LocalTask, planned_steps, train_local
-from fedrsu.fl.privacy.upload import ClientSession, client_stage
+from fedrsu.fl.protocol import ClientSession, ProtocolRequest
 from fedrsu.common.seeding import stable_seed
 from fedrsu.fl.wire import ClientUpdate
 
@@ -49,7 +49,7 @@ class FLClient:
         self._personal_module: torch.nn.Module | None = None
         self.state: dict[str, Any] = {}
         self.last_global: P.Params | None = None
-        self._privacy: ClientSession | None = None  # this round's fl.privacy session (never checkpointed)
+        self._session: ClientSession | None = None  # this round's protocol session (fl.privacy; never checkpointed)
 
     # ------------------------------------------------------------------ training
     @property
@@ -125,8 +125,8 @@ class FLClient:
         if self.algorithm.upload == "global":
             source = ctx.upload if ctx.upload is not None else P.get_params(self.model)
             upload = {k: v for k, v in source.items() if k not in ctx.exclude_keys}
-            if self._privacy is not None:  # fl.privacy: the clipped / noised / masked update replaces the weights
-                upload = self._privacy.upload(round_idx, params or self.last_global or {}, upload, ctx.extras)
+            if self._session is not None:  # the round protocol's upload (e.g. fl.privacy's) replaces the weights
+                upload = self._session.transform_upload(round_idx, params or self.last_global or {}, upload, ctx.extras)
         mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
         return ClientUpdate(
             client_id=self.client_id, params=upload, num_samples=self.num_train, steps=ctx.steps,
@@ -173,25 +173,24 @@ class FLClient:
         client's model; called through an executor's ``client_call`` (registered in ``CLIENT_CALLS``)."""
         return P.get_params(self.eval_module(params, personal=True))
 
-    # ------------------------------------------------------------------ fl.privacy
-    def privacy_step(self, stage: str, payload: Any) -> Any:
-        """One stage of this round's privacy protocol (:func:`fedrsu.fl.privacy.upload.client_stage`: the DP
-        announcement, secure aggregation's keys, shares and unmasking); keys and seeds stay in this client.
+    # ------------------------------------------------------------------ the round protocol
+    def protocol_step(self, request: ProtocolRequest) -> Any:
+        """One stage of this round's protocol (:mod:`fedrsu.fl.protocol`; e.g. fl.privacy's announcement,
+        secure aggregation's keys, shares and unmasking): what it keeps (keys, seeds) stays in this client.
         Called through an executor's ``client_call`` (registered in ``CLIENT_CALLS``)."""
-        self._privacy, reply = client_stage(self._privacy, self.client_id, self.num_train, stage, payload)
+        self._session, reply = request.apply(self._session, self.client_id, self.num_train)
         return reply
-
 
     # ------------------------------------------------------------------ a host parking this client
     def round_session(self) -> Any:
-        """What this client holds for the round in progress and never checkpoints (the privacy protocol's keys
-        and seeds): a process that parks the client between calls keeps it and hands it back with
-        :meth:`resume_session` (``actors.client_actor``)."""
-        return self._privacy
+        """What this client holds for the round in progress and never checkpoints (its protocol session, e.g.
+        secure aggregation's keys and seeds): a process that parks the client between calls keeps it and hands
+        it back with :meth:`resume_session` (``actors.client_actor``)."""
+        return self._session
 
     def resume_session(self, session: Any) -> None:
-        self._privacy = session
+        self._session = session
 
 
 CLIENT_CALLS.add(FLClient.evaluated_params.__name__)
-CLIENT_CALLS.add(FLClient.privacy_step.__name__)
+CLIENT_CALLS.add(FLClient.protocol_step.__name__)

@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any, Mapping, Protocol
 
 from fedrsu.common import params as P
-from fedrsu.fl.wire import ClientFailure, ClientUpdate, Distribution, EvalResult
+from fedrsu.fl.wire import ClientFailure, ClientUpdate, Distribution, EvalResult, FailureCause
 
 
 class ClientExecutor(Protocol):
@@ -81,7 +81,7 @@ class InProcessExecutor:
             try:
                 out[cid] = getattr(self._clients[cid], method)(*(args or {}).get(cid, ()))
             except Exception as exc:  # noqa: BLE001 - reported per client, as a remote call would be
-                out[cid] = ClientFailure(cid, f"{type(exc).__name__}: {exc}")
+                out[cid] = ClientFailure(cid, f"{type(exc).__name__}: {exc}", FailureCause.ERROR)
         return out
 
     def get_client_states(self):

@@ -8,8 +8,10 @@ the RSU clients in this process. What the model is, is ``initial_model``'s
 (:func:`fedrsu.sceneflow.model.initial_model` for scene flow). The server side never imports
 the client side, nor the task.
 
-A client that keeps failing fails the run (:class:`fedrsu.fl.round.ClientFailures`); the tally is
-rebuilt from the metric history each round, so it survives a checkpoint and restore.
+A client that keeps failing fails the run (:class:`fedrsu.fl.round.ClientFailures`); the tally grows
+round by round and is part of the checkpoint. Every run loop (the Tune trial, the in-process run, the
+Python API) asks :attr:`Experiment.done` whether to run another round, so a round protocol's own end
+(a DP budget, ``fl.privacy.dp.on_target: stop``) ends every path at the same round.
 """
 from __future__ import annotations
 
@@ -29,14 +31,15 @@ from fedrsu.fl.participation import clients_per_round
 from fedrsu.fl.plan import ClientPlan, plan_clients
 from fedrsu.fl.privacy import check_algorithm, check_population
 from fedrsu.fl.privacy.server import PrivateAggregation
+from fedrsu.fl.protocol import PlainProtocol, RoundProtocol
 from fedrsu.fl.round import ClientFailures, RoundRecord, ServerState, run_round
 from fedrsu.common.rng_state import rng_state, set_rng_state
 from fedrsu.fl.server_opt import ServerOptimizer
 
 ExecutorFactory = Callable[[ClientPlan, ExperimentConfig], ClientExecutor]
 InitialModel = Callable[[ExperimentConfig], tuple[Params, set[str]]]  # the global model's first weights, and which train
-CHECKPOINT_FORMAT = 3  # 3: received weights pooled (fedrsu.fl.checkpoint_weights); 2: one copy per client
-READABLE_FORMATS = (2, 3)
+CHECKPOINT_FORMAT = 4  # 4: the client-failure tally; 3: received weights pooled (fedrsu.fl.checkpoint_weights); 2: one copy per client
+READABLE_FORMATS = (2, 3, 4)
 RESUMABLE_CHANGES = ("name", "runtime", "fl.rounds", "fl.max_client_failure_share", "eval.")  # may differ between a checkpoint and the run restoring it
 
 
@@ -54,12 +57,13 @@ def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     return [k for k in keys if not any(k == r or k.startswith(r if r.endswith(".") else r + ".") for r in RESUMABLE_CHANGES)]
 
 
-def private_aggregation(cfg: ExperimentConfig, algorithm: Algorithm, population: int) -> PrivateAggregation | None:
-    """``fl.privacy``'s mechanism for this run (None when it is off), after checking it fits the algorithm."""
+def round_protocol(cfg: ExperimentConfig, algorithm: Algorithm, population: int) -> RoundProtocol:
+    """The run's round protocol (:mod:`fedrsu.fl.protocol`): ``fl.privacy``'s mechanism, after checking it fits
+    the algorithm and the population, or the plain one when it is off."""
     priv = cfg.fl.privacy
     check_algorithm(priv, cfg.fl.algorithm, algorithm.averages_uploads)
     if not priv.enabled:
-        return None
+        return PlainProtocol()
     check_population(priv, population, clients_per_round(population, cfg.fl.participation))
     return PrivateAggregation(priv, population, cfg.fl.participation, cfg.fl.rounds, cfg.seed,
                               cfg.fl.stragglers.sampling_factor)
@@ -70,7 +74,8 @@ class Experiment:
         self.cfg = cfg
         self.algorithm: Algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
         self.plan = plan_clients(cfg, self.algorithm)
-        self.privacy = private_aggregation(cfg, self.algorithm, len(self.plan.population))
+        self.protocol = round_protocol(cfg, self.algorithm, len(self.plan.population))
+        self.failures = ClientFailures(cfg.fl.max_client_failure_share, cfg.fl.rounds)
         params, trainable = initial_model(cfg)
         self.state = ServerState(params=params, optimizer=ServerOptimizer(self.algorithm.server_opt, params, trainable))
         t0 = time.perf_counter()
@@ -81,13 +86,9 @@ class Experiment:
 
     @property
     def done(self) -> bool:
-        """Every round has run, or (``fl.privacy.dp.on_target: stop``) the next one would spend past the budget."""
-        return self.state.round >= self.cfg.fl.rounds or (
-            self.privacy is not None and self.privacy.budget_spent(self.state.round))
-
-    def client_failures(self) -> ClientFailures:
-        """Every client's rounds asked / failed and every drop so far, from the metric history."""
-        return ClientFailures.from_history(self.history, self.cfg.fl.max_client_failure_share, self.cfg.fl.rounds)
+        """Every round has run, or the round protocol ends the run first (``fl.privacy.dp.on_target: stop``:
+        the next round would spend past the budget)."""
+        return self.state.round >= self.cfg.fl.rounds or self.protocol.stops_before(self.state.round)
 
     def step(self) -> dict[str, Any]:
         """Run the next round (and evaluation when due); return its flat metrics (and, not a metric, its
@@ -95,7 +96,7 @@ class Experiment:
         (the state stays at the round before) when a client has failed too many of its rounds."""
         record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
                            seed=self.cfg.seed, participation=self.cfg.fl.participation,
-                           stragglers=self.cfg.fl.stragglers, failures=self.client_failures(), privacy=self.privacy)
+                           stragglers=self.cfg.fl.stragglers, failures=self.failures, protocol=self.protocol)
         self.last_record = record
         metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics(), S.PARTICIPANTS: record.participants()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:
@@ -125,7 +126,7 @@ class Experiment:
             "format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(),
             "round": s.round, "params": s.params, "optimizer": s.optimizer.state_dict(), "hook_state": s.hook_state,
             "broadcast": s.broadcast, "sim_clock_s": s.sim_clock_s, "clients": clients, "weight_pool": pool,
-            "history": self.history, "rng": rng_state(),
+            "history": self.history, "failures": self.failures.state_dict(), "rng": rng_state(),
         })
 
     def restore(self, ckpt: dict[str, Any]) -> None:
@@ -143,6 +144,9 @@ class Experiment:
         s.optimizer.load_state_dict(ckpt["optimizer"])
         self.executor.set_client_states(expand_weights(ckpt["clients"], ckpt.get("weight_pool", [])))
         self.history = list(ckpt.get("history", []))
+        share, rounds = self.cfg.fl.max_client_failure_share, self.cfg.fl.rounds
+        self.failures = (ClientFailures.from_state(ckpt["failures"], share, rounds) if "failures" in ckpt
+                         else ClientFailures.from_history(self.history, share, rounds))
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
 

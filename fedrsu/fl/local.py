@@ -11,7 +11,7 @@ its named parts, which travel up as ``ClientUpdate.loss_parts``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Callable, Iterator, Mapping, Protocol
 
 import numpy as np
 import torch
@@ -94,6 +94,46 @@ def planned_steps(batches_per_epoch: int, epochs: float, train_cfg: TrainConfig,
     return min(limit, *caps) if caps else limit
 
 
+@dataclass
+class _Stepper:
+    """What one optimizer step of :func:`train_local` needs besides the batch."""
+
+    model: torch.nn.Module
+    task: LocalTask
+    ctx: ClientContext
+    hooks: tuple[ClientHook, ...]
+    params: list[torch.nn.Parameter]
+    opt: LocalOptimizer | torch.optim.Optimizer
+    scaler: LossScaler
+    train_cfg: TrainConfig
+    device: torch.device
+
+    def step(self, batch: Any, done: int) -> tuple[torch.Tensor, Mapping[str, Any]]:
+        """Forward (under the configured autocast), the hooks' extra loss, backward, the hooks around the
+        optimizer step, clipping; ``done``: the mini-batches before this one (for the error message)."""
+        ctx, hooks, model = self.ctx, self.hooks, self.model
+        with autocast(self.device, self.train_cfg.precision):
+            loss, parts = self.task.loss(model, batch)
+        for hook in hooks:
+            extra = hook.extra_loss(ctx, model)
+            if extra is not None:
+                loss = loss + extra
+        if not torch.isfinite(loss):
+            raise LocalTrainingError(f"client '{ctx.client_id}' round {ctx.round}: non-finite loss {float(loss)} at step {done}")
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.backward(loss)
+        self.scaler.unscale(self.opt)  # hooks and clipping see the true gradients
+        for hook in hooks:
+            hook.on_before_optimizer_step(ctx, model)
+        if self.train_cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.params, self.train_cfg.grad_clip)
+        self.scaler.step(self.opt)
+        for hook in hooks:
+            hook.on_after_optimizer_step(ctx, model)
+        ctx.steps += 1
+        return loss, parts
+
+
 def train_local(
     model: torch.nn.Module,
     task: LocalTask,
@@ -117,8 +157,8 @@ def train_local(
         raise LocalTrainingError(f"client '{ctx.client_id}' has no training samples")
     params = select_trainable(model, trainable)
     device = model_device(model)
-    opt = make_optimizer(params, train_cfg, device)
-    scaler = LossScaler(device, train_cfg.precision)
+    stepper = _Stepper(model, task, ctx, hooks, params, make_optimizer(params, train_cfg, device),
+                       LossScaler(device, train_cfg.precision), train_cfg, device)
     ctx.lr, ctx.optimizer, ctx.momentum = train_cfg.lr, train_cfg.optimizer, train_cfg.momentum
     limit = planned_steps(task.batches_per_epoch(train_cfg.batch_size), epochs, train_cfg, max_steps)
     model.train()
@@ -131,27 +171,7 @@ def train_local(
                 if should_stop is not None and should_stop():
                     raise Cancelled(f"client '{ctx.client_id}' stopped after {len(losses)} steps")
                 for _ in range(inner_steps):
-                    with autocast(device, train_cfg.precision):
-                        loss, parts = task.loss(model, batch)
-                    for hook in hooks:
-                        extra = hook.extra_loss(ctx, model)
-                        if extra is not None:
-                            loss = loss + extra
-                    if not torch.isfinite(loss):
-                        raise LocalTrainingError(
-                            f"client '{ctx.client_id}' round {ctx.round}: non-finite loss {float(loss)} at step {len(losses)}"
-                        )
-                    opt.zero_grad(set_to_none=True)
-                    scaler.backward(loss)
-                    scaler.unscale(opt)  # hooks and clipping see the true gradients
-                    for hook in hooks:
-                        hook.on_before_optimizer_step(ctx, model)
-                    if train_cfg.grad_clip:
-                        torch.nn.utils.clip_grad_norm_(params, train_cfg.grad_clip)
-                    scaler.step(opt)
-                    for hook in hooks:
-                        hook.on_after_optimizer_step(ctx, model)
-                    ctx.steps += 1
+                    loss, parts = stepper.step(batch, len(losses))
                 for hook in hooks:
                     hook.on_batch_end(ctx, model)
                 losses.append(float(loss.detach()))

@@ -8,6 +8,7 @@ client that keeps failing would leave an N-1 client result that looks like an N-
 by the rule documented there."""
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,10 +20,10 @@ from fedrsu.common import tracking_schema as S
 from fedrsu.fl.algorithm import Algorithm, ServerContext
 from fedrsu.fl.execution import ClientExecutor
 from fedrsu.fl.participation import clients_per_round, sample_clients
-from fedrsu.fl.privacy.server import PrivateAggregation, StageCall
+from fedrsu.fl.protocol import PlainProtocol, ProtocolRound, RoundProtocol, stage_call
 from fedrsu.fl.server_opt import ServerOptimizer
 from fedrsu.config.stragglers import StragglerConfig
-from fedrsu.fl.stragglers import plan_round
+from fedrsu.fl.stragglers import RoundPlan, plan_round
 from fedrsu.fl.wire import ClientFailure, ClientUpdate
 
 
@@ -30,21 +31,9 @@ class AllClientsFailed(RuntimeError):
     """Every client asked to train failed in a round; the run stops, checkpoints stay.
     ``deterministic``: every failure was an error raised by the client's own code (a retry repeats it)."""
 
-    deterministic = False
-
-
-# Reason prefixes of a client that returned no update (set by actors.ray_executor): a missed real round
-# deadline, and runtime faults (the actor process died or is restarting, the call was cancelled, nothing came
-# back). Any other reason is an error raised by the client's own code ("actor failed to start": its __init__).
-LATE_PREFIX = "late"
-FAULT_PREFIXES = ("actor died", "actor restarted", "cancelled", "no result")
-
-
-def failure_cause(reason: str) -> str:
-    """:data:`~fedrsu.common.tracking_schema.CAUSE_LATE`, ``CAUSE_FAULT`` or ``CAUSE_ERROR`` of a failed client's reason."""
-    if reason.startswith(LATE_PREFIX):
-        return S.CAUSE_LATE
-    return S.CAUSE_FAULT if reason.startswith(FAULT_PREFIXES) else S.CAUSE_ERROR
+    def __init__(self, message: str, deterministic: bool = False):
+        super().__init__(message)  # args == (message,): pickles (and crosses Ray) with its attribute
+        self.deterministic = deterministic
 
 
 class ClientFailuresError(RuntimeError):
@@ -96,27 +85,44 @@ class ClientFailures:
 
     @classmethod
     def from_history(cls, history: list[dict[str, Any]], max_share: float, rounds: int) -> "ClientFailures":
-        """The tally of a run's metric history (each round's :data:`~fedrsu.common.tracking_schema.PARTICIPANTS`)."""
+        """The tally of a run's metric history (each round's :data:`~fedrsu.common.tracking_schema.PARTICIPANTS`):
+        for a checkpoint written before the tally was part of it. Rounds recorded without their causes count
+        every failure of a client asked to train as a runtime fault."""
         out = cls(max_share, rounds)
         for m in history:
             p = m.get(S.PARTICIPANTS)
             if p is not None:
-                out.add(int(m[S.ROUND]), p["asked"], p["dropped"])
+                asked = set(p["asked"])
+                causes = p.get("causes") or {c: S.CAUSE_FAULT if c in asked else S.CAUSE_NOT_TRAINED for c in p["dropped"]}
+                out.add(int(m[S.ROUND]), p["asked"], p["dropped"], causes)
         return out
 
-    def add(self, round_idx: int, asked: list[str], dropped: dict[str, str]) -> None:
-        """One round: the clients asked to train, and every client dropped with its reason."""
+    def add(self, round_idx: int, asked: list[str], dropped: dict[str, str], causes: dict[str, str]) -> None:
+        """One round: the clients asked to train, and every client dropped with its reason and its cause
+        (a :class:`~fedrsu.fl.wire.FailureCause`, or ``not trained`` for a drop of the straggler plan)."""
         for c in asked:
             t = self.clients.setdefault(c, ClientTally())
             t.asked.append(round_idx)
             if c in dropped:
-                cause = failure_cause(dropped[c])
+                cause = str(causes[c])
                 (t.late if cause == S.CAUSE_LATE else t.failed).append(round_idx)
                 if cause != S.CAUSE_LATE:
                     t.causes.append(cause)
                 t.last_round, t.last_reason = round_idx, dropped[c]
         for c, reason in dropped.items():
-            self.drops.append((round_idx, c, failure_cause(reason) if c in asked else S.CAUSE_NOT_TRAINED, reason))
+            self.drops.append((round_idx, c, str(causes[c]), reason))
+
+    def state_dict(self) -> dict[str, Any]:
+        """The tally as plain data (part of the experiment's checkpoint)."""
+        return {"clients": {c: dataclasses.asdict(t) for c, t in self.clients.items()},
+                "drops": [list(d) for d in self.drops]}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any], max_share: float, rounds: int) -> "ClientFailures":
+        out = cls(max_share, rounds)
+        out.clients = {c: ClientTally(**t) for c, t in state["clients"].items()}
+        out.drops = [tuple(d) for d in state["drops"]]
+        return out
 
     def violations(self, rounds_left: int) -> dict[str, str]:
         """Clients that fail the run now (by the rule above), each with why."""
@@ -194,7 +200,8 @@ class RoundRecord:
     sim_clock_s: float = 0.0  # simulated time at the end of this round
     client_bytes_down: dict[str, int] = field(default_factory=dict)  # per trained client: weights + extras sent
     client_bytes_up: dict[str, int] = field(default_factory=dict)  # per arrived client: its upload
-    privacy: dict[str, float] = field(default_factory=dict)  # fl.privacy's metrics (privacy/*, its protocol's cost)
+    protocol: dict[str, float] = field(default_factory=dict)  # the round protocol's metrics (fl.privacy: privacy/*, its cost)
+    causes: dict[str, str] = field(default_factory=dict)  # dropped client -> a FailureCause value, or "not trained"
 
     @property
     def asked(self) -> list[str]:
@@ -208,7 +215,7 @@ class RoundRecord:
 
     def participants(self) -> dict[str, Any]:
         """The round's :data:`~fedrsu.common.tracking_schema.PARTICIPANTS` entry (what :class:`ClientFailures` reads)."""
-        return {"asked": self.asked, "dropped": dict(self.dropped)}
+        return {"asked": self.asked, "dropped": dict(self.dropped), "causes": dict(self.causes)}
 
     def metrics(self) -> dict[str, float]:
         per_client = {S.comm_client_bytes(c, way): float(n) for way, d in
@@ -219,7 +226,7 @@ class RoundRecord:
             S.PARTICIPATION_DROPPED: len(self.dropped), S.PARTICIPATION_PARTIAL: len(self.partial),
             S.PARTICIPATION_FAILED: len(self.failed),
             S.COMM_BYTES_DOWN: self.bytes_down, S.COMM_BYTES_UP: self.bytes_up, S.TIME_ROUND_S: self.duration_s,
-            S.TIME_SIM_ROUND_S: self.sim_duration_s, S.TIME_SIM_CLOCK_S: self.sim_clock_s, **self.privacy,
+            S.TIME_SIM_ROUND_S: self.sim_duration_s, S.TIME_SIM_CLOCK_S: self.sim_clock_s, **self.protocol,
         }
 
 
@@ -232,13 +239,46 @@ def _mean_parts(updates: list[ClientUpdate]) -> dict[str, float]:
     return {k: _mean([u.loss_parts[k] for u in updates if k in u.loss_parts]) for k in names}
 
 
-def _privacy_call(executor: ClientExecutor, timeout_s: float | None) -> StageCall:
-    """One stage of the privacy protocol on the clients (``FLClient.privacy_step`` via ``client_call``)."""
-    def call(stage: str, payloads):
-        got = executor.client_call(list(payloads), "privacy_step", {c: (stage, p) for c, p in payloads.items()}, timeout_s)
-        ok = {c: v for c, v in got.items() if not isinstance(v, ClientFailure)}
-        return ok, {c: got[c].reason if isinstance(got.get(c), ClientFailure) else "no result" for c in payloads if c not in ok}
-    return call
+@dataclass
+class RoundOutcome:
+    """A round's clients after they worked: updates, and every drop with its reason and cause."""
+
+    updates: list[ClientUpdate]
+    dropped: dict[str, str]
+    causes: dict[str, str]
+
+
+def _outcome(training: list[str], results: dict[str, ClientUpdate | ClientFailure], plan: RoundPlan) -> RoundOutcome:
+    updates = [results[c] for c in training if isinstance(results.get(c), ClientUpdate)]
+    dropped, causes = dict(plan.dropped), {c: S.CAUSE_NOT_TRAINED for c in plan.dropped}
+    for c in training:
+        got = results.get(c)
+        if not isinstance(got, ClientUpdate):
+            failure = got if isinstance(got, ClientFailure) else ClientFailure.missing(c)
+            dropped[c], causes[c] = failure.reason, failure.cause.value
+    return RoundOutcome(updates, dropped, causes)
+
+
+def _work(executor: ClientExecutor, protocol: RoundProtocol, r: int, training: list[str], dist, plan: RoundPlan,
+          state: ServerState) -> tuple[ProtocolRound, dict[str, ClientUpdate | ClientFailure]]:
+    """The round protocol's stages before training, the fits, and the uploads it refuses."""
+    proto = protocol.open_round(r, training, dist.shared, frozenset(state.optimizer.keys), state.hook_state)
+    results: dict[str, ClientUpdate | ClientFailure] = dict(proto.prepare(stage_call(executor, protocol.stage_timeout_s)))
+    fitting = [c for c in training if c not in results]
+    if fitting:
+        results.update(executor.fit(r, fitting, dist, plan.partial))
+    results.update(proto.accept({c: u for c, u in results.items() if isinstance(u, ClientUpdate)}))
+    return proto, results
+
+
+def _check(outcome: RoundOutcome, training: list[str], failures: ClientFailures | None, r: int) -> None:
+    """Add the round to the run's tally (which may fail the run); a round where every client failed ends it."""
+    if failures is not None:
+        failures.add(r, training, outcome.dropped, outcome.causes)
+        failures.check(r)
+    if training and not outcome.updates:
+        raise AllClientsFailed(f"round {r}: every client asked to train failed: {outcome.dropped}",
+                               all(outcome.causes[c] == S.CAUSE_ERROR for c in training))
 
 
 def run_round(
@@ -251,11 +291,11 @@ def run_round(
     participation: float,
     stragglers: StragglerConfig | None = None,
     failures: ClientFailures | None = None,
-    privacy: PrivateAggregation | None = None,
+    protocol: RoundProtocol | None = None,
 ) -> RoundRecord:
     """Run round ``state.round``. ``failures``: the run's tally; this round is added to it and a client that
     fails the run by its rule raises :class:`ClientFailuresError` before the round changes ``state``.
-    ``privacy`` (``fl.privacy``): the clients' uploads are private updates and its round aggregates them."""
+    ``protocol``: the run's round protocol (:mod:`fedrsu.fl.protocol`; ``fl.privacy``), plain when None."""
     t0 = time.perf_counter()
     r = state.round
     strag = stragglers or StragglerConfig()
@@ -268,48 +308,37 @@ def run_round(
     plan = plan_round(strag, seed, r, sampled, state.planned_steps, down, down,
                       keep=clients_per_round(len(population), participation))
     training = [c for c in sampled if c in plan.train]
-    priv = None if privacy is None or not training else privacy.open_round(
-        r, training, dist.shared, frozenset(state.optimizer.keys), state.hook_state,
-        _privacy_call(executor, privacy.stage_timeout_s))
-    fitting = training if priv is None else priv.participants
-    results = executor.fit(r, fitting, dist, plan.partial) if fitting else {}
-    if priv is not None:  # a stage before training failed, or an upload is not a private update: dropped
-        results.update({c: ClientFailure(c, why) for c, why in priv.dropped.items() if c not in results})
-        ups = {c: u.params for c, u in results.items() if isinstance(u, ClientUpdate)}
-        results.update({c: ClientFailure(c, why) for c, why in priv.reject(ups).items()})
-    updates = [results[c] for c in training if isinstance(results.get(c), ClientUpdate)]
-    dropped = dict(plan.dropped)
-    for c in training:
-        if not isinstance(results.get(c), ClientUpdate):
-            dropped[c] = results[c].reason if isinstance(results.get(c), ClientFailure) else "no result"
-    if failures is not None:
-        failures.add(r, training, dropped)
-        failures.check(r)
-    if training and not updates:
-        err = AllClientsFailed(f"round {r}: every client asked to train failed: {dropped}")
-        err.deterministic = all(failure_cause(dropped[c]) == S.CAUSE_ERROR for c in training)
-        raise err
+    proto, results = _work(executor, protocol or PlainProtocol(), r, training, dist, plan, state)
+    outcome = _outcome(training, results, plan)
+    _check(outcome, training, failures, r)
+    updates = outcome.updates
     new_params = state.params
     if any(u.params is not None for u in updates):
-        aggregated = (priv.aggregate({u.client_id: u.params for u in updates}, state.params) if priv is not None
-                      else algorithm.aggregate(updates, state.params, frozenset(state.optimizer.keys)))
+        aggregated = proto.aggregate(updates, state.params,
+                                     lambda: algorithm.aggregate(updates, state.params, frozenset(state.optimizer.keys)))
         new_params = state.optimizer.step(state.params, aggregated)
-    sctx = ServerContext(r, state.params, new_params, updates, state.hook_state, dict(state.broadcast), len(population),
-                         frozenset(state.optimizer.keys), {c: dist.params_for(c) for c in training})
-    if updates:
-        for hook in algorithm.server_hooks:
-            hook.after_aggregate(sctx)
-    state.params, state.broadcast = sctx.new_params, sctx.broadcast
+    _server_hooks(state, algorithm, r, new_params, updates, population, {c: dist.params_for(c) for c in training})
     state.round = r + 1
     state.sim_clock_s += plan.duration_s
     arrived = [u.client_id for u in updates]
     return RoundRecord(
-        round=r, sampled=list(sampled), arrived=arrived, dropped=dropped,
+        round=r, sampled=list(sampled), arrived=arrived, dropped=outcome.dropped, causes=outcome.causes,
         loss=_mean([u.loss for u in updates]), loss_parts=_mean_parts(updates), bytes_down=sum(down[c] for c in training),
         bytes_up=sum(u.nbytes for u in updates), client_steps={u.client_id: u.steps for u in updates},
         duration_s=time.perf_counter() - t0, partial=plan.partial,
         arrival_s={c: t for c, t in plan.arrival_s.items() if c in arrived},
         sim_duration_s=plan.duration_s, sim_clock_s=state.sim_clock_s,
         client_bytes_down={c: down[c] for c in training}, client_bytes_up={u.client_id: u.nbytes for u in updates},
-        privacy={} if priv is None else priv.metrics(),
+        protocol=proto.metrics(),
     )
+
+
+def _server_hooks(state: ServerState, algorithm: Algorithm, r: int, new_params: P.Params, updates: list[ClientUpdate],
+                  population, sent: dict[str, P.Params]) -> None:
+    """The algorithm's server hooks after the aggregate (SCAFFOLD's c, FedDyn's h, pFedGraph's graph)."""
+    sctx = ServerContext(r, state.params, new_params, updates, state.hook_state, dict(state.broadcast), len(population),
+                         frozenset(state.optimizer.keys), sent)
+    if updates:
+        for hook in algorithm.server_hooks:
+            hook.after_aggregate(sctx)
+    state.params, state.broadcast = sctx.new_params, sctx.broadcast

@@ -89,19 +89,19 @@ def plan_round(cfg: StragglerConfig, seed: int, round_idx: int, sampled: list[st
             plan.dropped[c] = f"over-selected: not among the first {keep} to finish ({timings[c].total_s:.2f} s)"
         ready = [c for c in ready if c in set(ranked[:keep])]
     deadline = cfg.deadline_s
+    late = False  # someone was dropped for the deadline: the round lasts until it
     for c in ready:
         t = timings[c]
         if deadline is None or t.total_s <= deadline:
             plan.train[c], plan.arrival_s[c] = None, t.total_s
-        elif cfg.policy == "partial":
-            fit = math.floor((deadline - t.down_s - t.up_s) / t.step_s + 1e-9)
-            if fit >= cfg.min_steps:
-                plan.train[c] = min(fit, steps[c])
-                plan.arrival_s[c] = t.down_s + plan.train[c] * t.step_s + t.up_s
-            else:
-                plan.dropped[c] = f"partial work: {max(fit, 0)} mini-batches fit before the {deadline:g} s deadline (< {cfg.min_steps})"
-        else:
-            plan.dropped[c] = f"past deadline: would finish at {t.total_s:.2f} s > {deadline:g} s"
-    late = any(r.startswith(("past deadline", "partial")) for r in plan.dropped.values())
+            continue
+        fit = math.floor((deadline - t.down_s - t.up_s) / t.step_s + 1e-9)
+        if cfg.policy == "partial" and fit >= cfg.min_steps:
+            plan.train[c] = min(fit, steps[c])
+            plan.arrival_s[c] = t.down_s + plan.train[c] * t.step_s + t.up_s
+            continue
+        late = True
+        plan.dropped[c] = (f"partial work: {max(fit, 0)} mini-batches fit before the {deadline:g} s deadline (< {cfg.min_steps})"
+                           if cfg.policy == "partial" else f"past deadline: would finish at {t.total_s:.2f} s > {deadline:g} s")
     plan.duration_s = max([*plan.arrival_s.values(), deadline if late and deadline else 0.0], default=0.0)
     return plan

@@ -9,9 +9,11 @@ Ray's object store without copies; nothing here knows the task a client trains o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Mapping
 
 from fedrsu.common import params as P
+from fedrsu.common import tracking_schema as S
 from fedrsu.fl.metric_sums import MetricSums
 
 
@@ -49,10 +51,32 @@ class ClientUpdate:
         return P.nbytes(self.params) + sum(P.nbytes(v) for v in self.extras.values())
 
 
+class FailureCause(str, Enum):
+    """Why a client asked to work gave nothing back; set where the failure happens (the executor), never
+    read back from the reason's text. The values are the ``cause`` column of the dropped-clients table."""
+
+    ERROR = S.CAUSE_ERROR  # the client's own code raised, or its actor's constructor did: a retry repeats it
+    FAULT = S.CAUSE_FAULT  # the runtime failed it: the actor died or restarted, the call was cancelled, nothing came back
+    LATE = S.CAUSE_LATE  # it missed the real round deadline (runtime.round_timeout_s) and was cancelled: listed, not counted
+
+
 @dataclass
 class ClientFailure:
+    """A client that gave no result: its ``reason`` in words (for people) and its ``cause`` (for code)."""
+
     client_id: str
     reason: str
+    cause: FailureCause = FailureCause.ERROR
+
+    @property
+    def deterministic(self) -> bool:
+        """A retry would fail the same way (the client's own code raised)."""
+        return self.cause is FailureCause.ERROR
+
+    @classmethod
+    def missing(cls, client_id: str) -> "ClientFailure":
+        """A client that was asked and gave no result at all (nothing came back: a runtime fault)."""
+        return cls(client_id, "no result", FailureCause.FAULT)
 
 
 @dataclass

@@ -35,16 +35,16 @@ Float32 distance maths loses precision at LiDAR coordinates (~2e-4 m^2 at 40 m f
 """
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import warnings
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from fedrsu.common.tuning.o3d import load_open3d
+from fedrsu.sceneflow.fps import as_numpy, farthest_point_order
 
 SAMPLING_METHODS = ("fps", "random")
 # query x reference entries per chunk of the dense search: each chunk holds two float32 (or a
@@ -55,7 +55,17 @@ _DENSE_CHUNK_CUDA = 1 << 26
 _log = logging.getLogger(__name__)
 CPU_SEARCHES = ("open3d", "dense")
 _CPU_SEARCH_ENV = "FEDRSU_CPU_SEARCH"  # "dense": CPU searches without open3d (default "open3d")
-_CPU_SEARCH: list[str] = []  # set_cpu_search's choice, over the environment's
+
+
+@dataclass
+class _SearchState:
+    """This module's one mutable setting (the module-level state style of fedrsu: run-time settings in one
+    ``_STATE`` object; values computed once behind ``functools.cache``; registries and caches as dicts)."""
+
+    cpu_search: str | None = None  # set_cpu_search's choice, over the environment's
+
+
+_STATE = _SearchState()
 
 
 def set_cpu_search(name: str | None) -> str:
@@ -64,14 +74,13 @@ def set_cpu_search(name: str | None) -> str:
     ``FEDRSU_CPU_SEARCH``'s choice. Returns the previous setting (None: it was unset)."""
     if name is not None and name not in CPU_SEARCHES:
         raise ValueError(f"CPU search must be one of {CPU_SEARCHES}, got {name!r}")
-    previous = _CPU_SEARCH[0] if _CPU_SEARCH else None
-    _CPU_SEARCH[:] = [] if name is None else [name]
+    previous, _STATE.cpu_search = _STATE.cpu_search, name
     return previous
 
 
 def cpu_search_backend() -> str:
     """How :func:`knn` and :func:`ball_query` search CPU tensors: ``"open3d"`` or ``"dense"``."""
-    name = _CPU_SEARCH[0] if _CPU_SEARCH else os.environ.get(_CPU_SEARCH_ENV, "open3d")
+    name = _STATE.cpu_search or os.environ.get(_CPU_SEARCH_ENV, "open3d")
     if name not in CPU_SEARCHES:
         raise ValueError(f"{_CPU_SEARCH_ENV}={name!r}: must be one of {', '.join(CPU_SEARCHES)}")
     return name
@@ -86,10 +95,6 @@ def _open3d_core() -> Any | None:
     except ImportError as exc:
         raise ImportError(f"{exc}; CPU neighbour searches need open3d, or {_CPU_SEARCH_ENV}=dense "
                           "(fedrsu.sceneflow.ops.set_cpu_search) for the slower dense torch search") from exc
-
-
-def _as_numpy(x: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(x.detach().to(torch.float32).cpu().numpy())
 
 
 def _check_clouds(name: str, query: torch.Tensor, ref: torch.Tensor) -> None:
@@ -160,9 +165,9 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
         return knn_dense(query, ref, k)
     out = np.empty((B, M, k), dtype=np.int64)
     for b in range(B):
-        nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(_as_numpy(ref[b])))
+        nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(as_numpy(ref[b])))
         nns.knn_index()
-        idx, _ = nns.knn_search(o3c.Tensor(_as_numpy(query[b])), k)
+        idx, _ = nns.knn_search(o3c.Tensor(as_numpy(query[b])), k)
         out[b] = idx.numpy()
     return torch.from_numpy(out)
 
@@ -224,7 +229,7 @@ def ball_query(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) ->
     r2 = np.float32(radius) * np.float32(radius)
     out = np.empty((B, M, k), dtype=np.int64)
     for b in range(B):
-        q, r = _as_numpy(query[b]), _as_numpy(ref[b])
+        q, r = as_numpy(query[b]), as_numpy(ref[b])
         nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(r))
         search_r = float(radius) * (1 + 1e-5) + 1e-6
         nns.fixed_radius_index(search_r)
@@ -284,293 +289,6 @@ def interpolate(src_feat: torch.Tensor, idx: torch.Tensor, weights: torch.Tensor
 def three_nn_interpolate(dst_xyz: torch.Tensor, src_xyz: torch.Tensor, src_feat: torch.Tensor) -> torch.Tensor:
     """Inverse-distance interpolation of ``src_feat`` (B, S, C) at ``dst_xyz`` (B, D, 3) from 3 neighbours."""
     return interpolate(src_feat, *three_nn_weights(dst_xyz, src_xyz))
-
-
-def _fps_numpy(xyz: np.ndarray, m: int) -> np.ndarray:
-    """FPS of every cloud at once on coordinate planes (3, B, N) with preallocated buffers."""
-    B, N, _ = xyz.shape
-    planes = np.ascontiguousarray(xyz.transpose(2, 0, 1))
-    out = np.zeros((B, m), dtype=np.int64)
-    dist = np.full((B, N), np.inf, dtype=np.float32)
-    d, t = np.empty((B, N), dtype=np.float32), np.empty((B, N), dtype=np.float32)
-    rows, far = np.arange(B), np.zeros(B, dtype=np.int64)
-    for i in range(1, m):
-        centre = planes[:, rows, far]  # (3, B)
-        np.subtract(planes[0], centre[0][:, None], out=d)
-        np.multiply(d, d, out=d)
-        for c in (1, 2):
-            np.subtract(planes[c], centre[c][:, None], out=t)
-            np.multiply(t, t, out=t)
-            d += t
-        np.minimum(dist, d, out=dist)
-        far = dist.argmax(1)
-        out[:, i] = far
-    return out
-
-
-def _fps_loop(xyz: torch.Tensor, m: int) -> torch.Tensor:
-    """The FPS loop in torch: 7 launches per sample, no host synchronisation (so it can be captured).
-
-    Same float32 arithmetic as :func:`_fps_numpy` (``(dx*dx + dy*dy) + dz*dz``, one op at a
-    time) and ``torch.argmax``'s first maximum, so it returns numpy's indices on any device.
-    """
-    B, N, _ = xyz.shape
-    planes = xyz.detach().float().permute(2, 0, 1).contiguous()  # (3, B, N)
-    order = torch.zeros(m, B, dtype=torch.long, device=xyz.device)  # row i: the i-th sample of every cloud
-    dist = torch.full((B, N), float("inf"), device=xyz.device)
-    diff, d = torch.empty_like(planes), torch.empty_like(dist)
-    for i in range(1, m):
-        centre = planes.gather(2, order[i - 1].view(1, B, 1).expand(3, B, 1))
-        torch.sub(planes, centre, out=diff)
-        diff.mul_(diff)
-        torch.add(diff[0], diff[1], out=d)
-        d.add_(diff[2])
-        torch.minimum(dist, d, out=dist)
-        torch.argmax(dist, 1, out=order[i])
-    return order.t().contiguous()
-
-
-@torch.no_grad()
-def farthest_point_order_torch(xyz: torch.Tensor, m: int) -> torch.Tensor:
-    """:func:`farthest_point_order` as a plain torch loop (any device; the last CUDA fallback)."""
-    return _fps_loop(xyz, m)
-
-
-# --------------------------------------------------------------------------- FPS on CUDA
-
-FPS_BACKENDS = ("triton", "cuda-graph", "torch-loop")
-_FPS_ENV = "FEDRSU_FPS"  # force a CUDA FPS backend (one of FPS_BACKENDS) or "auto"
-_TRITON_MAX_BLOCK = 8192  # points a program keeps in registers; larger clouds loop over tiles in global memory
-_FPS_STATE: dict[str, Any] = {"backend": None, "why": {}}
-_TRITON_KERNEL: list[Any] = []
-
-
-def _build_triton_kernel() -> Any:
-    """The Triton FPS kernel (compiled per BLOCK / tiling on first launch).
-
-    One program per cloud: the cloud and its running minimum distance stay in registers
-    (``ONE_TILE``: N <= BLOCK) or in a global scratch row swept tile by tile; the loop over
-    the m samples runs inside the kernel. The argmax is a max followed by the lowest index
-    attaining it, so ties go to the lowest index as in numpy.
-    """
-    import triton
-    import triton.language as tl
-
-    @triton.jit
-    def fps_kernel(xyz_ptr, out_ptr, dist_ptr, N, M, BLOCK: tl.constexpr, ONE_TILE: tl.constexpr):
-        b = tl.program_id(0).to(tl.int64)
-        pts = xyz_ptr + b * N * 3
-        out = out_ptr + b * M
-        offs = tl.arange(0, BLOCK)
-        far = tl.full([], 0, tl.int32)
-        tl.store(out, far.to(tl.int64))
-        if ONE_TILE:
-            valid = offs < N
-            x = tl.load(pts + offs * 3, mask=valid, other=0.0)
-            y = tl.load(pts + offs * 3 + 1, mask=valid, other=0.0)
-            z = tl.load(pts + offs * 3 + 2, mask=valid, other=0.0)
-            dist = tl.where(valid, float("inf"), -1.0)  # padding lanes never win
-            for i in range(1, M):
-                cx = tl.load(pts + far * 3)
-                cy = tl.load(pts + far * 3 + 1)
-                cz = tl.load(pts + far * 3 + 2)
-                dx = x - cx
-                d = dx * dx
-                dy = y - cy
-                d = d + dy * dy
-                dz = z - cz
-                d = d + dz * dz
-                dist = tl.minimum(dist, d)
-                best = tl.max(dist, axis=0)
-                far = tl.min(tl.where(dist == best, offs, BLOCK), axis=0)
-                tl.store(out + i, far.to(tl.int64))
-        else:
-            scratch = dist_ptr + b * N  # filled with +inf by the caller
-            for i in range(1, M):
-                cx = tl.load(pts + far * 3)
-                cy = tl.load(pts + far * 3 + 1)
-                cz = tl.load(pts + far * 3 + 2)
-                best_v = tl.full([], -1.0, tl.float32)
-                best_i = tl.full([], 0, tl.int32)
-                for start in range(0, N, BLOCK):
-                    idx = start + offs
-                    valid = idx < N
-                    x = tl.load(pts + idx * 3, mask=valid, other=0.0)
-                    y = tl.load(pts + idx * 3 + 1, mask=valid, other=0.0)
-                    z = tl.load(pts + idx * 3 + 2, mask=valid, other=0.0)
-                    dx = x - cx
-                    d = dx * dx
-                    dy = y - cy
-                    d = d + dy * dy
-                    dz = z - cz
-                    d = d + dz * dz
-                    dd = tl.minimum(tl.load(scratch + idx, mask=valid, other=-1.0), d)
-                    tl.store(scratch + idx, dd, mask=valid)
-                    tile_best = tl.max(dd, axis=0)
-                    tile_far = tl.min(tl.where(dd == tile_best, idx, N), axis=0)
-                    take = tile_best > best_v  # strictly greater: an earlier tile keeps a tie
-                    best_i = tl.where(take, tile_far, best_i)
-                    best_v = tl.where(take, tile_best, best_v)
-                far = best_i
-                tl.store(out + i, far.to(tl.int64))
-                tl.debug_barrier()
-
-    return fps_kernel
-
-
-def _fps_triton(xyz: torch.Tensor, m: int, kernel: Any = None) -> torch.Tensor:
-    """FPS by the Triton kernel (a CUDA tensor; a CPU tensor under ``TRITON_INTERPRET=1``)."""
-    if kernel is None:
-        if not _TRITON_KERNEL:
-            _TRITON_KERNEL.append(_build_triton_kernel())
-        kernel = _TRITON_KERNEL[0]
-    B, N, _ = xyz.shape
-    x = xyz.detach().float().contiguous()
-    out = torch.empty(B, m, dtype=torch.long, device=x.device)
-    block = min(1 << max(0, N - 1).bit_length(), _TRITON_MAX_BLOCK)
-    one_tile = block >= N
-    scratch = x.new_empty(1) if one_tile else torch.full((B, N), float("inf"), device=x.device)
-    warps = 4 if block <= 1024 else 8 if block <= 4096 else 16
-    # no fused multiply-add: the kernel rounds like numpy, so it picks the same points
-    kernel[(B,)](x, out, scratch, N, m, BLOCK=block, ONE_TILE=one_tile, num_warps=warps, enable_fp_fusion=False)
-    return out
-
-
-class _CapturedFPS:
-    """The torch FPS loop captured once as a CUDA graph for one (B, N, m, device); replayed per call."""
-
-    def __init__(self, B: int, N: int, m: int, device: torch.device):
-        self.xyz = torch.zeros(B, N, 3, device=device)
-        side = torch.cuda.Stream(device)
-        side.wait_stream(torch.cuda.current_stream(device))
-        with torch.cuda.stream(side), torch.autocast("cuda", enabled=False):
-            _fps_loop(self.xyz, m)  # warm-up outside the capture
-        torch.cuda.current_stream(device).wait_stream(side)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph), torch.autocast("cuda", enabled=False):
-            self.out = _fps_loop(self.xyz, m)
-
-    def __call__(self, xyz: torch.Tensor) -> torch.Tensor:
-        self.xyz.copy_(xyz)
-        self.graph.replay()
-        return self.out.clone()
-
-
-_GRAPHS: dict[tuple, _CapturedFPS] = {}
-_MAX_GRAPHS = 32  # distinct shapes kept (an epoch's last, smaller batch is one more)
-
-
-def _fps_graph(xyz: torch.Tensor, m: int) -> torch.Tensor:
-    B, N, _ = xyz.shape
-    if m == 1:
-        return torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
-    key = (B, N, m, xyz.device)
-    if key not in _GRAPHS:
-        if len(_GRAPHS) >= _MAX_GRAPHS:
-            _GRAPHS.pop(next(iter(_GRAPHS)))
-        _GRAPHS[key] = _CapturedFPS(B, N, m, xyz.device)
-    return _GRAPHS[key](xyz.detach().float())
-
-
-_FPS_IMPLS: dict[str, Callable[[torch.Tensor, int], torch.Tensor]] = {
-    "triton": _fps_triton, "cuda-graph": _fps_graph, "torch-loop": _fps_loop}
-
-
-def _fps_self_check(impl: Callable[[torch.Tensor, int], torch.Tensor], device: torch.device) -> None:
-    """Raise unless ``impl`` returns numpy's FPS on a small cloud with duplicates on ``device``."""
-    g = torch.Generator().manual_seed(0)
-    x = torch.randn(3, 700, 3, generator=g) * 5
-    x[:, 350:] = x[:, :350]  # duplicates: ties once every point is chosen
-    x[1] = x[1].round()  # integer grid: many exactly equal distances
-    big = torch.randn(1, _TRITON_MAX_BLOCK + 300, 3, generator=g) * 20  # more points than one Triton tile
-    for cloud, m in ((x, 500), (big, 64)):
-        want = torch.from_numpy(_fps_numpy(_as_numpy(cloud), m))
-        got = impl(cloud.to(device), m).cpu()
-        if not torch.equal(got, want):
-            raise RuntimeError(f"returned other indices than the CPU path ({int((got != want).sum())} of {want.numel()} "
-                               f"differ at B,N,m={tuple(cloud.shape[:2]) + (m,)})")
-
-
-def fps_disagreement(backend: str, device: torch.device | str) -> str | None:
-    """None if CUDA FPS ``backend`` returns the CPU path's indices on clouds full of ties and
-    duplicates on ``device``, else what went wrong (the check :func:`fps_backend` runs first)."""
-    device = torch.device(device)
-    try:
-        with torch.cuda.device(device) if device.type == "cuda" else contextlib.nullcontext():
-            _fps_self_check(_FPS_IMPLS[backend], device)
-    except Exception as exc:  # noqa: BLE001 -- reported, not raised
-        return f"{type(exc).__name__}: {exc}"[:300]
-    return None
-
-
-def _select_fps_backend(device: torch.device) -> str:
-    forced = os.environ.get(_FPS_ENV, "auto")
-    if forced != "auto" and forced not in FPS_BACKENDS:
-        raise ValueError(f"{_FPS_ENV}={forced!r}: must be auto or one of {', '.join(FPS_BACKENDS)}")
-    candidates = FPS_BACKENDS if forced == "auto" else (forced,)
-    why: dict[str, str] = {}
-    for name in candidates[:-1] if forced == "auto" else ():
-        problem = fps_disagreement(name, device)  # any failure (no triton, compile error, capture error) falls back
-        if problem is None:
-            return _announce(name, why)
-        why[name] = problem
-    return _announce(candidates[-1], why)
-
-
-def _announce(name: str, why: dict[str, str]) -> str:
-    _FPS_STATE["backend"], _FPS_STATE["why"] = name, why
-    if why:
-        reasons = "; ".join(f"{k} unavailable ({v})" for k, v in why.items())
-        warnings.warn(f"fedrsu.sceneflow.ops: farthest-point sampling on CUDA uses {name}: {reasons}", RuntimeWarning, stacklevel=4)
-    else:
-        _log.info("farthest-point sampling on CUDA uses %s", name)
-    return name
-
-
-def fps_backend(device: torch.device | str | None = None) -> str:
-    """Which FPS implementation runs on ``device``: ``"numpy"`` on the CPU; on CUDA (the default
-    when one is visible) ``"triton"``, ``"cuda-graph"`` or ``"torch-loop"``, chosen at first use."""
-    device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return _cuda_fps_backend(device) if device.type == "cuda" else "numpy"
-
-
-def _cuda_fps_backend(device: torch.device) -> str:
-    if _FPS_STATE["backend"] is None:
-        _select_fps_backend(device)
-    return _FPS_STATE["backend"]
-
-
-def fps_fallback_reasons() -> dict[str, str]:
-    """Why the CUDA backends before :func:`fps_backend`'s were not taken (empty when none failed)."""
-    return dict(_FPS_STATE["why"])
-
-
-def _fps_cuda(xyz: torch.Tensor, m: int, backend: str | None) -> torch.Tensor:
-    name = backend or _cuda_fps_backend(xyz.device)
-    try:
-        with torch.cuda.device(xyz.device) if xyz.is_cuda else contextlib.nullcontext():  # kernels launch on xyz's GPU
-            return _FPS_IMPLS[name](xyz, m)
-    except Exception as exc:  # noqa: BLE001 -- e.g. a shape the kernel failed to compile for
-        if backend is not None or name == "torch-loop":
-            raise
-        nxt = FPS_BACKENDS[FPS_BACKENDS.index(name) + 1]
-        _announce(nxt, {**_FPS_STATE["why"], name: f"{type(exc).__name__} at B,N,m={tuple(xyz.shape[:2]) + (m,)}: {exc}"[:300]})
-        return _fps_cuda(xyz, m, None)
-
-
-@torch.no_grad()
-def farthest_point_order(xyz: torch.Tensor, m: int, backend: str | None = None) -> torch.Tensor:
-    """Indices (B, m) of farthest-point sampling, starting at index 0 like the CUDA kernel.
-
-    Every prefix of the result is itself the FPS of that size, so nested levels are slices.
-    ``backend`` picks a CUDA implementation (:data:`FPS_BACKENDS`) instead of :func:`fps_backend`'s.
-    """
-    B, N, _ = xyz.shape
-    if not 1 <= m <= N:
-        raise ValueError(f"farthest_point_order: m={m} must be in 1..{N}")
-    if xyz.is_cuda:
-        return _fps_cuda(xyz, m, backend)
-    return torch.from_numpy(_fps_numpy(_as_numpy(xyz), m))
 
 
 def random_order(batch: int, n: int, generator: torch.Generator | None = None, m: int | None = None) -> torch.Tensor:

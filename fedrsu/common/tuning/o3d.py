@@ -16,6 +16,7 @@ imports it at once. If open3d was already imported elsewhere, this changes nothi
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.machinery
 import importlib.util
@@ -106,15 +107,13 @@ def _import_open3d() -> types.ModuleType:
 
 
 _install_proxy()
-_LOADED: list[types.ModuleType] = []
 
 
+@functools.cache
 def load_open3d() -> types.ModuleType:
     """The open3d module, imported on the first call (viewer deferred, pool sized to the budget)."""
-    if not _LOADED:
-        _install_proxy()
-        _LOADED.append(_import_open3d())
-    return _LOADED[0]
+    _install_proxy()
+    return _import_open3d()
 
 
 def __getattr__(name: str):

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import math
 import numbers
@@ -49,6 +48,7 @@ from typing import Any, Callable, Iterator
 
 from fedrsu.catalog import CLIENTS
 from fedrsu.data.optical_flow import DEFAULT_ALPHA
+from fedrsu.data.digests import content_digest, record_digest
 from fedrsu.data.progress import Progress
 from fedrsu.data.rsusf.layout import CAMERA_MODES, Layout, SplitSource, discover
 from fedrsu.data.rsusf.safe_npy import UnsafeFileError
@@ -162,25 +162,13 @@ class ConvertReport:
 
 # --- records: sources, identity, digests ---------------------------------------------------
 
-def file_digest(path: Path) -> str | None:
-    """blake2b of a file's content, or None when it cannot be read."""
-    h = hashlib.blake2b(digest_size=20)
-    try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    except OSError:
-        return None
-    return h.hexdigest()
-
-
 def _fingerprint(path: Path) -> list[Any]:
     """``[name, size, mtime_ns, digest]``; stat first, so a write during the conversion shows later."""
     try:
         st = path.stat()
     except OSError:
         return [path.name, -1, -1, None]
-    return [path.name, st.st_size, st.st_mtime_ns, file_digest(path)]
+    return [path.name, st.st_size, st.st_mtime_ns, content_digest(path)]
 
 
 def _names(names: list[str], limit: int = 3) -> str:
@@ -211,7 +199,7 @@ def _compare(recorded: Any, files: list[Path], rehash: bool) -> tuple[str | None
         if st.st_size != size:
             return f"source {name} changed (size {size} -> {st.st_size})", [], []
         if st.st_mtime_ns != mtime_ns or rehash:
-            if file_digest(f) != digest:
+            if content_digest(f) != digest:
                 return f"source {name} changed (content)", [], []
             if st.st_mtime_ns != mtime_ns:
                 touched.append(name)
@@ -243,8 +231,7 @@ def _identity_change(record: dict[str, Any], ident: dict[str, Any]) -> str | Non
 
 def _source_digest(ident: dict[str, Any], chunks: list[dict[str, Any]]) -> str:
     """One digest over the converter version, the options, the directory and every chunk's record."""
-    body = json.dumps({**ident, "chunks": chunks}, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(body.encode()).hexdigest()
+    return record_digest({**ident, "chunks": chunks})
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -309,7 +296,7 @@ def _stage(part: Path, ident: dict[str, Any], chunk: dict[str, Any], pairs: list
         write_shard(parquet, pairs, client=source.client_id, split=source.split)
     else:
         parquet.unlink(missing_ok=True)
-    manifest = {**ident, **chunk, "part_digest": file_digest(parquet) if pairs else None}
+    manifest = {**ident, **chunk, "part_digest": content_digest(parquet) if pairs else None}
     _write_json(part.with_suffix(".json"), manifest)
     return manifest
 
@@ -332,7 +319,7 @@ def _staged(part: Path, ident: dict[str, Any], files: list[Path],
         return None, [], why
     if manifest.get("pairs"):
         parquet = part.with_suffix(".parquet")
-        if file_digest(parquet) != manifest.get("part_digest"):
+        if content_digest(parquet) != manifest.get("part_digest"):
             return None, [], f"its staged part {parquet.name} is missing or differs from its record"
     manifest["sources"] = current
     return manifest, touched, None
@@ -409,12 +396,43 @@ def _summarise(events: list[tuple[str, int, str]], n_chunks: int) -> list[str]:
     return lines
 
 
-def convert_split(source: SplitSource, dst: Path, options: Options, progress: bool = True, *,
-                  rehash: bool = False, chunk: int = CHUNK, on_chunk: OnChunk | None = None) -> SplitReport:
-    """Convert one client/split, reusing every chunk whose record is current (see the module doc)."""
+@dataclass
+class SplitJob:
+    """One client/split to convert: its sources in chunks, where its shard and staging go, its identity
+    (converter version, options, chunk size) and the previous shard's chunk records (if current)."""
+
+    source: SplitSource
+    options: Options
+    chunks: list[list[Path]]
+    out: Path
+    staging: Path
+    ident: dict[str, Any]
+    old_records: list[dict[str, Any]]
+    why_old: str  # why the previous shard cannot be reused as a whole ("" when it can)
+    rehash: bool
+
+    @property
+    def label(self) -> str:
+        return f"{self.source.client_id} {self.source.directory.name}"
+
+    def part(self, k: int) -> Path:
+        return self.staging / f"part-{k:05d}"
+
+
+@dataclass
+class ChunkDecision:
+    """What happens to one chunk, decided before anything is written: ``resume`` its staged part (an
+    interrupted run finished it), ``skip`` it (the previous shard has it, current) or ``convert`` it."""
+
+    kind: str  # resume | skip | convert
+    manifest: dict[str, Any] | None  # the chunk's record when resumed or skipped
+    verb: str  # what the report says: resume | skip | convert | redo
+    why: str
+    touched: list[str] = field(default_factory=list)  # files whose mtime changed but whose content did not
+
+
+def _split_job(source: SplitSource, dst: Path, options: Options, rehash: bool, chunk: int, report: SplitReport) -> SplitJob:
     files = source.files()
-    chunks = [files[i:i + chunk] for i in range(0, len(files), chunk)]
-    report = SplitReport(source.client_id, source.split, str(source.directory))
     out = shard_path(dst, source.client_id, source.split)
     staging = dst / STAGING / source.client_id / source.split
     ident = _identity(options, source, chunk)
@@ -422,97 +440,123 @@ def convert_split(source: SplitSource, dst: Path, options: Options, progress: bo
     if removed:
         report.actions.append(f"removed {removed} temporary file{'s' if removed > 1 else ''} of an interrupted run")
     old, why_old = _previous(out, ident)
-    old_records = old["chunks"] if old is not None else []
+    return SplitJob(source, options, [files[i:i + chunk] for i in range(0, len(files), chunk)], out, staging, ident,
+                    old["chunks"] if old is not None else [], "" if old is not None else why_old, rehash)
 
-    # decide every chunk before writing anything: resume (staged), skip (previous shard) or convert
-    plan: list[tuple[str, dict[str, Any] | None]] = []
-    events: list[tuple[str, int, str]] = []
-    touched_all: list[str] = []
-    for k, files_k in enumerate(chunks):
-        part = staging / f"part-{k:05d}"
-        staged, touched, why_staged = _staged(part, ident, files_k, rehash)
-        if staged is not None:
-            plan.append(("resume", staged))
-            events.append(("resume", k, "finished by an interrupted run" + _touched_note(touched)))
-            touched_all += touched
-            continue
-        why = why_old
-        if k < len(old_records):
-            why, sources_now, touched = _compare(old_records[k].get("sources"), files_k, rehash)
-            if why is None:
-                plan.append(("skip", {**old_records[k], "sources": sources_now}))
-                events.append(("skip", k, "current" + _touched_note(touched)))
-                touched_all += touched
-                continue
-        elif old is not None:
-            why = f"new files ({_names([f.name for f in files_k])})"
-        why = why_staged or why
-        plan.append(("convert", None))
-        events.append(("convert" if why == "no shard yet" else "redo", k, why))
 
-    label = f"{source.client_id} {source.directory.name}"
-    current = len(chunks) == len(old_records) and all(kind == "skip" for kind, _ in plan)
-    old_rows: list[list[Any]] | None = None
-    if not current and any(kind == "skip" for kind, _ in plan):  # copy the current chunks' pairs over
-        try:
-            old_rows = _old_rows(out, old_records)
-        except (ValueError, OSError) as exc:
-            why = f"the existing shard fails its checks ({exc})"
-            events = [("redo", e[1], why) if kind == "skip" else e for (kind, _), e in zip(plan, events)]
-            plan = [("convert", None) if kind == "skip" else (kind, m) for kind, m in plan]
-    report.actions += _summarise(events, len(chunks))
-    if len(chunks) < len(old_records):
-        gone = [s[0] for r in old_records[len(chunks):] for s in r["sources"]]
-        dropped = list(range(len(chunks), len(old_records)))
+def _decide(job: SplitJob, k: int) -> ChunkDecision:
+    """Chunk ``k``: resume its staged part, skip it (the previous shard's record is current) or convert it."""
+    files_k = job.chunks[k]
+    staged, touched, why_staged = _staged(job.part(k), job.ident, files_k, job.rehash)
+    if staged is not None:
+        return ChunkDecision("resume", staged, "resume", "finished by an interrupted run" + _touched_note(touched), touched)
+    why = job.why_old
+    if k < len(job.old_records):
+        why, sources_now, touched = _compare(job.old_records[k].get("sources"), files_k, job.rehash)
+        if why is None:
+            return ChunkDecision("skip", {**job.old_records[k], "sources": sources_now}, "skip",
+                                 "current" + _touched_note(touched), touched)
+    elif not job.why_old:
+        why = f"new files ({_names([f.name for f in files_k])})"
+    why = why_staged or why
+    return ChunkDecision("convert", None, "convert" if why == "no shard yet" else "redo", why)
+
+
+def _old_rows_or_redo(job: SplitJob, plan: list[ChunkDecision]) -> list[list[Any]] | None:
+    """The previous shard's pairs of the chunks to skip (copied over); if that shard fails its checks, its
+    chunks are converted again instead (``plan`` changes) and None is returned."""
+    current = len(job.chunks) == len(job.old_records) and all(d.kind == "skip" for d in plan)
+    if current or not any(d.kind == "skip" for d in plan):
+        return None
+    try:
+        return _old_rows(job.out, job.old_records)
+    except (ValueError, OSError) as exc:
+        why = f"the existing shard fails its checks ({exc})"
+        for d in plan:
+            if d.kind == "skip":
+                d.kind, d.manifest, d.verb, d.why = "convert", None, "redo", why
+        return None
+
+
+def _report_plan(job: SplitJob, plan: list[ChunkDecision], report: SplitReport, progress: bool) -> None:
+    report.actions += _summarise([(d.verb, k, d.why) for k, d in enumerate(plan)], len(job.chunks))
+    if len(job.chunks) < len(job.old_records):
+        gone = [s[0] for r in job.old_records[len(job.chunks):] for s in r["sources"]]
+        dropped = list(range(len(job.chunks), len(job.old_records)))
         report.actions.append(f"drop chunk{'s' if len(dropped) > 1 else ''} {_ranges(dropped)}: "
                               f"files removed ({_names(gone)})")
     if progress:
         for line in report.actions:
-            print(f"{label}: {line}", file=sys.stderr)
+            print(f"{job.label}: {line}", file=sys.stderr)
 
-    if chunks and current:  # nothing to convert: the shard is current
-        records = [_chunk_record(m) for _, m in plan]
-        _fill(report, source, records)
-        report.status = "up to date"
-        if touched_all:  # refresh the recorded mtimes so the next run needs no re-hash
-            merge_shards([out], out, client=source.client_id, split=source.split,
-                         meta=_meta(source, options, ident, records, report))
-            report.actions.append(f"refreshed the recorded mtimes of {_names(touched_all)} (content unchanged)")
-            if progress:
-                print(f"{label}: {report.actions[-1]}", file=sys.stderr)
-        return report
 
-    staging.mkdir(parents=True, exist_ok=True)
+def _say(job: SplitJob, report: SplitReport, line: str, progress: bool) -> None:
+    report.actions.append(line)
+    if progress:
+        print(f"{job.label}: {line}", file=sys.stderr)
+
+
+def _keep_current(job: SplitJob, plan: list[ChunkDecision], report: SplitReport, progress: bool) -> SplitReport:
+    """Nothing to convert: the shard is current (its recorded mtimes refreshed when files were touched)."""
+    records = [_chunk_record(d.manifest) for d in plan]
+    _fill(report, job.source, records)
+    report.status = "up to date"
+    touched = [name for d in plan for name in d.touched]
+    if touched:  # refresh the recorded mtimes so the next run needs no re-hash
+        merge_shards([job.out], job.out, client=job.source.client_id, split=job.source.split,
+                     meta=_meta(job.source, job.options, job.ident, records, report))
+        _say(job, report, f"refreshed the recorded mtimes of {_names(touched)} (content unchanged)", progress)
+    return report
+
+
+def _write_chunks(job: SplitJob, plan: list[ChunkDecision], old_rows: list[list[Any]] | None, progress: bool,
+                  on_chunk: OnChunk | None) -> tuple[list[dict[str, Any]], list[Path]]:
+    """Stage every chunk (convert it, copy the previous shard's pairs, or take the staged part as it is);
+    the chunk records and the staged parts that hold pairs."""
+    job.staging.mkdir(parents=True, exist_ok=True)
     records, parts = [], []
-    bar = Progress(len(files), label) if progress else None
+    bar = Progress(sum(len(c) for c in job.chunks), job.label) if progress else None
     with bar if bar is not None else contextlib.nullcontext():
-        for k, ((kind, manifest), files_k) in enumerate(zip(plan, chunks)):
-            part = staging / f"part-{k:05d}"
-            if kind == "convert":
-                manifest = _convert_chunk(source, files_k, part, options, ident)
-            elif kind == "skip":
+        for k, (d, files_k) in enumerate(zip(plan, job.chunks)):
+            part, manifest = job.part(k), d.manifest
+            if d.kind == "convert":
+                manifest = _convert_chunk(job.source, files_k, part, job.options, job.ident)
+            elif d.kind == "skip":
                 assert old_rows is not None and manifest is not None
-                manifest = _stage(part, ident, _chunk_record(manifest), old_rows[k], source)
+                manifest = _stage(part, job.ident, _chunk_record(manifest), old_rows[k], job.source)
             assert manifest is not None
             records.append(_chunk_record(manifest))
             if manifest["pairs"]:
                 parts.append(part.with_suffix(".parquet"))
             if on_chunk is not None:
-                on_chunk(source, k, manifest)
+                on_chunk(job.source, k, manifest)
             if bar is not None:
                 bar.advance(len(files_k))
+    return records, parts
+
+
+def convert_split(source: SplitSource, dst: Path, options: Options, progress: bool = True, *,
+                  rehash: bool = False, chunk: int = CHUNK, on_chunk: OnChunk | None = None) -> SplitReport:
+    """Convert one client/split, reusing every chunk whose record is current (see the module doc): every
+    chunk is decided before anything is written, then staged, then merged into the shard."""
+    report = SplitReport(source.client_id, source.split, str(source.directory))
+    job = _split_job(source, dst, options, rehash, chunk, report)
+    plan = [_decide(job, k) for k in range(len(job.chunks))]
+    old_rows = _old_rows_or_redo(job, plan)
+    _report_plan(job, plan, report, progress)
+    if job.chunks and len(job.chunks) == len(job.old_records) and all(d.kind == "skip" for d in plan):
+        return _keep_current(job, plan, report, progress)
+    records, parts = _write_chunks(job, plan, old_rows, progress, on_chunk)
     _fill(report, source, records)
     if not parts:
         report.status = "empty"
-        if out.exists():
-            out.unlink()
-            report.actions.append(f"removed the previous shard {out}: no valid pairs left")
-            if progress:
-                print(f"{label}: {report.actions[-1]}", file=sys.stderr)
+        if job.out.exists():
+            job.out.unlink()
+            _say(job, report, f"removed the previous shard {job.out}: no valid pairs left", progress)
     else:
-        merge_shards(parts, out, client=source.client_id, split=source.split,
-                     meta=_meta(source, options, ident, records, report))
-    shutil.rmtree(staging, ignore_errors=True)
+        merge_shards(parts, job.out, client=source.client_id, split=source.split,
+                     meta=_meta(source, options, job.ident, records, report))
+    shutil.rmtree(job.staging, ignore_errors=True)
     return report
 
 

@@ -13,6 +13,7 @@ Table 1 says 30 deg and ~6 m; the table is used here.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -138,7 +139,9 @@ def _jitter(mount: Mount, client_id: str, vehicle: bool) -> Mount:
     return replace(mount, height_m=mount.height_m + rng.uniform(-0.5, 0.5), pitch_deg=pitch)
 
 
-def _build() -> dict[str, SensorProfile]:
+@functools.cache
+def _profiles() -> dict[str, SensorProfile]:
+    """Every catalogue client's profile, built once."""
     out = {}
     for info in CLIENTS:
         lidar, mount, camera = _lidar_and_mount(info.dataset, info.name)
@@ -147,9 +150,6 @@ def _build() -> dict[str, SensorProfile]:
         out[info.client_id] = SensorProfile(info.client_id, info.index, lidar, _jitter(mount, info.client_id, info.vehicle),
                                             camera, train, test if info.has_gt else 0)
     return out
-
-
-_PROFILES: dict[str, SensorProfile] | None = None
 
 
 def virtual_profile(client_id: str, rsu: str) -> SensorProfile:
@@ -162,8 +162,5 @@ def virtual_profile(client_id: str, rsu: str) -> SensorProfile:
 
 def sensor_profile(client_id: str) -> SensorProfile:
     """The Table 1 profile of ``client_id`` (mount position/yaw are placed later by the scene)."""
-    global _PROFILES
     client_info(client_id)  # clear error for unknown ids
-    if _PROFILES is None:
-        _PROFILES = _build()
-    return _PROFILES[client_id]
+    return _profiles()[client_id]

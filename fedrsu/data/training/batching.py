@@ -91,21 +91,31 @@ def ray_consistent_indices(ray1: np.ndarray, ray2: np.ndarray, k: int, rng: np.r
     return lowest(ray1), lowest(ray2)
 
 
+def pair_indices(pair: ScenePair, n_points: int, rng: np.random.Generator,
+                 tracked_share: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The points of each cloud a sample takes, the one sampling rule of training, evaluation and
+    ``dashboards.predict``: ``tracked_share`` > 0 (test pairs with tracked boxes) draws that share of
+    each cloud from points inside tracked boxes; otherwise pairs with beam indices keep the same rays
+    in both clouds (:func:`ray_consistent_indices`) and others are sampled uniformly, each cloud on its own."""
+    if tracked_share > 0 and pair.tracked1 is not None and pair.tracked2 is not None:
+        return (split_indices(pair.tracked1, n_points, tracked_share, rng, replace_tracked=False),
+                split_indices(pair.tracked2, n_points, tracked_share, rng, replace_tracked=True))
+    if pair.ray1 is not None and pair.ray2 is not None:
+        return ray_consistent_indices(pair.ray1, pair.ray2, n_points, rng)
+    return sample_indices(len(pair.pc1), n_points, rng), sample_indices(len(pair.pc2), n_points, rng)
+
+
+def pair_centre(pair: ScenePair) -> np.ndarray:
+    """pc1's centroid (computed in float64): every sample is centred on it."""
+    return pair.pc1.mean(axis=0, dtype=np.float64).astype(np.float32)
+
+
 def sample_pair(pair: ScenePair, n_points: int, rng: np.random.Generator,
                 tracked_share: float = 0.0) -> dict[str, np.ndarray]:
-    """``n_points`` per cloud, centred on pc1's centroid. ``tracked_share`` > 0 (test pairs with
-    tracked boxes) draws that share of each cloud from points inside tracked boxes; otherwise
-    pairs with beam indices keep the same rays in both clouds (:func:`ray_consistent_indices`)
-    and others are sampled uniformly, each cloud on its own."""
-    if tracked_share > 0 and pair.tracked1 is not None and pair.tracked2 is not None:
-        i1 = split_indices(pair.tracked1, n_points, tracked_share, rng, replace_tracked=False)
-        i2 = split_indices(pair.tracked2, n_points, tracked_share, rng, replace_tracked=True)
-    elif pair.ray1 is not None and pair.ray2 is not None:
-        i1, i2 = ray_consistent_indices(pair.ray1, pair.ray2, n_points, rng)
-    else:
-        i1 = sample_indices(len(pair.pc1), n_points, rng)
-        i2 = sample_indices(len(pair.pc2), n_points, rng)
-    centre = pair.pc1.mean(axis=0, dtype=np.float64).astype(np.float32)
+    """``n_points`` per cloud (:func:`pair_indices`), centred on pc1's centroid, with the ground truth,
+    tracked mask and static probability of the sampled pc1 points when the pair has them."""
+    i1, i2 = pair_indices(pair, n_points, rng, tracked_share)
+    centre = pair_centre(pair)
     out = {"pc1": pair.pc1[i1] - centre, "pc2": pair.pc2[i2] - centre}
     if pair.flow is not None:
         out["flow"] = pair.flow[i1]

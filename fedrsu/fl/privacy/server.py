@@ -1,9 +1,10 @@
 """The server's side of ``fl.privacy``: one run's mechanism (:class:`PrivateAggregation`) and one
-round's protocol and aggregate (:class:`PrivateRound`).
+round's protocol and aggregate (:class:`PrivateRound`), a round protocol of :mod:`fedrsu.fl.protocol`.
 
-The round loop (:func:`fedrsu.fl.round.run_round`) opens a round for the clients it asks to train
-(the stages before training go out through the executor's ``client_call``), lets them train, then
-asks the round for the aggregate in place of ``algorithm.aggregate``: the plain or unmasked sum of
+The round loop (:func:`fedrsu.fl.round.run_round`) opens a round for the clients it asks to train,
+lets it run the stages before training (:meth:`PrivateRound.prepare`: typed requests through the
+executor's ``client_call``), lets them train, then asks the round for the aggregate in place of
+``algorithm.aggregate``: the plain or unmasked sum of
 the clients' update vectors (:mod:`fedrsu.fl.privacy.upload`), central Gaussian noise on the sum,
 divided by the fixed expected number of clients under central DP (McMahan et al., ICLR 2018: the
 sensitivity of the mean must not depend on who arrived) or by the arrived weight otherwise, and
@@ -14,7 +15,7 @@ from __future__ import annotations
 import math
 import pickle
 import time
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -25,11 +26,14 @@ from fedrsu.fl.privacy.clipping import adaptive_clip_norm
 from fedrsu.config.privacy import PrivacyConfig
 from fedrsu.fl.privacy.quantize import dequantize, ring_dtype, ring_scale
 from fedrsu.fl.privacy.secagg import SecAggError, SecAggServer
-from fedrsu.fl.privacy.upload import MASKED_KEY, VECTOR_KEY, BeginReply, UploadSpec, clip_norms, coordinate_scales
+from fedrsu.fl.privacy.upload import (
+    MASKED_KEY, VECTOR_KEY, BeginReply, BeginRequest, ReceiveRequest, ShareRequest, UnmaskRequest, UploadSpec,
+    clip_norms, coordinate_scales,
+)
 from fedrsu.common.seeding import stable_seed
+from fedrsu.fl.protocol import StageCall
+from fedrsu.fl.wire import ClientFailure, ClientUpdate, FailureCause
 
-# call(stage, {client: payload}) -> ({client: reply}, {client: failure reason}): one protocol stage on the clients
-StageCall = Callable[[str, Mapping[str, Any]], tuple[dict[str, Any], dict[str, str]]]
 STATE_KEY = "privacy"  # the server's privacy state in ServerState.hook_state (checkpointed): the clip norm
 
 
@@ -76,7 +80,7 @@ class PrivateAggregation:
         return self.accountant.epsilon(self.noise_multiplier, self.population, self.sampled, rounds_done, self.dp.delta,
                                   self.count_noise_std, self.local, self.groups)
 
-    def budget_spent(self, rounds_done: int) -> bool:
+    def stops_before(self, rounds_done: int) -> bool:
         """True when the next round would take epsilon past ``target_epsilon`` (``on_target: stop``)."""
         dp = self.dp
         if dp.mode == "off" or dp.target_epsilon is None or dp.on_target != "stop":
@@ -87,19 +91,21 @@ class PrivateAggregation:
         return float(hook_state.get(STATE_KEY, {}).get("clip_norm", self.dp.clip_norm))
 
     def open_round(self, round_idx: int, clients: list[str], params: P.Params, trainable: frozenset[str],
-                   hook_state: dict[str, Any], call: StageCall) -> "PrivateRound":
-        """Announce the round to ``clients`` and run the stages before training (secure aggregation's
-        key advertisement and share routing); ``trainable``: the parameters (the rest are buffers)."""
-        return PrivateRound(self, round_idx, clients, params, trainable, hook_state, call)
+                   hook_state: dict[str, Any]) -> "PrivateRound":
+        """The round of ``clients`` (``trainable``: the parameters, the rest are buffers); nothing is sent
+        before :meth:`PrivateRound.prepare`."""
+        return PrivateRound(self, round_idx, clients, params, trainable, hook_state)
 
 
 class PrivateRound:
-    """One round: the stages before training, then :meth:`aggregate` after it."""
+    """One round: its upload spec (built here, nothing sent), the stages before training (:meth:`prepare`),
+    then :meth:`accept` and :meth:`aggregate` after it."""
 
     def __init__(self, run: PrivateAggregation, round_idx: int, clients: list[str], params: P.Params,
-                 trainable: frozenset[str], hook_state: dict[str, Any], call: StageCall):
+                 trainable: frozenset[str], hook_state: dict[str, Any]):
         t0 = time.perf_counter()
-        self.run, self.round, self.call, self.hook_state = run, round_idx, call, hook_state
+        self.run, self.round, self.clients, self.hook_state = run, round_idx, list(clients), hook_state
+        self.call: StageCall | None = None
         cfg, dp = run.cfg, run.dp
         # under DP the clipped vector holds float entries only (a counter such as BatchNorm's num_batches_tracked
         # keeps the round's value); secure aggregation alone sums every entry, as FedAvg averages them
@@ -109,7 +115,7 @@ class PrivateRound:
         self.size = sum(self.sizes)
         self.clip = run.clip_norm(hook_state) if dp.mode != "off" else None
         self.bytes_up = self.bytes_down = 0
-        self.dropped: dict[str, str] = {}
+        self.dropped: dict[str, ClientFailure] = {}
         noise_seed = stable_seed("privacy-noise", run.seed, round_idx) if dp.seeded_noise else None
         sec = cfg.secagg
         buffers = frozenset(k for k in self.keys if k not in trainable)
@@ -124,19 +130,32 @@ class PrivateRound:
             indicator=run.count_noise_std is not None, local_noise_multiplier=local_z, noise_seed=noise_seed,
             secagg_bits=sec.bits if sec.enabled else None, bounds=bounds)
         self.noise_rng = np.random.default_rng(noise_seed)
-        replies = self._stage("begin", {c: self.spec for c in clients})
-        self.participants = [c for c in clients if c in replies]
+        self.participants: list[str] = []
         self.secagg: SecAggServer | None = None
-        if sec.enabled:
-            self._setup_secagg(replies)
         self.protocol_s = time.perf_counter() - t0
 
-    def _stage(self, stage: str, payloads: Mapping[str, Any]) -> dict[str, Any]:
-        self.bytes_down += sum(wire_bytes(p) for p in payloads.values())
-        replies, failed = self.call(stage, payloads)
+    def prepare(self, call: StageCall) -> dict[str, ClientFailure]:
+        """Announce the round and run the stages before training (secure aggregation's key advertisement and
+        share routing); the clients that failed a stage (they do not train)."""
+        t0 = time.perf_counter()
+        self.call = call
+        replies = self._stage({c: BeginRequest(self.spec) for c in self.clients})
+        self.participants = [c for c in self.clients if c in replies]
+        if self.run.cfg.secagg.enabled:
+            self._setup_secagg(replies)
+        self.protocol_s += time.perf_counter() - t0
+        left_out = {c: ClientFailure.missing(c) for c in self.clients
+                    if c not in self.participants and c not in self.dropped}
+        return {**self.dropped, **left_out}
+
+    def _stage(self, requests: Mapping[str, Any]) -> dict[str, Any]:
+        self.bytes_down += sum(wire_bytes(r) for r in requests.values())
+        got = self.call(requests)
+        replies = {c: r for c, r in got.items() if not isinstance(r, ClientFailure)}
         self.bytes_up += sum(wire_bytes(r) for r in replies.values())
-        for c, why in failed.items():
-            self.dropped.setdefault(c, why)
+        for c, failure in got.items():
+            if isinstance(failure, ClientFailure):
+                self.dropped.setdefault(c, failure)
         return replies
 
     def _setup_secagg(self, begin: Mapping[str, BeginReply]) -> None:
@@ -148,23 +167,27 @@ class PrivateRound:
         n = len(self.participants)
         totals = [weights * b for b in self.spec.bounds] + [weights] + [float(n)] * (self.spec.extra - 1)
         self.scales = ring_scale(sec.bits, np.array(totals), n)
-        messages = self._stage("share", {c: (self.secagg.view(c), self.scales) for c in setup.roster})
+        scales = tuple(float(s) for s in self.scales)
+        messages = self._stage({c: ShareRequest(self.secagg.view(c), scales) for c in setup.roster})
         inboxes = self.secagg.route(messages)
-        acks = self._stage("receive", {c: (inboxes[c], self.secagg.within(c, self.secagg.u2)) for c in self.secagg.u2})
+        acks = self._stage({c: ReceiveRequest(inboxes[c], tuple(self.secagg.within(c, self.secagg.u2)))
+                            for c in self.secagg.u2})
         self.participants = [c for c in self.secagg.u2 if c in acks]
 
     # ------------------------------------------------------------------ after training
-    def reject(self, uploads: Mapping[str, P.Params | None]) -> dict[str, str]:
-        """Clients whose upload is not this round's private update (they count as dropped): the server
+    def accept(self, updates: Mapping[str, ClientUpdate]) -> dict[str, ClientFailure]:
+        """Clients whose upload is not this round's private update (they count as failed): the server
         never aggregates weights that skipped the privacy transform."""
         key = MASKED_KEY if self.secagg is not None else VECTOR_KEY
         want = self.size + self.spec.extra
         out = {}
-        for c, up in uploads.items():
+        for c, u in updates.items():
+            up = u.params
             arr = None if up is None or set(up) != {key} else np.asarray(up[key])
             not_ring = self.secagg is not None and arr is not None and arr.dtype != ring_dtype(self.spec.secagg_bits)
             if arr is None or arr.shape != (want,) or not_ring:
-                out[c] = f"privacy: the upload is not round {self.round}'s private update ({key}, {want} values)"
+                out[c] = ClientFailure(c, f"privacy: the upload is not round {self.round}'s private update "
+                                          f"({key}, {want} values)", FailureCause.ERROR)
         return out
 
     def _sum(self, uploads: Mapping[str, P.Params]) -> np.ndarray:
@@ -173,15 +196,17 @@ class PrivateRound:
         masked = {c: u[MASKED_KEY] for c, u in uploads.items() if c in self.secagg.u2}
         survivors, dropped = self.secagg.split(list(masked))
         sa = self.secagg
-        replies = self._stage("unmask", {c: (sa.within(c, survivors), sa.within(c, dropped)) for c in survivors})
+        replies = self._stage({c: UnmaskRequest(tuple(sa.within(c, survivors)), tuple(sa.within(c, dropped)))
+                               for c in survivors})
         return dequantize(self.secagg.unmask(masked, replies), coordinate_scales(self.scales, self.sizes),
                           self.spec.secagg_bits)
 
-    def aggregate(self, uploads: Mapping[str, P.Params], params: P.Params) -> P.Params:
-        """The round's new (averaged) weights from the clients' private uploads, for the server optimizer."""
+    def aggregate(self, updates: list[ClientUpdate], params: P.Params, algorithm_aggregate=None) -> P.Params:
+        """The round's new (averaged) weights from the clients' private uploads, for the server optimizer
+        (in place of the algorithm's aggregate, which ``algorithm_aggregate`` would compute)."""
         t0 = time.perf_counter()
         run, d = self.run, self.size
-        total = self._sum(uploads)
+        total = self._sum({u.client_id: u.params for u in updates})
         delta, weight = total[:d], float(total[d])
         metrics = {} if run.dp.mode == "off" else {S.PRIVACY_EPSILON: run.epsilon(self.round + 1)}
         if run.central:

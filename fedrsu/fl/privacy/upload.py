@@ -8,13 +8,15 @@ Each round the server announces an :class:`UploadSpec` (stage ``begin``); after 
 clipped to the DP norm C (``b = 1[||Delta|| <= C]`` for adaptive clipping), noised for local DP,
 with ``w`` the client's FedAvg weight (its sample count; 1 under DP, whose sensitivity needs equal
 weights), and, under secure aggregation, quantised and masked (:mod:`fedrsu.fl.privacy.secagg`).
-The stages of the protocol run through :func:`client_stage` (``FLClient.privacy_step``), so keys
-and seeds stay where the client lives.
+The stages of the protocol are typed requests (:class:`BeginRequest`, :class:`ShareRequest`,
+:class:`ReceiveRequest`, :class:`UnmaskRequest`) that a client runs on itself
+(``FLClient.protocol_step``, the round-protocol seam of :mod:`fedrsu.fl.protocol`), so keys and seeds
+stay where the client lives.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
@@ -26,7 +28,6 @@ from fedrsu.common.seeding import stable_seed
 
 VECTOR_KEY = "privacy/update"  # a private update in the clear (DP without secure aggregation)
 MASKED_KEY = "privacy/masked"  # a masked fixed-point update (secure aggregation)
-STAGES = ("begin", "share", "receive", "unmask")
 
 
 @dataclass(frozen=True)
@@ -103,8 +104,8 @@ class ClientSession:
             return np.random.default_rng()
         return np.random.default_rng(stable_seed("privacy-local-noise", self.spec.noise_seed, self.client_id))
 
-    def upload(self, round_idx: int, received: Mapping[str, np.ndarray], trained: Mapping[str, np.ndarray],
-               extras: Mapping[str, Any]) -> P.Params:
+    def transform_upload(self, round_idx: int, received: Mapping[str, np.ndarray], trained: Mapping[str, np.ndarray],
+                         extras: Mapping[str, Any]) -> P.Params:
         """The private upload of this round's training (replaces the weights)."""
         spec = self.spec
         if round_idx != spec.round:
@@ -134,25 +135,64 @@ class ClientSession:
         return {MASKED_KEY: self.secagg.mask(q)}
 
 
-def client_stage(session: ClientSession | None, client_id: str, num_samples: int, stage: str,
-                 payload: Any) -> tuple[ClientSession | None, Any]:
-    """Run protocol stage ``stage`` on this client: the new session and the reply to the server."""
-    if stage == "begin":
-        session = ClientSession(payload, client_id, num_samples)
-        return session, BeginReply(session.weight, None if session.secagg is None else session.secagg.advertise())
-    if stage not in STAGES:
-        raise ValueError(f"unknown privacy stage {stage!r}; stages: {', '.join(STAGES)}")
+def _secagg_session(session: ClientSession | None, client_id: str, stage: str) -> ClientSession:
     if session is None or session.secagg is None:
         raise SecAggError(f"client '{client_id}': stage '{stage}' without a secure-aggregation session")
-    if stage == "share":
-        setup, scales = payload
-        if not isinstance(setup, RoundSetup) or len(scales) != len(session.spec.keys) + session.spec.extra:
+    return session
+
+
+@dataclass(frozen=True)
+class BeginRequest:
+    """The round's announcement: a new session from its :class:`UploadSpec`; the reply is the weight (and
+    secure aggregation's key advertisement)."""
+
+    spec: UploadSpec
+    stage: ClassVar[str] = "begin"
+
+    def apply(self, session, client_id: str, num_samples: int) -> tuple[ClientSession, BeginReply]:
+        session = ClientSession(self.spec, client_id, num_samples)
+        return session, BeginReply(session.weight, None if session.secagg is None else session.secagg.advertise())
+
+
+@dataclass(frozen=True)
+class ShareRequest:
+    """Secure aggregation: the round's roster and the fixed-point scales; the reply is the encrypted shares."""
+
+    setup: RoundSetup
+    scales: tuple[float, ...]
+    stage: ClassVar[str] = "share"
+
+    def apply(self, session, client_id: str, num_samples: int):
+        session = _secagg_session(session, client_id, self.stage)
+        if not isinstance(self.setup, RoundSetup) or len(self.scales) != len(session.spec.keys) + session.spec.extra:
             raise SecAggError(f"client '{client_id}': malformed share request")
-        session.scales = np.asarray(scales, dtype=np.float64)
-        return session, session.secagg.share(setup)
-    if stage == "receive":
-        ciphertexts, u2 = payload
-        session.secagg.receive(ciphertexts, u2)
+        session.scales = np.asarray(self.scales, dtype=np.float64)
+        return session, session.secagg.share(self.setup)
+
+
+@dataclass(frozen=True)
+class ReceiveRequest:
+    """Secure aggregation: the shares addressed to this client and who is still in the round."""
+
+    ciphertexts: Mapping[str, bytes]
+    u2: tuple[str, ...]
+    stage: ClassVar[str] = "receive"
+
+    def apply(self, session, client_id: str, num_samples: int):
+        session = _secagg_session(session, client_id, self.stage)
+        session.secagg.receive(self.ciphertexts, self.u2)
         return session, None
-    survivors, dropped = payload
-    return None, session.secagg.unmask(list(survivors), list(dropped))  # the round's secrets go with the session
+
+
+@dataclass(frozen=True)
+class UnmaskRequest:
+    """Secure aggregation: who survived and who dropped; the reply is the shares that unmask the sum. The
+    round's secrets go with the session."""
+
+    survivors: tuple[str, ...]
+    dropped: tuple[str, ...]
+    stage: ClassVar[str] = "unmask"
+
+    def apply(self, session, client_id: str, num_samples: int):
+        session = _secagg_session(session, client_id, self.stage)
+        return None, session.secagg.unmask(list(self.survivors), list(self.dropped))

@@ -1,5 +1,7 @@
-"""`ray job submit --working-dir . -- python -m fedrsu.sweep` against a `ray start --head` cluster on loopback."""
-import json
+"""A real one-node Ray cluster for the tests that need one started apart from the session's local Ray
+(``ray start --head`` on loopback, as a user runs it), and ``ray job submit`` against it."""
+from __future__ import annotations
+
 import os
 import secrets
 import shutil
@@ -11,21 +13,20 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
+from contextlib import contextmanager
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
-pytestmark = [pytest.mark.slow, pytest.mark.cluster]
+STOP_GRACE_S = 5.0
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _wait_http(url: str, timeout: float) -> None:
+def wait_http(url: str, timeout: float) -> None:
     deadline = time.time() + timeout
     while time.time() < deadline:
         try:
@@ -38,45 +39,54 @@ def _wait_http(url: str, timeout: float) -> None:
     raise TimeoutError(f"{url} did not answer within {timeout} s")
 
 
-@pytest.fixture
-def head_node():
-    """A one-node cluster started with `ray start --head --block`; stopped by terminating its process group."""
+@contextmanager
+def head_cluster():
+    """A one-node cluster started with `ray start --head --block` on loopback (2 CPUs, a 200 MB object store, token
+    authentication); stopped by terminating its process group (killed when it has not stopped within
+    ``STOP_GRACE_S``: a clean stop takes Ray about 30 s and tells the tests nothing)."""
     tmp = Path(tempfile.mkdtemp(prefix="rj", dir="/tmp"))  # short: Ray's socket paths have a length limit
     token = tmp / "token"
     token.write_text(secrets.token_hex(32))
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "RAY_AUTH_MODE": "token",
            "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
-    gcs, dash = _free_port(), _free_port()
+    gcs, dash = free_port(), free_port()
     # Every agent port explicit and free: the defaults (dashboard agent 52365, ...) may be held by
     # the session's local Ray (the `ray_local` fixture), and a head whose agent cannot bind
     # answers every submission with "No available agent to submit job".
-    agent_ports = [f"--dashboard-agent-listen-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}",
-                   f"--runtime-env-agent-port={_free_port()}", f"--metrics-export-port={_free_port()}",
-                   f"--ray-client-server-port={_free_port()}"]
+    agent_ports = [f"--dashboard-agent-listen-port={free_port()}", f"--dashboard-agent-grpc-port={free_port()}",
+                   f"--runtime-env-agent-port={free_port()}", f"--metrics-export-port={free_port()}",
+                   f"--ray-client-server-port={free_port()}"]
     cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", f"--port={gcs}", "--node-ip-address=127.0.0.1",
            *agent_ports, "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}", "--include-dashboard=true", "--num-cpus=2",
            "--object-store-memory=200000000", f"--temp-dir={tmp / 'ray'}", "--disable-usage-stats", "--block"]
     log = open(tmp / "head.log", "w")
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        _wait_http(f"http://127.0.0.1:{dash}/api/version", timeout=120)
+        wait_http(f"http://127.0.0.1:{dash}/api/version", timeout=120)
         yield {"address": f"http://127.0.0.1:{dash}", "env": env, "tmp": tmp}
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
-            proc.wait(timeout=60)
+            proc.wait(timeout=STOP_GRACE_S)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
         log.close()
-        leftover = subprocess.run(["pgrep", "-f", str(tmp)], capture_output=True, text=True).stdout.split()
-        for pid in leftover:
-            os.kill(int(pid), signal.SIGKILL)
+        for pid in _processes_of(tmp):  # a process Ray started in a group of its own
+            os.kill(pid, signal.SIGKILL)
+        time.sleep(0.5)
+        leftover = _processes_of(tmp)
         shutil.rmtree(tmp, ignore_errors=True)
         assert not leftover, f"processes of the test cluster outlived it: {leftover}"
 
 
-def _submit_when_agent_ready(cmd: list[str], env: dict[str, str], wait_s: float = 90) -> subprocess.CompletedProcess:
+def _processes_of(tmp: Path) -> list[int]:
+    """The processes whose command line names the cluster's directory."""
+    return [int(p) for p in subprocess.run(["pgrep", "-f", str(tmp)], capture_output=True, text=True).stdout.split()]
+
+
+def submit_when_agent_ready(cmd: list[str], env: dict[str, str], wait_s: float = 90) -> subprocess.CompletedProcess:
     """`ray job submit`, retried while the head's job agent has not registered yet.
 
     Ray's dashboard answers 500 "No available agent to submit job, please try again later"
@@ -88,28 +98,3 @@ def _submit_when_agent_ready(cmd: list[str], env: dict[str, str], wait_s: float 
         if out.returncode == 0 or "No available agent" not in out.stderr + out.stdout or time.time() > deadline:
             return out
         time.sleep(3)
-
-
-def test_smoke_sweep_runs_as_a_ray_job(head_node):
-    from mlflow.tracking import MlflowClient
-
-    tmp = head_node["tmp"]
-    uri = f"sqlite:///{tmp / 'mlflow.db'}"
-    runtime_env = {"env_vars": {"FEDRSU_CACHE": str(tmp / "cache")}}
-    cmd = [sys.executable, "-m", "ray.scripts.scripts", "job", "submit", "--address", head_node["address"], "--working-dir",
-           str(REPO), "--runtime-env-json", json.dumps(runtime_env), "--", "python", "-m", "fedrsu.sweep", "--grid",
-           "sweeps/smoke.yaml", "--tracking-uri", uri, "--storage", str(tmp / "results"), "--set", "fl.rounds=1",
-           "--set", "fl.algorithm=fedavg"]
-    out = _submit_when_agent_ready(cmd, head_node["env"])
-    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
-    assert "succeeded" in out.stdout + out.stderr
-    assert "seen epe3d" in out.stdout and "mlflow ui --backend-store-uri" in out.stdout
-    client = MlflowClient(uri)
-    exp = client.get_experiment_by_name("fedrsu-smoke")
-    runs = client.search_runs([exp.experiment_id])
-    parents = [r for r in runs if r.data.tags.get("fedrsu.kind") == "sweep"]
-    children = [r for r in runs if r.data.tags.get("fedrsu.kind") == "trial"]
-    assert len(parents) == 1 and len(children) == 2
-    assert {c.data.tags["mlflow.parentRunId"] for c in children} == {parents[0].info.run_id}
-    assert sorted(c.data.tags["participation"] for c in children) == ["full", "partial"]
-    assert all(c.info.status == "FINISHED" and "seen/epe3d" in c.data.metrics for c in children)

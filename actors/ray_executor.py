@@ -116,6 +116,7 @@ class RayExecutor:
         self.window = cfg.runtime.max_concurrent_fits or fit_window(len(self.host_specs), client_cpus, client_gpus,
                                                                       cfg.runtime.client_gpus is None)
         self._fit_s: dict[str, float] = {}  # each client's last measured training time (dispatch order)
+        self._pending: dict[int, tuple[str, ray.ObjectRef, float]] = {}  # fl.mode async: key -> (client, its fit, submitted)
         self.puts = 0  # ray.put calls of weights, for the one-put-per-round guarantee
         self.restores: list[str] = []  # clients handed their checkpointed state after a restart, in order
         self._last: tuple[Any, ray.ObjectRef] | None = None
@@ -349,6 +350,33 @@ class RayExecutor:
                 self._fit_s[cid] = r.train_time_s
         return {cid: got[cid] for cid in client_ids if isinstance(got.get(cid), (ClientUpdate, ClientFailure))}
 
+    def submit_fit(self, key: int, client_id: str, round_idx: int, distribution: Distribution,
+                   max_steps: int | None) -> None:
+        """Start one client's fit on its actor (``fl.mode: async``): it runs as soon as the actor is free (an actor
+        runs its calls in order), while this process goes on; one ``ray.put`` per version of the weights."""
+        self._assign([client_id], pin=True)
+        self._recover([client_id])
+        weights = self._weights_ref(distribution.params_for(client_id))
+        extras = ray.put(dict(distribution.extras)) if distribution.extras else {}
+        ref = self.actors[client_id].fit.remote(client_id, round_idx, weights, extras, max_steps)
+        self._pending[key] = (client_id, ref, time.monotonic())
+
+    def fit_result(self, key: int) -> ClientUpdate | ClientFailure:
+        """Fit ``key``'s update, waiting for it; ``runtime.round_timeout_s`` counts from its submission (a fit
+        not back by then is cancelled and reported late), a failure is the client's :class:`ClientFailure`."""
+        cid, ref, submitted = self._pending.pop(key)
+        timeout = None if self.timeout_s is None else max(0.0, submitted + self.timeout_s - time.monotonic())
+        ready, _ = ray.wait([ref], timeout=timeout)
+        if not ready:
+            ray.cancel(ref)
+            return self._failure(cid, GetTimeoutError(), late=True)
+        try:
+            got = ray.get(ref)
+        except RayError as exc:  # actor death, task errors, cancellation, unpicklable errors
+            return self._failure(cid, exc)
+        self._fit_s[cid] = got.train_time_s
+        return got
+
     @property
     def fit_seconds(self) -> dict[str, float]:
         """Each client's last measured local training time (``ClientUpdate.train_time_s``)."""
@@ -403,7 +431,10 @@ class RayExecutor:
         ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
 
     def close(self) -> None:
-        """Kill the client actors."""
+        """Kill the client actors (and cancel the fits still in flight)."""
+        for _, ref, _ in self._pending.values():
+            ray.cancel(ref)
+        self._pending.clear()
         for a in self.hosts:
             ray.kill(a, no_restart=True)
         self.hosts.clear()

@@ -110,7 +110,7 @@ class ServerActor:
         record = self.exp.last_record
         log.info(summary_line(record))
         return StepReport(metrics, record_dict(record, self.exp.executor.restores[before:]),
-                          self.exp.failures.tables(), self.exp.done)
+                          self.exp.tables(), self.exp.done)
 
     def last_record(self):
         return self.exp.last_record

@@ -130,7 +130,13 @@ def check_fields(obj: Any, prefix: str) -> None:
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):
             continue
-        coerce(tp, getattr(obj, f.name), _join(prefix, f.name), field_range(f))
+        coerce(tp, getattr(obj, f.name), _join(prefix, config_key(f)), field_range(f))
+
+
+def config_key(f: dataclasses.Field) -> str:
+    """The key of a dataclass field in YAML and dotted keys: its name, or ``metadata["key"]`` for a name Python
+    reserves (``fl.async`` is ``FLConfig.async_``)."""
+    return f.metadata.get("key", f.name)
 
 
 def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "", build: bool = True) -> Any:
@@ -143,18 +149,18 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "", build
     if not isinstance(data, Mapping):
         raise ConfigError(prefix, f"expected a mapping, got {type(data).__name__}")
     hints = _hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    fields = {config_key(f): f for f in dataclasses.fields(cls) if f.init}
     for key in data:
         if key not in fields:
             close = difflib.get_close_matches(str(key), list(fields), n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
             raise ConfigError(_join(prefix, str(key)), f"unknown key{hint}; known keys: {', '.join(sorted(fields))}")
     kwargs = {}
-    for name, field in fields.items():
-        if name in data:
-            kwargs[name] = coerce(hints[name], data[name], _join(prefix, name), field_range(field), build)
+    for key, field in fields.items():
+        if key in data:
+            kwargs[field.name] = coerce(hints[field.name], data[key], _join(prefix, key), field_range(field), build)
         elif build and field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING:
-            raise ConfigError(_join(prefix, name), "required key is missing")
+            raise ConfigError(_join(prefix, key), "required key is missing")
     if not build:
         return kwargs
     try:
@@ -242,7 +248,7 @@ def range_table(cls: type, prefix: str = "") -> list[tuple[str, str, str]]:
     """``(dotted key, int|float, range)`` of every numeric field of ``cls`` and the dataclasses inside it."""
     rows = []
     for f in dataclasses.fields(cls):
-        tp, key = _hints(cls)[f.name], _join(prefix, f.name)
+        tp, key = _hints(cls)[f.name], _join(prefix, config_key(f))
         inner = [a for a in (tp, *get_args(tp)) if dataclasses.is_dataclass(a)]
         if inner:
             rows += range_table(inner[0], key + (".<name>" if get_origin(tp) is dict else ""))
@@ -261,7 +267,7 @@ def _expectation(err: ConfigError, key: str) -> str:
 def to_dict(obj: Any) -> Any:
     """Dataclass -> plain dict/list structure (YAML/JSON friendly)."""
     if dataclasses.is_dataclass(obj):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {config_key(f): to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, (list, tuple)):
         return [to_dict(v) for v in obj]
     if isinstance(obj, Mapping):

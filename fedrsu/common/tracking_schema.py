@@ -119,6 +119,11 @@ TIME_EVAL_S = metric(TIME, "eval_s")
 TIME_STARTUP_S = metric(TIME, "startup_s")
 TIME_SIM_ROUND_S = metric(TIME, "sim_round_s")
 TIME_SIM_CLOCK_S = metric(TIME, "sim_clock_s")
+# async/*: fl.mode async, per server step: the staleness of the applied updates, the stale ones dropped, the fits in flight
+ASYNC = "async"
+ASYNC_STALENESS_MEAN, ASYNC_STALENESS_MAX = metric(ASYNC, "staleness_mean"), metric(ASYNC, "staleness_max")
+ASYNC_STALE_DROPPED, ASYNC_IN_FLIGHT = metric(ASYNC, "stale_dropped"), metric(ASYNC, "in_flight")
+STALENESS_TABLE = "staleness.csv"  # fl.mode async: the run's applied updates per staleness (a histogram)
 
 # privacy/*: fl.privacy's guarantee and mechanism per round (epsilon so far at fl.privacy.dp.delta, the clip norm C,
 # the noise multiplier z, the std of the central noise on the sum, adaptive clipping's noisy unclipped share); the
@@ -257,6 +262,7 @@ DROPPED_COLUMNS = ("round", "client", "cause", "reason")
 # the causes of DROPPED_TABLE: the client's code raised, its actor died or restarted (a runtime fault), it missed
 # the real round deadline, or it was sampled but never asked to train (unavailable, straggler policy)
 CAUSE_ERROR, CAUSE_FAULT, CAUSE_LATE, CAUSE_NOT_TRAINED = "error", "fault", "late", "not trained"
+CAUSE_STALE = "stale"  # fl.mode async: it trained, but missed more server steps than fl.async.max_staleness (not counted)
 
 
 def round_artifact(round_index: int) -> str:

@@ -22,6 +22,7 @@ from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_id
 from fedrsu.catalog import population as catalog_population
 from fedrsu.config.stragglers import StragglerConfig
 from fedrsu.config.privacy import PrivacyConfig
+from fedrsu.config.async_fl import AsyncConfig
 
 __all__ = [
     "ConfigError", "DataConfig", "PopulationConfig", "ModelConfig", "LossConfig", "TrainConfig", "FLConfig",
@@ -191,9 +192,25 @@ class FLConfig:
     # a client failing more than this share of the rounds it was asked to train (or every one) fails the trial
     max_client_failure_share: float = ranged("[0, 1]", 0.5)
     privacy: PrivacyConfig = field(default_factory=PrivacyConfig)  # client-level DP and secure aggregation
+    # sync: rounds of sampled clients (the paper's); async: FedBuff / FedAsync on the simulated clock, a "round"
+    # being one server step of fl.async.buffer_size updates (fedrsu.fl.asynchronous)
+    mode: Literal["sync", "async"] = "sync"
+    async_: AsyncConfig = field(default_factory=AsyncConfig, metadata={"key": "async"})
 
     def __post_init__(self) -> None:
         check_fields(self, "fl")
+        if self.mode != "async":
+            return
+        if self.privacy.enabled:
+            raise ConfigError("fl.mode", "'async' applies updates one buffer at a time as they arrive, and fl.privacy "
+                              "(DP's accounting over sampled rounds, secure aggregation over a round's cohort) needs "
+                              "rounds: turn fl.privacy off or use fl.mode 'sync'")
+        if self.participation < 1.0:
+            raise ConfigError("fl.participation", f"is {self.participation:g}, but fl.mode 'async' starts clients as "
+                              "slots free up (fl.async.concurrency at once), not a sampled share per round: leave it at 1")
+        if self.stragglers.policy == "overselect":
+            raise ConfigError("fl.stragglers.policy", "'overselect' keeps the first K of a round's cohort; fl.mode "
+                              "'async' has no cohort (its buffer keeps the first fl.async.buffer_size arrivals)")
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,15 @@ class ClientExecutor(Protocol):
 
     def evaluate(self, client_ids: list[str], params: P.Params | None, personal: bool) -> dict[str, EvalResult | ClientFailure]: ...
 
+    def submit_fit(self, key: int, client_id: str, round_idx: int, distribution: Distribution,
+                   max_steps: int | None) -> None:
+        """Start one client's fit (``fl.mode: async``); ``key`` is its handle for :meth:`fit_result`."""
+        ...
+
+    def fit_result(self, key: int) -> ClientUpdate | ClientFailure:
+        """The result of the fit ``key`` (waiting for it if it is still running)."""
+        ...
+
     def personal_params(self, client_ids: list[str]) -> dict[str, P.Params]: ...
 
     def client_call(self, client_ids: list[str], method: str, args: Mapping[str, tuple] | None = None,
@@ -53,6 +62,7 @@ class InProcessExecutor:
 
     def __init__(self, clients: Mapping[str, Any]):
         self._clients = dict(clients)
+        self._done: dict[int, ClientUpdate | ClientFailure] = {}  # submitted fits (run at once, in order)
 
     def client_ids(self) -> list[str]:
         return list(self._clients)
@@ -68,6 +78,14 @@ class InProcessExecutor:
 
     def evaluate(self, client_ids, params, personal):
         return {cid: self._clients[cid].evaluate(params, personal) for cid in client_ids}
+
+    def submit_fit(self, key, client_id, round_idx, distribution, max_steps):
+        """Runs the fit now: a client's state then moves in submission order, as an actor's does."""
+        self._done[key] = self._clients[client_id].fit(round_idx, distribution.params_for(client_id),
+                                                       dict(distribution.extras), max_steps)
+
+    def fit_result(self, key):
+        return self._done.pop(key)
 
     def personal_params(self, client_ids):
         return {cid: self._clients[cid].personal_params() for cid in client_ids}

@@ -22,6 +22,7 @@ from typing import Any, Callable, Iterator
 from fedrsu.common import tracking_schema as S
 from fedrsu.fl.algorithm import Algorithm
 from fedrsu.fl.algorithms import build_algorithm
+from fedrsu.fl.asynchronous import AsyncServer, check_async
 from fedrsu.fl.checkpoint_weights import expand_weights, pool_weights
 from fedrsu.config import ExperimentConfig
 from fedrsu.fl.evaluate import evaluate_models
@@ -74,6 +75,7 @@ class Experiment:
         self.cfg = cfg
         self.algorithm: Algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
         self.plan = plan_clients(cfg, self.algorithm)
+        check_async(cfg.fl.mode, cfg.fl.algorithm, self.algorithm)
         self.protocol = round_protocol(cfg, self.algorithm, len(self.plan.population))
         self.failures = ClientFailures(cfg.fl.max_client_failure_share, cfg.fl.rounds)
         params, trainable = initial_model(cfg)
@@ -81,6 +83,8 @@ class Experiment:
         t0 = time.perf_counter()
         self.executor = executor_factory(self.plan, cfg)
         self.startup_s = time.perf_counter() - t0
+        self.async_server = (AsyncServer(cfg.fl.async_, cfg.fl.stragglers, self.plan.population, cfg.seed, self.algorithm,
+                                         self.executor, self.state) if cfg.fl.mode == "async" else None)
         self.history: list[dict[str, Any]] = []
         self.last_record: RoundRecord | None = None
 
@@ -94,9 +98,12 @@ class Experiment:
         """Run the next round (and evaluation when due); return its flat metrics (and, not a metric, its
         :data:`~fedrsu.common.tracking_schema.PARTICIPANTS`). Raises :class:`~fedrsu.fl.round.ClientFailuresError`
         (the state stays at the round before) when a client has failed too many of its rounds."""
-        record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
-                           seed=self.cfg.seed, participation=self.cfg.fl.participation,
-                           stragglers=self.cfg.fl.stragglers, failures=self.failures, protocol=self.protocol)
+        if self.async_server is not None:  # fl.mode async: one server step of the buffered updates
+            record = self.async_server.step(self.state, self.failures)
+        else:
+            record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
+                               seed=self.cfg.seed, participation=self.cfg.fl.participation,
+                               stragglers=self.cfg.fl.stragglers, failures=self.failures, protocol=self.protocol)
         self.last_record = record
         metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics(), S.PARTICIPANTS: record.participants()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:
@@ -121,12 +128,14 @@ class Experiment:
         client's personal state, the RNG states, the metric history and the config it belongs
         to. A deep copy, so the running experiment never mutates it."""
         s = self.state
+        asynchronous = self.async_server.state_dict() if self.async_server is not None else None  # takes in-flight results first
         clients, pool = pool_weights(self.executor.get_client_states())
         return copy.deepcopy({
             "format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(),
             "round": s.round, "params": s.params, "optimizer": s.optimizer.state_dict(), "hook_state": s.hook_state,
             "broadcast": s.broadcast, "sim_clock_s": s.sim_clock_s, "clients": clients, "weight_pool": pool,
             "history": self.history, "failures": self.failures.state_dict(), "rng": rng_state(),
+            "async": asynchronous,
         })
 
     def restore(self, ckpt: dict[str, Any]) -> None:
@@ -147,8 +156,18 @@ class Experiment:
         share, rounds = self.cfg.fl.max_client_failure_share, self.cfg.fl.rounds
         self.failures = (ClientFailures.from_state(ckpt["failures"], share, rounds) if "failures" in ckpt
                          else ClientFailures.from_history(self.history, share, rounds))
+        if self.async_server is not None and ckpt.get("async") is not None:
+            self.async_server.load_state(ckpt["async"])
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
+
+    def tables(self) -> dict[str, str]:
+        """The run's tables so far (artifact path -> CSV): the client-failure and dropped-client tables and, in
+        ``fl.mode: async``, the staleness histogram."""
+        out = self.failures.tables()
+        if self.async_server is not None:
+            out[S.STALENESS_TABLE] = self.async_server.staleness_table()
+        return out
 
     def close(self) -> None:
         self.executor.close()

@@ -105,8 +105,10 @@ class ClientFailures:
             t.asked.append(round_idx)
             if c in dropped:
                 cause = str(causes[c])
-                (t.late if cause == S.CAUSE_LATE else t.failed).append(round_idx)
-                if cause != S.CAUSE_LATE:
+                if cause == S.CAUSE_LATE:
+                    t.late.append(round_idx)
+                elif cause != S.CAUSE_STALE:  # a stale update (fl.mode async) was trained: listed, not counted
+                    t.failed.append(round_idx)
                     t.causes.append(cause)
                 t.last_round, t.last_reason = round_idx, dropped[c]
         for c, reason in dropped.items():
@@ -317,7 +319,7 @@ def run_round(
         aggregated = proto.aggregate(updates, state.params,
                                      lambda: algorithm.aggregate(updates, state.params, frozenset(state.optimizer.keys)))
         new_params = state.optimizer.step(state.params, aggregated)
-    _server_hooks(state, algorithm, r, new_params, updates, population, {c: dist.params_for(c) for c in training})
+    apply_server_hooks(state, algorithm, r, new_params, updates, population, {c: dist.params_for(c) for c in training})
     state.round = r + 1
     state.sim_clock_s += plan.duration_s
     arrived = [u.client_id for u in updates]
@@ -333,9 +335,10 @@ def run_round(
     )
 
 
-def _server_hooks(state: ServerState, algorithm: Algorithm, r: int, new_params: P.Params, updates: list[ClientUpdate],
+def apply_server_hooks(state: ServerState, algorithm: Algorithm, r: int, new_params: P.Params, updates: list[ClientUpdate],
                   population, sent: dict[str, P.Params]) -> None:
-    """The algorithm's server hooks after the aggregate (SCAFFOLD's c, FedDyn's h, pFedGraph's graph)."""
+    """Make ``new_params`` the server's, after the algorithm's server hooks (SCAFFOLD's c, FedDyn's h, pFedGraph's
+    graph; ``sent``: the weights each updating client received)."""
     sctx = ServerContext(r, state.params, new_params, updates, state.hook_state, dict(state.broadcast), len(population),
                          frozenset(state.optimizer.keys), sent)
     if updates:

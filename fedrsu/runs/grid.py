@@ -290,10 +290,12 @@ def check_names(cfg: ExperimentConfig) -> Algorithm:
     """Registry lookups a config implies: algorithm and its hyperparameters, backbone and preset; returns
     the algorithm."""
     from fedrsu.fl.algorithms import build_algorithm
+    from fedrsu.fl.asynchronous import check_async
     from fedrsu.sceneflow.backbones import backbone_spec
 
     algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
     check_algorithm(cfg.fl.privacy, cfg.fl.algorithm, algorithm.averages_uploads)
+    check_async(cfg.fl.mode, cfg.fl.algorithm, algorithm)
     spec = backbone_spec(cfg.model.backbone)
     if cfg.model.preset not in spec.presets:
         raise ConfigError("model.preset", f"backbone '{spec.name}' has no preset '{cfg.model.preset}'; presets: {', '.join(spec.presets)}")

@@ -10,8 +10,8 @@ Three measurements, side by side in one run (the last line is one JSON object of
    over actors x wall time), asynchronous (17 in flight, K = 3) against the synchronous round loop on the same
    clients and work. Goal: async at least 0.9.
 3. On the smoke task with an urban/rural mix (in process): the simulated time FedBuff (K = 3, 17 in flight) needs to
-   reach the seen epe3d that synchronous FedAvg has after its last round, over the simulated time synchronous
-   FedAvg took; below 1 means asynchronous training got there sooner on the clock.
+   reach the best seen epe3d synchronous FedAvg reaches in its rounds, over the simulated time synchronous FedAvg
+   took to reach it; below 1 means asynchronous training got there sooner on the clock.
 
     python bench/async.py            # about 5 minutes on 2 cores
     python bench/async.py --quick    # fewer events, rounds and steps
@@ -113,7 +113,8 @@ def time_to_accuracy(rounds: int, steps: int) -> dict[str, float]:
     sync = in_process_experiment(config_from_dict(smoke_config("sync", rounds, steps)))
     hist = sync.run()
     sync.close()
-    target, sync_s = hist[-1][S.SEEN_EPE3D], hist[-1][S.TIME_SIM_CLOCK_S]
+    best = min(hist, key=lambda h: h[S.SEEN_EPE3D])  # the accuracy synchronous FedAvg reaches, and when it first does
+    target, sync_s = best[S.SEEN_EPE3D], best[S.TIME_SIM_CLOCK_S]
     fedbuff = in_process_experiment(config_from_dict(smoke_config(
         "async", rounds * 17 // 3 * 2, steps, **{"async": {"buffer_size": 3, "concurrency": 17}})))
     reached = None
@@ -149,7 +150,7 @@ def main() -> None:
 
     tta = time_to_accuracy(*((2, 2) if args.quick else (4, 4)))
     ratio = tta["async_sim_s"] / tta["sync_sim_s"]
-    print(f"time to accuracy (smoke, urban/rural): sync FedAvg reaches seen epe3d {tta['sync_epe3d']:.4f} at "
+    print(f"time to accuracy (smoke, urban/rural): sync FedAvg's best seen epe3d {tta['sync_epe3d']:.4f} at "
           f"{tta['sync_sim_s']:.1f} simulated s; FedBuff K=3 at {tta['async_sim_s']:.1f} s (ratio {ratio:.2f}; "
           f"its best {tta['async_best_epe3d']:.4f} by {tta['async_last_sim_s']:.1f} s)")
     print(json.dumps({"bench": "async", "clock_events_per_s": round(rate), "busy_async": round(busy["async"], 3),

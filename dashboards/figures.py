@@ -95,3 +95,42 @@ def per_client_figure(sweep: Sweep, path: Path, metric: str = "epe3d") -> Path |
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     return path
+
+
+def setting_labels(runs: list) -> dict[str, str]:
+    """Run id -> the config settings (params) that differ among ``runs``, seeds left out (they are averaged):
+    a label that tells a synchronous run from an asynchronous one, K from K, policy from policy."""
+    keys = sorted({k for r in runs for k in r.params})
+    varying = [k for k in keys if k != "seed" and len({r.params.get(k) for r in runs}) > 1]
+    short = lambda k: k.rsplit(".", 1)[-1] if not k.startswith("fl.stragglers.profiles.") else ".".join(k.split(".")[-2:])  # noqa: E731
+    return {r.run_id: "; ".join(f"{short(k)}={r.params.get(k, '-')}" for k in varying) or r.algorithm for r in runs}
+
+
+def time_to_accuracy_figure(tracking_uri: str, sweep: Sweep, path: Path) -> Path | None:
+    """Seen epe3d against the simulated clock (``time/sim_clock_s`` at each evaluated round or server step), one
+    line per setting (mean over seeds): synchronous rounds and asynchronous server steps on one time axis. None
+    when no run's clock moved (no latency profiles in use)."""
+    client = MlflowClient(tracking_uri)
+    labels = setting_labels(sweep.runs)
+    lines: dict[str, dict[int, list[tuple[float, float]]]] = defaultdict(lambda: defaultdict(list))
+    for r in sweep.runs:
+        clock = dict(metric_history(client, r.run_id, S.TIME_SIM_CLOCK_S))
+        if not clock or max(clock.values()) <= 0:
+            continue
+        for step, v in metric_history(client, r.run_id, S.SEEN_EPE3D):
+            if step in clock:
+                lines[labels[r.run_id]][step].append((clock[step], SCALE * v))
+    if not lines:
+        return None
+    fig, (ax,) = _figure(7.5, 4.6)
+    for color, (label, steps) in zip(_colors(len(lines)), sorted(lines.items())):
+        pts = [(np.mean([t for t, _ in steps[s]]), np.mean([v for _, v in steps[s]])) for s in sorted(steps)]
+        ax.plot([t for t, _ in pts], [v for _, v in pts], marker="o", ms=3, color=color, label=label)
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("seen clients epe3d (cm)")
+    ax.set_title(f"{sweep.title}: time to accuracy (mean over seeds)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return path

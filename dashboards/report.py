@@ -29,7 +29,7 @@ from fedrsu.common import tracking_schema as S
 from fedrsu.common.cli_errors import check_out_dir, run_cli
 from fedrsu.common.tracking_store import check_tracking_store
 
-from dashboards.figures import convergence_figure, per_client_figure
+from dashboards.figures import convergence_figure, per_client_figure, time_to_accuracy_figure
 from dashboards.page import FigureRef, Section, html_page, markdown_page
 from dashboards.paper_tables import paper_tables
 from dashboards.runs import Sweep, load_sweeps, run_config, store_error_message
@@ -94,6 +94,9 @@ def _section(tracking_uri: str, sweep: Sweep, fig_dir: Path, flow: bool, data_st
 
     add(convergence_figure(tracking_uri, sweep, fig_dir / f"{slug}_convergence.png"),
         "Convergence per method: training loss and epe3d after every round.")
+    add(time_to_accuracy_figure(tracking_uri, sweep, fig_dir / f"{slug}_time_to_accuracy.png"),
+        "Time to accuracy: seen epe3d against the simulated clock (synchronous rounds and asynchronous server "
+        "steps on one time axis), one line per setting.")
     add(per_client_figure(sweep, fig_dir / f"{slug}_clients.png"), "Per-client final epe3d of every method.")
     if flow:
         from dashboards.flow_figure import flow_figure

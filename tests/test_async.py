@@ -239,3 +239,31 @@ def test_a_killed_actor_mid_buffer_loses_only_its_in_flight_update(ray_local):
     assert len(drops) == 1 and drops[0][1].startswith("actor died") and drops[0][2] == S.CAUSE_FAULT
     assert exp.state.round == 6 and sum(len(r.arrived) for r in records) == 6 * 2  # every buffer filled
     assert any("ips300/PC1" in r.arrived for r in records)  # the restarted actor trained again
+
+
+def test_the_report_draws_sync_and_async_runs_on_one_simulated_clock(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    from dashboards.figures import setting_labels, time_to_accuracy_figure
+    from dashboards.runs import Sweep, TrialRecord
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+    exp = client.create_experiment("tta", artifact_location=str(tmp_path / "art"))
+    runs = []
+    for mode, k, seed, dt in (("sync", 1, 0, 10.0), ("sync", 1, 1, 10.0), ("async", 3, 0, 2.0), ("async", 10, 0, 5.0)):
+        run = client.create_run(exp).info.run_id
+        for step in range(4):
+            client.log_metric(run, S.TIME_SIM_CLOCK_S, dt * (step + 1), step=step)
+            client.log_metric(run, S.SEEN_EPE3D, 0.5 - 0.05 * step, step=step)
+        params = {"fl.mode": mode, "fl.async.buffer_size": str(k), "seed": str(seed), "fl.algorithm": "fedavg"}
+        runs.append(TrialRecord(run, f"t-{mode}-{k}-{seed}", "FINISHED", "tta", "p", {}, params, {}))
+    labels = setting_labels(runs)
+    assert labels[runs[0].run_id] == labels[runs[1].run_id] == "buffer_size=1; mode=sync"  # seeds fold together
+    assert len(set(labels.values())) == 3
+    path = time_to_accuracy_figure(uri, Sweep("tta", "tta", runs), tmp_path / "tta.png")
+    assert path is not None and path.stat().st_size > 10_000
+    nothing = client.create_run(exp).info.run_id
+    client.log_metric(nothing, S.SEEN_EPE3D, 0.4, step=0)
+    none = [TrialRecord(nothing, "n", "FINISHED", "tta", "p", {}, {}, {})]
+    assert time_to_accuracy_figure(uri, Sweep("tta", "tta", none), tmp_path / "none.png") is None  # no clock: no figure

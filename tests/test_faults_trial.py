@@ -1,7 +1,7 @@
 """A Tune trial whose server actor is killed mid-run restarts from its last round checkpoint,
 logs into the same MLflow run, finishes every round, and ends with the weights an
 uninterrupted run reaches (the checkpoint is complete: server and client control variates,
-optimizer, RNG)."""
+optimizer, RNG; in fl.mode async also the event clock, the buffer and the fits in flight)."""
 import threading
 import time
 
@@ -28,7 +28,12 @@ def kill_server_after_first_checkpoint(ray, results_dir, killed: list, timeout_s
             killed.append(actor["name"])
 
 
-def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_local, tmp_path):
+MODES = {"sync": {"algorithm": "scaffold"},
+         "async": {"algorithm": "fedprox", "mode": "async", "async": {"buffer_size": 1, "concurrency": 2}}}
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_local, tmp_path, mode):
     import ray
     from mlflow.tracking import MlflowClient
     from ray import tune
@@ -40,7 +45,7 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
 
     base = tiny_config_dict(data={"clients": ["dair_v2x/yizhuang02", SLOW], "unseen_clients": [], "num_points": 64},
                             train={"max_local_steps": 2, "batch_size": 2}, eval={"max_pairs": 1, "batch_size": 1},
-                            fl={"algorithm": "scaffold", "rounds": 2},
+                            fl={**MODES[mode], "rounds": 2},
                             runtime={"inject": {"delay_s": {SLOW: 1.5}}})  # rounds of >= 3 s: the kill lands mid-round
     cfg = trial_config(base, {})
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"

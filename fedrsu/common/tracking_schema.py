@@ -263,6 +263,8 @@ DROPPED_COLUMNS = ("round", "client", "cause", "reason")
 # the real round deadline, or it was sampled but never asked to train (unavailable, straggler policy)
 CAUSE_ERROR, CAUSE_FAULT, CAUSE_LATE, CAUSE_NOT_TRAINED = "error", "fault", "late", "not trained"
 CAUSE_STALE = "stale"  # fl.mode async: it trained, but missed more server steps than fl.async.max_staleness (not counted)
+CAUSE_OFFLINE = "offline"  # fl.stragglers.trace: it went off line before it would have finished (not counted)
+COUNTED_CAUSES = (CAUSE_ERROR, CAUSE_FAULT)  # the failures that count against a client (fl.max_client_failure_share)
 
 
 def round_artifact(round_index: int) -> str:

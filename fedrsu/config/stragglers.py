@@ -45,6 +45,11 @@ class StragglerConfig:
     profiles: dict[str, LatencyProfile] = field(default_factory=dict)  # added to / overriding the presets
     assign: dict[str, str] = field(default_factory=dict)  # client id -> profile name
     default_profile: str = "uniform"
+    # availability and bandwidth over time: a CSV trace file (fedrsu.fl.traces: per client or per profile, on-line
+    # intervals and bandwidth on the simulated clock; on every node, like data.shard_dir) or "rsu", the built-in
+    # generator (fibre RSUs almost always on, cellular ones with outages and diurnal uplink congestion); None: the
+    # profiles' per-round availability draw and fixed bandwidth
+    trace: str | None = None
 
     def __post_init__(self) -> None:
         check_fields(self, "fl.stragglers")
@@ -57,6 +62,9 @@ class StragglerConfig:
         for cid, name in self.assign.items():
             if name not in known:
                 raise ConfigError(f"fl.stragglers.assign.{cid}", f"unknown profile '{name}'; known: {', '.join(sorted(known))}")
+        if self.trace is not None and self.trace != "rsu" and not self.trace.endswith(".csv"):
+            raise ConfigError("fl.stragglers.trace", f"must be a .csv trace file (fedrsu.fl.traces) or 'rsu' (the "
+                              f"built-in generator), got {self.trace!r}")
         if self.policy in ("deadline", "partial") and self.deadline_s is None:
             raise ConfigError("fl.stragglers.deadline_s", f"required by policy '{self.policy}'")
 

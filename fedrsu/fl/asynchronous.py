@@ -24,6 +24,7 @@ result of every fit in flight (held, not applied), so a resumed run continues ex
 from __future__ import annotations
 
 import heapq
+import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Any, Callable, Sequence
@@ -38,6 +39,7 @@ from fedrsu.config.stragglers import StragglerConfig
 from fedrsu.fl.algorithm import Algorithm
 from fedrsu.fl.execution import ClientExecutor
 from fedrsu.fl.round import AllClientsFailed, ClientFailures, ServerState, apply_server_hooks
+from fedrsu.fl.traces import TraceBook
 from fedrsu.fl.wire import ClientFailure, ClientUpdate
 
 
@@ -53,7 +55,8 @@ class Flight:
     version: int  # the global version it trains from
     round_idx: int  # the client's own fit count: its batches' random stream (its k-th fit is sync round k's)
     start_s: float
-    finish_s: float
+    finish_s: float  # when it arrives, or (offline) when it goes off line, undelivered
+    offline: bool = False  # fl.stragglers.trace: it goes off line before it would finish (never run)
 
 
 @dataclass
@@ -73,8 +76,9 @@ class AsyncClock:
     """Who trains when: starts, finishes and the clock, from the seed alone (one random stream per run)."""
 
     def __init__(self, strag: StragglerConfig, population: Sequence[str], concurrency: int, seed: int,
-                 steps_of: Callable[[str], int], model_bytes: int):
+                 steps_of: Callable[[str], int], model_bytes: int, trace: TraceBook | None = None):
         self.strag, self.concurrency, self.steps_of, self.model_bytes = strag, concurrency, steps_of, model_bytes
+        self.trace = trace
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA5F1]))
         self.clock_s = 0.0
         self.next_key = 0
@@ -95,6 +99,13 @@ class AsyncClock:
                         prof.jitter, self.steps_of(client))
             self._speeds[client] = sp
         return sp
+
+    def _traced(self, client: str, sp: _Speed) -> _Speed:
+        """``sp`` with the trace's bandwidth now (and, where the trace has the client's availability, no draw)."""
+        bits, t = self.model_bytes * 8, self.clock_s
+        availability = 1.0 if self.trace.has_availability(client) else sp.availability
+        return _Speed(bits / (self.trace.mbps(client, "down_mbps", t) * 1e6), bits / (self.trace.mbps(client, "up_mbps", t) * 1e6),
+                      sp.step_s, availability, sp.jitter, sp.steps)
 
     def _take_idle(self, i: int) -> str:
         """Remove and return idle client ``i`` (swap with the last: O(1))."""
@@ -122,6 +133,12 @@ class AsyncClock:
         for _ in range(len(self.idle)):
             i = int(self.rng.random() * len(self.idle))
             sp = self._speed(self.idle[i])
+            until = math.inf
+            if self.trace is not None:  # on line now (the trace, where it has the client), and for how long
+                until = self.trace.online_until(self.idle[i], self.clock_s)
+                if until is None:
+                    continue
+                sp = self._traced(self.idle[i], sp)
             if sp.availability < 1 and not self.rng.random() < sp.availability:
                 continue
             work = self._work(sp)
@@ -131,7 +148,8 @@ class AsyncClock:
             client = self._take_idle(i)
             k = self.fits.get(client, 0)
             self.fits[client] = k + 1
-            f = Flight(self.next_key, client, version, k, self.clock_s, self.clock_s + sp.down_s + steps * step_s + sp.up_s)
+            finish = self.clock_s + sp.down_s + steps * step_s + sp.up_s
+            f = Flight(self.next_key, client, version, k, self.clock_s, min(finish, until), offline=until < finish)
             self.next_key += 1
             self.flights[f.key] = f
             heapq.heappush(self._heap, (f.finish_s, f.key))
@@ -244,12 +262,12 @@ class AsyncServer:
     """The server of an asynchronous run: the clock, the buffer of arrived updates, the versions in flight."""
 
     def __init__(self, cfg: AsyncConfig, strag: StragglerConfig, population: Sequence[str], seed: int,
-                 algorithm: Algorithm, executor: ClientExecutor, state: ServerState):
+                 algorithm: Algorithm, executor: ClientExecutor, state: ServerState, trace: TraceBook | None = None):
         self.cfg, self.algorithm, self.executor = cfg, algorithm, executor
         self.population = list(population)
         self.steps = state.planned_steps  # the run's cache: full local work per client
         self.model_bytes = P.nbytes(state.params)
-        self.clock = AsyncClock(strag, self.population, cfg.concurrency, seed, self._steps_of, self.model_bytes)
+        self.clock = AsyncClock(strag, self.population, cfg.concurrency, seed, self._steps_of, self.model_bytes, trace)
         self.buffer: list[Arrival] = []
         self.held: dict[int, ClientUpdate | ClientFailure] = {}  # results taken from the executor, not applied yet
         self.versions: dict[int, P.Params] = {}  # the weights of every version a flight trains from
@@ -264,12 +282,16 @@ class AsyncServer:
         """Fill the free slots on the current version; the fits started."""
         started = self.clock.fill(state.round)
         for f, steps in started:
+            if f.offline:  # goes off line before it would finish: nothing to run
+                continue
             params = self.versions.setdefault(f.version, state.params)
             dist = self.algorithm.distribute(params, [f.client], state.hook_state, state.broadcast)
             self.executor.submit_fit(f.key, f.client, f.round_idx, dist, None if steps >= self.steps[f.client] else steps)
         return len(started)
 
-    def _result(self, f: Flight) -> ClientUpdate | ClientFailure:
+    def _result(self, f: Flight) -> ClientUpdate | ClientFailure | None:
+        if f.offline:
+            return None
         return self.held.pop(f.key) if f.key in self.held else self.executor.fit_result(f.key)
 
     def _weighted(self, a: Arrival, current: P.Params) -> ClientUpdate:
@@ -295,6 +317,8 @@ class AsyncServer:
 
     def _judge(self, f: Flight, got: ClientUpdate | ClientFailure, r: int) -> tuple[str | None, str | None]:
         """Why an arrival at server step ``r`` is not buffered, and the cause (None, None: it is)."""
+        if got is None:
+            return f"off line at {f.finish_s:.1f} s, before it would have finished (fl.stragglers.trace)", S.CAUSE_OFFLINE
         if isinstance(got, ClientFailure):
             return got.reason, got.cause.value
         if self.cfg.max_staleness is not None and r - f.version > self.cfg.max_staleness:
@@ -361,8 +385,8 @@ class AsyncServer:
     def state_dict(self) -> dict[str, Any]:
         """Everything to continue exactly: the clock, the buffer, the versions in flight and, taken from the
         executor now, the result of every fit in flight (held until its simulated finish comes up)."""
-        for key in self.clock.flights:
-            if key not in self.held:
+        for key, f in self.clock.flights.items():
+            if key not in self.held and not f.offline:
                 self.held[key] = self.executor.fit_result(key)
         return {"clock": self.clock.state_dict(), "held": dict(self.held), "versions": dict(self.versions),
                 "buffer": [{"flight": asdict(a.flight), "update": a.update, "staleness": a.staleness} for a in self.buffer],

@@ -36,6 +36,7 @@ from fedrsu.fl.protocol import PlainProtocol, RoundProtocol
 from fedrsu.fl.round import ClientFailures, RoundRecord, ServerState, run_round
 from fedrsu.common.rng_state import rng_state, set_rng_state
 from fedrsu.fl.server_opt import ServerOptimizer
+from fedrsu.fl.traces import trace_book
 
 ExecutorFactory = Callable[[ClientPlan, ExperimentConfig], ClientExecutor]
 InitialModel = Callable[[ExperimentConfig], tuple[Params, set[str]]]  # the global model's first weights, and which train
@@ -76,6 +77,7 @@ class Experiment:
         self.algorithm: Algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
         self.plan = plan_clients(cfg, self.algorithm)
         check_async(cfg.fl.mode, cfg.fl.algorithm, self.algorithm)
+        self.trace = trace_book(cfg.fl.stragglers, cfg.seed)  # availability and bandwidth over time (or None)
         self.protocol = round_protocol(cfg, self.algorithm, len(self.plan.population))
         self.failures = ClientFailures(cfg.fl.max_client_failure_share, cfg.fl.rounds)
         params, trainable = initial_model(cfg)
@@ -84,7 +86,7 @@ class Experiment:
         self.executor = executor_factory(self.plan, cfg)
         self.startup_s = time.perf_counter() - t0
         self.async_server = (AsyncServer(cfg.fl.async_, cfg.fl.stragglers, self.plan.population, cfg.seed, self.algorithm,
-                                         self.executor, self.state) if cfg.fl.mode == "async" else None)
+                                         self.executor, self.state, self.trace) if cfg.fl.mode == "async" else None)
         self.history: list[dict[str, Any]] = []
         self.last_record: RoundRecord | None = None
 
@@ -103,7 +105,8 @@ class Experiment:
         else:
             record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
                                seed=self.cfg.seed, participation=self.cfg.fl.participation,
-                               stragglers=self.cfg.fl.stragglers, failures=self.failures, protocol=self.protocol)
+                               stragglers=self.cfg.fl.stragglers, failures=self.failures, protocol=self.protocol,
+                               trace=self.trace)
         self.last_record = record
         metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics(), S.PARTICIPANTS: record.participants()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:

@@ -24,6 +24,7 @@ from fedrsu.fl.protocol import PlainProtocol, ProtocolRound, RoundProtocol, stag
 from fedrsu.fl.server_opt import ServerOptimizer
 from fedrsu.config.stragglers import StragglerConfig
 from fedrsu.fl.stragglers import RoundPlan, plan_round
+from fedrsu.fl.traces import TraceBook
 from fedrsu.fl.wire import ClientFailure, ClientUpdate
 
 
@@ -107,7 +108,7 @@ class ClientFailures:
                 cause = str(causes[c])
                 if cause == S.CAUSE_LATE:
                     t.late.append(round_idx)
-                elif cause != S.CAUSE_STALE:  # a stale update (fl.mode async) was trained: listed, not counted
+                elif cause in S.COUNTED_CAUSES:  # stale or off line: listed, not counted
                     t.failed.append(round_idx)
                     t.causes.append(cause)
                 t.last_round, t.last_reason = round_idx, dropped[c]
@@ -294,10 +295,12 @@ def run_round(
     stragglers: StragglerConfig | None = None,
     failures: ClientFailures | None = None,
     protocol: RoundProtocol | None = None,
+    trace: TraceBook | None = None,
 ) -> RoundRecord:
     """Run round ``state.round``. ``failures``: the run's tally; this round is added to it and a client that
     fails the run by its rule raises :class:`ClientFailuresError` before the round changes ``state``.
-    ``protocol``: the run's round protocol (:mod:`fedrsu.fl.protocol`; ``fl.privacy``), plain when None."""
+    ``protocol``: the run's round protocol (:mod:`fedrsu.fl.protocol`; ``fl.privacy``), plain when None.
+    ``trace``: availability and bandwidth over the simulated clock (``fl.stragglers.trace``), read at the round's start."""
     t0 = time.perf_counter()
     r = state.round
     strag = stragglers or StragglerConfig()
@@ -308,7 +311,7 @@ def run_round(
     dist = algorithm.distribute(state.params, sampled, state.hook_state, state.broadcast)
     down = {c: P.nbytes(dist.params_for(c)) + sum(P.nbytes(v) for v in dist.extras.values()) for c in sampled}
     plan = plan_round(strag, seed, r, sampled, state.planned_steps, down, down,
-                      keep=clients_per_round(len(population), participation))
+                      keep=clients_per_round(len(population), participation), clock_s=state.sim_clock_s, trace=trace)
     training = [c for c in sampled if c in plan.train]
     proto, results = _work(executor, protocol or PlainProtocol(), r, training, dist, plan, state)
     outcome = _outcome(training, results, plan)

@@ -31,6 +31,7 @@ import numpy as np
 
 from fedrsu.common.seeding import stable_seed
 from fedrsu.config.stragglers import StragglerConfig
+from fedrsu.fl.traces import TraceBook
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class ClientTiming:
     compute_s: float  # full local work
     up_s: float
     step_s: float  # this round's seconds per mini-batch (jitter applied)
+    online_s: float = math.inf  # how long it stays on line after the round starts (fl.stragglers.trace)
 
     @property
     def total_s(self) -> float:
@@ -61,26 +63,38 @@ class RoundPlan:
 
 
 def client_timing(cfg: StragglerConfig, seed: int, round_idx: int, client_id: str, steps: int,
-                  bytes_down: int, bytes_up: int) -> ClientTiming:
-    """The simulated timing of one client in one round: a function of (seed, round, client)."""
+                  bytes_down: int, bytes_up: int, clock_s: float = 0.0, trace: TraceBook | None = None) -> ClientTiming:
+    """The simulated timing of one client in one round: a function of (seed, round, client), and with a ``trace``
+    of the round's start ``clock_s`` (on line or not, the bandwidth then, how long it stays on line)."""
     prof = cfg.profile(client_id)
     rng = np.random.default_rng(stable_seed("straggler", seed, round_idx, client_id))
     available = bool(rng.random() < prof.availability) if prof.availability < 1 else True
     factor = float(np.exp(prof.jitter * rng.standard_normal())) if prof.jitter > 0 else 1.0
     step_s = prof.step_s * factor
-    return ClientTiming(available, bytes_down * 8 / (prof.down_mbps * 1e6), steps * step_s,
-                        bytes_up * 8 / (prof.up_mbps * 1e6), step_s)
+    down, up, online_s = prof.down_mbps, prof.up_mbps, math.inf
+    if trace is not None:
+        until = trace.online_until(client_id, clock_s)
+        if trace.has_availability(client_id):
+            available = until is not None
+        online_s = math.inf if until is None else until - clock_s
+        down, up = trace.mbps(client_id, "down_mbps", clock_s), trace.mbps(client_id, "up_mbps", clock_s)
+    return ClientTiming(available, bytes_down * 8 / (down * 1e6), steps * step_s, bytes_up * 8 / (up * 1e6), step_s,
+                        online_s)
 
 
 def plan_round(cfg: StragglerConfig, seed: int, round_idx: int, sampled: list[str], steps: Mapping[str, int],
-               bytes_down: Mapping[str, int], bytes_up: Mapping[str, int], keep: int) -> RoundPlan:
-    """Apply the straggler policy to the sampled clients of one round (``keep``: K of overselect)."""
+               bytes_down: Mapping[str, int], bytes_up: Mapping[str, int], keep: int, clock_s: float = 0.0,
+               trace: TraceBook | None = None) -> RoundPlan:
+    """Apply the straggler policy to the sampled clients of one round (``keep``: K of overselect); with a
+    ``trace``, at the round's start ``clock_s`` (a client off line then is unavailable; one that would go off
+    line before it finishes is dropped)."""
     plan = RoundPlan()
-    timings = {c: client_timing(cfg, seed, round_idx, c, steps[c], bytes_down[c], bytes_up[c]) for c in sampled}
+    timings = {c: client_timing(cfg, seed, round_idx, c, steps[c], bytes_down[c], bytes_up[c], clock_s, trace)
+               for c in sampled}
     ready = []
     for c in sampled:
         if not timings[c].available:
-            plan.dropped[c] = f"unavailable in round {round_idx}"
+            plan.dropped[c] = f"unavailable in round {round_idx}" + (" (off line in the trace)" if trace else "")
         else:
             ready.append(c)
     if cfg.policy == "overselect":
@@ -103,5 +117,9 @@ def plan_round(cfg: StragglerConfig, seed: int, round_idx: int, sampled: list[st
         late = True
         plan.dropped[c] = (f"partial work: {max(fit, 0)} mini-batches fit before the {deadline:g} s deadline (< {cfg.min_steps})"
                            if cfg.policy == "partial" else f"past deadline: would finish at {t.total_s:.2f} s > {deadline:g} s")
+    for c in [c for c in plan.train if plan.arrival_s[c] > timings[c].online_s]:  # off line before it finishes
+        del plan.train[c]
+        plan.dropped[c] = (f"off line after {timings[c].online_s:.1f} s of the round, before it would finish "
+                           f"({plan.arrival_s.pop(c):.1f} s)")
     plan.duration_s = max([*plan.arrival_s.values(), deadline if late and deadline else 0.0], default=0.0)
     return plan

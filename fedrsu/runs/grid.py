@@ -35,6 +35,7 @@ state directory and the MLflow run names are made from them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -286,6 +287,17 @@ def trial_config(base: Mapping[str, Any], axes: Mapping[str, Any]) -> Experiment
     return config_from_dict(data)
 
 
+@functools.lru_cache(maxsize=16)
+def _check_trace(path: str) -> None:
+    """``fl.stragglers.trace``'s file reads as a trace (once per file for a grid's trials)."""
+    from fedrsu.fl.traces import TraceError, read_trace
+
+    try:
+        read_trace(path)
+    except TraceError as exc:
+        raise ConfigError("fl.stragglers.trace", str(exc)) from exc
+
+
 def check_names(cfg: ExperimentConfig) -> Algorithm:
     """Registry lookups a config implies: algorithm and its hyperparameters, backbone and preset; returns
     the algorithm."""
@@ -296,6 +308,8 @@ def check_names(cfg: ExperimentConfig) -> Algorithm:
     algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
     check_algorithm(cfg.fl.privacy, cfg.fl.algorithm, algorithm.averages_uploads)
     check_async(cfg.fl.mode, cfg.fl.algorithm, algorithm)
+    if cfg.fl.stragglers.trace not in (None, "rsu"):
+        _check_trace(cfg.fl.stragglers.trace)
     spec = backbone_spec(cfg.model.backbone)
     if cfg.model.preset not in spec.presets:
         raise ConfigError("model.preset", f"backbone '{spec.name}' has no preset '{cfg.model.preset}'; presets: {', '.join(spec.presets)}")

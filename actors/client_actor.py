@@ -213,9 +213,9 @@ class ClientHostProcess:
         finally:
             release_memory_soon()
 
-    def evaluate(self, client_id: str, params, personal: bool):
+    def evaluate(self, client_id: str, params, personal: bool, split: str = "test"):
         try:
-            return self._ready_client(client_id).evaluate(params, personal)
+            return self._ready_client(client_id).evaluate(params, personal, split)
         finally:
             release_memory_soon()
 

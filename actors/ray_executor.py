@@ -388,9 +388,9 @@ class RayExecutor:
         together (longest-processing-time-first list scheduling). Results keep the round's order."""
         return sorted(client_ids, key=lambda c: -self._fit_s.get(c, math.inf))
 
-    def evaluate(self, client_ids, params, personal):
+    def evaluate(self, client_ids, params, personal, split="test"):
         ref = self._weights_ref(params)
-        got = self._call(client_ids, lambda c: self.actors[c].evaluate.remote(c, ref, personal))
+        got = self._call(client_ids, lambda c: self.actors[c].evaluate.remote(c, ref, personal, split))
         return {cid: r for cid, r in got.items() if isinstance(r, (EvalResult, ClientFailure))}
 
     def personal_params(self, client_ids):

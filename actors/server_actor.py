@@ -121,8 +121,8 @@ class ServerActor:
     def checkpoint(self) -> dict[str, Any]:
         return self.exp.checkpoint()
 
-    def restore(self, ckpt: dict[str, Any]) -> None:
-        self.exp.restore(ckpt)
+    def restore(self, ckpt: dict[str, Any], allowed_changes: tuple[str, ...] = ()) -> None:
+        self.exp.restore(ckpt, allowed_changes)
 
     def global_params(self):
         return self.exp.state.params

@@ -25,6 +25,7 @@ local Ray started here sizes its object store from the largest trial's uploads
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -44,6 +45,7 @@ from ray.tune.logger import JsonLoggerCallback
 from fedrsu.common import tracking_schema as S
 from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ConfigError
+from fedrsu.data.digests import record_digest
 from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_data
 from fedrsu.runs.grid import GridSpec, fingerprint, load_grid
 from fedrsu.fl.plan import plan_clients
@@ -93,6 +95,7 @@ class SweepState:
     created: float = field(default_factory=time.time)
     node_gpus: list[float] | None = None  # aligned with node_cpus (None: a state saved before GPUs were planned)
     node_memory: list[float] | None = None
+    points: list[dict[str, Any]] = field(default_factory=list)  # a search: each finished grid point's PointResult
 
     def save(self, exp_dir: "Path | str | Storage") -> None:
         """Write the state file into ``exp_dir``: a local directory or a :class:`Storage` (``s3://``...)."""
@@ -284,6 +287,12 @@ def find_sweep(storage: "Path | str | Storage", grid_name: str) -> Storage:
     return max(found, key=lambda f: f[:2])[2]
 
 
+def sweep_fingerprint(grid: GridSpec) -> str:
+    """What a sweep runs: its trials' configs and, for a search, the search (``--resume`` requires the same)."""
+    base = fingerprint(grid.trials())
+    return base if grid.search is None else f"{base}:{record_digest(dataclasses.asdict(grid.search), 16)}"
+
+
 def _completed(result, trials) -> bool:
     """A trial is complete once it reported its run done (every round, or its round protocol ended it early);
     a trial of a sweep started before that report existed, once it reported its last round."""
@@ -312,16 +321,15 @@ def _run_config(name: str, storage: Storage, callbacks: list, max_failures: int,
                           checkpoint_config=tune.CheckpointConfig(num_to_keep=2))
 
 
-def _new_tuner(grid: GridSpec, planned: list[PlannedTrial], sweep: dict[str, Any], name: str, storage_path: Storage,
-               max_concurrent: int | None, max_failures: int, callbacks: list, verbose: int) -> tune.Tuner:
-    trials = grid.trials()
-    points = [t.axes for t in trials]
-    labels = [t.name for t in trials]
-    space: dict[str, Any] = {INDEX_KEY: tune.grid_search(list(range(len(trials)))), SWEEP_KEY: sweep,
+def _new_tuner(prefix: str, labels: list[str], points: list[dict[str, Any]], planned: list[PlannedTrial],
+               sweep: dict[str, Any], name: str, storage_path: Storage, max_concurrent: int | None, max_failures: int,
+               callbacks: list, verbose: int) -> tune.Tuner:
+    """A Tune experiment of exactly these trials (``labels``, their axis values ``points``, their ``planned``
+    configs and resources), one per grid point, named ``<prefix>-<index>-<label>``."""
+    space: dict[str, Any] = {INDEX_KEY: tune.grid_search(list(range(len(planned)))), SWEEP_KEY: sweep,
                              TRIAL_KEY: tune.sample_from(lambda config: planned[config[INDEX_KEY]])}
-    for key in grid.axes:
+    for key in dict.fromkeys(k for p in points for k in p):
         space[key] = _point_sampler(points, key)
-    prefix = grid.name
     return tune.Tuner(
         _trainable(),
         param_space=space,
@@ -356,6 +364,7 @@ class SweepOptions:
     progress_interval_s: float = 10.0
     verbose: int = 0
     console_verbose: bool = False
+    then_seeds: tuple[int, ...] | None = None  # a search: rerun each point's best configuration with these seeds
 
     def check(self) -> None:
         """Options that are wrong on their own (before anything is read or started)."""
@@ -410,7 +419,7 @@ def resolve_sweep(opts: SweepOptions) -> ResolvedSweep:
         state = SweepState.load(exp_dir)
         grid = load_grid(opts.grid_path, state.overrides if opts.overrides is None else opts.overrides,
                          opts.preset or state.preset)
-        if fingerprint(grid.trials()) != state.fingerprint:
+        if sweep_fingerprint(grid) != state.fingerprint:
             raise ConfigError("--resume", f"grid {opts.grid_path} (with overrides {list(grid.overrides)}) no longer expands "
                                           f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
         if opts.tracking_uri and opts.tracking_uri != state.tracking_uri:
@@ -457,7 +466,7 @@ def open_parent_run(sweep: ResolvedSweep, here: Nodes, opts: SweepOptions) -> Sw
                 "exclude": list(grid.exclude), "preset": preset_name})
     state = SweepState(grid_path=str(Path(opts.grid_path).resolve()), grid_name=grid.name,
                        preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
-                       fingerprint=fingerprint(trials), trial_names=[t.name for t in trials],
+                       fingerprint=sweep_fingerprint(grid), trial_names=[t.name for t in trials],
                        tracking_uri=sweep.tracking_uri, experiment_id=exp_id, parent_run_id=parent,
                        node_cpus=here[0], node_gpus=here[1], node_memory=here[2])
     try:
@@ -479,7 +488,8 @@ def make_tuner(sweep: ResolvedSweep, state: SweepState, resources: list[TrialRes
     shared = {"grid": sweep.grid.name, "tracking_uri": sweep.tracking_uri, "experiment_id": state.experiment_id,
               "parent_run_id": state.parent_run_id}
     planned = [PlannedTrial(t.config, res) for t, res in zip(trials, resources)]
-    return _new_tuner(sweep.grid, planned, shared, sweep.name, sweep.storage, opts.max_concurrent, opts.max_failures,
+    return _new_tuner(sweep.grid.name, [t.name for t in trials], [t.axes for t in trials], planned, shared, sweep.name,
+                      sweep.storage, opts.max_concurrent, opts.max_failures,
                       [progress, NoRetryOnDeterministicErrors(), JsonLoggerCallback()],
                       opts.verbose)  # result.json: what Tune's ResultGrid reads back (CSV/TensorBoard only if asked)
 
@@ -527,8 +537,13 @@ def _run_sweep(opts: SweepOptions) -> SweepResult:
         here = (node_cpus(), node_gpus(), node_memory())
         resources = plan_trials(sweep, here)
         state = open_parent_run(sweep, here, opts)
-        results = make_tuner(sweep, state, resources, opts).fit()
-        outcome = sweep_result(results, sweep, state, time.perf_counter() - t0)
+        if sweep.grid.search is not None:
+            from actors.search_sweep import search_sweep
+
+            outcome = search_sweep(sweep, state, resources, opts, t0)
+        else:
+            results = make_tuner(sweep, state, resources, opts).fit()
+            outcome = sweep_result(results, sweep, state, time.perf_counter() - t0)
         state = None
         return outcome
     except BaseException as exc:
@@ -572,6 +587,21 @@ def _totals(res: TrialResources) -> str:
     return text + f", {res.total_memory / GiB:.1f} GiB"
 
 
+def search_lines(grid: GridSpec, then_seeds: tuple[int, ...] | None = None) -> list[str]:
+    """The dry run's account of a search: its dimensions, samples and scheduler, and the most trial rounds it runs."""
+    spec = grid.search
+    trials = grid.trials()
+    most = sum(spec.trials_per_point(t.axes) * t.config.fl.rounds for t in trials)
+    seeds = spec.then_seeds if then_seeds is None else then_seeds
+    then = sum(t.config.fl.rounds for t in trials) * len(seeds)
+    out = spec.describe()
+    out += [f"  point [{t.index}] {t.name}: {spec.trials_per_point(t.axes)} trials of {t.config.fl.rounds} rounds over "
+            f"{', '.join(d.key for d in spec.dims_for(t.axes)) or 'nothing'}" for t in trials]
+    out.append(f"at most {most} trial rounds searching (a scheduler stops some trials earlier)"
+               + (f", then {then} rerunning the best configurations with seeds {list(seeds)}" if seeds else ""))
+    return out
+
+
 def describe_dry_run(grid: GridSpec, cpus: list[float], gpus: list[float] | None = None,
                      memory: list[float] | None = None, check_data: bool = True) -> str:
     """The dry run's table: each trial, its bundles' CPUs, GPUs and memory, and how many such
@@ -595,6 +625,8 @@ def describe_dry_run(grid: GridSpec, cpus: list[float], gpus: list[float] | None
                      f"reserves {r['total_cpus']:g} CPU, {r['total_gpus']:.4g} GPU, {r['total_memory'] / GiB:.1f} GiB "
                      f"in {len(r['bundles']) - 1} bundles, clients train {r['fit_window']} at a time; "
                      f"{r['concurrent']} at once")
+    if grid.search is not None:
+        lines += search_lines(grid)
     store = object_store_bytes(grid)
     lines.append(f"object store of a local Ray: {store / MiB:.0f} MiB ({OBJECT_STORE_COPIES} copies x clients x "
                  f"model bytes of the largest trial; at least {DEFAULT_OBJECT_STORE / MiB:.0f} MiB, at most "

@@ -28,8 +28,9 @@ from __future__ import annotations
 
 import sys
 import tempfile
-from dataclasses import dataclass
-from typing import Any
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping
 
 import ray
 from ray import tune
@@ -49,13 +50,18 @@ SWEEP_KEY = "fedrsu_sweep"  # what every trial of a sweep shares: tracking store
 TRIAL_KEY = "fedrsu_planned"  # this trial's PlannedTrial
 
 
+SEARCH_KEY = "fedrsu_search"  # a search trial's sampled values, {config key: value} (actors.search)
+
+
 @dataclass(frozen=True)
 class PlannedTrial:
     """A trial's validated config and its resources, derived once by the driver and passed down
-    (placement-group factory, trial, server actor, client actors) without being derived again."""
+    (placement-group factory, trial, server actor, client actors) without being derived again; ``tags``: extra
+    MLflow tags of its run (a search's phase and grid point)."""
 
     config: ExperimentConfig
     resources: TrialResources
+    tags: Mapping[str, str] = field(default_factory=dict)
 
 
 def trial_tags(cfg, grid: str, trial_name: str) -> dict[str, str]:
@@ -137,8 +143,10 @@ def failure_of(exc: BaseException) -> tuple[str, bool]:
 
 def open_trial_run(sweep: dict[str, Any], cfg: ExperimentConfig, trial_name: str, trial_id: str, restored) -> TrialRun:
     """The trial's MLflow child run: the one of its checkpoint or of an earlier attempt, else a new one
-    (with the config as an artifact)."""
-    run_id = restored.meta.get("mlflow_run_id") if restored else None
+    (with the config as an artifact). A checkpoint of another trial (a population-based-training clone's donor)
+    names the donor's run, not this one's."""
+    own = restored is not None and restored.meta.get("trial_id", trial_id) == trial_id
+    run_id = restored.meta.get("mlflow_run_id") if own else None
     run_id = run_id or existing_run_id(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_id)
     run = TrialRun(sweep["tracking_uri"], sweep["experiment_id"], sweep["parent_run_id"], trial_name,
                    tags={**trial_tags(cfg, sweep["grid"], trial_name), S.TAG_TRIAL_ID: trial_id}, params=cfg.to_dict(),
@@ -156,31 +164,42 @@ class TrialLoop:
     def __init__(self, server: Any, run: TrialRun, cfg: ExperimentConfig, meta: dict[str, str]):
         self.server, self.run, self.cfg, self.meta = server, run, cfg, meta
         self.tables: dict[str, str] = {}  # the failure tables of the last round (the server's tally)
+        self.validation: dict[str, float] = {}  # the last val/* metrics: every report carries them (the schedulers')
+        self.rounds_done, self.completed = 0, False
 
-    def start(self, restored) -> int:
-        """Start (or, from ``restored``, continue) the run; the round it starts at."""
+    def start(self, restored, allowed_changes: tuple[str, ...] = ()) -> int:
+        """Start (or, from ``restored``, continue) the run; the round it starts at. ``allowed_changes``: the
+        searched keys, which a population-based-training clone changes against its donor's checkpoint."""
         info = ray.get(self.server.info.remote())
         start = 0
         if restored is not None:
-            ray.get(self.server.restore.remote(restored.state))
+            ray.get(self.server.restore.remote(restored.state, allowed_changes))
             start = restored.state["round"]
+            self.run.log_metrics({S.RESTORED_WEIGHTS_SUM: weights_sum(restored.state["params"])}, step=start)
         self.run.log_metrics({S.TIME_STARTUP_S: info["startup_s"], S.FAULT_RESUMED_FROM_ROUND: start}, step=start)
         log_shard_inputs(self.run, self.cfg)  # the clients have their shards now (synthetic ones generated on this node)
         return start
 
     def rounds(self) -> dict[str, Any] | None:
-        """Every round left; the last one's metrics (None when none was left)."""
+        """Every round left, the run's final models logged after the last; its metrics (None when none was left)."""
         metrics, done = None, ray.get(self.server.done.remote())
         while not done:
             report = ray.get(self.server.step_report.remote())
             metrics, done, self.tables = report.metrics, report.done, report.tables
             r = metrics[S.ROUND]
+            self.rounds_done = r + 1
             self.run.log_metrics(metrics, step=r)
             self.run.log_dict(report.record, S.round_artifact(r))
             self.run.log_tables(report.tables)
-            reported = {**numeric_metrics(metrics), **({S.RUN_DONE: 1.0} if done else {})}
+            if done:  # before the last report: a scheduler may stop the trial at any report (Tune exits its thread)
+                self.finish(metrics)
+                self.completed = True
+            self.validation.update({k: v for k, v in numeric_metrics(metrics).items() if k.startswith(S.VAL + "/")})
+            reported = {**self.validation, **numeric_metrics(metrics), S.ROUNDS_DONE: float(r + 1),
+                        **({S.RUN_DONE: 1.0} if done else {})}
             if done or (r + 1) % self.cfg.runtime.checkpoint_every == 0:
                 state = ray.get(self.server.checkpoint.remote())
+                self.run.log_metrics({S.CHECKPOINT_WEIGHTS_SUM: weights_sum(state["params"])}, step=r)
                 with tempfile.TemporaryDirectory() as d:
                     save_checkpoint(d, state, {"mlflow_run_id": self.run.run_id, **self.meta})
                     tune.report(reported, checkpoint=tune.Checkpoint.from_directory(d))
@@ -221,20 +240,52 @@ def _restored_checkpoint():
         return load_checkpoint(d)
 
 
+def weights_sum(params: Mapping[str, Any]) -> float:
+    """The float64 sum of every weight: a checkpoint's fingerprint (equal weights, equal sums)."""
+    import numpy as np
+
+    return float(sum(np.asarray(v, dtype=np.float64).sum() for v in params.values()))
+
+
+def sampled_values(tune_config: Mapping[str, Any]) -> dict[str, Any]:
+    """A search trial's sampled values (plain Python numbers; numpy's as Tune and Optuna hand them out)."""
+    return {k: v.item() if hasattr(v, "item") else v for k, v in (tune_config.get(SEARCH_KEY) or {}).items()}
+
+
+def run_tags(planned: PlannedTrial, sampled: Mapping[str, Any], restored, trial_id: str) -> dict[str, str]:
+    """The trial run's extra tags: the planned ones, its sampled values, and (a population-based-training clone)
+    whose checkpoint it continues from and at which round."""
+    tags = dict(planned.tags)
+    if sampled:
+        tags[S.TAG_SAMPLED] = json.dumps(sampled, sort_keys=True)
+    donor = restored.meta.get("trial_id") if restored is not None else None
+    if donor not in (None, trial_id):
+        tags.update({S.TAG_PBT_DONOR: donor, S.TAG_PBT_ROUND: str(restored.state["round"])})
+    return tags
+
+
 def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     sweep = tune_config[SWEEP_KEY]
     planned: PlannedTrial = tune_config[TRIAL_KEY]
-    cfg, res = planned.config, planned.resources
+    sampled = sampled_values(tune_config)
+    cfg, res, start_error = planned.config, planned.resources, None
+    if sampled:
+        try:
+            cfg = cfg.with_overrides(sampled)
+        except ConfigError as exc:  # raised below, once the run can record it
+            start_error = exc
     ctx = tune.get_context()
     trial_name, trial_id = ctx.get_trial_name(), ctx.get_trial_id()
     restored = _restored_checkpoint()
-    handle, start_error = None, None
+    handle = None
     try:  # the server and its client actors start while the MLflow run is prepared
-        handle = start_server(cfg, res, name=server_actor_name(trial_id))
+        if start_error is None:
+            handle = start_server(cfg, res, name=server_actor_name(trial_id))
     except Exception as exc:  # noqa: BLE001 - raised below, once the run can record it
         start_error = exc
     try:
         run = open_trial_run(sweep, cfg, trial_name, trial_id, restored)
+        run.set_tags(run_tags(planned, sampled, restored, trial_id))
     except BaseException:
         if handle is not None:
             handle.stop()  # a reused trainable process must not keep this trial's actors
@@ -244,11 +295,14 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
     try:
         if start_error is not None:
             raise start_error
-        loop.start(restored)
-        metrics = loop.rounds()
-        if metrics is not None:
-            loop.finish(metrics)
+        loop.start(restored, tuple(sampled))
+        loop.rounds()
         status = "FINISHED"
+    except SystemExit:  # a scheduler stopped the trial at a report: Tune ends its thread so (actors.search)
+        status = "FINISHED"
+        if not loop.completed:
+            run.set_tags({S.TAG_STOPPED_EARLY: str(loop.rounds_done)})
+        raise
     except Exception as exc:
         loop.fail(exc)
         raise

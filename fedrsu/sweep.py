@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
                    help="override a config key for every trial (repeatable; the value is YAML), e.g. --set fl.rounds=5; "
                         "on a grid axis it replaces the axis, e.g. --set seed=0")
+    g.add_argument("--then-seeds", type=_seed_list, default=None, metavar="S,S,...",
+                   help="a grid with a search: section: rerun each grid point's best configuration with these seeds and every "
+                        "round, as child runs of the same parent (default: the grid's then: seeds, if any)")
     g.add_argument("--dry-run", action="store_true", help="print the expanded trials and the resources each reserves, run nothing")
     g.add_argument("--cluster-cpus", type=_cpu_list, default=None, metavar="N,N,...",
                    help="with --dry-run: plan for nodes with these CPU counts (default: --num-cpus or this machine)")
@@ -96,6 +99,16 @@ def _local_gpus() -> float:
     import torch
 
     return float(torch.cuda.device_count()) if torch.cuda.is_available() else 0.0
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        seeds = ()
+    if not seeds or any(s < 0 for s in seeds):
+        raise argparse.ArgumentTypeError(f"expected comma-separated seeds >= 0 (e.g. 0,1,2), got {text!r}")
+    return seeds
 
 
 def _dry_run(args, grid) -> str:
@@ -180,7 +193,7 @@ def _run(args) -> int:
         tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
         max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
         resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
-        console_verbose=args.verbose, tune_loggers=args.tune_loggers,
+        console_verbose=args.verbose, tune_loggers=args.tune_loggers, then_seeds=args.then_seeds,
     )
     from dashboards.tables import comparison_table
 

@@ -46,7 +46,8 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
     base = tiny_config_dict(data={"clients": ["dair_v2x/yizhuang02", SLOW], "unseen_clients": [], "num_points": 64},
                             train={"max_local_steps": 2, "batch_size": 2}, eval={"max_pairs": 1, "batch_size": 1},
                             fl={**MODES[mode], "rounds": 2},
-                            runtime={"inject": {"delay_s": {SLOW: 1.5}}})  # rounds of >= 3 s: the kill lands mid-round
+                            # rounds of >= 3 s: the kill lands mid-round; both clients on one actor per core
+                            runtime={"clients_per_actor": "auto", "inject": {"delay_s": {SLOW: 1.5}}})
     cfg = trial_config(base, {})
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     exp_id = prepare_experiment(uri, "faults", artifact_root=tmp_path / "artifacts")

@@ -281,7 +281,8 @@ def test_a_tune_sweep_stops_at_the_budget_where_the_in_process_run_does(ray_loca
 
     dp = {"mode": "central", "noise_multiplier": 4.0, "target_epsilon": 3.4, "on_target": "stop", "clip_norm": 0.1}
     sections = {"fl": {"rounds": 6, "privacy": {"dp": dp}}, "eval": {"max_pairs": 1}, "train": {"max_local_steps": 1}}
-    result = run_sweep(write_grid(tmp_path / "dp.yaml", {"fl.algorithm": ["fedavg"]}, **sections), project_dir=tmp_path)
+    grid = write_grid(tmp_path / "dp.yaml", {"fl.algorithm": ["fedavg"]}, runtime={"clients_per_actor": "auto"}, **sections)
+    result = run_sweep(grid, project_dir=tmp_path)
     assert result.errors == [] and result.finished == 1
     exp = in_process_experiment(tiny_config(**sections))
     hist = exp.run()

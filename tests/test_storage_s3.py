@@ -103,12 +103,15 @@ def test_sweep_and_resume_with_storage_on_s3(s3, tmp_path):
     parent = MlflowClient(state["tracking_uri"]).get_run(state["parent_run_id"])
     assert parent.data.tags["tune_path"] == f"s3://{exp.replace('x/', f'{BUCKET}/x/', 1)}"
 
-    again = run_cli([*common, "--resume"], env, tmp_path)
-    out = again.stdout + again.stderr
-    assert again.returncode == 0, out[-4000:]
-    assert "1/1 trials finished" in out and state["parent_run_id"] in out
+    # the latest sweep of the grid under --storage is what --resume finds (find_sweep on S3 is tested above); the
+    # sweep named by its URI resumes from there
+    from actors.sweep_driver import find_sweep
+
+    assert find_sweep(f"s3://{BUCKET}/x", "s3").uri == f"s3://{BUCKET}/{exp}"
     by_uri = run_cli(["--grid", str(grid), "--project-dir", str(tmp_path), "--num-cpus", "2",
                       "--resume", f"s3://{BUCKET}/{exp}"], env, tmp_path)
-    assert by_uri.returncode == 0 and "1/1 trials finished" in by_uri.stdout, (by_uri.stdout + by_uri.stderr)[-4000:]
+    out = by_uri.stdout + by_uri.stderr
+    assert by_uri.returncode == 0 and "1/1 trials finished" in by_uri.stdout, out[-4000:]
+    assert state["parent_run_id"] in out
     runs = MlflowClient(state["tracking_uri"]).search_runs([state["experiment_id"]])
     assert len(runs) == 2  # one parent, one child: the resumes created no run

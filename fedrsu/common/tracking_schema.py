@@ -45,6 +45,16 @@ def eval_metric(scope: str, name: str) -> str:
 
 
 SEEN_EPE3D, UNSEEN_EPE3D = eval_metric(SEEN, "epe3d"), eval_metric(UNSEEN, "epe3d")
+VAL = "val"
+
+
+# val/seen/<metric>: the same models on each seen client's validation split (data.val_share of its training pairs,
+# never its test pairs): what a search (a grid's search: section) and its schedulers read
+def val_metric(name: str) -> str:
+    return f"{VAL}/{eval_metric(SEEN, name)}"
+
+
+VAL_EPE3D = val_metric("epe3d")
 ZERO_FLOW = "zero_flow"
 
 
@@ -142,6 +152,16 @@ TIME_PRIVACY_S = metric(TIME, "privacy_s")
 FAULT_RESUMED_FROM_ROUND = metric(FAULT, "resumed_from_round")
 FAULT_NO_RETRY = metric(FAULT, "no_retry")  # 1: the error that follows would repeat on a retry (actors.trial)
 RUN_DONE = "run_done"  # 1 in a trial's last report to Tune: its run is over (every round, or its round protocol ended it)
+ROUNDS_DONE = "rounds_done"  # every report to Tune: the rounds the run has done (the schedulers' time_attr)
+# the float64 sum of a checkpoint's global weights, at the step of the round it follows (a checkpoint's fingerprint),
+# and, on a run restored from one (a restart, a population-based-training clone), of the weights it restored
+CHECKPOINT_WEIGHTS_SUM, RESTORED_WEIGHTS_SUM = "checkpoint/weights_sum", "checkpoint/restored_weights_sum"
+# a grid's search: (fedrsu.runs.search), on the parent run: trials, rounds run against the full grid's, stopped trials
+SEARCH = "search"
+SEARCH_TRIALS, SEARCH_STOPPED = metric(SEARCH, "trials"), metric(SEARCH, "stopped")
+SEARCH_ROUNDS_RUN, SEARCH_ROUNDS_FULL = metric(SEARCH, "rounds_run"), metric(SEARCH, "rounds_full")
+SEARCH_ROUNDS_SAVED = metric(SEARCH, "rounds_saved")  # 1 - run / full: the share of trial rounds the scheduler saved
+SEARCH_SUMMARY = "search_summary.json"  # parent run: each grid point's best values and metric, trials, rounds
 
 # summary/*: whole-run figures logged once after the last round
 SUMMARY_BEST_SEEN_EPE3D = metric(SUMMARY, "best_seen_epe3d")
@@ -173,7 +193,14 @@ TAG_TRIAL_ID = "fedrsu.trial_id"  # the Tune trial id (a restarted trial finds i
 TAG_RESUMES = "fedrsu.resumes"  # parent run: how often the sweep was resumed
 TAG_MODELS = "fedrsu.models"  # trial run: the logged model names, comma-separated
 TAG_ERROR = "fedrsu.error"  # failed trial run: why, in one line (names the client, rounds and reason)
-TAG_ERROR_DETERMINISTIC = "fedrsu.error_deterministic"  # "true": a retry would fail the same way (not retried)
+TAG_ERROR_DETERMINISTIC = "fedrsu.error_deterministic"
+TAG_PHASE = "fedrsu.phase"  # a search's trial run: "search", or "then" (a best configuration rerun with a seed)
+PHASE_SEARCH, PHASE_THEN = "search", "then"
+TAG_POINT = "fedrsu.point"  # a search's trial run: the grid point (its trial name) it samples
+TAG_SAMPLED = "fedrsu.sampled"  # a search trial's sampled values (JSON {config key: value})
+TAG_TUNED = "fedrsu.tuned"  # a "then" run: the values the search chose for its point (JSON)
+TAG_STOPPED_EARLY = "fedrsu.stopped_early"  # a trial a scheduler stopped: the rounds it ran
+TAG_PBT_DONOR, TAG_PBT_ROUND = "fedrsu.pbt_donor", "fedrsu.pbt_round"  # a PBT clone: whose checkpoint, at which round  # "true": a retry would fail the same way (not retried)
 MAX_TAG_LEN = 5000  # tag values are cut to this length
 
 # a trial run's setting

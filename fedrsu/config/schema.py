@@ -90,6 +90,9 @@ class DataConfig:
     cache_dir: str | None = None  # synthetic shard cache; default ~/.cache/fedrsu
     seed: int = ranged(SEED_RANGE, 0)  # data seed (scenes), independent of the experiment seed
     population: PopulationConfig | None = None  # virtual RSUs instead of the catalogue clients
+    # share of each seen client's training pairs held out as its validation split (seeded by data seed and client;
+    # never a test pair): scored every evaluation round as val/seen/*, what a grid's search: tunes on
+    val_share: float = ranged("[0, 0.5]", 0.0)
 
     def __post_init__(self) -> None:
         check_fields(self, "data")

@@ -42,6 +42,17 @@ def _zero_flow(scope: str, results: list[EvalResult]) -> dict[str, float]:
     return {S.zero_flow_metric(scope, k): v for k, v in union(sums).means().items()}
 
 
+def _validation(executor: ClientExecutor, algorithm: Algorithm, plan: ClientPlan, global_params: P.Params) -> dict[str, float]:
+    """``val/seen/*``: the models the seen metrics score (the global one; Local: each client's own), on the seen
+    clients' validation splits (``data.val_share``; none: nothing)."""
+    holders = [s.client_id for s in plan.specs if s.val_source]
+    if not holders:
+        return {}
+    local = algorithm.upload == "none"
+    results = _ok(executor.evaluate(holders, None if local else global_params, personal=local, split="val"))
+    return {S.val_metric(k): v for k, v in union([r.sums for r in results.values()]).means().items()}
+
+
 def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: ClientPlan, global_params: P.Params) -> dict[str, float]:
     out: dict[str, float] = {}
     seen, unseen = list(plan.seen), list(plan.unseen)
@@ -70,6 +81,7 @@ def evaluate_models(executor: ClientExecutor, algorithm: Algorithm, plan: Client
             out.update(_zero_flow(S.UNSEEN, [results[c] for c in unseen if c in results]))
         per_client = _ok(executor.evaluate(seen, global_params, personal=True)) if algorithm.personalizes else {
             c: results[c] for c in seen if c in results}
+    out.update(_validation(executor, algorithm, plan, global_params))
     client_means = {c: r.sums.means() for c, r in per_client.items() if r.sums.num_pairs}
     for c, m in client_means.items():
         out.update({S.client_metric(c, k): v for k, v in m.items()})

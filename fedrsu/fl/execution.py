@@ -22,7 +22,10 @@ class ClientExecutor(Protocol):
         self, round_idx: int, client_ids: list[str], distribution: Distribution, max_steps: Mapping[str, int | None]
     ) -> dict[str, ClientUpdate | ClientFailure]: ...
 
-    def evaluate(self, client_ids: list[str], params: P.Params | None, personal: bool) -> dict[str, EvalResult | ClientFailure]: ...
+    def evaluate(self, client_ids: list[str], params: P.Params | None, personal: bool,
+                 split: str = "test") -> dict[str, EvalResult | ClientFailure]:
+        """Each client's metrics on its ``test`` split, or its ``val`` split (data.val_share)."""
+        ...
 
     def submit_fit(self, key: int, client_id: str, round_idx: int, distribution: Distribution,
                    max_steps: int | None) -> None:
@@ -76,8 +79,8 @@ class InProcessExecutor:
             out[cid] = self._clients[cid].fit(round_idx, distribution.params_for(cid), dict(distribution.extras), max_steps.get(cid))
         return out
 
-    def evaluate(self, client_ids, params, personal):
-        return {cid: self._clients[cid].evaluate(params, personal) for cid in client_ids}
+    def evaluate(self, client_ids, params, personal, split="test"):
+        return {cid: self._clients[cid].evaluate(params, personal, split) for cid in client_ids}
 
     def submit_fit(self, key, client_id, round_idx, distribution, max_steps):
         """Runs the fit now: a client's state then moves in submission order, as an actor's does."""

@@ -49,14 +49,15 @@ class CheckpointError(ValueError):
     """A checkpoint does not belong to this experiment (other config, other format)."""
 
 
-def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
-    """Dotted keys whose values differ between two config dicts, ignoring resumable ones."""
+def config_differences(a: dict[str, Any], b: dict[str, Any], allowed: tuple[str, ...] = ()) -> list[str]:
+    """Dotted keys whose values differ between two config dicts, ignoring resumable ones and ``allowed``."""
     from fedrsu.common.configtools import flatten
 
     fa, fb = flatten(a), flatten(b)
     keys = sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
     keys = [k for k in keys if not any(o.startswith(k + ".") for o in keys)]  # {} against filled sections
-    return [k for k in keys if not any(k == r or k.startswith(r if r.endswith(".") else r + ".") for r in RESUMABLE_CHANGES)]
+    free = (*RESUMABLE_CHANGES, *allowed)
+    return [k for k in keys if not any(k == r or k.startswith(r if r.endswith(".") else r + ".") for r in free)]
 
 
 def round_protocol(cfg: ExperimentConfig, algorithm: Algorithm, population: int) -> RoundProtocol:
@@ -141,12 +142,14 @@ class Experiment:
             "async": asynchronous,
         })
 
-    def restore(self, ckpt: dict[str, Any]) -> None:
-        """Continue from ``ckpt``; raises :class:`CheckpointError` if it is another experiment's."""
+    def restore(self, ckpt: dict[str, Any], allowed_changes: tuple[str, ...] = ()) -> None:
+        """Continue from ``ckpt``; raises :class:`CheckpointError` if it is another experiment's. ``allowed_changes``:
+        config keys that may differ (a population-based-training clone takes a donor's checkpoint with its own,
+        perturbed, searched values)."""
         if ckpt.get("format", CHECKPOINT_FORMAT) not in READABLE_FORMATS:
             raise CheckpointError(f"checkpoint format {ckpt.get('format')} is not one of {READABLE_FORMATS}")
         if "config" in ckpt:
-            diff = config_differences(ckpt["config"], self.cfg.to_dict())
+            diff = config_differences(ckpt["config"], self.cfg.to_dict(), allowed_changes)
             if diff:
                 raise CheckpointError(f"checkpoint of round {ckpt['round']} belongs to another config; differing keys: {', '.join(diff[:10])}")
         s = self.state

@@ -28,6 +28,7 @@ class ClientSpec:
     train_sources: tuple[str, ...]  # clients whose training split this client holds
     eval_source: str | None  # client whose test split this client holds
     multimodal_sources: tuple[str, ...] = ()  # sources whose static probability weights Chamfer
+    val_source: str | None = None  # seen client whose validation split (data.val_share) this client holds
 
     @property
     def trains(self) -> bool:
@@ -82,13 +83,15 @@ def plan_clients(cfg: ExperimentConfig, algorithm: Algorithm) -> ClientPlan:
         with_gt = list(P.eval_subset(pop, with_gt))
     unseen = tuple(c for c in unseen_clients(cfg) if client_info(c, pop).has_gt)
     specs: list[ClientSpec] = []
+    val = cfg.data.val_share > 0
     if algorithm.pooled_data:
         specs.append(ClientSpec(CENTRAL_ID, train, None, tuple(c for c in train if c in mm)))
-        specs.extend(ClientSpec(c, (), c) for c in with_gt)
+        specs.extend(ClientSpec(c, (), c, val_source=c if val else None) for c in with_gt)
         population: tuple[str, ...] = (CENTRAL_ID,)
     else:
         evaluated = set(with_gt)
-        specs.extend(ClientSpec(c, (c,), c if c in evaluated else None, (c,) if c in mm else ()) for c in train)
+        specs.extend(ClientSpec(c, (c,), c if c in evaluated else None, (c,) if c in mm else (),
+                                c if val and c in evaluated else None) for c in train)
         population = train
     specs.extend(ClientSpec(c, (), c) for c in unseen)
     return ClientPlan(tuple(specs), population, tuple(with_gt), unseen, tuple(with_gt) if pop is not None else None)

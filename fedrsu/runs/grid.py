@@ -48,11 +48,12 @@ from fedrsu.config import ConfigError, ExperimentConfig, apply_overrides, config
 from fedrsu.common.configtools import deep_merge, flatten, from_dict, set_dotted
 from fedrsu.fl.participation import clients_per_round
 from fedrsu.fl.privacy import check_algorithm
+from fedrsu.runs.search import SearchSpec, load_search
 
 if TYPE_CHECKING:
     from fedrsu.fl.algorithm import Algorithm
 
-GRID_KEYS = {"name", "description", "experiment", "preset", "base", "grid", "exclude", "tags"}
+GRID_KEYS = {"name", "description", "experiment", "preset", "base", "grid", "exclude", "tags", "search", "then"}
 REQUIRED_GRID_KEYS = ("grid",)
 PRESET_KEYS = {"description", "config"}
 PRESET_DIR = "presets"
@@ -99,6 +100,7 @@ class GridSpec:
     preset: Preset | None = None
     exclude: tuple[dict[str, Any], ...] = ()
     overrides: tuple[str, ...] = ()
+    search: SearchSpec | None = None  # the grid's search: section (fedrsu.runs.search): each point searched
     expanded: tuple[Trial, ...] = field(default=(), repr=False, compare=False)  # set by load_grid
     dropped: tuple[DroppedTrial, ...] = field(default=(), repr=False, compare=False)  # set by load_grid
 
@@ -270,14 +272,35 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
         else:
             base_over.append(text)
     base = apply_overrides(base, base_over)
+    if data.get("then") is not None and data.get("search") is None:
+        raise ConfigError("then", f"{path}: reruns a search's best configurations: it needs a search: section")
+    search = load_search(data["search"], axes, data.get("then"), str(path)) if data.get("search") is not None else None
     spec = GridSpec(name=name, experiment=experiment, base=base, axes=axes,
                     description=str(data.get("description") or ""), tags=tags, path=str(path), preset=spec_preset,
-                    exclude=exclude, overrides=tuple(overrides))
+                    exclude=exclude, overrides=tuple(overrides), search=search)
     dropped: list[DroppedTrial] = []
     trials = expand(spec, dropped)  # validate every trial now, once
     if not trials:
         raise ConfigError("exclude", f"{path}: every trial of the grid is excluded")
+    if search is not None:
+        check_search(search, trials, path)
     return dataclasses.replace(spec, expanded=tuple(trials), dropped=tuple(dropped))
+
+
+def check_search(search: SearchSpec, trials: list[Trial], path: Path) -> None:
+    """Every trial of a searched grid has a validation split, and every value each dimension that applies to it
+    can take is a valid config value there (the ends of a range, every choice)."""
+    for t in trials:
+        if t.config.data.val_share <= 0:
+            raise ConfigError("data.val_share", f"{path}: trial {t.name}: search.metric '{search.metric}' is read on "
+                              "each seen client's validation split: set data.val_share (e.g. 0.2) in the base")
+        for d in search.dims_for(t.axes):
+            for value in d.sample_values():
+                try:
+                    t.config.with_overrides({d.key: value})
+                except ConfigError as exc:
+                    raise ConfigError(f"search.space.{d.key}", f"{path}: trial {t.name}: the value {value!r} does not "
+                                      f"fit: {exc}") from exc
 
 
 def trial_config(base: Mapping[str, Any], axes: Mapping[str, Any]) -> ExperimentConfig:

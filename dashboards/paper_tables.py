@@ -16,6 +16,8 @@ ordered as the algorithm registry says (``register_algorithm(display=..., order=
 """
 from __future__ import annotations
 
+import json
+
 from collections import defaultdict
 from functools import lru_cache
 from typing import Callable
@@ -118,6 +120,10 @@ class Labeller:
             extra.append(f"preset {r.preset}")
         if r.algorithm in self.part_vary:
             extra.append("full" if r.participation >= 1 else f"partial {r.participation:g}")
+        tuned = r.tags.get(S.TAG_TUNED)
+        if tuned:  # a search's rerun: the values the search chose for the method
+            extra.append("tuned " + ", ".join(f"{k.rsplit('.', 1)[-1]}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                                              for k, v in sorted(json.loads(tuned).items())))
         return label + (f" [{'; '.join(extra)}]" if extra else "")
 
 

@@ -30,6 +30,7 @@ from fedrsu.common.cli_errors import check_out_dir, run_cli
 from fedrsu.common.tracking_store import check_tracking_store
 
 from dashboards.figures import convergence_figure, per_client_figure, time_to_accuracy_figure
+from dashboards.search_figures import curves_figure, table_runs, value_figure
 from dashboards.page import FigureRef, Section, html_page, markdown_page
 from dashboards.paper_tables import paper_tables
 from dashboards.runs import Sweep, load_sweeps, run_config, store_error_message
@@ -85,7 +86,7 @@ def _section(tracking_uri: str, sweep: Sweep, fig_dir: Path, flow: bool, data_st
     slug = _slug(sweep.title)
     notes: list[str] = []
     reference = _reference(tracking_uri, sweep, notes) if data_stats else None
-    sec = Section(sweep.title, slug, _meta(sweep), paper_tables(sweep, reference), notes=notes)
+    sec = Section(sweep.title, slug, _meta(sweep), paper_tables(table_runs(sweep), reference), notes=notes)
 
     def add(path: Path | None, caption: str) -> None:
         if path is not None:
@@ -97,7 +98,12 @@ def _section(tracking_uri: str, sweep: Sweep, fig_dir: Path, flow: bool, data_st
     add(time_to_accuracy_figure(tracking_uri, sweep, fig_dir / f"{slug}_time_to_accuracy.png"),
         "Time to accuracy: seen epe3d against the simulated clock (synchronous rounds and asynchronous server "
         "steps on one time axis), one line per setting.")
-    add(per_client_figure(sweep, fig_dir / f"{slug}_clients.png"), "Per-client final epe3d of every method.")
+    add(per_client_figure(table_runs(sweep), fig_dir / f"{slug}_clients.png"), "Per-client final epe3d of every method.")
+    add(value_figure(sweep, fig_dir / f"{slug}_search_values.png"),
+        "Search: each trial's validation metric against the values it sampled, per grid point (hollow: a scheduler "
+        "stopped it); the tables above read the reruns of each point's best values.")
+    add(curves_figure(tracking_uri, sweep, fig_dir / f"{slug}_search_curves.png"),
+        "Search: the trials' validation metric per round, coloured by how many rounds each ran.")
     if flow:
         from dashboards.flow_figure import flow_figure
 

@@ -204,6 +204,13 @@ def test_a_search_then_its_reruns_are_child_runs_with_their_values(ray_local, tm
     assert parent.data.metrics[S.SEARCH_TRIALS] == 2 and parent.data.metrics[S.SEARCH_ROUNDS_FULL] == 4
     assert parent.data.metrics[S.SEARCH_ROUNDS_RUN] == sum(
         int(r.data.tags.get(S.TAG_STOPPED_EARLY, 2)) for r in search_runs)
+    # the report: its tables read the rerun and name the chosen value; the search's own figures are there
+    from dashboards.report import build_report
+
+    report = build_report(result.tracking_uri, ["fedrsu-tune"], tmp_path / "report", flow=False, data_stats=False)
+    assert f"tuned lr={tuned['train.lr']:.3g}" in report.markdown.read_text()
+    names = {p.name for p in report.figures}
+    assert any(n.endswith("_search_values.png") for n in names) and any(n.endswith("_search_curves.png") for n in names)
 
 
 @pytest.mark.slow
@@ -232,7 +239,7 @@ def test_a_pbt_clone_continues_from_its_donors_round_checkpoint(ray_local, tmp_p
 def test_a_search_killed_midway_resumes_without_repeating_a_trial(ray_local, tmp_path):
     from actors.sweep_driver import run_sweep
 
-    search = {**SEARCH, "num_samples": 3, "searcher": "tpe"}
+    search = {**SEARCH, "num_samples": 2, "searcher": "tpe"}
     grid = grid_file(tmp_path / "kill.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
                      train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"clients_per_actor": "auto"})
     uri = f"sqlite:///{tmp_path.resolve()}/mlflow.db"
@@ -258,10 +265,10 @@ def test_a_search_killed_midway_resumes_without_repeating_a_trial(ray_local, tmp
     assert proc.returncode == 130, out[-3000:]
     _, before = children(uri, "fedrsu-kill")
     finished = {r.info.run_id: r.info.end_time for r in before if r.info.status == "FINISHED"}
-    assert 1 <= len(finished) < 3
+    assert len(finished) == 1
     result = run_sweep(grid, project_dir=tmp_path, resume=True, progress_interval_s=5)
     assert result.errors == [] and not result.interrupted
     _, after = children(uri, "fedrsu-kill")
-    assert len({r.data.tags[S.TAG_TRIAL_ID] for r in after}) == 3  # the searcher went on to its 3 samples, no more
+    assert len({r.data.tags[S.TAG_TRIAL_ID] for r in after}) == 2  # the searcher went on to its 2 samples, no more
     assert all(r.info.status == "FINISHED" for r in after)
     assert all(r.info.end_time == finished[r.info.run_id] for r in after if r.info.run_id in finished)  # not rerun

@@ -108,6 +108,8 @@ class StoppedTrials(tune.Callback):
             return
         client = MlflowClient(self.uri)
         client.set_tag(run_id, S.TAG_STOPPED_EARLY, str(int(result.get(S.ROUNDS_DONE, 0))))
+        for key in client.get_run(run_id).data.tags.keys() & {S.TAG_ERROR, S.TAG_ERROR_DETERMINISTIC}:
+            client.delete_tag(run_id, key)  # what its process met while Tune tore it down is no failure
         client.set_terminated(run_id, status="FINISHED")
 
 

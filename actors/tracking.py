@@ -241,7 +241,15 @@ class TrialRun:
         """Why the trial failed (:data:`~fedrsu.common.tracking_schema.TAG_ERROR`) and whether a retry would repeat it."""
         self.set_tags({S.TAG_ERROR: reason[: S.MAX_TAG_LEN], S.TAG_ERROR_DETERMINISTIC: str(deterministic).lower()})
 
+    def stopped_early(self) -> bool:
+        """A scheduler stopped this trial (``fedrsu.stopped_early``, set by the trial or the driver's callback)."""
+        return S.TAG_STOPPED_EARLY in self.client.get_run(self.run_id).data.tags
+
     def finish(self, status: str = "FINISHED") -> None:
+        """End the run; a run a scheduler stopped ends FINISHED whatever its process met while Tune tore it down
+        (its server's actors go with the trial's placement group, so its last call may fail)."""
+        if status == "FAILED" and self.stopped_early():
+            status = "FINISHED"
         self.client.set_terminated(self.run_id, status=status)
 
 

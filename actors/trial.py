@@ -216,6 +216,8 @@ class TrialLoop:
         """Record why the trial ends (and the failure tables) in its run. A deterministic failure is raised
         here as :class:`DeterministicTrialError` (after the result that stops its retry); the caller
         re-raises any other."""
+        if self.run.stopped_early():  # a scheduler stopped it and Tune is tearing it down: not a failure
+            return
         reason, deterministic = failure_of(exc)
         verdict = _cause(exc)
         tables = self.tables

@@ -19,12 +19,6 @@ TINY_CLIENTS = ["dair_v2x/yizhuang02", "dair_v2x/yizhuang06", "ips300/PC1"]
 TINY_UNSEEN = ["campus/rsu1"]
 
 
-def pytest_collection_modifyitems(config, items):
-    """The slow tests first (stable within each kind): with several pytest-xdist workers the run's tail is then
-    short tests, not one worker alone on a long Ray test."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
-
-
 @pytest.fixture(scope="session", autouse=True)
 def synthetic_cache(tmp_path_factory) -> str:
     """Every test (and every Ray worker started from it) generates shards into one temp cache, shared by the

@@ -17,7 +17,7 @@ from fedrsu.config import ConfigError
 from conftest import tiny_config_dict
 
 pytestmark = pytest.mark.slow
-ROUNDS = 4
+ROUNDS = 5
 
 
 def write_grid(path: Path) -> Path:

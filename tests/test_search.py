@@ -192,7 +192,8 @@ def test_a_search_then_its_reruns_are_child_runs_with_their_values(ray_local, tm
     client, runs = children(result.tracking_uri, "fedrsu-tune")
     search_runs = [r for r in runs if r.data.tags[S.TAG_PHASE] == S.PHASE_SEARCH]
     (rerun,) = [r for r in runs if r.data.tags[S.TAG_PHASE] == S.PHASE_THEN]
-    assert len(search_runs) == 2 and all(r.info.status == "FINISHED" for r in runs)
+    assert len(search_runs) == 2 and all(r.info.status == "FINISHED" for r in runs), [
+        (r.data.tags.get(S.TAG_PHASE), r.info.status, r.data.tags.get(S.TAG_STOPPED_EARLY)) for r in runs]
     sampled = [yaml.safe_load(r.data.tags[S.TAG_SAMPLED]) for r in search_runs]
     assert all(1e-4 <= s["train.lr"] <= 1e-2 and float(r.data.params["train.lr"]) == s["train.lr"]
                for s, r in zip(sampled, search_runs))

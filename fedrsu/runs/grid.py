@@ -48,7 +48,7 @@ from fedrsu.config import ConfigError, ExperimentConfig, apply_overrides, config
 from fedrsu.common.configtools import deep_merge, flatten, from_dict, set_dotted
 from fedrsu.fl.participation import clients_per_round
 from fedrsu.fl.privacy import check_algorithm
-from fedrsu.runs.search import SearchSpec, load_search
+from fedrsu.runs.search import SearchSpec, check_axis_values, load_search
 
 if TYPE_CHECKING:
     from fedrsu.fl.algorithm import Algorithm
@@ -235,11 +235,7 @@ def _load_exclude(data: Mapping[str, Any], axes: Mapping[str, list[Any]], path: 
     for i, entry in enumerate(entries):
         if not isinstance(entry, Mapping) or not entry:
             raise ConfigError(f"exclude[{i}]", f"{path}: must be a non-empty mapping of grid axes to values")
-        for k, v in entry.items():
-            if k not in axes:
-                raise ConfigError(f"exclude[{i}].{k}", f"{path}: not a grid axis; axes: {', '.join(axes)}")
-            if v not in axes[k]:
-                raise ConfigError(f"exclude[{i}].{k}", f"{path}: value {v!r} is not on the axis {axes[k]}")
+        check_axis_values(entry, axes, f"exclude[{i}]", str(path))
         out.append(dict(entry))
     return tuple(out)
 

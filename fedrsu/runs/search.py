@@ -115,6 +115,15 @@ class SearchSpec:
         return lines
 
 
+def check_axis_values(entry: Mapping[str, Any], axes: Mapping[str, list[Any]], key: str, where: str) -> None:
+    """Every key of ``entry`` is a grid axis and its value one of the axis's (ConfigError naming ``key.<axis>``)."""
+    for axis, value in entry.items():
+        if axis not in axes:
+            raise ConfigError(f"{key}.{axis}", f"{where}: not a grid axis; axes: {', '.join(axes) or 'none'}")
+        if value not in axes[axis]:
+            raise ConfigError(f"{key}.{axis}", f"{where}: value {value!r} is not on the axis {axes[axis]}")
+
+
 def _dimension(key: str, spec: Any, axes: Mapping[str, list[Any]], where: str) -> Dimension:
     if not isinstance(spec, Mapping):
         raise ConfigError(f"search.space.{key}", f"{where}: expected a mapping like {{loguniform: [1.0e-4, 1.0e-2]}}")
@@ -138,11 +147,7 @@ def _dimension(key: str, spec: Any, axes: Mapping[str, list[Any]], where: str) -
             raise ConfigError(f"search.space.{key}.{kind}", f"{where}: randint needs integers, got {args}")
     if not isinstance(when, Mapping):
         raise ConfigError(f"search.space.{key}.when", f"{where}: expected a mapping of grid axes to values")
-    for axis, value in when.items():
-        if axis not in axes:
-            raise ConfigError(f"search.space.{key}.when.{axis}", f"{where}: not a grid axis; axes: {', '.join(axes) or 'none'}")
-        if value not in axes[axis]:
-            raise ConfigError(f"search.space.{key}.when.{axis}", f"{where}: {value!r} is not on the axis {axes[axis]}")
+    check_axis_values(when, axes, f"search.space.{key}.when", where)
     if key in axes:
         raise ConfigError(f"search.space.{key}", f"{where}: is a grid axis already; search it or sweep it, not both")
     return Dimension(key, kind, tuple(args), tuple(sorted(when.items())))

@@ -155,9 +155,10 @@ class TrialRun:
                                                S.TAG_KIND: S.KIND_TRIAL})
             run_id = run.info.run_id
             log_params(self.client, run_id, params)
-        else:  # a restarted attempt: RUNNING again, and the last attempt's error no longer stands
+        else:  # a restarted attempt: RUNNING again; the last attempt's error (or pause) no longer stands
             self.client.update_run(run_id, status="RUNNING")
-            stale = self.client.get_run(run_id).data.tags.keys() & {S.TAG_ERROR, S.TAG_ERROR_DETERMINISTIC}
+            stale = self.client.get_run(run_id).data.tags.keys() & {S.TAG_ERROR, S.TAG_ERROR_DETERMINISTIC,
+                                                                    S.TAG_STOPPED_EARLY}
             for key in sorted(stale):
                 self.client.delete_tag(run_id, key)
         self.run_id = run_id
@@ -248,7 +249,7 @@ class TrialRun:
     def finish(self, status: str = "FINISHED") -> None:
         """End the run; a run a scheduler stopped ends FINISHED whatever its process met while Tune tore it down
         (its server's actors go with the trial's placement group, so its last call may fail)."""
-        if status == "FAILED" and self.stopped_early():
+        if status != "FINISHED" and self.stopped_early():
             status = "FINISHED"
         self.client.set_terminated(self.run_id, status=status)
 

@@ -300,10 +300,9 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
         loop.start(restored, tuple(sampled))
         loop.rounds()
         status = "FINISHED"
-    except SystemExit:  # a scheduler stopped the trial at a report: Tune ends its thread so (actors.search)
-        status = "FINISHED"
-        if not loop.completed:
-            run.set_tags({S.TAG_STOPPED_EARLY: str(loop.rounds_done)})
+    except SystemExit:  # Tune stopped the trial at a report: a scheduler's stop (the driver's StoppedTrials callback
+        # then ends its run FINISHED, tagged), a PBT pause or an interrupted sweep (both resume into this run)
+        status = "FINISHED" if loop.completed else "KILLED"
         raise
     except Exception as exc:
         loop.fail(exc)

@@ -77,8 +77,9 @@ def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path):
     assert "rerun with --resume" in out and "trials: 1 done, 1 running" in out
     parents, kids = children(client)
     assert len(parents) == 1 and len(kids) == 2
-    finished = next(r for r in kids if r.info.status == "FINISHED")
-    interrupted = next(r for r in kids if r.info.run_id != finished.info.run_id)
+    (finished,) = [r for r in kids if r.info.status == "FINISHED"]
+    (interrupted,) = [r for r in kids if r.info.run_id != finished.info.run_id]
+    assert interrupted.info.status == "KILLED" and "fedrsu.stopped_early" not in interrupted.data.tags  # not a stop
     logged_before = {m.step for m in client.get_metric_history(interrupted.info.run_id, "seen/epe3d")}
     sweep_dirs = list((tmp_path / "ray_results").glob(f"*/{STATE_FILE}"))
     assert len(sweep_dirs) == 1

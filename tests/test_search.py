@@ -227,6 +227,7 @@ def test_a_pbt_clone_continues_from_its_donors_round_checkpoint(ray_local, tmp_p
     client, runs = children(result.tracking_uri, "fedrsu-pbt")
     clones = [r for r in runs if S.TAG_PBT_DONOR in r.data.tags]
     assert clones, "PBT never cloned a trial"
+    assert all(r.info.status == "FINISHED" and S.TAG_STOPPED_EARLY not in r.data.tags for r in runs)  # paused, not stopped
     by_trial = {r.data.tags[S.TAG_TRIAL_ID]: r for r in runs}
     for clone in clones:
         donor = by_trial[clone.data.tags[S.TAG_PBT_DONOR]]

@@ -41,6 +41,7 @@ from fedrsu.common.rng_state import rng_state, set_rng_state
 from fedrsu.common.tuning.o3d import load_open3d
 from fedrsu.common.tuning.memory import release_memory_soon, reuse_freed_memory
 from fedrsu.fl.plan import ClientSpec
+from fedrsu.common import params as P
 
 
 CANCEL_POLL_S = 0.05
@@ -138,6 +139,7 @@ class ClientHostProcess:
         self.live = max(1, len(specs) if preload else cfg.runtime.live_clients_per_actor)
         self.clients: OrderedDict[str, RSUClient] = OrderedDict()  # built clients, least recently used first
         self.parked: dict[str, Any] = {}  # client -> state of a client built before and parked since
+        self.received: dict[str, int] = {}  # client -> bytes of weights and extras its fits received (comm/bytes_down)
         self.sessions: dict[str, Any] = {}  # parked client -> its round session (FLClient.round_session)
         self.algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
         self.model: torch.nn.Module | None = None
@@ -195,6 +197,10 @@ class ClientHostProcess:
                 "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
                 "requested_device": self.requested_device, "device": device_name(self.device)}
 
+    def received_bytes(self) -> dict[str, int]:
+        """Bytes of weights and extras each hosted client's fits received (what crossed to this actor)."""
+        return dict(self.received)
+
     def planned_steps(self, client_id: str) -> int:
         return self._ready_client(client_id).planned_steps()
 
@@ -202,6 +208,8 @@ class ClientHostProcess:
         """One round of local work. ``params`` arrives resolved from the round's single
         ObjectRef (a read-only view); on any failure the round-start state comes back."""
         client = self._ready_client(client_id)
+        self.received[client_id] = self.received.get(client_id, 0) + P.nbytes(params) + sum(
+            P.nbytes(v) for v in (extras or {}).values())
         before = client.get_state()
         inject = self.cfg.runtime.inject
         gate = batch_gate(inject.delay_s.get(client_id, 0.0), round_idx in set(inject.crash.get(client_id, ())))

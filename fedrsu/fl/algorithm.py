@@ -206,6 +206,28 @@ def broadcast(global_params: P.Params, client_ids: list[str], server_state: dict
     return Distribution(shared=global_params, extras=dict(extras))
 
 
+SEEDED_KEY = "seeded"  # ServerState.hook_state: the clients that hold their own model (checkpointed)
+
+
+def send_until_seeded(global_params: P.Params, client_ids: list[str], server_state: dict[str, Any],
+                      extras: Mapping[str, P.Params]) -> Distribution:
+    """The weights go to a client only until it has arrived once with a model of its own (its starting point):
+    for algorithms that never train the global model (Local, paper Sec. V-B, communicates nothing)."""
+    seeded = set(server_state.get(SEEDED_KEY, ()))
+    return Distribution(shared=None, per_client={c: global_params for c in client_ids if c not in seeded},
+                        extras=dict(extras))
+
+
+class RecordSeeded(ServerHook):
+    """Marks the clients that arrived as holding their own model (:func:`send_until_seeded`)."""
+
+    name = "record_seeded"
+
+    def after_aggregate(self, ctx: ServerContext) -> None:
+        arrived = {u.client_id for u in ctx.updates}
+        ctx.state[SEEDED_KEY] = sorted(set(ctx.state.get(SEEDED_KEY, ())) | arrived)
+
+
 @dataclass(frozen=True)
 class Algorithm:
     name: str

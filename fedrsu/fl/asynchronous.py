@@ -278,16 +278,17 @@ class AsyncServer:
             self.steps.update(self.executor.planned_steps([client]))
         return self.steps[client]
 
-    def _start(self, state: ServerState) -> int:
-        """Fill the free slots on the current version; the fits started."""
-        started = self.clock.fill(state.round)
+    def _start(self, state: ServerState) -> tuple[int, int]:
+        """Fill the free slots on the current version; the fits started and the bytes sent to them."""
+        started, sent = self.clock.fill(state.round), 0
         for f, steps in started:
             if f.offline:  # goes off line before it would finish: nothing to run
                 continue
             params = self.versions.setdefault(f.version, state.params)
             dist = self.algorithm.distribute(params, [f.client], state.hook_state, state.broadcast)
+            sent += P.nbytes(dist.params_for(f.client)) + sum(P.nbytes(v) for v in dist.extras.values())
             self.executor.submit_fit(f.key, f.client, f.round_idx, dist, None if steps >= self.steps[f.client] else steps)
-        return len(started)
+        return len(started), sent
 
     def _result(self, f: Flight) -> ClientUpdate | ClientFailure | None:
         if f.offline:
@@ -330,7 +331,7 @@ class AsyncServer:
         """Take arrivals in simulated order until the buffer holds ``buffer_size`` updates, then step the server
         (``state.round`` + 1); the step's record. ``failures``: the run's tally (each arrival is a client asked)."""
         t0, r, clock0 = time.perf_counter(), state.round, self.clock.clock_s
-        started = self._start(state)
+        started, sent = self._start(state)
         sampled: list[str] = []
         dropped: dict[str, str] = {}
         causes: dict[str, str] = {}
@@ -356,7 +357,8 @@ class AsyncServer:
                 raise AllClientsFailed(f"server step {r}: the last {failed_in_a_row} clients to arrive all failed: {dropped}",
                                        all(c == S.CAUSE_ERROR for c in causes.values()))
             if len(self.buffer) < self.cfg.buffer_size:
-                started += self._start(state)
+                more, more_sent = self._start(state)
+                started, sent = started + more, sent + more_sent
         if failures is not None:
             failures.check(r)
         arrivals, self.buffer = self.buffer, []
@@ -368,7 +370,8 @@ class AsyncServer:
         state.sim_clock_s = self.clock.clock_s
         for a in arrivals:
             self.staleness_counts[a.staleness] = self.staleness_counts.get(a.staleness, 0) + 1
-        started += self._start(state)  # the freed slots start on the new version
+        more, more_sent = self._start(state)  # the freed slots start on the new version
+        started, sent = started + more, sent + more_sent
         live = {f.version for f in self.clock.flights.values()}
         self.versions = {v: p for v, p in self.versions.items() if v in live}
         parts = sorted({k for u in updates for k in u.loss_parts})
@@ -377,7 +380,7 @@ class AsyncServer:
             round=r, sampled=sampled, arrived=[u.client_id for u in updates], dropped=dropped, causes=causes,
             staleness=[a.staleness for a in arrivals], loss=mean([u.loss for u in updates]),
             loss_parts={k: mean([u.loss_parts[k] for u in updates if k in u.loss_parts]) for k in parts},
-            bytes_down=started * self.model_bytes, bytes_up=bytes_up, duration_s=time.perf_counter() - t0,
+            bytes_down=sent, bytes_up=bytes_up, duration_s=time.perf_counter() - t0,
             sim_duration_s=self.clock.clock_s - clock0, sim_clock_s=self.clock.clock_s, started=started,
             in_flight=len(self.clock.flights))
 

@@ -91,6 +91,9 @@ class FLClient:
         ``max_steps`` caps the mini-batches of the whole round (a straggler's partial work).
         """
         t0 = time.perf_counter()
+        if params is None and "personal" not in self.state:
+            raise RuntimeError(f"client {self.client_id}: round {round_idx} sent no weights (the server counts it as "
+                               "holding its own model), but it holds none: its state was lost")
         if params is not None:
             P.set_params(self.model, params)
             self.last_global = params

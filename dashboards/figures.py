@@ -1,8 +1,10 @@
 """Report figures from MLflow histories: convergence curves per method and per-client bars.
 
 Curves are the per-round values logged by each trial (one value per round; a round re-logged
-after a resume counts once), averaged over seeds with the min-max band; bars are each
-client's final epe3d under each method (personalised models where the method has them).
+after a resume counts once), averaged over seeds, with the min-max band only where a method has
+several seeds, and the zero-flow reference as a dashed horizontal line on the epe3d panels. The
+x axis is the MLflow step: the round index, from 0 (docs/ARCHITECTURE.md, "Units and rounds").
+Bars are each client's final epe3d under each method (personalised models where the method has them).
 """
 from __future__ import annotations
 
@@ -38,15 +40,53 @@ def _colors(n: int) -> list:
     return [cmap(i % cmap.N) for i in range(n)]
 
 
-def convergence_figure(tracking_uri: str, sweep: Sweep, path: Path) -> Path | None:
-    """One panel per curve in :data:`CURVES` that any run logged; one line per method."""
+ROUND_AXIS = "round (MLflow step, from 0)"
+ZERO_FLOW_LABEL = "zero flow (f = 0, reference)"
+
+
+def figure_legend(fig, axes, ncol: int | None = None, fontsize: int = 9) -> int:
+    """One legend for the whole figure below its panels (each label once, in drawing order); returns its rows."""
+    handles: dict[str, object] = {}
+    for ax in axes:
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, h)
+    if not handles:
+        return 0
+    ncol = ncol or min(3, len(handles))
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=ncol, fontsize=fontsize, frameon=False,
+               markerscale=2)
+    return -(-len(handles) // ncol)
+
+
+def legend_below(fig, rows: int) -> None:
+    """Grow ``fig`` by the height of a :func:`figure_legend` of ``rows`` rows and lay the panels out above it."""
+    width, height = fig.get_size_inches()
+    legend = 0.25 + 0.22 * rows
+    fig.set_size_inches(width, height + legend)
+    fig.tight_layout(rect=(0, legend / (height + legend), 1, 1))
+
+
+def convergence_figure(tracking_uri: str, sweep: Sweep, path: Path, reference: dict[str, float] | None = None) -> Path | None:
+    """Write :func:`convergence_plot` to ``path``; None when there is nothing to plot."""
+    fig = convergence_plot(tracking_uri, sweep, reference)
+    if fig is None:
+        return None
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def convergence_plot(tracking_uri: str, sweep: Sweep, reference: dict[str, float] | None = None) -> Figure | None:
+    """One panel per curve in :data:`CURVES` that any run logged; one line per method (mean over its seeds, a
+    min-max band only where it has several seeds); ``reference`` (``seen/epe3d`` ..., the zero-flow answer)
+    draws a horizontal line on the panels of its keys."""
     client = MlflowClient(tracking_uri)
     groups = group_runs(sweep.runs, Labeller(sweep.runs))
     panels = [(k, t, s) for k, t, s in CURVES if any(k in r.metrics for r in sweep.runs)]
     if not panels or not groups:
         return None
-    fig, axes = _figure(5.2 * len(panels), 4.2, len(panels))
+    fig, axes = _figure(5.2 * len(panels), 4.6, len(panels))
     colors = _colors(len(groups))
+    banded = False
     for ax, (key, title, scale) in zip(axes, panels):
         for color, (label, runs) in zip(colors, groups.items()):
             series = defaultdict(list)
@@ -56,20 +96,21 @@ def convergence_figure(tracking_uri: str, sweep: Sweep, path: Path) -> Path | No
             if not series:
                 continue
             steps = sorted(series)
-            mean = [np.mean(series[s]) for s in steps]
-            ax.plot([s + 1 for s in steps], mean, marker="o", ms=3, color=color, label=label)
-            if any(len(series[s]) > 1 for s in steps):
-                ax.fill_between([s + 1 for s in steps], [min(series[s]) for s in steps], [max(series[s]) for s in steps],
-                                color=color, alpha=0.15)
+            ax.plot(steps, [np.mean(series[s]) for s in steps], marker="o", ms=4, lw=1.6, color=color, label=label)
+            if len({r.seed for r in runs}) > 1 and any(len(series[s]) > 1 for s in steps):
+                ax.fill_between(steps, [min(series[s]) for s in steps], [max(series[s]) for s in steps], color=color,
+                                alpha=0.15)
+                banded = True
+        if reference and key in reference:
+            ax.axhline(scale * reference[key], color="black", ls="--", lw=1.4, label=ZERO_FLOW_LABEL)
         ax.set_title(title)
-        ax.set_xlabel("round")
+        ax.set_xlabel(ROUND_AXIS)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, loc="best")
-    fig.suptitle(f"{sweep.title}: convergence (mean over seeds, band: min-max)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    return path
+    band = "band: min-max over seeds" if banded else "one seed per method: no band"
+    fig.suptitle(f"{sweep.title}: convergence (mean over seeds; {band})")
+    legend_below(fig, figure_legend(fig, axes))
+    return fig
 
 
 def per_client_figure(sweep: Sweep, path: Path, metric: str = "epe3d") -> Path | None:

@@ -19,6 +19,8 @@ th, td { border: 1px solid #ccc; padding: 3px 7px; text-align: right; white-spac
 thead th { background: #eef1f5; text-align: center; } th.row { text-align: left; background: #fafafa; }
 figure { margin: 1.2em 0; } figcaption { margin-bottom: 0.4em; } img { max-width: 100%; border: 1px solid #ddd; }
 p.note, p.meta { color: #555; font-size: 13px; margin: 0.2em 0; } nav a { margin-right: 1em; }
+p.warning { color: #a40000; font-weight: bold; margin: 0.3em 0; }
+a.run { font-size: 11px; font-weight: normal; margin-left: 0.4em; }
 """
 
 

@@ -134,6 +134,12 @@ def group_runs(runs: list[TrialRecord], label: Callable[[TrialRecord], str]) -> 
     return groups
 
 
+def add_row(table: Table, name: str, cells: list[Cell | None], runs: list[TrialRecord]) -> None:
+    """A method row and the runs behind it (the report links them)."""
+    table.rows.append((name, cells))
+    table.row_runs[name] = [r.run_id for r in runs]
+
+
 def _cell(values: list[float], note: str = "") -> Cell | None:
     return Cell(tuple(values), note) if values else None
 
@@ -182,15 +188,18 @@ def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None
                     at, note = by_frac[max(by_frac)], "†"
                     repeated = True
                 cells += [_metric(at, S.eval_metric(ev, m), note) for m, _ in METRICS]
-        table.rows.append((name, cells))
+        add_row(table, name, cells, group)
     if reference:
         table.rows.append((REFERENCE_ROW, [_cell([SCALE * reference[k]] if (k := S.eval_metric(ev, m)) in reference else [])
                                            for ev, _ in evals for _ in fracs for m, _ in METRICS]))
+        table.reference = REFERENCE_ROW
     table.bold_min = [j for j, c in enumerate(columns) if c[2].startswith("epe3d")]
-    table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")} | {REFERENCE_ROW}
+    table.bold_max = [j for j, c in enumerate(columns) if not c[2].startswith("epe3d")]
+    table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")}
     if repeated:
         table.notes.append(REPEAT_NOTE)
-    table.notes.append("Bold: lowest epe3d per column, Central Learning excluded (as in the paper).")
+    table.notes.append("Bold: the best value per column (lowest epe3d, highest accs and accr), Central Learning excluded "
+                       "(as in the paper)" + (", and only where it beats the zero-flow row." if reference else "."))
     return table
 
 
@@ -226,7 +235,7 @@ def personalization_table(sweep: Sweep) -> Table | None:
             cells.append(_cell([SCALE * s[f"{m}_mean"] for s in summaries if f"{m}_mean" in s]))
             cells.append(_cell([SCALE * s[f"{m}_std"] for s in summaries if f"{m}_std" in s]))
             cells.append(_cell([SCALE * s[f"{m}_improved_ratio"] for s in ratios if f"{m}_improved_ratio" in s]))
-        table.rows.append((name, cells))
+        add_row(table, name, cells, group)
     return table
 
 
@@ -251,7 +260,7 @@ def _pivot(sweep: Sweep, dim: str, values_of: Callable[[TrialRecord], int], key:
         for v in values:
             at = [_client_mean(r, "epe3d") for r in group if values_of(r) == v]
             cells.append(_cell([SCALE * x for x in at if x is not None]))
-        table.rows.append((name, cells))
+        add_row(table, name, cells, group)
     table.bold_min = list(range(len(columns)))
     return table
 
@@ -281,9 +290,9 @@ def backbone_table(sweep: Sweep) -> Table | None:
                   notes=[SEEDS_NOTE])
     label = Labeller(runs, hidden=("backbone",))
     for name, group in group_runs(runs, lambda r: f"{label(r)} + {BACKBONES.get(r.backbone, r.backbone)}").items():
-        table.rows.append((name, [_cell([SCALE * v for r in group if (v := _client_mean(r, m)) is not None])
-                                  for m, _ in METRICS]))
-    table.bold_min = [0]
+        add_row(table, name, [_cell([SCALE * v for r in group if (v := _client_mean(r, m)) is not None])
+                              for m, _ in METRICS], group)
+    table.bold_min, table.bold_max = [0], [1, 2]
     return table
 
 

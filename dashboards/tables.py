@@ -8,7 +8,8 @@ from fedrsu.common import tracking_schema as S
 from dashboards import store
 
 # the paper's columns per scope, then epe3d on moving points (where zero flow is wrong by the whole motion)
-COLUMNS = tuple((S.eval_metric(scope, m), f"{scope} {m.replace('epe3d_dyn', 'epe3d moving')}")
+# (epe3d in metres as MLflow logs it, accs / accr in %; the header says which)
+COLUMNS = tuple((S.eval_metric(scope, m), f"{scope} {m.replace('epe3d_dyn', 'epe3d moving')} ({'m' if 'epe3d' in m else '%'})")
                 for scope in S.EVAL_SCOPES for m in ("epe3d", "accs", "accr", "epe3d_dyn"))
 
 

@@ -257,3 +257,131 @@ def test_html_report_renders_in_headless_chromium(report, tmp_path, request):
     blue = (img[..., 2] > 150) & (img[..., 0] < 90) & (img[..., 1] < 140)
     assert blue.sum() > 500  # the figures' blue (tab:blue curves and bars) rendered
     print(f"screenshot: {shot}")
+
+
+# --------------------------------------------------------------------------- the report tells the truth (issue 30)
+def _bold(table) -> dict[str, set[int]]:
+    """Row label -> the columns rendered bold."""
+    from dashboards.table_model import _texts
+
+    return {label: {j for j, s in enumerate(texts) if s.startswith("**")} for label, texts in _texts(table)}
+
+
+def _generalization(store, reference):
+    from dashboards.paper_tables import generalization_table
+    from dashboards.runs import load_sweeps
+
+    uri, _, _ = store
+    return generalization_table(load_sweeps(uri, ["rep-gfl"])[0], reference)
+
+
+def test_no_bold_and_a_warning_when_every_method_loses_to_zero_flow(store):
+    from dashboards.paper_tables import REFERENCE_ROW
+    from dashboards.table_model import to_html, to_markdown
+
+    unbeatable = {f"{ev}/{m}": (0.0 if m == "epe3d" else 1.0) for ev in ("seen", "unseen") for m in ("epe3d", "accs", "accr")}
+    gen = _generalization(store, unbeatable)
+    assert gen.reference == REFERENCE_ROW and not any(_bold(gen).values())
+    line = "Every method is worse than predicting zero flow on every column of this table"
+    assert line in gen.warning()
+    page = to_html(gen)
+    assert page.index(line) < page.index("<table>") and "<b>" not in page.split("<tbody>")[1]
+    md = to_markdown(gen)
+    assert md.index(line) < md.index("| Method") and "**" not in md.split("| Method")[1].split("\n\n")[0]
+
+
+def test_bold_only_where_a_method_beats_zero_flow(store):
+    col = ("On Seen Clients", "Full", "epe3d (cm) ↓")
+    probe = _generalization(store, None)
+    j = probe.columns.index(col)
+    means = sorted((cells[j].mean, label) for label, cells in probe.rows if not label.startswith("Central"))
+    (best, winner), (second, _) = means[0], means[1]
+    assert best < second
+    reference = {f"{ev}/{m}": (0.0 if m == "epe3d" else 1.0) for ev in ("seen", "unseen") for m in ("epe3d", "accs", "accr")}
+    reference["seen/epe3d"] = (best + second) / 2 / 100  # metres: only `winner` beats it in this column
+    gen = _generalization(store, reference)
+    bold = _bold(gen)
+    assert j in bold[winner] and not any(j in cols for label, cols in bold.items() if label != winner)
+    for k, column in enumerate(gen.columns):  # every other column: bold only if its best beats the reference
+        if column[0] == "On Unseen Clients":
+            assert not any(k in cols for cols in bold.values()), column
+    warning = gen.warning()
+    assert warning.startswith("Every method is worse than predicting zero flow on ") and "On Unseen Clients / Full" in warning
+    assert "On Seen Clients / Full: epe3d" not in warning
+
+
+def test_convergence_has_the_zero_flow_line_and_a_band_only_with_several_seeds(store):
+    from matplotlib.collections import PolyCollection
+
+    from dashboards.figures import ROUND_AXIS, ZERO_FLOW_LABEL, convergence_plot
+    from dashboards.runs import load_sweeps
+
+    uri, _, _ = store
+    one_seed, two_seeds = load_sweeps(uri, ["rep-dims"])[0], load_sweeps(uri, ["rep-gfl"])[0]
+    fig = convergence_plot(uri, one_seed, {"seen/epe3d": 0.25})
+    epe = next(ax for ax in fig.axes if ax.get_title().startswith("seen clients epe3d"))
+    zero = [ln for ln in epe.get_lines() if ln.get_label() == ZERO_FLOW_LABEL]
+    assert len(zero) == 1 and list(zero[0].get_ydata()) == pytest.approx([25.0, 25.0])
+    assert not any(isinstance(c, PolyCollection) for ax in fig.axes for c in ax.collections)  # one seed: no band
+    assert epe.get_xlabel() == ROUND_AXIS and min(min(ln.get_xdata()) for ln in epe.get_lines() if ln not in zero) == 0
+    assert ZERO_FLOW_LABEL in [t.get_text() for t in fig.legends[0].get_texts()]
+    assert fig.legends[0].get_texts()[0].get_fontsize() >= 9
+    banded = convergence_plot(uri, two_seeds)
+    assert any(isinstance(c, PolyCollection) for ax in banded.axes for c in ax.collections)  # FedAvg, Local: 2 seeds
+    assert "band: min-max over seeds" in banded.texts[0].get_text() and "no band" in fig.texts[0].get_text()
+
+
+def test_dataset_table_marks_unseen_clients_and_clients_without_test_split(report):
+    gfl = next(t for t in report.tables["rep-gfl"] if t.key == "dataset")
+    unseen = next(label for label in gfl.labels() if "campus/rsu1" in label)
+    assert unseen.endswith("[unseen]") and gfl.cell(unseen, ("train pairs",)) is None
+    assert gfl.cell(next(x for x in gfl.labels() if "ips300/PC1" in x), ("train pairs",)).mean > 0
+    assert any("held out from training" in n and "campus/rsu1" in n for n in gfl.notes)
+    dims = next(t for t in report.tables["rep-dims"] if t.key == "dataset")
+    vehicle = next(label for label in dims.labels() if "vehicle/yizhuang06" in label)
+    assert "[no test split]" in vehicle and "[unseen]" not in vehicle
+    assert any("no test split" in n and "vehicle/yizhuang06" in n for n in dims.notes)
+    assert not any("[no test split]" in x for x in gfl.labels())
+    assert "vehicle/yizhuang06 has no test split and therefore no bar" in report.html.read_text()
+
+
+def test_method_rows_link_to_their_runs_and_csv_names_units(store, report, tmp_path, capsys):
+    import csv
+
+    from dashboards.report import main
+
+    uri, ids, _ = store
+    exp = MlflowClient(uri).get_experiment_by_name("rep-gfl").experiment_id
+    gen = next(t for t in report.tables["rep-gfl"] if t.key == "generalization")
+    urls = [url for _, url in gen.links["FedRSU (FedAvg)"]]
+    expected = {f"http://127.0.0.1:5000/#/experiments/{exp}/runs/{ids[('fedavg', p, s)]}" for p, s in ((1.0, 0), (1.0, 1), (0.5, 0))}
+    assert set(urls) == expected
+    assert gen.links["Central Learning"] == [("MLflow run", f"http://127.0.0.1:5000/#/experiments/{exp}/runs/{ids[('central', 1.0, 0)]}")]
+    assert "Zero flow (f = 0, reference)" not in gen.links
+    page = report.html.read_text()
+    assert all(f"<a class='run' href='{u}'>" in page for u in expected)
+    assert f"(http://127.0.0.1:5000/#/experiments/{exp}/runs/{ids[('central', 1.0, 0)]})" in report.markdown.read_text()
+    with report.runs_csv.open() as f:
+        rows = list(csv.DictReader(f))
+    assert {"seen/epe3d_m", "seen/accs_frac", "unseen/accr_frac", "pfl/epe3d_mean_m", "summary/train_time_s"} <= set(rows[0])
+    row = next(r for r in rows if r["run_id"] == ids[("fedavg", 1.0, 0)])
+    assert float(row["seen/epe3d_m"]) == pytest.approx(final(uri, ids[("fedavg", 1.0, 0)])["seen/epe3d"], rel=1e-5)
+    assert row["mlflow_url"].endswith(f"/runs/{ids[('fedavg', 1.0, 0)]}")
+    out = tmp_path / "r"
+    assert main(["--experiment", "rep-gfl", "--tracking-uri", uri, "--out", str(out), "--no-flow", "--no-data-stats",
+                 "--mlflow-ui-url", "http://head:5001/"]) == 0
+    assert f"href='http://head:5001/#/experiments/{exp}/runs/{ids[('central', 1.0, 0)]}'" in (out / "report.html").read_text()
+    capsys.readouterr()
+    assert main(["--experiment", "rep-gfl", "--tracking-uri", uri, "--out", str(tmp_path / "bad"),
+                 "--mlflow-ui-url", "head:5001"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: not an http(s) URL of the MLflow UI, --mlflow-ui-url head:5001") and err.count("\n") == 1
+    assert not (tmp_path / "bad").exists()
+
+
+def test_an_http_store_links_to_its_own_ui():
+    from dashboards.run_links import run_url, ui_base
+
+    assert ui_base("http://head:5000/", "http://ignored:1") == "http://head:5000"
+    assert ui_base("sqlite:////tmp/mlflow.db") == "http://127.0.0.1:5000"
+    assert run_url(ui_base("https://mlflow.lab"), "7", "abc") == "https://mlflow.lab/#/experiments/7/runs/abc"

@@ -22,6 +22,7 @@ from fedrsu.runs.search import PointResult
 
 from actors.progress import SweepProgress
 from actors.search import StoppedTrials, make_scheduler, make_searcher, point_result, points_table, search_space, summary_metrics
+from actors.trial_failures import failure_lines
 from actors.sweep_driver import INDEX_KEY, ResolvedSweep, SweepOptions, SweepResult, SweepState, _new_tuner, _run_config, _trainable
 from actors.trial import SEARCH_KEY, SWEEP_KEY, TRIAL_KEY, NoRetryOnDeterministicErrors, PlannedTrial, fedrsu_trial
 
@@ -97,7 +98,7 @@ def _search_points(sweep: ResolvedSweep, state: SweepState, resources, opts: Swe
         if trial.name in done:
             continue
         results = list(_point_tuner(sweep, state, opts, i, trial, res).fit())
-        errors += [f"{r.path}: {r.error}" for r in results if r.error is not None]
+        errors += failure_lines(results, sweep.tracking_uri, state.experiment_id, state.parent_run_id)
         stopped = _stopped_ids(sweep, state, trial.name)
         point = point_result(trial.name, results, spec, trial.config.fl.rounds, stopped)
         settled = [r for r in results if r.error is not None or (r.metrics or {}).get(S.RUN_DONE)
@@ -129,7 +130,7 @@ def _then(sweep: ResolvedSweep, state: SweepState, resources, opts: SweepOptions
                                           interval_s=opts.progress_interval_s), NoRetryOnDeterministicErrors(),
                             JsonLoggerCallback()], opts.verbose)
     results = tuner.fit()
-    errors += [f"{r.path}: {r.error}" for r in results if r.error is not None]
+    errors += failure_lines(results, sweep.tracking_uri, state.experiment_id, state.parent_run_id)
     finished = sum(1 for r in results if r.error is None and (r.metrics or {}).get(S.RUN_DONE))
     return len(planned), finished, finished + sum(1 for r in results if r.error is not None) < len(planned)
 

@@ -47,7 +47,7 @@ from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ConfigError
 from fedrsu.data.digests import record_digest
 from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_data
-from fedrsu.runs.grid import GridSpec, fingerprint, load_grid
+from fedrsu.runs.grid import DEFAULT_MAX_TRIALS, GridSpec, fingerprint, load_grid
 from fedrsu.fl.plan import plan_clients
 
 from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors, num_clients
@@ -112,6 +112,8 @@ class SweepState:
 
 VERBOSE_ENV = "FEDRSU_VERBOSE"  # the server actor logs its round lines when set (actors.server_actor)
 QUIET_LOGGERS = ("mlflow.store.db.utils", "alembic", "ray._private.authentication.authentication_token_setup")
+# Tune's tracebacks of a failed trial: the sweep prints one line per failed trial instead (actors.trial_failures)
+TRIAL_FAILURE_RECORDS = {"ray.tune.execution.tune_controller": "Trial task failed", "ray.tune.tune": "Trials did not complete"}
 
 
 class _Below(logging.Filter):
@@ -121,6 +123,17 @@ class _Below(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return record.levelno >= self.level
+
+
+class _Without(logging.Filter):
+    """Drops the records whose message starts with ``prefix``."""
+
+    def __init__(self, prefix: str):
+        super().__init__()
+        self.prefix = prefix
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(self.prefix)
 
 
 ANSI_CODE = re.compile(r"\x1b\[[0-9;]*m")
@@ -159,6 +172,10 @@ def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int
     if not verbose:
         for name in QUIET_LOGGERS:
             f = _Below(logging.WARNING if "authentication" not in name else logging.ERROR)
+            logging.getLogger(name).addFilter(f)
+            filters.append((name, f))
+        for name, prefix in TRIAL_FAILURE_RECORDS.items():
+            f = _Without(prefix)
             logging.getLogger(name).addFilter(f)
             filters.append((name, f))
     plain = []
@@ -365,6 +382,7 @@ class SweepOptions:
     verbose: int = 0
     console_verbose: bool = False
     then_seeds: tuple[int, ...] | None = None  # a search: rerun each point's best configuration with these seeds
+    max_trials: int | None = DEFAULT_MAX_TRIALS  # a grid that expands to more trials is refused unexpanded
 
     def check(self) -> None:
         """Options that are wrong on their own (before anything is read or started)."""
@@ -398,7 +416,7 @@ class ResolvedSweep:
 def _resumed_dir(opts: SweepOptions, storage: Storage) -> Storage:
     """The directory of the sweep ``--resume`` continues: the latest of the grid, or the one named."""
     if opts.resume is True:
-        return find_sweep(storage, load_grid(opts.grid_path, opts.overrides or (), opts.preset).name)
+        return find_sweep(storage, load_grid(opts.grid_path, opts.overrides or (), opts.preset, opts.max_trials).name)
     if storage.remote and not is_uri(str(opts.resume)):  # a sweep name under a remote --storage
         return storage.child(str(opts.resume).strip("/"))
     return open_storage(opts.resume)
@@ -410,7 +428,7 @@ def resolve_sweep(opts: SweepOptions) -> ResolvedSweep:
     ones are given, and must expand to the same trials (same fingerprint)."""
     storage = open_storage(opts.storage if opts.storage else opts.project / "ray_results")
     if not opts.resume:
-        grid = load_grid(opts.grid_path, opts.overrides or (), opts.preset)
+        grid = load_grid(opts.grid_path, opts.overrides or (), opts.preset, opts.max_trials)
         resolved = ResolvedSweep(grid, opts.tracking_uri or S.default_tracking_uri(opts.project), storage, "", None)
         preflight(grid)
         check_storage(storage)
@@ -418,7 +436,7 @@ def resolve_sweep(opts: SweepOptions) -> ResolvedSweep:
         exp_dir = _resumed_dir(opts, storage)
         state = SweepState.load(exp_dir)
         grid = load_grid(opts.grid_path, state.overrides if opts.overrides is None else opts.overrides,
-                         opts.preset or state.preset)
+                         opts.preset or state.preset, opts.max_trials)
         if sweep_fingerprint(grid) != state.fingerprint:
             raise ConfigError("--resume", f"grid {opts.grid_path} (with overrides {list(grid.overrides)}) no longer expands "
                                           f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
@@ -497,7 +515,7 @@ def make_tuner(sweep: ResolvedSweep, state: SweepState, resources: list[TrialRes
 def sweep_result(results, sweep: ResolvedSweep, state: SweepState, wall_s: float) -> SweepResult:
     """The outcome of a Tune run; closes the parent run with it (KILLED when Ctrl+C stopped trials)."""
     trials = sweep.grid.trials()
-    errors = [f"{r.path}: {r.error}" for r in results if r.error is not None]
+    errors = failure_lines(results, sweep.tracking_uri, state.experiment_id, state.parent_run_id)
     finished = sum(1 for r in results if r.error is None and _completed(r, trials))
     interrupted = finished + len(errors) < len(trials)  # Ctrl+C: Tune stops (and counts as terminated) running trials
     from mlflow.tracking import MlflowClient

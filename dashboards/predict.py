@@ -52,7 +52,9 @@ import torch
 from fedrsu.common import params as P
 from fedrsu.common import tracking_schema as S
 from fedrsu.common.cli_errors import UsageError, check_out_dir, run_cli
-from fedrsu.config import ExperimentConfig, config_from_dict, load_config
+from fedrsu.common.cli_options import check_numeric_options
+from fedrsu.config import SEED_RANGE, ExperimentConfig, config_from_dict, load_config
+from fedrsu.common.yaml_files import load_yaml_text
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import pair_centre, pair_indices
 from fedrsu.common.device import DEVICES, DeviceError, describe, resolve_device
@@ -62,6 +64,9 @@ from fedrsu.common.precision import autocast
 
 URI_RE = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:/")  # runs:/..., models:/..., s3://..., file:/...
 CONFIG_SEARCH_DEPTH = 4  # parents of a weights file searched for the run's config.yaml (model/client/<a>/<b>.npz)
+MAX_POINTS_FACTOR = 16  # points sampled per cloud: at most this many times the larger cloud of the pair
+# every numeric option and its range (fedrsu.common.cli_options: the config's one rule for numbers)
+NUMERIC_OPTIONS = {"--row": ("[0, 1000000000]", int), "--points": ("[1, 1000000]", int), "--seed": (SEED_RANGE, int)}
 
 
 # ---------------------------------------------------------------------------- the pair
@@ -212,8 +217,6 @@ def _mlflow_client(tracking_uri: str | None):
 
 def run_config(tracking_uri: str | None, run_id: str) -> ExperimentConfig:
     """A run's config: its ``config.yaml`` artifact (every trial run logs one)."""
-    import yaml
-
     client = _mlflow_client(tracking_uri)
     client.get_run(run_id)  # MlflowException (no such run) -> one error line
     with tempfile.TemporaryDirectory() as tmp:
@@ -222,7 +225,7 @@ def run_config(tracking_uri: str | None, run_id: str) -> ExperimentConfig:
         except Exception as exc:  # noqa: BLE001 - no artifact (a parent run, another tool's run)
             raise UsageError(f"run {run_id} has no {S.CONFIG_ARTIFACT} artifact", f"--run / MODEL run '{run_id}'",
                              "give a trial (child) run of a fedrsu sweep, or --config with the config file") from exc
-        return config_from_dict(yaml.safe_load(Path(path).read_text()))
+        return config_from_dict(load_yaml_text(Path(path).read_text(), f"{S.CONFIG_ARTIFACT} of run {run_id}"))
 
 
 def _config_beside(weights: Path) -> Path | None:
@@ -396,9 +399,18 @@ def _safe_stem(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "pair"
 
 
+def check_points(n: int, pair: ScenePair, given: bool) -> None:
+    """``n`` points per cloud are drawn with replacement beyond a cloud's size: at most :data:`MAX_POINTS_FACTOR`
+    times the larger cloud, so a typo never fills the memory with copies of the same points."""
+    most = MAX_POINTS_FACTOR * max(len(pair.pc1), len(pair.pc2))
+    if n > most:
+        where = f"--points {n}" if given else f"data.num_points {n} of the model's config"
+        raise UsageError(f"{n:,} points per cloud is more than {MAX_POINTS_FACTOR} x the pair's {most // MAX_POINTS_FACTOR:,} "
+                         f"(pc1 {len(pair.pc1):,}, pc2 {len(pair.pc2):,})", where, f"give --points {most:,} or fewer")
+
+
 def predict(args: argparse.Namespace) -> int:
-    if args.points is not None and args.points < 1:
-        raise UsageError("the number of points must be at least 1", f"--points {args.points}", "give a positive count")
+    check_numeric_options(args, NUMERIC_OPTIONS)
     out_dir = check_out_dir(args.out_dir, "--out-dir")
     try:
         device = resolve_device(args.device)
@@ -412,6 +424,7 @@ def predict(args: argparse.Namespace) -> int:
         raise UsageError("the model's number of points is unknown (no config)", f"MODEL '{args.model}'",
                          "give --points N, or the run's config with --config / --run")
     n = args.points if args.points is not None else cfg.data.num_points
+    check_points(n, inp.pair, given=args.points is not None)
     tracked_share = cfg.eval.tracked_share if cfg is not None else 0.0
     precision = cfg.train.precision if cfg is not None else "fp32"
     pair = inp.pair

@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
 from mlflow.tracking import MlflowClient
 
 from fedrsu.common import tracking_schema as S
 from fedrsu.config import ExperimentConfig, config_from_dict
 from fedrsu.common.tracking_store import READ_FIX
+from fedrsu.common.yaml_files import load_yaml_text
 
 from dashboards.store import child_runs, search_all
 
@@ -227,4 +227,4 @@ def run_config(client: MlflowClient, run: TrialRecord) -> ExperimentConfig:
             path = client.download_artifacts(run.run_id, S.CONFIG_ARTIFACT, tmp)
         except Exception:  # noqa: BLE001 - no artifact (older run or other store): rebuild from the params
             return config_from_dict(run.config_dict())
-        return config_from_dict(yaml.safe_load(Path(path).read_text()))
+        return config_from_dict(load_yaml_text(Path(path).read_text(), f"{S.CONFIG_ARTIFACT} of run {run.run_id}"))

@@ -8,6 +8,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from fedrsu.config import SEED_RANGE
+from fedrsu.runs.grid import DEFAULT_MAX_TRIALS
+
 EPILOG = """\
 examples:
   python -m fedrsu.sweep --grid sweeps/smoke.yaml
@@ -21,28 +24,42 @@ grid files live in sweeps/ (smoke, paper_gfl, paper_pfl, backbones, multimodal, 
 presets in sweeps/presets/ (smoke, laptop, paper). Interrupt a sweep with Ctrl+C (once: Tune saves
 its state) and rerun the same command with --resume: finished trials are skipped, unfinished ones
 continue from their last round checkpoint, and they log into the same MLflow runs.
-exit status: 0 all trials finished, 1 some trial failed, 2 bad grid/option/resources, 130 interrupted.
+exit status: 0 all trials finished, 1 some trial failed (one line each: its reason, its MLflow run and
+its error.txt) or an internal error, 2 bad grid/option/resources, 130 interrupted.
 """
 
 
-def _count_list(text: str, what: str, allow_zero: bool) -> list[float]:
+def _count_list(text: str, what: str) -> list[float]:
+    """``64,64`` -> ``[64.0, 64.0]``; the counts' range is checked with the other numeric options."""
     try:
         counts = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated {what} counts per node, e.g. 64,64; "
-                                         f"got {text!r}") from None
-    if not counts or min(counts) < 0 or (not allow_zero and min(counts) == 0):
-        raise argparse.ArgumentTypeError(f"expected {'non-negative' if allow_zero else 'positive'} {what} counts per node, "
-                                         f"got {text!r}")
+        counts = []
+    if not counts:
+        raise argparse.ArgumentTypeError(f"expected comma-separated {what} counts per node, e.g. 64,64; got {text!r}")
     return counts
 
 
 def _cpu_list(text: str) -> list[float]:
-    return _count_list(text, "CPU", allow_zero=False)
+    return _count_list(text, "CPU")
 
 
 def _gpu_list(text: str) -> list[float]:
-    return _count_list(text, "GPU", allow_zero=True)
+    return _count_list(text, "GPU")
+
+
+# every numeric option and its range (fedrsu.common.cli_options: the config's one rule for numbers)
+NUMERIC_OPTIONS = {
+    "--then-seeds": (SEED_RANGE, int),
+    "--max-trials": ("[1, 1000000]", int),
+    "--cluster-cpus": ("(0, 100000]", float),
+    "--cluster-gpus": ("[0, 10000]", float),
+    "--num-cpus": ("[1, 100000]", int),
+    "--max-concurrent": ("[1, 100000]", int),
+    "--max-failures": ("[-1, 1000]", int),
+    "--progress-interval": ("[1, 86400]", float),
+    "--tune-verbose": ("[0, 2]", int),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--then-seeds", type=_seed_list, default=None, metavar="S,S,...",
                    help="a grid with a search: section: rerun each grid point's best configuration with these seeds and every "
                         "round, as child runs of the same parent (default: the grid's then: seeds, if any)")
+    g.add_argument("--max-trials", type=int, default=DEFAULT_MAX_TRIALS, metavar="N",
+                   help=f"refuse a grid that expands to more than N trials, before expanding it (default {DEFAULT_MAX_TRIALS:,})")
     g.add_argument("--dry-run", action="store_true", help="print the expanded trials and the resources each reserves, run nothing")
     g.add_argument("--cluster-cpus", type=_cpu_list, default=None, metavar="N,N,...",
                    help="with --dry-run: plan for nodes with these CPU counts (default: --num-cpus or this machine)")
@@ -106,8 +125,8 @@ def _seed_list(text: str) -> tuple[int, ...]:
         seeds = tuple(int(s) for s in text.split(",") if s.strip())
     except ValueError:
         seeds = ()
-    if not seeds or any(s < 0 for s in seeds):
-        raise argparse.ArgumentTypeError(f"expected comma-separated seeds >= 0 (e.g. 0,1,2), got {text!r}")
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"expected comma-separated seeds (e.g. 0,1,2), got {text!r}")
     return seeds
 
 
@@ -178,9 +197,11 @@ def _record_on_parent_run(result, table: str) -> None:
 
 
 def _run(args) -> int:
+    from fedrsu.common.cli_options import check_numeric_options
     from fedrsu.runs.grid import load_grid
 
-    grid = load_grid(args.grid, args.overrides or (), args.preset)
+    check_numeric_options(args, NUMERIC_OPTIONS)
+    grid = load_grid(args.grid, args.overrides or (), args.preset, args.max_trials)
     if grid.dropped_note():  # grid points that would repeat another trial exactly
         print(grid.dropped_note())
     from actors import sweep_driver
@@ -192,7 +213,7 @@ def _run(args) -> int:
         args.grid, overrides=args.overrides, preset=args.preset, address=args.address,
         tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
         max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
-        resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
+        resume=args.resume, progress_interval_s=args.progress_interval, max_trials=args.max_trials, verbose=args.tune_verbose,
         console_verbose=args.verbose, tune_loggers=args.tune_loggers, then_seeds=args.then_seeds,
     )
     from dashboards.tables import comparison_table
@@ -214,8 +235,9 @@ def _run(args) -> int:
         print(f"interrupted: rerun with --resume to continue ({result.path})", file=sys.stderr)
         return 130
     if result.errors:
-        print(f"{len(result.errors)} trial(s) failed:", file=sys.stderr)
-        for e in result.errors:
+        hint = "" if args.verbose else " (--verbose prints each traceback as it happens)"
+        print(f"{len(result.errors)} trial(s) failed{hint}:", file=sys.stderr)
+        for e in result.errors:  # one line each: the reason, the trial's MLflow run and its error.txt
             print(f"  {e}", file=sys.stderr)
         return 1
     return 0

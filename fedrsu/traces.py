@@ -15,7 +15,11 @@ import sys
 from pathlib import Path
 
 from fedrsu.common.cli_errors import UsageError, run_cli
+from fedrsu.common.cli_options import check_numeric_options
 from fedrsu.fl.traces import from_fedscale, load_plain_pickle, read_trace, write_trace
+
+
+NUMERIC_OPTIONS = {"--limit": ("[1, 1000000]", int)}  # the config's one rule for numbers (fedrsu.common.cli_options)
 
 
 def _import_fedscale(args: argparse.Namespace) -> int:
@@ -66,7 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return run_cli(lambda: args.run(args), verbose=args.verbose)
+    def body() -> int:
+        check_numeric_options(args, NUMERIC_OPTIONS)
+        return args.run(args)
+
+    return run_cli(body, verbose=args.verbose)
 
 
 if __name__ == "__main__":

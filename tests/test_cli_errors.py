@@ -257,7 +257,7 @@ def test_data_stats_and_synth_bad_input(tmp_path, capsys):
     assert main(["synth", "--clients", ",", "--out", str(tmp_path / "s")]) == 2
     assert one_error_line(capsys.readouterr().err).startswith("error: no client ids given, --clients ',' (")
     assert main(["synth", "--workers", "0", "--out", str(tmp_path / "s")]) == 2
-    assert one_error_line(capsys.readouterr().err).startswith("error: needs at least one worker process, --workers 0 (")
+    assert one_error_line(capsys.readouterr().err) == "error: option '--workers': must be an integer in [1, 1024], got 0"
     assert not (tmp_path / "s").exists()
 
 

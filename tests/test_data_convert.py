@@ -217,9 +217,34 @@ def test_cli_convert(rsusf, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "9 pairs converted, 14 entries skipped" in out and "superseded by train_cam" in out
     assert main(["convert", "--src", str(rsusf), "--dst", str(tmp_path / "out"), "--quiet", "--strict"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --strict: 14 source entries skipped (the first: "), err
+    assert err[0].endswith("; the report above lists them all)")
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert main(["convert", "--src", str(empty), "--dst", str(tmp_path / "o2"), "--quiet"]) == 1
+    assert main(["convert", "--src", str(empty), "--dst", str(tmp_path / "o2"), "--quiet"]) == 2
+    assert capsys.readouterr().err == (f"error: no RSU-SF samples converted from --src '{empty}' (give the RSU-SF root: "
+                                       "Dair-V2X/, LUMPI/, IPS300+/, Campus/, ...; or one dataset's root with --dataset)\n")
+
+
+def test_cli_convert_statuses_in_a_fresh_process(rsusf, tmp_path):
+    """The issue's commands: an empty tree and --strict exit 2 with an error: line, no traceback."""
+    import os
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    (tmp_path / "empty").mkdir()
+
+    def convert_cli(src: Path, *extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "fedrsu.data", "convert", "--src", str(src), "--dst",
+                               str(tmp_path / f"out_{src.name}"), "--quiet", *extra], capture_output=True, text=True,
+                              timeout=300, env={**os.environ, "PYTHONPATH": str(repo)})
+
+    for proc in (convert_cli(tmp_path / "empty"), convert_cli(rsusf, "--strict")):
+        lines = proc.stderr.splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    assert convert_cli(rsusf).returncode == 0  # the same tree without --strict: its skips are reported, not fatal
 
 
 def test_real_released_sample_converts(tmp_path):

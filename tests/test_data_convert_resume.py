@@ -393,10 +393,10 @@ def test_added_removed_and_emptied_splits(tree, tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--alpha", "nan"], "error: --alpha nan: must be a finite number > 0"),
-    (["--alpha", "-5"], "error: --alpha -5.0: must be a finite number > 0"),
-    (["--alpha", "inf"], "error: --alpha inf: must be a finite number > 0"),
-    (["--alpha", "0"], "error: --alpha 0.0: must be a finite number > 0"),
+    (["--alpha", "nan"], "error: option '--alpha': must be a finite number in (0, 1000], got nan"),
+    (["--alpha", "-5"], "error: option '--alpha': must be a finite number in (0, 1000], got -5.0"),
+    (["--alpha", "inf"], "error: option '--alpha': must be a finite number in (0, 1000], got inf"),
+    (["--alpha", "0"], "error: option '--alpha': must be a finite number in (0, 1000], got 0.0"),
     (["--dataset", "kitti"], "error: --dataset 'kitti': unknown dataset; known: campus, dair_v2x, ips300, lumpi, vehicle"),
 ])
 def test_bad_option_exits_2_and_writes_nothing(tree, tmp_path, capsys, argv, message):

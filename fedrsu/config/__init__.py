@@ -10,13 +10,13 @@ the catalogue and ``fedrsu.common``.
 """
 from fedrsu.common.configtools import ConfigError
 from fedrsu.config.schema import (
-    MIN_CLIENT_CPUS, DataConfig, EvalConfig, ExperimentConfig, FaultInjection, FLConfig, LossConfig, ModelConfig,
+    MIN_CLIENT_CPUS, SEED_RANGE, DataConfig, EvalConfig, ExperimentConfig, FaultInjection, FLConfig, LossConfig, ModelConfig,
     PopulationConfig, RuntimeConfig, TrainConfig, apply_overrides, config_from_dict, load_config, load_yaml,
     parse_override,
 )
 
 __all__ = [
-    "MIN_CLIENT_CPUS", "ConfigError", "DataConfig", "EvalConfig", "ExperimentConfig", "FaultInjection", "FLConfig",
+    "MIN_CLIENT_CPUS", "SEED_RANGE", "ConfigError", "DataConfig", "EvalConfig", "ExperimentConfig", "FaultInjection", "FLConfig",
     "LossConfig", "ModelConfig", "PopulationConfig", "RuntimeConfig", "TrainConfig", "apply_overrides",
     "config_from_dict", "load_config", "load_yaml", "parse_override",
 ]

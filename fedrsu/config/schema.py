@@ -15,9 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
-import yaml
-
 from fedrsu.common.configtools import ConfigError, check_fields, deep_merge, from_dict, ranged, set_dotted, to_dict
+from fedrsu.common.yaml_files import load_yaml_file, load_yaml_text
 from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_ids, client_info
 from fedrsu.catalog import population as catalog_population
 from fedrsu.config.stragglers import StragglerConfig
@@ -329,9 +328,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     if not key:
         raise ConfigError(text, "override has an empty key")
     try:
-        return key, yaml.safe_load(raw)
-    except yaml.YAMLError as exc:
-        raise ConfigError(key, f"the value of --set {text!r} is not valid YAML ({' '.join(str(exc).split())[:200]}); "
+        return key, load_yaml_text(raw, "value")
+    except ConfigError as exc:
+        raise ConfigError(key, f"the value of --set {text!r} is not valid YAML ({str(exc)[:200]}); "
                                "quote a string, e.g. --set 'name=\"a: b\"'") from exc
 
 
@@ -343,16 +342,10 @@ def apply_overrides(data: Mapping[str, Any], overrides: list[str] | tuple[str, .
     return out
 
 
-def load_yaml(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError("", f"cannot read config file {path}: {exc}") from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError("", f"{path}: invalid YAML: {exc}") from exc
+def load_yaml(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """The mapping in YAML file ``path`` (``{}`` when empty), read by the strict, bounded loader
+    (:mod:`fedrsu.common.yaml_files`: no repeated keys, no aliases, a regular file of at most 1 MiB)."""
+    data = load_yaml_file(path, what)
     if data is None:
         return {}
     if not isinstance(data, dict):

@@ -19,8 +19,14 @@ from pathlib import Path
 
 from fedrsu.catalog import ALL_CLIENT_IDS, BY_ID
 from fedrsu.common.cli_errors import UsageError, check_in_dir, check_out_dir, run_cli
+from fedrsu.common.cli_options import check_numeric_options
+from fedrsu.config import SEED_RANGE
 from fedrsu.data.optical_flow import DEFAULT_ALPHA
 from fedrsu.data.sim.synthetic import SIZES
+
+
+# every numeric option and its range (fedrsu.common.cli_options: the config's one rule for numbers)
+NUMERIC_OPTIONS = {"--alpha": ("(0, 1000]", float), "--seed": (SEED_RANGE, int), "--workers": ("[1, 1024]", int)}
 
 
 def _clients(text: str | None) -> list[str]:
@@ -63,19 +69,22 @@ def cmd_convert(args: argparse.Namespace) -> int:
               "(finished chunks are kept)", file=sys.stderr)
         return 1
     print(format_report(report))
-    if not report.splits or all(r.status == "empty" for r in report.splits):
-        print(f"error: no RSU-SF samples converted from '{args.src}'", file=sys.stderr)
-        return 1
-    return 2 if args.strict and report.all_skipped() else 0
+    if not report.splits or all(r.status == "empty" for r in report.splits):  # bad input: a tree without samples
+        print(f"error: no RSU-SF samples converted from --src '{args.src}' (give the RSU-SF root: Dair-V2X/, LUMPI/, "
+              "IPS300+/, Campus/, ...; or one dataset's root with --dataset)", file=sys.stderr)
+        return 2
+    skipped = report.all_skipped()
+    if args.strict and skipped:
+        print(f"error: --strict: {len(skipped)} source entr{'ies' if len(skipped) > 1 else 'y'} skipped (the first: "
+              f"{skipped[0][0]}: {skipped[0][1]}; the report above lists them all)", file=sys.stderr)
+        return 2
+    return 0
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from fedrsu.data.sim.generate import generate_many, jobs_for
     from fedrsu.data.progress import Progress
 
-    if args.workers is not None and args.workers < 1:
-        raise UsageError("needs at least one worker process", f"--workers {args.workers}",
-                         "give a number >= 1, or leave it out for all cores")
     out = check_out_dir(Path(args.out) if args.out else _cache_root(args.profile, args.seed), "--out")
     jobs = jobs_for(_clients(args.clients), args.profile, args.seed, out)
     todo = [j for j in jobs if args.force or not j.path.exists()]
@@ -149,7 +158,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return run_cli(lambda: args.func(args), verbose=args.verbose)
+    def body() -> int:
+        check_numeric_options(args, NUMERIC_OPTIONS)
+        return args.func(args)
+
+    return run_cli(body, verbose=args.verbose)
 
 
 if __name__ == "__main__":

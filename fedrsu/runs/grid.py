@@ -39,6 +39,7 @@ import functools
 import hashlib
 import itertools
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +61,7 @@ PRESET_DIR = "presets"
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._+=,-]*")  # no '/', no leading '.', no spaces or NUL
 SAFE_CHARS = "letters, digits and . _ + = , - (not first: . + = , -; no '..')"
 MAX_GRID_NAME, MAX_TRIAL_NAME = 64, 150
+DEFAULT_MAX_TRIALS = 10_000  # fedrsu.sweep --max-trials: a grid that would expand to more is refused unexpanded
 
 
 @dataclass(frozen=True)
@@ -165,7 +167,7 @@ def load_preset(name: str, grid_dir: str | Path) -> Preset:
     if not path.exists():
         known = ", ".join(available_presets(grid_dir)) or "none"
         raise ConfigError("preset", f"unknown preset '{name}' (no file {path}); known presets: {known}")
-    data = load_yaml(path)
+    data = load_yaml(path, "preset file")
     unknown = set(data) - PRESET_KEYS
     if unknown:
         raise ConfigError(sorted(unknown)[0], f"unknown preset key in {path}; known: {', '.join(sorted(PRESET_KEYS))}")
@@ -184,7 +186,8 @@ def _check_preset_overlap(preset: Preset, base: Mapping[str, Any], path: Path) -
                                              "the scale settings: remove it from the grid's base, make it an axis, or use --set")
 
 
-def _load_axes(data: Mapping[str, Any], path: Path) -> dict[str, list[Any]]:
+def _load_axes(data: Mapping[str, Any], path: Path, max_trials: int | None, replaced: set[str]) -> dict[str, list[Any]]:
+    """The grid's axes, counted (``replaced``: axes a ``--set`` pins to one value) before each value is checked."""
     axes = data.get("grid") or {}
     if not isinstance(axes, Mapping):
         raise ConfigError("grid", f"{path}: must map config keys to lists of values")
@@ -192,6 +195,7 @@ def _load_axes(data: Mapping[str, Any], path: Path) -> dict[str, list[Any]]:
     if not axes:
         raise ConfigError("grid", f"{path}: needs at least one axis (dotted config key -> list of values), "
                                   "e.g. 'grid: {seed: [0]}' for a single run")
+    check_trial_count({k: v[:1] if k in replaced else v for k, v in axes.items()}, None, max_trials, path)
     for k, v in axes.items():
         if not v:
             raise ConfigError(f"grid.{k}", f"{path}: axis has no values")
@@ -240,14 +244,30 @@ def _load_exclude(data: Mapping[str, Any], axes: Mapping[str, list[Any]], path: 
     return tuple(out)
 
 
-def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), preset: str | None = None) -> GridSpec:
+def check_trial_count(axes: Mapping[str, list[Any]], search: SearchSpec | None, max_trials: int | None,
+                      path: Path) -> None:
+    """The grid's trials (the product of its axis lengths, times a search's trials per point) are at most
+    ``max_trials``; counted before anything is expanded, so a grid of a million points fails at once."""
+    points = math.prod(len(v) for v in axes.values())
+    total = points * (search.most_trials_per_point() if search is not None else 1)
+    if max_trials is None or total <= max_trials:
+        return
+    sizes = " x ".join(f"{k} {len(v)}" for k, v in axes.items())
+    searched = f", times up to {search.most_trials_per_point():,} searched trials per point" if search else ""
+    raise ConfigError("grid", f"{path}: expands to {total:,} trials ({sizes}{searched}), more than --max-trials "
+                              f"{max_trials:,}; use fewer axis values, split the grid, or raise --max-trials")
+
+
+def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), preset: str | None = None,
+              max_trials: int | None = DEFAULT_MAX_TRIALS) -> GridSpec:
     """Read a grid file; ``preset`` replaces the grid's ``preset:``; ``overrides`` (``key=value``)
     apply to every trial. An override whose key is a grid axis replaces that axis with the single value.
+    A grid of more than ``max_trials`` trials (None: no limit) is refused before it is expanded.
     """
     path = Path(path)
-    data = load_yaml(path)
+    data = load_yaml(path, "grid file")
     name, experiment, tags = _load_header(data, path)
-    axes = _load_axes(data, path)
+    axes = _load_axes(data, path, max_trials, {parse_override(text)[0] for text in overrides})
     exclude = _load_exclude(data, axes, path)
     base = data.get("base") or {}
     if not isinstance(base, Mapping):
@@ -271,6 +291,7 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
     if data.get("then") is not None and data.get("search") is None:
         raise ConfigError("then", f"{path}: reruns a search's best configurations: it needs a search: section")
     search = load_search(data["search"], axes, data.get("then"), str(path)) if data.get("search") is not None else None
+    check_trial_count(axes, search, max_trials, path)
     spec = GridSpec(name=name, experiment=experiment, base=base, axes=axes,
                     description=str(data.get("description") or ""), tags=tags, path=str(path), preset=spec_preset,
                     exclude=exclude, overrides=tuple(overrides), search=search)
@@ -370,6 +391,7 @@ def expand(spec: GridSpec, dropped: list[DroppedTrial] | None = None) -> list[Tr
     keys = list(spec.axes)
     trials = []
     seen: dict[str, Trial] = {}
+    by_name: dict[str, Trial] = {}
     for values in itertools.product(*(spec.axes[k] for k in keys)):
         axes = dict(zip(keys, values))
         if _excluded(axes, spec.exclude):
@@ -384,7 +406,7 @@ def expand(spec: GridSpec, dropped: list[DroppedTrial] | None = None) -> list[Tr
             err.key = exc.key
             raise err from exc
         name = _trial_name(spec, axes)
-        twin = next((t for t in trials if t.name == name), None)
+        twin = by_name.get(name)
         if twin is not None:
             raise ConfigError("grid", f"{spec.path}: trials {twin.index} and {i} are both named {name!r}; "
                                       "make the axis values differ in their short form (1 and 1.0 read alike)")
@@ -397,7 +419,7 @@ def expand(spec: GridSpec, dropped: list[DroppedTrial] | None = None) -> list[Tr
                 dropped.append(DroppedTrial(name, axes, twin.name, "; ".join(same)))
             continue
         trial = Trial(index=i, name=name, axes=axes, config=cfg)
-        seen[effective] = trial
+        seen[effective] = by_name[name] = trial
         trials.append(trial)
     return trials
 

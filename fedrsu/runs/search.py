@@ -100,6 +100,14 @@ class SearchSpec:
             return self.num_samples
         return self.num_samples * math.prod(len(d.args) for d in self.dims_for(axes) if d.kind == "choice")
 
+    def most_trials_per_point(self) -> int:
+        """An upper bound of :meth:`trials_per_point` over every grid point (every choice dimension counted), plus
+        the ``then:`` reruns: what the trial limit is checked against before any point is expanded."""
+        per_point = self.num_samples
+        if self.searcher == "grid":
+            per_point *= math.prod(len(d.args) for d in self.space if d.kind == "choice")
+        return per_point + len(self.then_seeds)
+
     def describe(self) -> list[str]:
         sched = self.scheduler
         how = {"none": "none (every trial runs every round)",

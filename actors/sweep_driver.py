@@ -56,6 +56,7 @@ from actors.startup_checks import Storage, check_storage, check_tracking, claim_
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
 from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
 from actors.trial import SWEEP_KEY, TRIAL_KEY, NoRetryOnDeterministicErrors, PlannedTrial, fedrsu_trial
+from actors.trial_failures import failure_lines
 
 DEFAULT_OBJECT_STORE = 512 * 1024**2  # the floor of a local Ray's object store
 OBJECT_STORE_COPIES = 3  # a round's weights in the store at once, per client: the broadcast, its upload, a spare

@@ -13,7 +13,7 @@ from typing import Any, Iterable
 
 from fedrsu.common import tracking_schema as S
 
-from actors.trial import failure_of
+from actors.trial import DeterministicTrialError, _cause, failure_of
 
 ERROR_FILE = "error.txt"  # Tune's (ray.tune.result.EXPR_ERROR_FILE): every failed attempt's traceback
 
@@ -37,7 +37,8 @@ def failure_line(result: Any, runs: dict[str, tuple[str, str]]) -> str:
     base = PurePosixPath(path).name
     trial_id = max((t for t in runs if base.endswith(t)), key=len, default=None)
     run_id, name = runs[trial_id] if trial_id is not None else (None, base)
-    reason, _ = failure_of(result.error)
+    cause = _cause(result.error)
+    reason = str(cause) if isinstance(cause, DeterministicTrialError) else failure_of(result.error)[0]  # its message is the reason
     where = ([f"MLflow run {run_id}"] if run_id else []) + [f"traceback: {path.rstrip('/')}/{ERROR_FILE}"]
     return f"{name or base}: {' '.join(reason.split())} ({'; '.join(where)})"
 

@@ -301,9 +301,15 @@ def test_a_deterministic_failure_is_not_retried(ray_local, tmp_path):
 
     (tmp_path / "none").mkdir()  # no shard in it
     trials = {"nodata": planned(small_dict(data={"source": "shards", "shard_dir": str(tmp_path / "none")}, fl={"rounds": 2}))}
-    results, runs, *_ = run_trials(tmp_path, trials, max_failures=1, callbacks=[NoRetryOnDeterministicErrors()])
+    results, runs, _, uri, parent = run_trials(tmp_path, trials, max_failures=1, callbacks=[NoRetryOnDeterministicErrors()])
     result, run = results["nodata"], runs["nodata"]
     assert isinstance(result.error, DeterministicTrialError) and "ClientStartError: client actors failed to start" in str(result.error)
     assert (Path(result.path) / "error.txt").read_text().count("Failure #") == 1  # one attempt, no retry
     assert run.info.status == "FAILED" and run.data.tags[S.TAG_ERROR_DETERMINISTIC] == "true"
     assert run.data.tags[S.TAG_ERROR].startswith("ClientStartError: client actors failed to start") and str(tmp_path / "none") in run.data.tags[S.TAG_ERROR]
+    # the sweep's console line of it: the reason, the MLflow run and Tune's error.txt (actors.trial_failures)
+    from actors.trial_failures import failure_lines
+
+    [line] = failure_lines([result], uri, run.info.experiment_id, parent)
+    assert line.startswith("nodata: ClientStartError: client actors failed to start") and "\n" not in line
+    assert line.endswith(f" (MLflow run {run.info.run_id}; traceback: {result.path}/error.txt)")

@@ -126,3 +126,38 @@ def test_a_sweep_console_has_no_forwarded_actor_lines(tmp_path):
     assert not list(tmp_path.glob("ray_results/*/*/progress.csv"))
     assert list(tmp_path.glob("ray_results/*/*/result.json"))  # Tune reads its results back from it
     assert "Failed to fetch metrics" not in out
+
+
+@pytest.mark.slow
+def test_a_failed_trial_is_one_line_with_its_run_and_error_file(tmp_path):
+    """A real sweep whose one trial fails (its client's actor dies in every round): without --verbose no Ray
+    traceback, one line naming the reason, the trial's MLflow run and Tune's error.txt, which has the traceback."""
+    import subprocess
+
+    from mlflow.tracking import MlflowClient
+
+    from fedrsu.common import tracking_schema as S
+
+    repo = Path(__file__).resolve().parents[1]
+    client_id = tiny_config_dict()["data"]["clients"][0]
+    base = tiny_config_dict(fl={"rounds": 2}, runtime={"clients_per_actor": "auto", "torch_threads": 1,
+                                                      "inject": {"crash": {client_id: [0, 1]}}})
+    grid = tmp_path / "g.yaml"
+    grid.write_text(yaml.safe_dump({"name": "failing", "experiment": "fedrsu-test", "base": base,
+                                    "grid": {"fl.algorithm": ["fedavg"]}}))
+    proc = subprocess.run([sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path),
+                           "--num-cpus", "2", "--max-failures", "0", "--progress-interval", "60"],
+                          env={**os.environ, "PYTHONPATH": str(repo)}, cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 1, (proc.stdout + proc.stderr)[-4000:]
+    assert "Traceback" not in proc.stdout + proc.stderr and "Trial task failed" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    at = lines.index("1 trial(s) failed (--verbose prints each traceback as it happens):")
+    [run] = [r for r in MlflowClient(S.default_tracking_uri(tmp_path)).search_runs(
+        [MlflowClient(S.default_tracking_uri(tmp_path)).get_experiment_by_name("fedrsu-test").experiment_id])
+        if r.data.tags.get(S.TAG_KIND) == S.KIND_TRIAL]
+    line = lines[at + 1]
+    assert line.startswith(f"  {run.data.tags[S.TAG_TRIAL]}: ClientFailuresError: after round 1: client '{client_id}'")
+    match = re.search(rf"\(MLflow run {run.info.run_id}; traceback: (\S+/error\.txt)\)$", line)
+    assert match and "Traceback (most recent call last)" in Path(match.group(1)).read_text()
+    assert run.info.status == "FAILED"

@@ -242,3 +242,24 @@ def test_bad_inputs_give_one_error_line(trained, tmp_path, capsys):
     rc, _, err = run(capsys, trained["weights"], not_npz, "--out-dir", out_dir)
     _one_error_line(rc, err, "not a readable .npz")
     assert not out_dir.exists() or not any(out_dir.iterdir())  # nothing was written
+
+
+def test_points_are_bounded_by_the_pairs_size(trained, tmp_path, capsys):
+    """The probe's ``--points 1000000`` on a small pair (sampled with replacement hundreds of times over) is
+    refused before the model runs: at most 16 x the pair's larger cloud; the config's data.num_points too."""
+    pair = synthetic_pair(n1=40, n2=30)
+    small = tmp_path / "small.npz"
+    np.savez(small, pc1=pair.pc1, pc2=pair.pc2, flow=pair.flow)
+    out_dir = tmp_path / "out"
+    rc, _, err = run(capsys, trained["weights"], small, "--points", "1000000", "--out-dir", out_dir)
+    assert rc == 2 and err == ("error: 1,000,000 points per cloud is more than 16 x the pair's 40 (pc1 40, pc2 30), "
+                               "--points 1000000 (give --points 640 or fewer)\n")
+    rc, _, err = run(capsys, trained["weights"], small, "--no-figure", "--out-dir", out_dir)  # the model's 256 <= 640
+    assert rc == 0, err
+    tiny = tmp_path / "tiny.npz"
+    np.savez(tiny, pc1=pair.pc1[:10], pc2=pair.pc2[:10])
+    rc, _, err = run(capsys, trained["weights"], tiny, "--out-dir", out_dir)
+    assert rc == 2 and err == ("error: 256 points per cloud is more than 16 x the pair's 10 (pc1 10, pc2 10), "
+                               "data.num_points 256 of the model's config (give --points 160 or fewer)\n")
+    rc, out, err = run(capsys, trained["weights"], tiny, "--points", "160", "--no-figure", "--out-dir", out_dir)
+    assert rc == 0 and "160 sampled per cloud" in out, err

@@ -158,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+
     def body() -> int:
         check_numeric_options(args, NUMERIC_OPTIONS)
         return args.func(args)

@@ -159,5 +159,6 @@ def test_a_failed_trial_is_one_line_with_its_run_and_error_file(tmp_path):
     line = lines[at + 1]
     assert line.startswith(f"  {run.data.tags[S.TAG_TRIAL]}: ClientFailuresError: after round 1: client '{client_id}'")
     match = re.search(rf"\(MLflow run {run.info.run_id}; traceback: (\S+/error\.txt)\)$", line)
-    assert match and "Traceback (most recent call last)" in Path(match.group(1)).read_text()
+    record = Path(match.group(1)).read_text() if match else ""
+    assert record.startswith("Failure # 1") and 'File "' in record and "ClientFailuresError" in record
     assert run.info.status == "FAILED"

@@ -81,6 +81,37 @@ def test_console_sets_and_restores_the_environment(monkeypatch):
     assert VERBOSE_ENV not in os.environ
 
 
+def test_tunes_trial_tracebacks_reach_the_console_only_with_verbose():
+    """Tune logs a failed trial's traceback on its controller's logger; the sweep prints its own line instead,
+    except under --verbose (actors.sweep_driver.TRIAL_FAILURE_RECORDS)."""
+    import logging
+
+    from actors.sweep_driver import TRIAL_FAILURE_RECORDS, console
+
+    seen: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            seen.append(record.getMessage())
+
+    handler = Keep()
+    loggers = [logging.getLogger(name) for name in TRIAL_FAILURE_RECORDS]
+    for logger in loggers:
+        logger.addHandler(handler)
+    try:
+        for verbose in (False, True):
+            with console(verbose=verbose):
+                for logger, prefix in zip(loggers, TRIAL_FAILURE_RECORDS.values()):
+                    logger.error(f"{prefix} for trial t-000", exc_info=RuntimeError("boom"))
+                    logger.error("another error")
+        quiet = ["another error"] * len(loggers)  # without --verbose: Tune's failure records dropped, the rest kept
+        verbose = [m for prefix in TRIAL_FAILURE_RECORDS.values() for m in (f"{prefix} for trial t-000", "another error")]
+        assert seen == quiet + verbose
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
+
+
 def test_verbose_is_passed_down_from_the_cli(monkeypatch, tmp_path):
     from actors import sweep_driver
     from fedrsu.sweep import main

@@ -406,7 +406,7 @@ def check_points(n: int, pair: ScenePair, given: bool) -> None:
     if n > most:
         where = f"--points {n}" if given else f"data.num_points {n} of the model's config"
         raise UsageError(f"{n:,} points per cloud is more than {MAX_POINTS_FACTOR} x the pair's {most // MAX_POINTS_FACTOR:,} "
-                         f"(pc1 {len(pair.pc1):,}, pc2 {len(pair.pc2):,})", where, f"give --points {most:,} or fewer")
+                         f"(pc1 {len(pair.pc1):,}, pc2 {len(pair.pc2):,})", where, f"give --points {most} or fewer")
 
 
 def predict(args: argparse.Namespace) -> int:

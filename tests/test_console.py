@@ -81,6 +81,37 @@ def test_console_sets_and_restores_the_environment(monkeypatch):
     assert VERBOSE_ENV not in os.environ
 
 
+def test_tunes_trial_tracebacks_reach_the_console_only_with_verbose():
+    """Tune logs a failed trial's traceback on its controller's logger; the sweep prints its own line instead,
+    except under --verbose (actors.sweep_driver.TRIAL_FAILURE_RECORDS)."""
+    import logging
+
+    from actors.sweep_driver import TRIAL_FAILURE_RECORDS, console
+
+    seen: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            seen.append(record.getMessage())
+
+    handler = Keep()
+    loggers = [logging.getLogger(name) for name in TRIAL_FAILURE_RECORDS]
+    for logger in loggers:
+        logger.addHandler(handler)
+    try:
+        for verbose in (False, True):
+            with console(verbose=verbose):
+                for logger, prefix in zip(loggers, TRIAL_FAILURE_RECORDS.values()):
+                    logger.error(f"{prefix} for trial t-000", exc_info=RuntimeError("boom"))
+                    logger.error("another error")
+        quiet = ["another error"] * len(loggers)  # without --verbose: Tune's failure records dropped, the rest kept
+        verbose = [m for prefix in TRIAL_FAILURE_RECORDS.values() for m in (f"{prefix} for trial t-000", "another error")]
+        assert seen == quiet + verbose
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
+
+
 def test_verbose_is_passed_down_from_the_cli(monkeypatch, tmp_path):
     from actors import sweep_driver
     from fedrsu.sweep import main
@@ -126,3 +157,39 @@ def test_a_sweep_console_has_no_forwarded_actor_lines(tmp_path):
     assert not list(tmp_path.glob("ray_results/*/*/progress.csv"))
     assert list(tmp_path.glob("ray_results/*/*/result.json"))  # Tune reads its results back from it
     assert "Failed to fetch metrics" not in out
+
+
+@pytest.mark.slow
+def test_a_failed_trial_is_one_line_with_its_run_and_error_file(tmp_path):
+    """A real sweep whose one trial fails (its client's actor dies in every round): without --verbose no Ray
+    traceback, one line naming the reason, the trial's MLflow run and Tune's error.txt, which has the traceback."""
+    import subprocess
+
+    from mlflow.tracking import MlflowClient
+
+    from fedrsu.common import tracking_schema as S
+
+    repo = Path(__file__).resolve().parents[1]
+    client_id = tiny_config_dict()["data"]["clients"][0]
+    base = tiny_config_dict(fl={"rounds": 2}, runtime={"clients_per_actor": "auto", "torch_threads": 1,
+                                                      "inject": {"crash": {client_id: [0, 1]}}})
+    grid = tmp_path / "g.yaml"
+    grid.write_text(yaml.safe_dump({"name": "failing", "experiment": "fedrsu-test", "base": base,
+                                    "grid": {"fl.algorithm": ["fedavg"]}}))
+    proc = subprocess.run([sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path),
+                           "--num-cpus", "2", "--max-failures", "0", "--progress-interval", "60"],
+                          env={**os.environ, "PYTHONPATH": str(repo)}, cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 1, (proc.stdout + proc.stderr)[-4000:]
+    assert "Traceback" not in proc.stdout + proc.stderr and "Trial task failed" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    at = lines.index("1 trial(s) failed (--verbose prints each traceback as it happens):")
+    [run] = [r for r in MlflowClient(S.default_tracking_uri(tmp_path)).search_runs(
+        [MlflowClient(S.default_tracking_uri(tmp_path)).get_experiment_by_name("fedrsu-test").experiment_id])
+        if r.data.tags.get(S.TAG_KIND) == S.KIND_TRIAL]
+    line = lines[at + 1]
+    assert line.startswith(f"  {run.data.tags[S.TAG_TRIAL]}: ClientFailuresError: after round 1: client '{client_id}'")
+    match = re.search(rf"\(MLflow run {run.info.run_id}; traceback: (\S+/error\.txt)\)$", line)
+    record = Path(match.group(1)).read_text() if match else ""
+    assert record.startswith("Failure # 1") and 'File "' in record and "ClientFailuresError" in record
+    assert run.info.status == "FAILED"

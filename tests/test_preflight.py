@@ -13,6 +13,7 @@ from fedrsu.config import DataConfig
 from fedrsu.common.configtools import ConfigError
 from fedrsu.data.preflight import ClientNeed, DataPreflightError, check_client_data, require_client_data
 from fedrsu.data.training.sources import ensure_synthetic_dataset, synthetic_root
+from shard_support import set_point
 
 ALL = [*TINY_CLIENTS, *TINY_UNSEEN]
 
@@ -127,3 +128,43 @@ def test_run_sweep_checks_before_ray_or_mlflow(tmp_path, monkeypatch):
     with pytest.raises(DataPreflightError):
         sweep_driver.run_sweep(grid, project_dir=tmp_path)
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
+
+
+@pytest.mark.parametrize("column, row, point, xyz, shown", [
+    ("pc1", 4, 11, [float("nan"), 0.0, 1.0], "point 11 is [nan, 0.0, 1.0]: NaN or infinite values are not allowed"),
+    ("pc2", 1, 3, [2.0, 1e30, 0.5], "point 3 is [2.0, 1.0000000150474662e+30, 0.5]: a coordinate beyond 10000 m"),
+])
+def test_dry_run_reads_values_and_names_file_row_and_column(shard_root, tmp_path, capsys, column, row, point, xyz,
+                                                            shown):
+    """Issue 31: a NaN or an absurd coordinate fails the dry run (exit 2), not a trial after Ray started."""
+    from fedrsu.sweep import main
+
+    root = copy_root(shard_root, tmp_path / "r")
+    bad = root / "ips300/PC1/train.parquet"
+    set_point(bad, column, row, point, xyz)
+    grid = write_grid(tmp_path / "g.yaml", root)
+    assert main(["--grid", str(grid), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert f"error: " in err
+    assert f"client 'ips300/PC1': train shard row {row} column '{column}': {shown}" in err and str(bad) in err
+
+
+def test_a_large_shard_is_checked_on_a_seeded_sample_of_row_groups(shard_root, tmp_path):
+    """Over the value budget, each shard is read in a sample of its row groups, the same on every run;
+    a bad value in a sampled group is found and named by its row in the file."""
+    from fedrsu.data.preflight import _value_plan
+
+    root = copy_root(shard_root, tmp_path / "r")
+    path = root / "ips300/PC1/train.parquet"
+    set_point(path, "pc1", 0, 0, [0.0, 0.0, 0.0], row_group_size=1)  # one pair per row group
+    files = [("ips300/PC1", path, "train"), ("campus/rsu1", root / "campus/rsu1/test.parquet", "test")]
+    groups = pq.ParquetFile(path).num_row_groups
+    budget = pq.ParquetFile(path).metadata.row_group(0).total_byte_size * 2
+    plan = _value_plan(files, budget, seed=0)
+    assert plan == _value_plan(files, budget, seed=0) and 1 <= len(plan[path]) < groups
+    assert _value_plan(files, 1 << 40, seed=0) == {f[1]: None for f in files}  # under budget: everything
+    row = plan[path][0]
+    set_point(path, "pc1", row, 2, [0.0, -2e4, 0.0], row_group_size=1)
+    need = [ClientNeed("ips300/PC1", True, False)]
+    (p,) = check_client_data(shards_cfg(root), need, value_budget=budget)
+    assert p.reason.startswith(f"train shard row {row} column 'pc1': point 2 is [0.0, -20000.0, 0.0]")

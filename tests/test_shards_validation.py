@@ -20,6 +20,7 @@ from fedrsu.fl.plan import ClientSpec
 from fedrsu.rsu.client import RSUClient
 
 from conftest import tiny_config
+from shard_support import with_checksums
 
 POINTS = pa.list_(pa.list_(pa.float32(), 3))
 TYPES = {"pair_id": pa.string(), "pc1": POINTS, "pc2": POINTS, "flow": POINTS, "tracked1": pa.list_(pa.bool_()),
@@ -33,13 +34,13 @@ def _metadata(client="lumpi/client1", split="train"):
 
 
 def _cloud(n, start):
-    return [[float(start + i), float(i % 7), 1.0] for i in range(n)]
+    return [[float(start + i / 4), float(i % 7), 1.0] for i in range(n)]
 
 
 def _rows(n_rows=3, n1=1907, n2=1900):
-    """Plain Python rows; point i of row r of pc1 has x = 10000 r + i, so a shifted point shows."""
-    return [{"pair_id": f"{r:06d}", "pc1": _cloud(n1, 10000 * r), "pc2": _cloud(n2, 10000 * r + 5000),
-             "flow": _cloud(n1, -10000 * r), "tracked1": [i % 2 == 0 for i in range(n1)],
+    """Plain Python rows; point i of row r of pc1 has x = 1000 r + i / 4, so a shifted point shows."""
+    return [{"pair_id": f"{r:06d}", "pc1": _cloud(n1, 1000 * r), "pc2": _cloud(n2, 1000 * r + 500),
+             "flow": _cloud(n1, -1000 * r), "tracked1": [i % 2 == 0 for i in range(n1)],
              "static_prob": [0.5] * n1} for r in range(n_rows)]
 
 
@@ -47,7 +48,9 @@ def _write_raw(path, rows, row_group_size=None, **arrays):
     """Write ``rows`` as a shard with pyarrow alone; ``arrays`` replace whole columns."""
     names = [n for n in TYPES if n in rows[0]] if rows else ["pair_id", "pc1", "pc2"]
     cols = {n: arrays.get(n) or pa.array([r[n] for r in rows], type=TYPES[n]) for n in names}
-    pq.write_table(pa.table(cols).replace_schema_metadata(_metadata()), path, row_group_size=row_group_size)
+    split = path.stem if path.stem in ("train", "val", "test") else "train"
+    pq.write_table(with_checksums(pa.table(cols)).replace_schema_metadata(_metadata(split=split)), path,
+                   row_group_size=row_group_size)
     return path
 
 
@@ -63,7 +66,7 @@ def test_raw_shard_reads_back_every_point_in_place(tmp_path):
     path = _write_raw(tmp_path / "good.parquet", _rows())
     shard = read_shard(path)
     for r, pair in enumerate(shard.pairs):
-        assert pair.pc1.shape == (1907, 3) and pair.pc1[0, 0] == 10000 * r and pair.pc1[-1, 0] == 10000 * r + 1906
+        assert pair.pc1.shape == (1907, 3) and pair.pc1[0, 0] == 1000 * r and pair.pc1[-1, 0] == 1000 * r + 1906 / 4
 
 
 def test_one_null_point_in_pc1_is_refused_not_shifted(tmp_path):
@@ -106,7 +109,7 @@ def test_a_null_optional_row_is_no_value_even_with_values_hidden_under_it(tmp_pa
                                     mask=pa.array([False, True, False]))
     shard = read_shard(_write_raw(tmp_path / "hidden.parquet", rows, flow=flow))
     assert shard.pairs[1].flow is None
-    assert shard.pairs[2].flow[:, 0].tolist() == [-20000.0, -19999.0, -19998.0, -19997.0]
+    assert shard.pairs[2].flow[:, 0].tolist() == [-2000.0, -1999.75, -1999.5, -1999.25]
 
 
 @pytest.mark.parametrize("column, row, index, bad, message", [
@@ -261,7 +264,7 @@ def empty_train_shard(tmp_path):
     client = "lumpi/client1"
     path = tmp_path / "shards" / client / "train.parquet"
     path.parent.mkdir(parents=True)
-    pq.write_table(pa.table({n: pa.array([], TYPES[n]) for n in ("pair_id", "pc1", "pc2")})
+    pq.write_table(with_checksums(pa.table({n: pa.array([], TYPES[n]) for n in ("pair_id", "pc1", "pc2")}))
                    .replace_schema_metadata(_metadata(client)), path)
     _write_raw(path.parent / "test.parquet", _rows(2, n1=8, n2=8))
     return client, path

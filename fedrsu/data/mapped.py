@@ -15,7 +15,7 @@ from typing import Any, Iterable, Sequence, overload
 import pyarrow as pa
 
 from fedrsu.data.pairs import ScenePair
-from fedrsu.data.shards import COLUMN_BY_NAME, PairError, ShardError, _ARROW_TYPES, _check_metadata, _validate, \
+from fedrsu.data.shards import CHECKSUM_COLUMN, CHECKSUM_TYPE, COLUMN_BY_NAME, PairError, ShardError, _ARROW_TYPES, _check_metadata, _validate, \
     check_pair, shard_table, write_atomically
 
 __all__ = ["MappedShard", "PairView", "open_mapped_shard", "write_mapped_shard"]
@@ -107,7 +107,8 @@ def open_mapped_shard(path: str | Path, drop: tuple[str, ...] = ()) -> MappedSha
     client, split, meta = _check_metadata(path, reader.schema)
     for f in reader.schema:
         spec = COLUMN_BY_NAME.get(f.name)
-        want = pa.string() if f.name == "pair_id" else _ARROW_TYPES[spec.kind] if spec else None
+        want = (pa.string() if f.name == "pair_id" else CHECKSUM_TYPE if f.name == CHECKSUM_COLUMN
+                else _ARROW_TYPES[spec.kind] if spec else None)
         if want is None:
             raise ShardError(path, "unknown column", column=f.name)
         if not f.type.equals(want):

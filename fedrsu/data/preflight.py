@@ -9,12 +9,17 @@ the fixes: convert the release (``python -m fedrsu.data convert --src ROOT --dst
 (``--set data.source=synthetic``).
 
 Pure: no Ray, no MLflow, and no FL plan. The caller says which clients a run reads and which
-of them must train (``fedrsu.fl.plan.plan_clients`` knows; see :func:`needs_from_specs`). Only
-Parquet footers are read (schema, metadata, row counts), so a check of a paper grid takes
-milliseconds per shard. Synthetic data is generated where the client runs and needs no check.
+of them must train (``fedrsu.fl.plan.plan_clients`` knows; see :func:`needs_from_specs`). Every
+shard's footer is read (schema, metadata, row counts), then its values are read and validated as a
+client would (:func:`fedrsu.data.shards.check_shard_values`: nulls, NaN/inf, coordinates beyond
+``MAX_ABS_COORD_M``, checksums, unique pair ids) within :data:`VALUE_BUDGET_BYTES` of decoded
+data: all of a small trial's shards, else a sample of each shard's row groups seeded by the data
+seed and the shard's client and split (the same groups on every run). Synthetic data is generated
+where the client runs and needs no check.
 """
 from __future__ import annotations
 
+import random
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -24,13 +29,14 @@ import pyarrow.parquet as pq
 
 from fedrsu.config import DataConfig
 from fedrsu.common.configtools import ConfigError
-from fedrsu.data.shards import COLUMNS, ShardError, read_shard_schema, shard_path
+from fedrsu.data.shards import COLUMNS, ShardError, check_shard_values, read_shard_schema, shard_path
 from fedrsu.data.training.sources import EVAL_SPLITS
 
 __all__ = ["ClientNeed", "DataProblem", "DataPreflightError", "check_client_data", "needs_from_specs",
            "preflight_message", "require_client_data"]
 
 REQUIRED_COLUMNS = ("pair_id",) + tuple(c.name for c in COLUMNS if c.required)
+VALUE_BUDGET_BYTES = 256 << 20  # decoded shard bytes whose values the pre-flight reads (about a second or two)
 
 
 @dataclass(frozen=True)
@@ -100,8 +106,48 @@ def _check_file(client: str, path: Path, split: str, need_rows: bool) -> DataPro
     return None
 
 
-def check_client_data(cfg: DataConfig, needs: Iterable[ClientNeed]) -> list[DataProblem]:
-    """Every problem that would stop a client actor from loading its data (empty: all fine)."""
+def _value_plan(files: Sequence[tuple[str, Path, str]], budget: int, seed: int) -> dict[Path, list[int] | None]:
+    """The row groups whose values to read per shard: all (None) when every shard fits ``budget``
+    together, else a seeded sample of each shard's groups worth its share of the budget (its size
+    over the total; at least one group)."""
+    sizes = {}
+    for _, path, _ in files:
+        with pq.ParquetFile(path) as f:
+            sizes[path] = [f.metadata.row_group(g).total_byte_size for g in range(f.num_row_groups)]
+    total = sum(sum(s) for s in sizes.values())
+    if total <= budget:
+        return {path: None for path in sizes}
+    plan: dict[Path, list[int] | None] = {}
+    for client, path, split in files:
+        order = list(range(len(sizes[path])))
+        random.Random(f"{seed}:{client}/{split}").shuffle(order)
+        share, used, chosen = budget * sum(sizes[path]) / total, 0, []
+        for g in order:
+            if chosen and used + sizes[path][g] > share:
+                break
+            chosen.append(g)
+            used += sizes[path][g]
+        plan[path] = chosen
+    return plan
+
+
+def _check_values(cfg: DataConfig, files: Sequence[tuple[str, Path, str]], budget: int) -> list[DataProblem]:
+    problems = []
+    plan = _value_plan(files, budget, cfg.seed)
+    for client, path, split in files:
+        try:
+            check_shard_values(path, plan[path])
+        except ShardError as exc:
+            where = "".join([f" row {exc.row}" if exc.row is not None else "",
+                             f" column '{exc.column}'" if exc.column else ""])
+            problems.append(DataProblem(client, str(path), f"{split} shard{where}: {exc.detail}", missing=False))
+    return problems
+
+
+def check_client_data(cfg: DataConfig, needs: Iterable[ClientNeed],
+                      value_budget: int = VALUE_BUDGET_BYTES) -> list[DataProblem]:
+    """Every problem that would stop a client actor from loading its data (empty: all fine); the
+    values of up to ``value_budget`` decoded bytes of the shards are read and checked too."""
     if cfg.source != "shards":
         return []
     if not cfg.shard_dir:
@@ -111,6 +157,7 @@ def check_client_data(cfg: DataConfig, needs: Iterable[ClientNeed]) -> list[Data
         what = "is not a directory" if root.exists() else "does not exist"
         return [DataProblem("", str(root), f"shard directory {what}")]
     problems: list[DataProblem] = []
+    readable: list[tuple[str, Path, str]] = []  # (client, shard, split) whose footer passed: their values next
     for need in needs:
         if need.train:
             path = shard_path(root, need.client_id, "train")
@@ -118,6 +165,8 @@ def check_client_data(cfg: DataConfig, needs: Iterable[ClientNeed]) -> list[Data
                 problems.append(DataProblem(need.client_id, str(path), "training shard not found"))
             elif (p := _check_file(need.client_id, path, "train", need_rows=True)) is not None:
                 problems.append(p)
+            else:
+                readable.append((need.client_id, path, "train"))
         if need.evaluate:
             paths = {s: shard_path(root, need.client_id, s) for s in EVAL_SPLITS}
             found = next(((s, p) for s, p in paths.items() if p.exists()), None)
@@ -127,7 +176,9 @@ def check_client_data(cfg: DataConfig, needs: Iterable[ClientNeed]) -> list[Data
                                                 "evaluation shard (test or val) not found"))
             elif (p := _check_file(need.client_id, found[1], found[0], need_rows=False)) is not None:
                 problems.append(p)
-    return problems
+            else:
+                readable.append((need.client_id, found[1], found[0]))
+    return problems + _check_values(cfg, readable, value_budget)
 
 
 def preflight_message(cfg: DataConfig, problems: Sequence[DataProblem], what: str = "the run") -> str:

@@ -8,12 +8,21 @@ level (a null row of a required column, a null point, a null coordinate, a null 
 per-row lengths, that clouds are non-empty, and that every value is finite, and names the file,
 row and column of the first problem it finds, with the offending value and its position.
 :func:`write_shard` refuses the same things before it writes anything (:func:`check_pair`).
+
+Integrity (schema version 2): every row carries a ``crc32`` column, one zlib CRC-32 per column of
+:data:`CHECKSUMMED` over the bytes of that row's decoded values (0 for an absent or null value).
+The writer computes it from the table it is about to write, decoded by the reader's own code; the
+reader recomputes it and refuses a mismatch naming file, row and column, so a flipped bit on disk
+or in a copy is an error, never silently different points. The reader also checks the metadata
+(a known split, the split the file is named after) and that pair ids are unique. Shards of schema
+version 1 (no checksums) are refused with the command that regenerates them.
 """
 from __future__ import annotations
 
 import json
 import os
 import tempfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -24,9 +33,12 @@ import pyarrow.parquet as pq
 
 from fedrsu.data.pairs import ScenePair
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: per-row checksums (the crc32 column); 1 (no checksums) is refused
 SPLITS = ("train", "val", "test")
+MAX_ABS_COORD_M = 1e4  # |coordinate| (points and flow, metres) beyond this is absurd for a roadside sensor
 _FIX = "re-convert the source (python -m fedrsu.data convert) or drop this pair"
+_REGENERATE = ("regenerate it: python -m fedrsu.data convert --src RSU_SF_ROOT --dst SHARD_DIR for converted shards, "
+               "python -m fedrsu.data synth --out DIR --force for synthetic ones (the synthetic cache regenerates itself)")
 
 
 class ShardError(ValueError):
@@ -79,6 +91,9 @@ COLUMNS: tuple[ColumnSpec, ...] = (
     ColumnSpec("ray2", "rays", length_of="pc2"),
 )
 COLUMN_BY_NAME = {c.name: c for c in COLUMNS}
+CHECKSUM_COLUMN = "crc32"
+CHECKSUMMED = ("pair_id",) + tuple(c.name for c in COLUMNS)  # the order of a row's crc32 entries
+CHECKSUM_TYPE = pa.list_(pa.uint32(), len(CHECKSUMMED))
 _ARROW_TYPES = {
     "points": pa.list_(pa.list_(pa.float32(), 3)),
     "mask": pa.list_(pa.bool_()),
@@ -86,7 +101,7 @@ _ARROW_TYPES = {
     "labels": pa.list_(pa.int8()),
     "rays": pa.list_(pa.int32()),
 }
-_PRIMITIVE_NUMPY = {pa.int8(): np.int8, pa.int32(): np.int32, pa.int64(): np.int64, pa.float32(): np.float32,
+_PRIMITIVE_NUMPY = {pa.int8(): np.int8, pa.int32(): np.int32, pa.int64(): np.int64, pa.uint32(): np.uint32, pa.float32(): np.float32,
                     pa.float64(): np.float64}  # Arrow buffers read as numpy (list offsets and values)
 _NUMPY_TYPES = {"points": np.float32, "mask": np.bool_, "prob": np.float32, "labels": np.int8, "rays": np.int32}
 _ENTRY = {"points": "point", "mask": "entry", "prob": "probability", "labels": "label", "rays": "beam index"}
@@ -148,6 +163,9 @@ def _check_field(pair_id: object, spec: ColumnSpec, value: object, lengths: dict
         if not finite.all():
             i = _first(~finite)
             fail(f"{_ENTRY[kind]} {i} is {a[i].tolist()}: NaN or infinite values (as float32) are not allowed")
+    if kind == "points" and (np.abs(a) > MAX_ABS_COORD_M).any():
+        i = _first(np.abs(a) > MAX_ABS_COORD_M)
+        fail(f"point {i} is {a[i].tolist()}: a coordinate beyond {MAX_ABS_COORD_M:g} m is absurd (wrong units or frame?)")
     if kind == "prob" and ((a < 0) | (a > 1)).any():
         i = _first((a < 0) | (a > 1))
         fail(f"probability {i} is {a[i].item()}: probabilities must lie in [0, 1]")
@@ -234,7 +252,8 @@ def write_shard(
     """
     path = Path(path)
     table = shard_table(path, pairs, client=client, split=split, meta=meta)
-    write_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=64))
+    write_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=64,
+                                                                  write_page_checksum=True))
     return path
 
 
@@ -245,17 +264,39 @@ def shard_table(path: Path, pairs: Iterable[ScenePair], *, client: str, split: s
     pairs = list(pairs)
     if split not in SPLITS:
         raise ValueError(f"unknown split '{split}'; expected one of {SPLITS}")
+    seen: dict[str, int] = {}
     for row, pair in enumerate(pairs):
         try:
             check_pair(pair)
         except PairError as exc:
             raise ShardError(path, f"{exc}; nothing was written", row=row, column=exc.field) from exc
+        if seen.setdefault(pair.pair_id, row) != row:
+            raise ShardError(path, f"pair id '{pair.pair_id}' repeats row {seen[pair.pair_id]}: pair ids are unique "
+                                   "within a shard; nothing was written", row=row, column="pair_id")
     columns: dict[str, pa.Array] = {"pair_id": pa.array([p.pair_id for p in pairs], type=pa.string())}
     for spec in COLUMNS:
         values = [getattr(p, spec.name) for p in pairs]
         if spec.required or any(v is not None for v in values):
             columns[spec.name] = _list_array(spec.kind, values)
+    table = pa.table(columns)
+    ids, decoded = _decode(path, table)  # the reader's own decoding, so both sides hash the same bytes
+    sums = row_checksums(ids, decoded)
+    columns[CHECKSUM_COLUMN] = pa.FixedSizeListArray.from_arrays(pa.array(sums.reshape(-1), type=pa.uint32()),
+                                                                 len(CHECKSUMMED))
     return pa.table(columns).replace_schema_metadata(_metadata(client, split, meta))
+
+
+def row_checksums(ids: list[str], decoded: dict[str, "_Column"]) -> np.ndarray:
+    """(rows, len(CHECKSUMMED)) uint32: zlib.crc32 of each row's decoded bytes per column (0 when
+    absent or null): the pair id's UTF-8, a cloud's float32 xyz, a mask's one byte per entry, ..."""
+    sums = np.zeros((len(ids), len(CHECKSUMMED)), np.uint32)
+    sums[:, 0] = [zlib.crc32(i.encode()) for i in ids]
+    for j, name in enumerate(CHECKSUMMED[1:], 1):
+        c = decoded.get(name)
+        if c is not None:
+            values, offsets = c.values, c.offsets.tolist()
+            sums[:, j] = [zlib.crc32(values[a:b]) for a, b in zip(offsets[:-1], offsets[1:])]
+    return sums
 
 
 def _metadata(client: str, split: str, meta: dict[str, Any] | None) -> dict[bytes, bytes]:
@@ -275,13 +316,22 @@ def _check_metadata(path: Path, schema: pa.Schema) -> tuple[str, str, dict[str, 
     version = md.get(b"fedrsu.schema_version")
     if version is None:
         raise ShardError(path, "missing 'fedrsu.schema_version' metadata: not a fedrsu shard")
+    if version.decode() == "1":
+        raise ShardError(path, f"schema version 1 has no per-pair checksums, so its values cannot be trusted and this "
+                               f"fedrsu (schema version {SCHEMA_VERSION}) does not read it; {_REGENERATE}")
     if version.decode() != str(SCHEMA_VERSION):
         raise ShardError(path, f"schema version {version.decode()} is not supported (this fedrsu reads {SCHEMA_VERSION})")
     try:
         meta = json.loads(md.get(b"fedrsu.meta", b"{}").decode())
     except json.JSONDecodeError as exc:
         raise ShardError(path, f"metadata 'fedrsu.meta' is not valid JSON: {exc}") from exc
-    return md.get(b"fedrsu.client", b"").decode(), md.get(b"fedrsu.split", b"").decode(), meta
+    split = md.get(b"fedrsu.split", b"").decode()
+    if split not in SPLITS:
+        raise ShardError(path, f"metadata 'fedrsu.split' is '{split}', expected one of {list(SPLITS)}; {_REGENERATE}")
+    if path.stem in SPLITS and path.stem != split:
+        raise ShardError(path, f"metadata 'fedrsu.split' is '{split}' but the file is the {path.stem} split "
+                               f"({path.name}): a shard copied to the wrong name?")
+    return md.get(b"fedrsu.client", b"").decode(), split, meta
 
 
 def _numpy(arr: pa.Array) -> np.ndarray:
@@ -355,6 +405,10 @@ def _read_column(path: Path, spec: ColumnSpec, col: pa.ChunkedArray) -> _Column:
         finite = np.isfinite(values)
         if not finite.all():
             fail(~finite, "NaN or infinite values are not allowed")
+    if kind == "points":
+        absurd = np.abs(values) > MAX_ABS_COORD_M
+        if absurd.any():
+            fail(absurd, f"a coordinate beyond {MAX_ABS_COORD_M:g} m is absurd (wrong units or frame?)")
     if kind == "prob":
         out_of_range = (values < 0) | (values > 1)
         if out_of_range.any():
@@ -367,7 +421,33 @@ def _read_column(path: Path, spec: ColumnSpec, col: pa.ChunkedArray) -> _Column:
 
 
 def _validate(path: Path, table: pa.Table) -> tuple[list[str], dict[str, _Column]]:
-    """Check a shard's columns and rows; return its pair ids and decoded columns."""
+    """Check a shard's columns, rows and checksums; return its pair ids and decoded columns."""
+    has_sums = CHECKSUM_COLUMN in table.column_names
+    ids, decoded = _decode(path, table.drop_columns([CHECKSUM_COLUMN]) if has_sums else table)
+    if not has_sums:
+        raise ShardError(path, f"required column is missing (every shard of schema version {SCHEMA_VERSION} has one); "
+                               f"{_REGENERATE}", column=CHECKSUM_COLUMN)
+    col = table.column(CHECKSUM_COLUMN)
+    if not col.type.equals(CHECKSUM_TYPE):
+        raise ShardError(path, f"has type {col.type}, expected {CHECKSUM_TYPE}", column=CHECKSUM_COLUMN)
+    arr = col.combine_chunks()
+    if arr.null_count or arr.values.null_count:
+        raise ShardError(path, f"is null: every row has its checksums; {_REGENERATE}", column=CHECKSUM_COLUMN,
+                         row=_first_null(arr) if arr.null_count else None)
+    stored = _numpy(arr.flatten()).reshape(len(arr), len(CHECKSUMMED))
+    actual = row_checksums(ids, decoded)
+    bad = stored != actual
+    if bad.any():
+        row, j = (int(k) for k in np.argwhere(bad)[0])
+        raise ShardError(path, f"checksum mismatch: the stored values are not those written (crc32 "
+                               f"{actual[row, j]:08x}, written {stored[row, j]:08x}): the file is "
+                               f"corrupt (a flipped bit on disk or in a copy); {_REGENERATE}",
+                         row=row, column=CHECKSUMMED[j])
+    return ids, decoded
+
+
+def _decode(path: Path, table: pa.Table) -> tuple[list[str], dict[str, _Column]]:
+    """Check a shard's data columns and rows (not its checksums); return its pair ids and decoded columns."""
     names = set(table.column_names)
     unknown = names - set(COLUMN_BY_NAME) - {"pair_id"}
     if unknown:
@@ -383,6 +463,12 @@ def _validate(path: Path, table: pa.Table) -> tuple[list[str], dict[str, _Column
     if ids.null_count:
         raise ShardError(path, f"is null: every pair needs an id; {_FIX}", row=_first_null(ids.combine_chunks()),
                          column="pair_id")
+    ids_list = ids.to_pylist()
+    if len(set(ids_list)) != len(ids_list):
+        first: dict[str, int] = {}
+        row = next(r for r, i in enumerate(ids_list) if first.setdefault(i, r) != r)
+        raise ShardError(path, f"pair id '{ids_list[row]}' repeats row {first[ids_list[row]]}: pair ids are unique "
+                               f"within a shard; {_FIX}", row=row, column="pair_id")
     decoded = {spec.name: _read_column(path, spec, table.column(spec.name)) for spec in COLUMNS if spec.name in names}
     lengths = {name: np.diff(c.offsets) for name, c in decoded.items()}
     for name in ("pc1", "pc2"):
@@ -401,14 +487,14 @@ def _validate(path: Path, table: pa.Table) -> tuple[list[str], dict[str, _Column
                     row=row,
                     column=spec.name,
                 )
-    return ids.to_pylist(), decoded
+    return ids_list, decoded
 
 
 def read_parquet(path: Path) -> pa.Table:
     """One Parquet file as a table. ``pq.ParquetFile`` rather than ``pq.read_table``: the latter
     goes through ``pyarrow.dataset``, which imports pandas (~0.4 s and ~30 MiB in every client
     actor) to read a single file."""
-    with pq.ParquetFile(path) as f:
+    with pq.ParquetFile(path, page_checksum_verification=True) as f:
         return f.read()
 
 
@@ -448,9 +534,11 @@ def merge_shards(parts: Iterable[str | Path], path: str | Path, *, client: str, 
         read_shard_schema(p)
     names = ["pair_id"] + [c.name for c in COLUMNS if any(c.name in pq.read_schema(p).names for p in parts)]
     fields = [pa.field("pair_id", pa.string())] + [pa.field(n, _ARROW_TYPES[COLUMN_BY_NAME[n].kind]) for n in names[1:]]
+    names.append(CHECKSUM_COLUMN)  # row checksums travel with their rows (an absent column's entries are 0 already)
+    fields.append(pa.field(CHECKSUM_COLUMN, CHECKSUM_TYPE))
     schema = pa.schema(fields).with_metadata(_metadata(client, split, meta))
     def write(tmp: str) -> None:
-        with pq.ParquetWriter(tmp, schema, compression="zstd") as writer:
+        with pq.ParquetWriter(tmp, schema, compression="zstd", write_page_checksum=True) as writer:
             for p in parts:  # one part in memory at a time; a bad part aborts before the rename
                 table = _read_table(p)
                 _validate(p, table)
@@ -470,3 +558,35 @@ def read_shard_schema(path: str | Path) -> tuple[str, str, dict[str, Any]]:
     except (pa.ArrowException, OSError) as exc:
         raise ShardError(path, f"not a readable Parquet file ({exc})") from exc
     return _check_metadata(path, schema)
+
+
+def check_shard_values(path: str | Path, row_groups: Iterable[int] | None = None) -> int:
+    """Read and validate row groups of a Parquet shard (all when ``row_groups`` is None) as
+    :func:`read_shard` would, one group in memory at a time; return the rows checked. A problem
+    raises :class:`ShardError` naming the row of the file (not of the group). Pair ids are checked
+    for uniqueness across the groups read."""
+    path = Path(path)
+    if not path.exists():
+        raise ShardError(path, "file does not exist")
+    try:
+        with pq.ParquetFile(path, page_checksum_verification=True) as f:
+            _check_metadata(path, f.schema_arrow)
+            sizes = [f.metadata.row_group(g).num_rows for g in range(f.num_row_groups)]
+            starts = np.concatenate([[0], np.cumsum(sizes)]).astype(int).tolist()
+            seen: dict[str, int] = {}
+            checked = 0
+            for g in range(f.num_row_groups) if row_groups is None else sorted(set(row_groups)):
+                table = f.read_row_group(g)
+                try:
+                    ids, _ = _validate(path, table)
+                except ShardError as exc:
+                    row = None if exc.row is None else exc.row + starts[g]
+                    raise ShardError(path, exc.detail, row=row, column=exc.column) from exc
+                for r, pair_id in enumerate(ids, starts[g]):
+                    if seen.setdefault(pair_id, r) != r:
+                        raise ShardError(path, f"pair id '{pair_id}' repeats row {seen[pair_id]}: pair ids are unique "
+                                               f"within a shard; {_FIX}", row=r, column="pair_id")
+                checked += len(ids)
+            return checked
+    except (pa.ArrowException, OSError) as exc:
+        raise ShardError(path, f"not a readable Parquet file ({exc})") from exc

@@ -33,11 +33,13 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 from mlflow.entities import Dataset, DatasetInput, InputTag, Metric, Param, RunTag
+from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from fedrsu.common import tracking_schema as S
 from fedrsu.common.configtools import flatten
 from fedrsu.common.tracking_schema import client_metrics, client_table_csv, model_artifact
+from fedrsu.common.tracking_store import sqlite_path, store_lock
 
 MAX_PARAM_LEN = 6000
 PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the checkout this code runs from
@@ -74,12 +76,26 @@ def is_local_store(tracking_uri: str) -> bool:
     return tracking_uri.startswith(("sqlite:", "file:")) or "://" not in tracking_uri
 
 
+def ensure_store(tracking_uri: str) -> None:
+    """Create a SQLite store's schema once: MLflow creates its tables on first use, and two sweeps
+    doing that at once on a new file collide ("table ... already exists"), so the first use holds
+    the exclusive :func:`~fedrsu.common.tracking_store.store_lock`; the second waits, then finds
+    the tables. Other stores need nothing (a server creates its own schema)."""
+    db = sqlite_path(tracking_uri)
+    if db is None:
+        return
+    with store_lock(db, tracking_uri, exclusive=True):
+        MlflowClient(tracking_uri).search_experiments(max_results=1)
+
+
 def prepare_experiment(tracking_uri: str, name: str, artifact_root: str | Path | None = None) -> str:
-    """Create (or find) the experiment; returns its id. Creates the store's schema once.
+    """Create (or find) the experiment; returns its id. Creates the store's schema once
+    (:func:`ensure_store`); another sweep creating the same experiment meanwhile is no error.
 
     ``artifact_root`` applies to local stores only; an ``mlflow server`` chooses (and serves)
     the artifact location itself, so trials on other nodes can upload through it.
     """
+    ensure_store(tracking_uri)
     client = MlflowClient(tracking_uri)
     kind = {S.TAG_EXPERIMENT_KIND: S.EXPERIMENT_KIND_TRAINING}
     exp = client.get_experiment_by_name(name)
@@ -88,7 +104,13 @@ def prepare_experiment(tracking_uri: str, name: str, artifact_root: str | Path |
             client.set_experiment_tag(exp.experiment_id, S.TAG_EXPERIMENT_KIND, S.EXPERIMENT_KIND_TRAINING)
         return exp.experiment_id
     location = Path(artifact_root).resolve().as_uri() if artifact_root and is_local_store(tracking_uri) else None
-    return client.create_experiment(name, artifact_location=location, tags=kind)
+    try:
+        return client.create_experiment(name, artifact_location=location, tags=kind)
+    except MlflowException as exc:
+        exp = client.get_experiment_by_name(name) if exc.error_code == "RESOURCE_ALREADY_EXISTS" else None
+        if exp is None:
+            raise
+        return exp.experiment_id  # another sweep created it since we looked
 
 
 def parent_tags(tags: Mapping[str, str]) -> dict[str, str]:

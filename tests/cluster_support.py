@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -79,6 +80,19 @@ def head_cluster():
         leftover = _processes_of(tmp)
         shutil.rmtree(tmp, ignore_errors=True)
         assert not leftover, f"processes of the test cluster outlived it: {leftover}"
+
+
+def gcs_address(head: dict, wait_s: float = 120) -> str:
+    """The GCS address of a :func:`head_cluster`, as ``ray start --head`` prints it into its log once the
+    head is up ("ray start --address='...'"; the dashboard may answer a little earlier)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        log = (head["tmp"] / "head.log").read_text()
+        found = re.search(r"--address='([0-9.]+:[0-9]+)'", log)
+        if found:
+            return found.group(1)
+        assert time.monotonic() < deadline, f"no GCS address in the head's log after {wait_s} s:\n{log[-2000:]}"
+        time.sleep(1)
 
 
 def _processes_of(tmp: Path) -> list[int]:

@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from conftest import tiny_config_dict
-from cluster_support import head_cluster, submit_when_agent_ready
+from cluster_support import gcs_address, head_cluster, submit_when_agent_ready
 
 REPO = Path(__file__).resolve().parents[1]
 ESC = "\x1b["
@@ -41,19 +41,6 @@ def _grid(tmp: Path) -> Path:
     return path
 
 
-def _gcs_address(head: dict, wait_s: float = 120) -> str:
-    """The head's GCS address, as ``ray start --head`` prints it into its log once the head is up
-    ("ray start --address='...'"; the dashboard may answer a little earlier)."""
-    deadline = time.monotonic() + wait_s
-    while True:
-        log = (head["tmp"] / "head.log").read_text()
-        found = re.search(r"--address='([0-9.]+:[0-9]+)'", log)
-        if found:
-            return found.group(1)
-        assert time.monotonic() < deadline, f"no GCS address in the head's log after {wait_s} s:\n{log[-2000:]}"
-        time.sleep(1)
-
-
 def _assert_quiet(out: str) -> None:
     assert not FORWARDED.search(out), [ln for ln in out.splitlines() if FORWARDED.search(ln)][:5]
     assert "round 0: sampled" not in out and "Checkpoint successfully created" not in out
@@ -63,7 +50,7 @@ def _assert_quiet(out: str) -> None:
 
 
 def _sweep(head: dict, project: Path, *extra: str) -> str:
-    cmd = [sys.executable, "-m", "fedrsu.sweep", "--grid", str(_grid(head["tmp"])), "--address", _gcs_address(head),
+    cmd = [sys.executable, "-m", "fedrsu.sweep", "--grid", str(_grid(head["tmp"])), "--address", gcs_address(head),
            "--project-dir", str(project), "--progress-interval", "1", *extra]
     proc = subprocess.run(cmd, env=head["env"], cwd=REPO, capture_output=True, text=True, timeout=900)
     out = proc.stdout + proc.stderr

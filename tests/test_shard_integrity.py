@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from fedrsu.data.mapped import open_mapped_shard, write_mapped_shard
-from fedrsu.data.shards import CHECKSUM_COLUMN, ShardError, read_shard, write_shard
+from fedrsu.data.shards import CHECKSUM_COLUMN, ShardError, merge_shards, read_shard, write_shard
 from fedrsu.data.sim.generate import jobs_for, run_job
 
 CLIENT = "dair_v2x/yizhuang02"
@@ -147,3 +147,27 @@ def test_the_writer_refuses_an_absurd_coordinate(synth_shard, tmp_path):
     with pytest.raises(ShardError, match=r"row 1 column 'pc2': .*point 7 is \[1\.0+\d*e\+30, .*beyond 10000 m is absurd"):
         write_shard(tmp_path / "w.parquet", pairs, client=CLIENT, split="train")
     assert not (tmp_path / "w.parquet").exists()
+
+
+def test_a_merged_shard_keeps_every_rows_checksums(synth_shard, tmp_path):
+    """``convert`` writes chunk parts and merges them (``merge_shards``): the checksums travel with their rows,
+    also where a part lacks a column the other has (filled with nulls) and the merge reads back clean."""
+    (test_job,) = [j for j in jobs_for([CLIENT], "smoke", 0, tmp_path / "t") if j.split == "test"]
+    run_job(test_job)
+    train, test = read_shard(synth_shard), read_shard(test_job.path)
+    assert train.pairs[0].flow is None and test.pairs[0].flow is not None  # flow only in the test part
+    out = merge_shards([synth_shard, test_job.path], tmp_path / "m" / "train.parquet", client=CLIENT, split="train")
+    merged = read_shard(out)
+    assert [p.pair_id for p in merged.pairs] == [p.pair_id for p in train.pairs + test.pairs]
+    assert merged.pairs[0].flow is None and np.array_equal(merged.pairs[-1].flow, test.pairs[-1].flow)
+    table = pq.read_table(out)
+    md = table.schema.metadata
+    row = len(train.pairs) + 1  # a row of the second part
+    flow = table.column("flow").combine_chunks()
+    values = np.array(flow.flatten().flatten().to_numpy(zero_copy_only=False), np.float32)
+    values[int(flow.offsets[row].as_py()) * 3] += 0.5
+    flipped = pa.ListArray.from_arrays(flow.offsets, pa.FixedSizeListArray.from_arrays(pa.array(values), 3),
+                                       mask=flow.is_null())
+    pq.write_table(table.set_column(table.column_names.index("flow"), "flow", flipped).replace_schema_metadata(md), out)
+    with pytest.raises(ShardError, match=f"row {row} column 'flow': checksum mismatch"):
+        read_shard(out)

@@ -55,7 +55,7 @@ from fedrsu.data.rsusf.safe_npy import UnsafeFileError
 from fedrsu.data.rsusf.sample import SampleError, parse_sample
 from fedrsu.data.shards import merge_shards, read_shard, read_shard_schema, shard_path, write_shard
 
-CONVERTER_VERSION = 2  # bump whenever the same sources and options would convert differently
+CONVERTER_VERSION = 3  # bump whenever the same sources and options would convert differently (3: shard schema 2)
 CHUNK = 64
 SAMPLE_SUFFIXES = (".npy",)
 REPORT_NAME = "convert_report.json"

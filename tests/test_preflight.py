@@ -145,7 +145,7 @@ def test_dry_run_reads_values_and_names_file_row_and_column(shard_root, tmp_path
     grid = write_grid(tmp_path / "g.yaml", root)
     assert main(["--grid", str(grid), "--dry-run"]) == 2
     err = capsys.readouterr().err
-    assert f"error: " in err
+    assert "error: " in err
     assert f"client 'ips300/PC1': train shard row {row} column '{column}': {shown}" in err and str(bad) in err
 
 

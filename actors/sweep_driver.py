@@ -54,6 +54,7 @@ from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors, 
 from actors.progress import SweepProgress
 from actors.startup_checks import Storage, check_storage, check_tracking, claim_sweep_dir, is_uri, open_storage
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
+from actors.runs_view import save_runs_view
 from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
 from actors.trial import SWEEP_KEY, TRIAL_KEY, NoRetryOnDeterministicErrors, PlannedTrial, fedrsu_trial
 from actors.trial_failures import failure_lines
@@ -476,6 +477,8 @@ def open_parent_run(sweep: ResolvedSweep, here: Nodes, opts: SweepOptions) -> Sw
         return sweep.state
     grid, trials = sweep.grid, sweep.grid.trials()
     exp_id = prepare_experiment(sweep.tracking_uri, grid.experiment, artifact_root=opts.project / "mlartifacts")
+    save_runs_view(sweep.tracking_uri, exp_id, grid.name, list(grid.axes),
+                   *((grid.search.metric, grid.search.mode) if grid.search else ()))
     preset_name = grid.preset.name if grid.preset else S.NO_PRESET
     parent = start_parent_run(
         sweep.tracking_uri, exp_id, f"sweep-{sweep.name}",

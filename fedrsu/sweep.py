@@ -228,7 +228,7 @@ def _run(args) -> int:
     from fedrsu.common import tracking_schema as S
 
     print(f"open the MLflow UI:  mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000, then "
-          f"http://127.0.0.1:5000/{S.ui_runs_path(result.experiment_id)}")
+          f"http://127.0.0.1:5000/{S.ui_runs_path(result.experiment_id, S.ui_view_key(result.grid.name))}")
     print(f"build the report:    python -m dashboards.report --experiment {result.grid.experiment} --tracking-uri {uri} "
           f"--out reports/{result.grid.name}")
     if result.interrupted:

@@ -157,6 +157,12 @@ def test_a_sweep_console_has_no_forwarded_actor_lines(tmp_path):
     assert not list(tmp_path.glob("ray_results/*/*/progress.csv"))
     assert list(tmp_path.glob("ray_results/*/*/result.json"))  # Tune reads its results back from it
     assert "Failed to fetch metrics" not in out
+    # the printed MLflow UI link opens the view the sweep saved in its experiment (actors.runs_view)
+    link = re.search(r"http://127\.0\.0\.1:5000/#/experiments/(\d+)/runs\?\S*viewStateShareKey=(fedrsu-quiet)\b", out)
+    assert link, out[-2000:]
+    from mlflow.tracking import MlflowClient
+    tags = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").get_experiment(link.group(1)).tags
+    assert "quiet" in tags[f"mlflow.sharedViewState.{link.group(2)}"]
 
 
 @pytest.mark.slow

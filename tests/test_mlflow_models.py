@@ -365,6 +365,14 @@ def mlflow_ui(store):
             os.killpg(proc.pid, signal.SIGKILL)
 
 
+def _page_text(browser: str, url: str, tmp_path: Path) -> str:
+    """The text headless Chromium renders at ``url`` (a wide window: the runs table draws only visible columns)."""
+    out = subprocess.run([browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=30000",
+                          "--window-size=3000,1400", "--dump-dom", url], capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", re.sub(r"<(script|style).*?</\1>", "", out.stdout, flags=re.S)))
+
+
 def test_mlflow_ui_opens_the_experiment_on_its_runs(store, mlflow_ui, tmp_path):
     """``mlflow ui`` in headless Chromium: the experiment's runs table with the trial runs (not the GenAI page
     "Send your first trace"). MLflow 3.18 picks the page from its workflow switch, not from the experiment tag
@@ -373,11 +381,28 @@ def test_mlflow_ui_opens_the_experiment_on_its_runs(store, mlflow_ui, tmp_path):
     if browser is None:
         pytest.skip("chromium is not installed (Debian: apt-get install -y chromium; .ci/run installs it)")
     assert MlflowClient(store.uri).get_experiment(store.exp_id).tags[S.TAG_EXPERIMENT_KIND] == S.EXPERIMENT_KIND_TRAINING
-    out = subprocess.run([browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=30000",
-                          "--dump-dom", f"{mlflow_ui}/{S.ui_runs_path(store.exp_id)}"], capture_output=True, text=True,
-                         timeout=180)
-    assert out.returncode == 0, out.stderr[-2000:]
-    page = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", re.sub(r"<(script|style).*?</\1>", "", out.stdout, flags=re.S)))
+    page = _page_text(browser, f"{mlflow_ui}/{S.ui_runs_path(store.exp_id)}", tmp_path)
     assert "mm-test" in page and "Send your first trace" not in page
     # the runs table: the sweep's parent run, its trial runs nested under it (collapsed: "Expand rows")
     assert "sweep-mm" in page and f"{1 + len(ALGORITHMS)} matching runs" in page and "Expand rows" in page
+
+
+def test_the_sweeps_link_opens_its_trials_with_the_compared_columns(store, mlflow_ui, tmp_path):
+    """The view a sweep saves (``actors.runs_view``, MLflow's shared-view tag) and the link it prints: the grid's
+    trial runs, not the collapsed parent, best ``seen/epe3d`` first, with the setting and headline columns."""
+    from actors.runs_view import save_runs_view
+
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install -y chromium; .ci/run installs it)")
+    key = save_runs_view(store.uri, store.exp_id, "mm", ["fl.algorithm"])
+    page = _page_text(browser, f"{mlflow_ui}/{S.ui_runs_path(store.exp_id, key)}", tmp_path)
+    assert "Error loading shared view state" not in page and "Sort: seen/epe3d" in page
+    assert f"{len(ALGORITHMS)} matching runs" in page and "sweep-mm" not in page  # the trials, every one of them
+    for column in ("algorithm", "participation", "backbone", "seed", "seen/epe3d", "unseen/epe3d", "seen/accs",
+                   "seen/epe3d_dyn", "zero_flow/seen/epe3d"):
+        assert f" {column} " in page, column
+    client = MlflowClient(store.uri)
+    epe = {a: client.get_run(store.runs[a][0]).data.metrics["seen/epe3d"] for a in ALGORITHMS}
+    shown = [epe[a] for a in sorted(ALGORITHMS, key=lambda a: page.index(run_name(a) + " "))]
+    assert shown == sorted(shown) and len(set(shown)) > 1  # rows in the order of the metric (ties in any order)

@@ -231,9 +231,15 @@ TAG_EXPERIMENT_KIND, EXPERIMENT_KIND_TRAINING = "mlflow.experimentKind", "custom
 UI_WORKFLOW_PARAM = "workflowType=machine_learning"
 
 
-def ui_runs_path(experiment_id: str) -> str:
-    """The ``mlflow ui`` path (after ``http://HOST:PORT/``) of an experiment's runs table."""
-    return f"#/experiments/{experiment_id}/runs?{UI_WORKFLOW_PARAM}"
+def ui_view_key(grid_name: str) -> str:
+    """The share key of grid ``grid_name``'s runs view in the MLflow UI (``actors.runs_view``)."""
+    return "fedrsu-" + re.sub(r"[^A-Za-z0-9_-]+", "-", grid_name).strip("-")
+
+
+def ui_runs_path(experiment_id: str, view: str | None = None) -> str:
+    """The ``mlflow ui`` path (after ``http://HOST:PORT/``) of an experiment's runs table; ``view``: the share key
+    of a saved view of it (``actors.runs_view``: a sweep's trials, its columns and sort)."""
+    return f"#/experiments/{experiment_id}/runs?{UI_WORKFLOW_PARAM}" + (f"&viewStateShareKey={view}" if view else "")
 
 # a run's dataset inputs (``mlflow.log_input``): one per client shard file, its context the split
 TAG_DATASET_CONTEXT = "mlflow.data.context"  # MLflow's input tag: "train" or "test"

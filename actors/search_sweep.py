@@ -22,13 +22,9 @@ from fedrsu.runs.search import PointResult
 
 from actors.progress import SweepProgress
 from actors.search import StoppedTrials, make_scheduler, make_searcher, point_result, points_table, search_space, summary_metrics
-from actors.sweep_driver import INDEX_KEY, ResolvedSweep, SweepOptions, SweepResult, SweepState, _new_tuner, _run_config, _trainable
+from actors.sweep_driver import (INDEX_KEY, ResolvedSweep, SweepOptions, SweepResult, SweepState, _new_tuner, _run_config,
+                                 _trainable, shared_settings)
 from actors.trial import SEARCH_KEY, SWEEP_KEY, TRIAL_KEY, NoRetryOnDeterministicErrors, PlannedTrial, fedrsu_trial
-
-
-def _shared(sweep: ResolvedSweep, state: SweepState) -> dict[str, Any]:
-    return {"grid": sweep.grid.name, "tracking_uri": sweep.tracking_uri, "experiment_id": state.experiment_id,
-            "parent_run_id": state.parent_run_id}
 
 
 def _restore(sweep: ResolvedSweep, name: str, trainable: Any) -> tune.Tuner | None:
@@ -58,7 +54,7 @@ def _point_tuner(sweep: ResolvedSweep, state: SweepState, opts: SweepOptions, i:
     dims, rounds = spec.dims_for(trial.axes), trial.config.fl.rounds
     cfg = trial.config.with_overrides({"runtime.checkpoint_every": 1}) if spec.scheduler.type == "pbt" else trial.config
     planned = PlannedTrial(cfg, res, tags={S.TAG_PHASE: S.PHASE_SEARCH, S.TAG_POINT: trial.name})
-    trainable = _point_trainable(planned, _shared(sweep, state))
+    trainable = _point_trainable(planned, shared_settings(sweep, state))
     restored = _restore(sweep, name, trainable)
     if restored is not None:
         return restored
@@ -124,7 +120,7 @@ def _then(sweep: ResolvedSweep, state: SweepState, resources, opts: SweepOptions
                                               S.TAG_TUNED: json.dumps(best, sort_keys=True)}))
     name = f"{sweep.name}-then"
     tuner = _restore(sweep, name, _trainable()) or _new_tuner(
-        f"{sweep.grid.name}-then", labels, axes, planned, _shared(sweep, state), name, sweep.storage, opts.max_concurrent,
+        f"{sweep.grid.name}-then", labels, axes, planned, shared_settings(sweep, state), name, sweep.storage, opts.max_concurrent,
         opts.max_failures, [SweepProgress(f"{sweep.grid.name} then", labels, [p.config.fl.rounds for p in planned], INDEX_KEY,
                                           interval_s=opts.progress_interval_s), NoRetryOnDeterministicErrors(),
                             JsonLoggerCallback()], opts.verbose)

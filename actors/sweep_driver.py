@@ -96,6 +96,7 @@ class SweepState:
     node_gpus: list[float] | None = None  # aligned with node_cpus (None: a state saved before GPUs were planned)
     node_memory: list[float] | None = None
     points: list[dict[str, Any]] = field(default_factory=list)  # a search: each finished grid point's PointResult
+    register_model: str | None = None  # --register-model: the registered model each trial's global model joins
 
     def save(self, exp_dir: "Path | str | Storage") -> None:
         """Write the state file into ``exp_dir``: a local directory or a :class:`Storage` (``s3://``...)."""
@@ -365,6 +366,7 @@ class SweepOptions:
     verbose: int = 0
     console_verbose: bool = False
     then_seeds: tuple[int, ...] | None = None  # a search: rerun each point's best configuration with these seeds
+    register_model: str | None = None  # each trial's final global model registered under this name
 
     def check(self) -> None:
         """Options that are wrong on their own (before anything is read or started)."""
@@ -373,6 +375,8 @@ class SweepOptions:
                                                   "as many trials at once as the cluster holds)")
         if self.max_failures < -1:
             raise ConfigError("--max-failures", f"must be -1 (retry forever), 0 or more, got {self.max_failures}")
+        if self.register_model is not None and (why := S.registered_model_name_error(self.register_model)):
+            raise ConfigError("--register-model", why)
 
     @property
     def project(self) -> Path:
@@ -424,6 +428,10 @@ def resolve_sweep(opts: SweepOptions) -> ResolvedSweep:
                                           f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
         if opts.tracking_uri and opts.tracking_uri != state.tracking_uri:
             raise ConfigError("--tracking-uri", f"the sweep in {exp_dir} tracks to {state.tracking_uri}, not {opts.tracking_uri}")
+        if opts.register_model and opts.register_model != state.register_model:
+            raise ConfigError("--register-model", f"the sweep in {exp_dir} registers its models "
+                                                  f"{'as ' + repr(state.register_model) if state.register_model else 'nowhere'}, "
+                                                  f"not as {opts.register_model!r}; rerun without --register-model")
         resolved = ResolvedSweep(grid, state.tracking_uri, exp_dir.parent, exp_dir.name, state)
         preflight(grid)
         if resolved.storage.remote:
@@ -468,13 +476,20 @@ def open_parent_run(sweep: ResolvedSweep, here: Nodes, opts: SweepOptions) -> Sw
                        preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
                        fingerprint=sweep_fingerprint(grid), trial_names=[t.name for t in trials],
                        tracking_uri=sweep.tracking_uri, experiment_id=exp_id, parent_run_id=parent,
-                       node_cpus=here[0], node_gpus=here[1], node_memory=here[2])
+                       node_cpus=here[0], node_gpus=here[1], node_memory=here[2], register_model=opts.register_model)
     try:
         state.save(sweep.exp_dir)
     except BaseException as exc:
         _close_parent(sweep.tracking_uri, parent, "FAILED", exc)
         raise
     return state
+
+
+def shared_settings(sweep: ResolvedSweep, state: SweepState) -> dict[str, Any]:
+    """What every trial of the sweep is given (:data:`~actors.trial.SWEEP_KEY`): the grid's name, the tracking store,
+    the experiment, the parent run and the registered model its global models join (None: none)."""
+    return {"grid": sweep.grid.name, "tracking_uri": sweep.tracking_uri, "experiment_id": state.experiment_id,
+            "parent_run_id": state.parent_run_id, "register_model": state.register_model}
 
 
 def make_tuner(sweep: ResolvedSweep, state: SweepState, resources: list[TrialResources], opts: SweepOptions) -> tune.Tuner:
@@ -485,8 +500,7 @@ def make_tuner(sweep: ResolvedSweep, state: SweepState, resources: list[TrialRes
     trials = sweep.grid.trials()
     progress = SweepProgress(sweep.grid.name, [t.name for t in trials], [t.config.fl.rounds for t in trials], INDEX_KEY,
                              interval_s=opts.progress_interval_s, actors=[r.num_clients + 1 for r in resources])
-    shared = {"grid": sweep.grid.name, "tracking_uri": sweep.tracking_uri, "experiment_id": state.experiment_id,
-              "parent_run_id": state.parent_run_id}
+    shared = shared_settings(sweep, state)
     planned = [PlannedTrial(t.config, res) for t, res in zip(trials, resources)]
     return _new_tuner(sweep.grid.name, [t.name for t in trials], [t.axes for t in trials], planned, shared, sweep.name,
                       sweep.storage, opts.max_concurrent, opts.max_failures,

@@ -13,9 +13,10 @@ those of :mod:`fedrsu.common.tracking_schema`; reading runs back is ``dashboards
 What MLflow itself understands is written too: every run carries the code that wrote it
 (``mlflow.source.name``, and ``mlflow.source.git.commit`` / ``.branch`` / ``.dirty`` when the code is a
 git checkout); the experiment is a model-training one (``mlflow.experimentKind``), so the UI opens on
-its runs; a trial's final model(s) are MLflow PyTorch models (the backbone module, pickled, with a
-signature and an input example; :func:`log_pytorch_models`) next to the raw ``model/<name>.npz``
-weights; its client shards are dataset inputs with a digest (:func:`shard_datasets`); after the sweep
+its runs; a trial's final model(s) are MLflow models that serve (the backbone module, pickled, under the
+``pytorch`` flavour and a pyfunc flow predictor, with a signature and an input example; :func:`log_pytorch_models`,
+:mod:`actors.flow_model`) next to the raw ``model/<name>.npz`` weights, the global one optionally registered
+(:func:`register_model`); its client shards are dataset inputs with a digest (:func:`shard_datasets`); after the sweep
 the parent run gets the comparison table, summary metrics and the report (:func:`log_sweep_results`).
 """
 from __future__ import annotations
@@ -38,6 +39,8 @@ from mlflow.tracking import MlflowClient
 from fedrsu.common import tracking_schema as S
 from fedrsu.common.configtools import flatten
 from fedrsu.common.tracking_schema import client_metrics, client_table_csv, model_artifact
+
+from actors.flow_model import INPUTS, OUTPUT
 
 MAX_PARAM_LEN = 6000
 PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the checkout this code runs from
@@ -199,11 +202,14 @@ class TrialRun:
         return out
 
     def log_final(self, metrics: Mapping[str, Any], models: Mapping[str, Mapping[str, np.ndarray]] | None = None,
-                  model_config: Any = None, input_example: Mapping[str, np.ndarray] | None = None) -> None:
+                  model_config: Any = None, input_example: Mapping[str, np.ndarray] | None = None,
+                  register_as: str | None = None) -> dict[str, str]:
         """After the last round: summary metrics, the per-client metrics table (CSV + JSON) of
         ``metrics`` (the last round's flat metrics) and each model as ``model/<name>.npz``
         (``global`` for the global model, ``client/<id>`` for personal models); with ``model_config``
-        (the trial's ``ModelConfig``) each one also as an MLflow PyTorch model (:func:`log_pytorch_models`)."""
+        (the trial's ``ModelConfig``) each one also as an MLflow model (:func:`log_pytorch_models`), and with
+        ``register_as`` the global one as a new version of that registered model (:func:`register_model`).
+        Returns ``{name: logged model id}``."""
         step = int(metrics.get(S.ROUND, 0))
         self.log_metrics(self.summary(), step=step)
         self.client.log_text(self.run_id, client_table_csv(metrics), S.CLIENT_TABLE)
@@ -220,9 +226,14 @@ class TrialRun:
                 names.append(name)
         if names:
             self.set_tags({S.TAG_MODELS: S.models_tag(names)})
-        if model_config is not None and names:
-            log_pytorch_models(self.tracking_uri, self.experiment_id, self.run_id, model_config,
-                               {n: models[n] for n in names}, input_example, step=step)
+        if model_config is None or not names:
+            return {}
+        tags = self.client.get_run(self.run_id).data.tags
+        ids = log_pytorch_models(self.tracking_uri, self.experiment_id, self.run_id, model_config,
+                                 {n: models[n] for n in names}, input_example, step=step, run_tags=tags)
+        if register_as and S.GLOBAL_MODEL in ids:
+            register_model(self.tracking_uri, register_as, ids[S.GLOBAL_MODEL], self.run_id, tags)
+        return ids
 
     def has_inputs(self) -> bool:
         run = self.client.get_run(self.run_id)
@@ -254,38 +265,37 @@ class TrialRun:
         self.client.set_terminated(self.run_id, status=status)
 
 
-# --------------------------------------------------------------------------- MLflow PyTorch models
+# --------------------------------------------------------------------------- MLflow models of the backbones
 @contextlib.contextmanager
-def _fluent_store(tracking_uri: str, experiment_id: str) -> Iterator[None]:
-    """``mlflow.pytorch.log_model`` writes through the fluent API: this store and experiment while it runs
-    (the logged model's experiment is the fluent one, not its run's), and MLflow's advice-level warnings quiet:
-    the module is pickled on purpose (the backbones take two clouds, which 'pt2' tracing and the pyfunc flavour
-    cannot express), and its pyfunc serving check cannot call a two-input module."""
+def _fluent_store(tracking_uri: str, experiment_id: str | None = None) -> Iterator[None]:
+    """``Model.log`` and ``mlflow.register_model`` write through the fluent API: this store (and experiment: a logged
+    model's experiment is the fluent one, not its run's) while they run, and MLflow's pickle advice quiet (the module
+    is pickled on purpose: the backbones take two clouds and return a list, which 'pt2' export cannot express)."""
     import mlflow
 
     prev_uri = mlflow.get_tracking_uri()
-    loggers = [logging.getLogger(n) for n in ("mlflow.pytorch", "mlflow.models.model", "mlflow.models.signature")]
-    levels = [lg.level for lg in loggers]
+    quiet = logging.getLogger("mlflow.pytorch")
+    level = quiet.level
     mlflow.set_tracking_uri(tracking_uri)
-    mlflow.set_experiment(experiment_id=experiment_id)
-    for lg in loggers:
-        lg.setLevel(logging.ERROR)
+    if experiment_id is not None:
+        mlflow.set_experiment(experiment_id=experiment_id)
+    quiet.setLevel(logging.ERROR)
     try:
         yield
     finally:
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
+        quiet.setLevel(level)
         mlflow.set_tracking_uri(prev_uri)
 
 
-def example_pair(model_config: Any, n_points: int, pair: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-    """The input example of a logged model: ``{"pc1", "pc2"}`` of shape (1, N, 3) float32 (a sampled, centred
-    pair when one is given, else a deterministic random one)."""
+def example_pair(n_points: int, pair: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """The input example of a logged model: ``{"pc1", "pc2"}``, each (N, 3) float32 (a sampled, centred pair when one
+    is given, else a deterministic random one): what its pyfunc flavour predicts on
+    (:class:`actors.flow_model.FlowPredictor`)."""
     if pair is None:
         rng = np.random.default_rng(0)
         pc1 = rng.uniform(-20, 20, (n_points, 3)).astype(np.float32)
         pair = {"pc1": pc1, "pc2": pc1 + np.array([0.5, 0.0, 0.0], np.float32)}
-    return {k: np.asarray(pair[k], np.float32)[None] for k in ("pc1", "pc2")}
+    return {k: np.ascontiguousarray(pair[k], np.float32) for k in INPUTS}
 
 
 def shard_example(data_cfg: Any) -> dict[str, np.ndarray]:
@@ -293,16 +303,18 @@ def shard_example(data_cfg: Any) -> dict[str, np.ndarray]:
     (:func:`fedrsu.data.training.manifest.example_pair`); a random pair when no test shard is here."""
     from fedrsu.data.training.manifest import example_pair as data_example
 
-    return example_pair(None, data_cfg.num_points, data_example(data_cfg))
+    return example_pair(data_cfg.num_points, data_example(data_cfg))
 
 
-def _signature(pc_example: Mapping[str, np.ndarray], flow: np.ndarray):
+def _signature():
+    """Named float32 tensors ``pc1``, ``pc2`` of shape (-1, 3) -> ``flow`` (-1, 3): a dict of two (N, 3) arrays passes
+    pyfunc's schema enforcement (``mlflow.models.utils._enforce_tensor_schema``), and so does the JSON
+    ``{"inputs": {"pc1": [[x, y, z], ...], "pc2": [...]}}`` of ``mlflow models predict`` / ``serve``."""
     from mlflow.models.signature import ModelSignature
     from mlflow.types.schema import Schema, TensorSpec
 
-    spec = lambda name, dtype: TensorSpec(np.dtype(dtype), (-1, -1, 3), name)  # noqa: E731
-    return ModelSignature(inputs=Schema([spec("pc1", pc_example["pc1"].dtype), spec("pc2", pc_example["pc2"].dtype)]),
-                          outputs=Schema([spec("flow", flow.dtype)]))
+    spec = lambda name: TensorSpec(np.dtype(np.float32), (-1, 3), name)  # noqa: E731
+    return ModelSignature(inputs=Schema([spec(k) for k in INPUTS]), outputs=Schema([spec(OUTPUT)]))
 
 
 def build_module(model_config: Any, params: Mapping[str, np.ndarray]):
@@ -317,35 +329,61 @@ def build_module(model_config: Any, params: Mapping[str, np.ndarray]):
 
 def log_pytorch_models(tracking_uri: str, experiment_id: str, run_id: str, model_config: Any,
                        models: Mapping[str, Mapping[str, np.ndarray]], input_example: Mapping[str, np.ndarray] | None = None,
-                       step: int = 0) -> dict[str, str]:
-    """Each of ``models`` (``global`` / ``client/<id>`` -> weights) as an MLflow PyTorch model of the run, named
-    :func:`~fedrsu.common.tracking_schema.mlflow_model_name` (``runs:/<run>/model`` is the global model): the backbone
-    module itself, so ``mlflow.pytorch.load_model`` returns a backbone that ``fedrsu.sceneflow.backbones`` defines, called as
-    ``model(pc1, pc2)[-1]`` -> flow. Signature: named tensors ``pc1``, ``pc2`` (B, N, 3) -> ``flow`` (B, N, 3);
-    input example: ``input_example`` (or :func:`example_pair`). Returns ``{name: model id}``."""
-    import mlflow.pytorch
+                       step: int = 0, run_tags: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Each of ``models`` (``global`` / ``client/<id>`` -> weights) as an MLflow model of the run (:mod:`actors.flow_model`:
+    the backbone module under the ``pytorch`` flavour, a flow predictor under ``python_function``), named
+    :func:`~fedrsu.common.tracking_schema.mlflow_model_name` of the run's tags (``<grid>-<algorithm>-<backbone>``,
+    ``client-<id>``) and tagged with its fedrsu name, client and source. ``mlflow.pyfunc.load_model(uri).predict(
+    {"pc1": (N, 3), "pc2": (N, 3)})`` -> the (N, 3) flow; ``mlflow.pytorch.load_model(uri)`` -> the backbone, called as
+    ``model(pc1, pc2)[-1]``. Input example: ``input_example`` (or :func:`example_pair`), checked by MLflow's serving
+    validation as it is logged. Returns ``{name: model id}``."""
+    import mlflow
     import torch
+    from mlflow.models import Model
 
-    example = dict(input_example) if input_example is not None else example_pair(model_config, 256)
+    from actors import flow_model
+
+    example = dict(input_example) if input_example is not None else example_pair(256)
     requirements = [f"torch=={torch.__version__.split('+')[0]}", f"numpy=={np.__version__}", f"mlflow=={mlflow.__version__}"]
     metadata = {"backbone": model_config.backbone, "preset": model_config.preset,
                 "options": json.dumps(dict(model_config.options or {}), sort_keys=True, default=str),
-                "forward": "model(pc1, pc2) -> list of (B, N, 3) flows, the last one the prediction; "
-                           "pc1, pc2: (B, N, 3) float32 clouds centred on pc1's centroid"}
-    signature, ids = None, {}
+                "predict": "pyfunc: {pc1: (N, 3), pc2: (M, 3)} float32 -> flow (N, 3) float32 (clouds centred on pc1's "
+                           "centroid first); pytorch: model(pc1, pc2) on (B, N, 3) centred clouds -> list of (B, N, 3) "
+                           "flows, the last one the prediction",
+                "requires": "the fedrsu package (the pickled backbone's classes and actors.flow_model)"}
+    ids = {}
     with _fluent_store(tracking_uri, experiment_id):
         for name, params in models.items():
-            module = build_module(model_config, params)
-            if signature is None:
-                with torch.no_grad():
-                    flow = module(*(torch.from_numpy(example[k]) for k in ("pc1", "pc2")))[-1].numpy()
-                signature = _signature(example, flow)
-            tags = {S.TAG_MODEL_CLIENT: name.split("/", 1)[1]} if name != S.GLOBAL_MODEL else {}
-            info = mlflow.pytorch.log_model(module, name=S.mlflow_model_name(name), run_id=run_id, signature=signature,
-                                            input_example=example, serialization_format="pickle",
-                                            pip_requirements=requirements, metadata=metadata, tags=tags or None, step=step)
+            tags = {**source_tags(), S.TAG_MODEL: name}
+            if name != S.GLOBAL_MODEL:
+                tags[S.TAG_MODEL_CLIENT] = name.split("/", 1)[1]
+            info = Model.log(artifact_path=None, name=S.mlflow_model_name(name, run_tags), flavor=flow_model,
+                             flavor_name="pytorch", run_id=run_id, tags=tags, step=step, metadata=metadata,
+                             pytorch_model=build_module(model_config, params), signature=_signature(),
+                             input_example=example, serialization_format="pickle", pip_requirements=requirements)
             ids[name] = info.model_id
     return ids
+
+
+def register_model(tracking_uri: str, registered_name: str, model_id: str, run_id: str,
+                   run_tags: Mapping[str, str]) -> int:
+    """A new version of the registered model ``registered_name`` (created when missing) from the logged model
+    ``model_id``, tagged with :data:`~fedrsu.common.tracking_schema.VERSION_TAGS` of the run and its id; a run that
+    already registered that logged model (a retried finish) gets no second version. Returns the version."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    client = MlflowClient(tracking_uri)
+    try:
+        for version in client.search_model_versions(f"name = '{registered_name}' and run_id = '{run_id}'"):
+            if version.source == f"models:/{model_id}":
+                return int(version.version)
+    except MlflowException:  # no such registered model yet
+        pass
+    tags = {**{k: run_tags[k] for k in S.VERSION_TAGS if k in run_tags}, S.TAG_VERSION_RUN_ID: run_id}
+    with _fluent_store(tracking_uri):
+        version = mlflow.register_model(f"models:/{model_id}", registered_name, tags=tags)
+    return int(version.version)
 
 
 # --------------------------------------------------------------------------- dataset inputs

@@ -161,8 +161,10 @@ class TrialLoop:
     ``Experiment.done``): each round logged to MLflow, reported to Tune, checkpointed every
     ``runtime.checkpoint_every`` rounds and after the last."""
 
-    def __init__(self, server: Any, run: TrialRun, cfg: ExperimentConfig, meta: dict[str, str]):
+    def __init__(self, server: Any, run: TrialRun, cfg: ExperimentConfig, meta: dict[str, str],
+                 register_model: str | None = None):
         self.server, self.run, self.cfg, self.meta = server, run, cfg, meta
+        self.register_model = register_model  # the registered model the final global model joins (None: none)
         self.tables: dict[str, str] = {}  # the failure tables of the last round (the server's tally)
         self.validation: dict[str, float] = {}  # the last val/* metrics: every report carries them (the schedulers')
         self.rounds_done, self.completed = 0, False
@@ -208,9 +210,11 @@ class TrialLoop:
         return metrics
 
     def finish(self, metrics: dict[str, Any]) -> None:
-        """Summary, per-client table and final model(s) as npz and as MLflow PyTorch models."""
+        """Summary, per-client table and final model(s) as npz and as MLflow models (the global one registered
+        under ``register_model`` when set)."""
         models = ray.get(self.server.final_models.remote())
-        self.run.log_final(metrics, models, model_config=self.cfg.model, input_example=shard_example(self.cfg.data))
+        self.run.log_final(metrics, models, model_config=self.cfg.model, input_example=shard_example(self.cfg.data),
+                           register_as=self.register_model)
 
     def fail(self, exc: Exception) -> None:
         """Record why the trial ends (and the failure tables) in its run. A deterministic failure is raised
@@ -292,7 +296,8 @@ def fedrsu_trial(tune_config: dict[str, Any]) -> None:
         if handle is not None:
             handle.stop()  # a reused trainable process must not keep this trial's actors
         raise
-    loop = TrialLoop(handle.actor if handle else None, run, cfg, {"trial_id": trial_id, "trial": trial_name})
+    loop = TrialLoop(handle.actor if handle else None, run, cfg, {"trial_id": trial_id, "trial": trial_name},
+                     register_model=sweep.get("register_model"))
     status = "FAILED"
     try:
         if start_error is not None:

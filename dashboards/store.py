@@ -73,14 +73,23 @@ def logged_models(tags: dict[str, str]) -> list[str]:
 
 def load_pytorch_model(tracking_uri: str, run_id: str, name: str = S.GLOBAL_MODEL):
     """A logged model as its backbone module (``mlflow.pytorch.load_model`` of
-    :func:`~fedrsu.common.tracking_schema.model_uri`): ``model(pc1, pc2)[-1]`` is the predicted flow."""
+    :func:`~fedrsu.common.tracking_schema.model_uri` of the run's tags; a global model logged as ``model`` by an
+    older fedrsu too): ``model(pc1, pc2)[-1]`` is the predicted flow."""
     import mlflow
     import mlflow.pytorch
 
+    from mlflow.exceptions import MlflowException
+
+    tags = MlflowClient(tracking_uri).get_run(run_id).data.tags  # they name the global model
     prev = mlflow.get_tracking_uri()
     mlflow.set_tracking_uri(tracking_uri)  # runs:/ URIs resolve in the fluent store
     try:
-        return mlflow.pytorch.load_model(S.model_uri(run_id, name), map_location="cpu")
+        try:
+            return mlflow.pytorch.load_model(S.model_uri(run_id, name, tags), map_location="cpu")
+        except (MlflowException, OSError):
+            if name != S.GLOBAL_MODEL:
+                raise
+            return mlflow.pytorch.load_model(S.model_uri(run_id, name), map_location="cpu")  # a run of an older fedrsu
     finally:
         mlflow.set_tracking_uri(prev)
 

@@ -11,6 +11,7 @@ import sys
 EPILOG = """\
 examples:
   python -m fedrsu.sweep --grid sweeps/smoke.yaml
+  python -m fedrsu.sweep --grid sweeps/smoke.yaml --register-model fedrsu-smoke   # then models:/fedrsu-smoke/1
   python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset laptop --set seed=0 --dry-run
   python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset laptop --resume     # after Ctrl+C
   python -m fedrsu.sweep --grid sweeps/paper_gfl.yaml --preset paper --dry-run --cluster-cpus 16,16 --cluster-gpus 1,1
@@ -82,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "all nodes share on clusters) or a URI of pyarrow's filesystems: s3://bucket/prefix, gs://..., "
                         "file://... (S3 credentials and endpoint from AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY/AWS_ENDPOINT_URL_S3)")
     t.add_argument("--project-dir", default=None, help="where the default MLflow store and results live (default: cwd)")
+    t.add_argument("--register-model", default=None, metavar="NAME",
+                   help="register each trial's final global model as a new version of this MLflow registered model "
+                        "(tagged with the trial's algorithm, seed and run id; load it as models:/NAME/<version>)")
     o = p.add_argument_group("output")
     o.add_argument("--progress-interval", type=float, default=10.0, metavar="S",
                    help="print trials done/running/pending and each running trial's round and metrics every S seconds (default 10)")
@@ -192,7 +196,7 @@ def _run(args) -> int:
         args.grid, overrides=args.overrides, preset=args.preset, address=args.address,
         tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
         max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
-        resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
+        resume=args.resume, progress_interval_s=args.progress_interval, register_model=args.register_model, verbose=args.tune_verbose,
         console_verbose=args.verbose, tune_loggers=args.tune_loggers, then_seeds=args.then_seeds,
     )
     from dashboards.tables import comparison_table
@@ -210,6 +214,9 @@ def _run(args) -> int:
           f"http://127.0.0.1:5000/{S.ui_runs_path(result.experiment_id)}")
     print(f"build the report:    python -m dashboards.report --experiment {result.grid.experiment} --tracking-uri {uri} "
           f"--out reports/{result.grid.name}")
+    if args.register_model:
+        print(f"registered models:   models:/{args.register_model}/<version> (one version per finished trial; "
+              f"mlflow.pyfunc.load_model(...).predict({{'pc1': ..., 'pc2': ...}}) -> flow)")
     if result.interrupted:
         print(f"interrupted: rerun with --resume to continue ({result.path})", file=sys.stderr)
         return 130

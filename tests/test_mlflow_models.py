@@ -1,11 +1,15 @@
 """What MLflow itself understands of a run, on real parts: a real SQLite store, real FL runs logged as a
 trial logs them (``TrialRun``), and a real Ray Tune sweep through ``python -m fedrsu.sweep``.
 
-- the final model(s) are MLflow PyTorch models: ``mlflow.pytorch.load_model("runs:/<id>/model")`` returns the
-  backbone, which predicts the flow of a sampled synthetic pair exactly as the logged npz weights do; with a
-  signature and an input example; Local and personalised runs log each client's model: Ditto's personal
-  model, and the model FedPer (own head on the global body) and FedAvg+FT (fine-tuned) score a client with,
-  which reproduces that client's logged personalised metrics;
+- the final model(s) are MLflow models named ``<grid>-<algorithm>-<backbone>`` (global) and ``client-<id>``:
+  ``mlflow.pytorch.load_model(uri)`` returns the backbone, which predicts the flow of a sampled synthetic pair
+  exactly as the logged npz weights do; with a signature and an input example; Local and personalised runs log
+  each client's model: Ditto's personal model, and the model FedPer (own head on the global body) and FedAvg+FT
+  (fine-tuned) score a client with, which reproduces that client's logged personalised metrics;
+- they serve: ``mlflow.pyfunc.load_model(uri).predict`` on the logged input example and on a plain ``{pc1, pc2}``
+  dict of (N, 3) arrays returns the (N, 3) flow, and so does ``mlflow models predict`` (a real subprocess) on the
+  JSON of a real shard pair; a global model registered under a name loads as ``models:/NAME/1``, and the sweep's
+  ``--register-model`` registers each trial's global model with its algorithm, seed and run id;
 - runs carry their source (``mlflow.source.name``, the git commit of this checkout);
 - the client shards are dataset inputs with a digest of the shard file;
 - the parent run's scale preset is ``scale_preset`` (``preset`` is the trial's model preset);
@@ -41,6 +45,7 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
 PERSONALISED = ("ditto", "fedper", "fedavg_ft")  # the global model and each client's own
 ALGORITHMS = ("fedavg", "local", *PERSONALISED)
+REGISTERED = "mm-registered"  # the store's FedAvg and Ditto runs register their global models under it, in order
 
 
 def run_name(alg: str) -> str:
@@ -80,7 +85,8 @@ def store(tmp_path_factory):
             run.log_metrics(metrics, step=metrics[S.ROUND])
         log_shard_inputs(run, cfg)
         models = final_models(exp)
-        run.log_final(metrics, models, model_config=cfg.model, input_example=shard_example(cfg.data))
+        register = REGISTERED if alg in ("fedavg", "ditto") else None
+        run.log_final(metrics, models, model_config=cfg.model, input_example=shard_example(cfg.data), register_as=register)
         run.finish()
         exp.close()
         runs[alg] = (run.run_id, cfg, models)
@@ -97,6 +103,11 @@ def synthetic_batch(cfg, n_points: int = 128):
     return collate([sample_pair(data.test[0], n_points, np.random.default_rng(1))])
 
 
+def run_model_uri(uri: str, run_id: str, name: str = S.GLOBAL_MODEL) -> str:
+    """``runs:/<id>/<MLflow model name>`` of a logged model (the run's tags name its global one)."""
+    return S.model_uri(run_id, name, MlflowClient(uri).get_run(run_id).data.tags)
+
+
 def check_model(uri: str, run_id: str, name: str, cfg, weights) -> None:
     """``runs:/<id>/<name>`` loads as the trial's backbone and predicts as the logged weights do."""
     import mlflow
@@ -108,7 +119,7 @@ def check_model(uri: str, run_id: str, name: str, cfg, weights) -> None:
     from fedrsu.sceneflow.backbones import build_backbone
 
     mlflow.set_tracking_uri(uri)
-    model_uri = S.model_uri(run_id, name)
+    model_uri = run_model_uri(uri, run_id, name)
     module = mlflow.pytorch.load_model(model_uri)
     assert type(module) is type(build_backbone(cfg.model.backbone, cfg.model.preset))
     assert type(module).__module__.startswith("fedrsu.sceneflow.backbones.")
@@ -123,15 +134,16 @@ def check_model(uri: str, run_id: str, name: str, cfg, weights) -> None:
     with torch.no_grad():
         torch.testing.assert_close(again(batch.pc1, batch.pc2)[-1], flow)
     info = mlflow.models.get_model_info(model_uri)
-    assert info.flavors.keys() >= {"pytorch"} and info.model_id
+    assert info.flavors.keys() >= {"pytorch", "python_function"} and info.model_id
+    assert info.flavors["python_function"]["loader_module"] == "actors.flow_model"
     assert [i.name for i in info.signature.inputs.inputs] == ["pc1", "pc2"]
     assert [o.name for o in info.signature.outputs.inputs] == ["flow"]
     assert info.metadata["backbone"] == cfg.model.backbone and info.metadata["preset"] == cfg.model.preset
     local = mlflow.artifacts.download_artifacts(model_uri)
     example = Model.load(local).load_input_example(local)
-    assert set(example) == {"pc1", "pc2"} and example["pc1"].shape == (1, cfg.data.num_points, 3)
+    assert set(example) == {"pc1", "pc2"} and example["pc1"].shape == (cfg.data.num_points, 3)
     with torch.no_grad():
-        out = module(*(torch.from_numpy(np.asarray(example[k], np.float32)) for k in ("pc1", "pc2")))[-1]
+        out = module(*(torch.from_numpy(np.asarray(example[k], np.float32))[None] for k in ("pc1", "pc2")))[-1]
     assert out.shape == (1, cfg.data.num_points, 3)
 
 
@@ -140,16 +152,18 @@ def test_final_models_load_back_as_working_backbones(store):
     for alg, (run_id, cfg, models) in store.runs.items():
         logged = client.search_logged_models(experiment_ids=[store.exp_id], filter_string=f"source_run_id = '{run_id}'")
         names = sorted(m.name for m in logged)
-        assert names == sorted(S.mlflow_model_name(n) for n in models), alg
+        global_name = f"mm-{alg}-{cfg.model.backbone}"  # <grid>-<algorithm>-<backbone>
+        assert names == sorted(S.mlflow_model_name(n, client.get_run(run_id).data.tags) for n in models), alg
         if alg == "fedavg":
-            assert names == ["model"]
+            assert names == [global_name]
         elif alg in PERSONALISED:  # the global model and each client's personal model
-            assert "model" in names and len(names) == 1 + len(cfg.data.clients)
+            assert global_name in names and len(names) == 1 + len(cfg.data.clients)
         else:  # Local: each client's own model, no global one
-            assert "model" not in names and len(names) == len(cfg.data.clients)
+            assert all(n.startswith("client-") for n in names) and len(names) == len(cfg.data.clients)
         for m in logged:
-            if m.name != "model":
-                assert S.client_model(m.tags[S.TAG_MODEL_CLIENT]) in models
+            assert m.tags[S.TAG_MODEL] in models and m.tags[S.TAG_SOURCE_NAME] == S.SOURCE_NAME  # not default_worker.py
+            if m.name != global_name:
+                assert S.client_model(m.tags[S.TAG_MODEL_CLIENT]) == m.tags[S.TAG_MODEL]
         for name in sorted(models)[:2]:
             check_model(store.uri, run_id, name, cfg, models[name])
         # the raw weights stay next to them
@@ -157,6 +171,117 @@ def test_final_models_load_back_as_working_backbones(store):
         npz = {a.path for a in client.list_artifacts(run_id, S.MODEL_DIR)}
         assert (S.model_artifact(S.GLOBAL_MODEL) in npz) == (S.GLOBAL_MODEL in models)
         assert (f"{S.MODEL_DIR}/{S.CLIENT}" in npz) == any(n != S.GLOBAL_MODEL for n in models)
+
+
+def real_pair(cfg, n_points: int) -> dict[str, np.ndarray]:
+    """The first ``n_points`` of both clouds of the first pair of the run's first test shard, as stored (not centred)."""
+    from fedrsu.data.shards import read_shard
+    from fedrsu.data.training.manifest import shard_manifest
+
+    entry = next(e for e in shard_manifest(cfg.data).entries if e.split == "test" and e.present)
+    pair = read_shard(entry.path).pairs[0]
+    return {k: np.ascontiguousarray(getattr(pair, k)[:n_points], np.float32) for k in ("pc1", "pc2")}
+
+
+def backbone_flow(model_uri: str, pair: dict[str, np.ndarray]) -> np.ndarray:
+    """The logged backbone module's final flow for ``pair`` centred on pc1's centroid (as the pyfunc flavour centres)."""
+    import mlflow.pytorch
+
+    from actors.flow_model import centred
+
+    module = mlflow.pytorch.load_model(model_uri)
+    pc1, pc2 = (torch.from_numpy(c)[None] for c in centred(pair["pc1"], pair["pc2"]))
+    with torch.no_grad():
+        return module(pc1, pc2)[-1][0].numpy()
+
+
+def test_logged_models_serve_through_pyfunc(store):
+    """``mlflow.pyfunc.load_model(uri).predict``, on the logged input example and on a plain ``{pc1, pc2}`` dict of
+    (N, 3) arrays of a real shard pair (clouds of different sizes), returns the final (N, 3) flow the backbone
+    predicts (not a list); raw and centred clouds give the same flow; an input off the signature is refused."""
+    import mlflow
+    import mlflow.pyfunc
+    from mlflow.exceptions import MlflowException
+
+    from actors.flow_model import centred
+
+    mlflow.set_tracking_uri(store.uri)
+    ditto_id, _, ditto_models = store.runs["ditto"]
+    cases = [("fedavg", S.GLOBAL_MODEL), ("ditto", next(n for n in sorted(ditto_models) if n != S.GLOBAL_MODEL))]
+    for alg, name in cases:
+        run_id, cfg, _ = store.runs[alg]
+        model_uri = run_model_uri(store.uri, run_id, name)
+        model = mlflow.pyfunc.load_model(model_uri)
+        example = model.input_example
+        assert set(example) == {"pc1", "pc2"} and example["pc1"].shape == (cfg.data.num_points, 3)
+        assert [i.name for i in model.metadata.get_input_schema().inputs] == ["pc1", "pc2"]
+        flow = model.predict(example)
+        assert isinstance(flow, np.ndarray) and flow.shape == (cfg.data.num_points, 3) and flow.dtype == np.float32
+        np.testing.assert_allclose(flow, backbone_flow(model_uri, example), rtol=1e-5, atol=1e-6)
+        assert np.isfinite(flow).all() and np.abs(flow).max() > 0, (alg, name)
+        pair = real_pair(cfg, 48)
+        pair["pc2"] = pair["pc2"][:40]
+        out = model.predict(pair)
+        assert out.shape == (48, 3) and out.dtype == np.float32
+        np.testing.assert_allclose(out, backbone_flow(model_uri, pair), rtol=1e-5, atol=1e-6)
+        shifted = dict(zip(("pc1", "pc2"), centred(pair["pc1"], pair["pc2"])))
+        np.testing.assert_allclose(model.predict(shifted), out, rtol=1e-4, atol=1e-5)
+        with pytest.raises(MlflowException, match="Shape of input"):  # a batch (B, N, 3) is not the signature's (N, 3)
+            model.predict({k: v[None] for k, v in pair.items()})
+    assert not np.allclose(mlflow.pyfunc.load_model(run_model_uri(store.uri, ditto_id)).predict(pair), out)
+
+
+def test_registered_global_models_load_by_name(store):
+    """The FedAvg and Ditto runs registered their global models under one name: versions 1 and 2, tagged with the
+    trial's algorithm, seed and run id; ``models:/NAME/1`` loads through pyfunc (and as the backbone through the
+    PyTorch flavour) and predicts as the run's own model; registering the same logged model again adds no version."""
+    import mlflow
+    import mlflow.pyfunc
+    import mlflow.pytorch
+
+    from actors.tracking import register_model
+
+    client = MlflowClient(store.uri)
+    versions = sorted(client.search_model_versions(f"name = '{REGISTERED}'"), key=lambda v: int(v.version))
+    assert [int(v.version) for v in versions] == [1, 2]
+    for version, alg in zip(versions, ("fedavg", "ditto")):
+        run_id, cfg, _ = store.runs[alg]
+        assert version.tags == {"algorithm": alg, "seed": str(cfg.seed), "run_id": run_id} and version.run_id == run_id
+    mlflow.set_tracking_uri(store.uri)
+    fedavg_id, cfg, _ = store.runs["fedavg"]
+    model = mlflow.pyfunc.load_model(f"models:/{REGISTERED}/1")
+    pair = real_pair(cfg, 32)
+    np.testing.assert_allclose(model.predict(pair), mlflow.pyfunc.load_model(run_model_uri(store.uri, fedavg_id)).predict(pair),
+                               rtol=1e-6, atol=1e-7)
+    assert type(mlflow.pytorch.load_model(f"models:/{REGISTERED}/2")).__module__.startswith("fedrsu.sceneflow.backbones.")
+    model_id = versions[0].source.removeprefix("models:/")
+    assert register_model(store.uri, REGISTERED, model_id, fedavg_id, client.get_run(fedavg_id).data.tags) == 1
+    assert len(client.search_model_versions(f"name = '{REGISTERED}'")) == 2
+
+
+def test_mlflow_models_predict_cli_on_a_shard_pair(store, tmp_path):
+    """``mlflow models predict -m runs:/<id>/<name> -i <json> -t json --env-manager local`` in a real subprocess, the JSON
+    built from an .npz of a real shard pair: the predictions are the pyfunc model's flow."""
+    import mlflow
+    import mlflow.pyfunc
+
+    run_id, cfg, _ = store.runs["fedavg"]
+    npz = tmp_path / "pair.npz"
+    np.savez(npz, **real_pair(cfg, 32))
+    with np.load(npz) as z:
+        pair = {k: z[k] for k in ("pc1", "pc2")}
+    request, answer = tmp_path / "in.json", tmp_path / "out.json"
+    request.write_text(json.dumps({"inputs": {k: v.tolist() for k, v in pair.items()}}))
+    model_uri = run_model_uri(store.uri, run_id)
+    proc = subprocess.run([str(Path(sys.executable).with_name("mlflow")), "models", "predict", "-m", model_uri,
+                           "-i", str(request), "-t", "json", "--env-manager", "local", "-o", str(answer)],
+                          env={**os.environ, "MLFLOW_TRACKING_URI": store.uri}, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = np.asarray(json.loads(answer.read_text())["predictions"], np.float32)
+    mlflow.set_tracking_uri(store.uri)
+    want = mlflow.pyfunc.load_model(model_uri).predict(pair)
+    assert got.shape == (32, 3)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
 def test_personalised_client_models_score_as_the_clients_did(store):
@@ -181,7 +306,7 @@ def test_personalised_client_models_score_as_the_clients_did(store):
         logged = MlflowClient(store.uri).get_run(run_id).data.metrics  # the last round's values
         global_weights = models[S.GLOBAL_MODEL]
         for cid in plan.population:
-            module = mlflow.pytorch.load_model(S.model_uri(run_id, S.client_model(cid)), map_location="cpu")
+            module = mlflow.pytorch.load_model(run_model_uri(store.uri, run_id, S.client_model(cid)), map_location="cpu")
             weights = P.get_params(module)
             scorer = RSUClient(plan.spec(cid), cfg)  # scores the weights it is given (personal=False)
             mine = scorer.evaluate(weights, personal=False).sums.means()
@@ -271,7 +396,7 @@ def test_sweep_cli_logs_models_inputs_and_parent_results(ray_local, tmp_path, ca
     grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg", "local"]}, name="mm", experiment="fedrsu-mm",
                       fl={"rounds": 1, "participation": 0.67}, data={"num_points": 128}, runtime={"client_cpus": 0.2})
     assert main(["--grid", str(grid), "--project-dir", str(tmp_path), "--max-concurrent", "2",
-                 "--progress-interval", "5"]) == 0
+                 "--progress-interval", "5", "--register-model", "mm-sweep"]) == 0
     out = capsys.readouterr().out
     uri = S.default_tracking_uri(tmp_path)
     client = MlflowClient(uri)
@@ -316,9 +441,33 @@ def test_sweep_cli_logs_models_inputs_and_parent_results(ray_local, tmp_path, ca
         check_model(uri, child.info.run_id, first, cfg, load_model(client, child.info.run_id, first))
         logged = client.search_logged_models(experiment_ids=[exp.experiment_id],
                                              filter_string=f"source_run_id = '{child.info.run_id}'")
-        assert sorted(m.name for m in logged) == sorted(S.mlflow_model_name(n) for n in names)
+        assert sorted(m.name for m in logged) == sorted(S.mlflow_model_name(n, tags) for n in names)
+        if tags[S.TAG_ALGORITHM] == "fedavg":
+            assert [m.name for m in logged] == [f"mm-fedavg-{cfg.model.backbone}"]
+            fedavg_run, fedavg_seed = child.info.run_id, tags[S.TAG_SEED]
         if tags[S.TAG_ALGORITHM] == "local":  # each client that trained (participation 0.67: not every one)
             assert names and all(n.startswith(f"{S.CLIENT}/") and n.split("/", 1)[1] in cfg.data.clients for n in names)
+    # --register-model: the one trial with a global model (FedAvg; Local has none) is version 1
+    import mlflow
+    import mlflow.pyfunc
+
+    (version,) = client.search_model_versions("name = 'mm-sweep'")
+    assert int(version.version) == 1 and version.tags == {"algorithm": "fedavg", "seed": fedavg_seed, "run_id": fedavg_run}
+    mlflow.set_tracking_uri(uri)
+    model = mlflow.pyfunc.load_model("models:/mm-sweep/1")
+    assert model.predict(model.input_example).shape == (128, 3)
+    assert "models:/mm-sweep/<version>" in out
+
+
+def test_sweep_refuses_a_registered_model_name_mlflow_refuses(tmp_path, capsys):
+    """``--register-model`` with a '/' is bad input: exit 2 and one error line naming the option, before Ray starts."""
+    from fedrsu.sweep import main
+
+    grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg"]}, name="mm-bad", experiment="fedrsu-mm-bad")
+    assert main(["--grid", str(grid), "--project-dir", str(tmp_path), "--register-model", "team/flow"]) == 2
+    err = capsys.readouterr().err
+    assert "error: option '--register-model': 'team/flow' cannot name a registered model" in err
+    assert not (tmp_path / "mlflow.db").exists()
 
 
 # --------------------------------------------------------------------------- mlflow ui in a real browser

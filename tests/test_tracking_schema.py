@@ -92,10 +92,18 @@ def test_mlflow_names():
     assert (mlflow_tags.MLFLOW_SOURCE_NAME, mlflow_tags.MLFLOW_GIT_COMMIT, mlflow_tags.MLFLOW_DATASET_CONTEXT) == (
         S.TAG_SOURCE_NAME, S.TAG_GIT_COMMIT, S.TAG_DATASET_CONTEXT)
     assert S.mlflow_model_name(S.GLOBAL_MODEL) == "model" and S.model_uri("abc") == "runs:/abc/model"
+    trial = {S.TAG_GRID: "paper_gfl", S.TAG_ALGORITHM: "fedavg", S.TAG_BACKBONE: "flowstep3d", S.TAG_SEED: "0"}
+    assert S.mlflow_model_name(S.GLOBAL_MODEL, trial) == "paper_gfl-fedavg-flowstep3d"
+    assert S.model_uri("abc", S.GLOBAL_MODEL, trial) == "runs:/abc/paper_gfl-fedavg-flowstep3d"
+    assert S.mlflow_model_name(S.GLOBAL_MODEL, {**trial, S.TAG_GRID: "my grid.v2"}) == "my-grid-v2-fedavg-flowstep3d"
+    assert S.mlflow_model_name(S.client_model("a/b"), trial) == "client-a-b"  # a client's model: its id alone
+    assert S.registered_model_name_error("fedrsu-smoke") is None
+    assert "cannot name" in S.registered_model_name_error("a/b") and "non-empty" in S.registered_model_name_error(" ")
     assert S.mlflow_model_name(S.client_model("dair_v2x/yizhuang02")) == "client-dair_v2x-yizhuang02"
     assert S.model_uri("abc", S.client_model("ips300/PC1")) == "runs:/abc/client-ips300-PC1"
     for name in (S.GLOBAL_MODEL, S.client_model("a/b.c:d%e'f\"g")):
         _validate_logged_model_name(S.mlflow_model_name(name))  # raises on a name MLflow refuses
+        _validate_logged_model_name(S.mlflow_model_name(name, {**trial, S.TAG_GRID: "g/r:i.d%'\""}))
     with pytest.raises(ValueError):
         S.mlflow_model_name("client/")
     assert (S.SWEEP_TRIALS, S.SWEEP_FINISHED, S.SWEEP_FAILED, S.SWEEP_WALL_S, S.SWEEP_BEST_SEEN_EPE3D) == (

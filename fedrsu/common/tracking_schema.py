@@ -278,10 +278,15 @@ CLIENT_TABLE = "client_metrics.csv"  # the last round's per-client metrics, one 
 CLIENT_TABLE_JSON = "client_metrics.json"  # the same as {id: {metric: value}}
 MODEL_DIR = "model"  # final models: model/global.npz, model/client/<id>.npz
 GLOBAL_MODEL = "global"
-# the same final models as MLflow PyTorch models (the backbone module, pickled): ``runs:/<run id>/model`` is the
-# global one, ``runs:/<run id>/client-<id>`` a client's own (Local) or personal (pFL) one
+# the same final models as MLflow models (the backbone module, pickled; pytorch and pyfunc flavours):
+# ``runs:/<run id>/<grid>-<algorithm>-<backbone>`` is the global one, ``runs:/<run id>/client-<id>`` a client's own
+# (Local) or personal (pFL) one (:func:`mlflow_model_name`); ``model``: the global one of a run without those tags
 MLFLOW_MODEL = "model"
 TAG_MODEL_CLIENT = "fedrsu.client"  # a client's logged model: the client id
+TAG_MODEL = "fedrsu.model"  # a logged model: its fedrsu name (``global``, ``client/<id>``)
+# a registered model version (``python -m fedrsu.sweep --register-model NAME``): the trial that trained it
+TAG_VERSION_RUN_ID = "run_id"
+VERSION_TAGS = (TAG_ALGORITHM, TAG_SEED)  # copied from the trial run's tags, with TAG_VERSION_RUN_ID
 CLIENT_FAILURES_TABLE = "client_failures.csv"  # per client: rounds asked, failed, late, which, last reason
 DROPPED_TABLE = "dropped_clients.csv"  # one row per (round, client) that did not arrive: cause and reason
 CLIENT_FAILURES_COLUMNS = ("client", "asked", "failed", "late", "failed_rounds", "last_round", "last_reason")
@@ -309,20 +314,35 @@ def model_artifact(name: str) -> str:
     return f"{MODEL_DIR}/{name}.npz"
 
 
-def mlflow_model_name(name: str) -> str:
-    """The MLflow model name of a logged model: ``global`` -> ``model``, ``client/<id>`` -> ``client-<id>`` with
-    the characters MLflow refuses in model names (``/ : . % " '``) as ``-``."""
+MLFLOW_NAME_FORBIDDEN = re.compile(r"[/:.%\"'\s]")  # what MLflow refuses in a logged model's name (and blanks)
+
+
+def mlflow_model_name(name: str, run_tags: Mapping[str, str] | None = None) -> str:
+    """The MLflow model name of a logged model: ``global`` -> ``<grid>-<algorithm>-<backbone>`` from the trial run's
+    tags (``model`` when the run lacks them), ``client/<id>`` -> ``client-<id>``; the characters MLflow refuses in
+    model names (``/ : . % " '``, and blanks) become ``-``."""
     if name == GLOBAL_MODEL:
-        return MLFLOW_MODEL
+        parts = [(run_tags or {}).get(t) for t in (TAG_GRID, TAG_ALGORITHM, TAG_BACKBONE)]
+        return MLFLOW_NAME_FORBIDDEN.sub("-", "-".join(parts)) if all(parts) else MLFLOW_MODEL
     prefix = f"{CLIENT}/"
     if not name.startswith(prefix) or len(name) == len(prefix):
         raise ValueError(f"a model name is '{GLOBAL_MODEL}' or '{CLIENT}/<id>', got {name!r}")
-    return f"{CLIENT}-" + re.sub(r"[/:.%\"']", "-", name[len(prefix):])
+    return f"{CLIENT}-" + MLFLOW_NAME_FORBIDDEN.sub("-", name[len(prefix):])
 
 
-def model_uri(run_id: str, name: str = GLOBAL_MODEL) -> str:
-    """``runs:/<run id>/<MLflow model name>``: what ``mlflow.pytorch.load_model`` takes."""
-    return f"runs:/{run_id}/{mlflow_model_name(name)}"
+def model_uri(run_id: str, name: str = GLOBAL_MODEL, run_tags: Mapping[str, str] | None = None) -> str:
+    """``runs:/<run id>/<MLflow model name>``: what ``mlflow.pyfunc.load_model`` and ``mlflow.pytorch.load_model``
+    take (``run_tags``: the run's tags, which name its global model)."""
+    return f"runs:/{run_id}/{mlflow_model_name(name, run_tags)}"
+
+
+def registered_model_name_error(name: str) -> str | None:
+    """Why ``name`` cannot name a registered model (MLflow refuses ``/`` and ``:``), or None."""
+    if not name.strip():
+        return "a registered model needs a non-empty name"
+    if name != name.strip() or re.search(r"[/:]", name):
+        return f"{name!r} cannot name a registered model: no '/', ':' or surrounding blanks (e.g. fedrsu-smoke)"
+    return None
 
 
 # --------------------------------------------------------------------------- a sweep's parent run, after the sweep

@@ -530,3 +530,21 @@ def test_mlflow_ui_opens_the_experiment_on_its_runs(store, mlflow_ui, tmp_path):
     assert "mm-test" in page and "Send your first trace" not in page
     # the runs table: the sweep's parent run, its trial runs nested under it (collapsed: "Expand rows")
     assert "sweep-mm" in page and f"{1 + len(ALGORITHMS)} matching runs" in page and "Expand rows" in page
+
+
+def test_resume_keeps_the_registered_model_of_the_sweep(tmp_path, capsys):
+    """A resumed sweep registers where it first did: another ``--register-model`` is bad input (exit 2), before Ray."""
+    from actors.sweep_driver import SweepState, sweep_fingerprint
+    from fedrsu.runs.grid import load_grid
+    from fedrsu.sweep import main
+
+    grid_file = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg"]}, name="mm-resume", experiment="fedrsu-mm-resume")
+    grid = load_grid(grid_file)
+    exp_dir = tmp_path / "ray_results" / "mm-resume-1"
+    exp_dir.mkdir(parents=True)
+    SweepState(str(grid_file), grid.name, None, [], sweep_fingerprint(grid), [t.name for t in grid.trials()],
+               S.default_tracking_uri(tmp_path), "1", "run", [2.0], register_model="mm-first").save(exp_dir)
+    assert main(["--grid", str(grid_file), "--project-dir", str(tmp_path), "--resume", str(exp_dir),
+                 "--register-model", "mm-other"]) == 2
+    err = capsys.readouterr().err
+    assert "error: option '--register-model': the sweep in" in err and "registers its models as 'mm-first'" in err

@@ -27,6 +27,7 @@ import json
 import logging
 import math
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -232,7 +233,12 @@ class TrialRun:
         ids = log_pytorch_models(self.tracking_uri, self.experiment_id, self.run_id, model_config,
                                  {n: models[n] for n in names}, input_example, step=step, run_tags=tags)
         if register_as and S.GLOBAL_MODEL in ids:
-            register_model(self.tracking_uri, register_as, ids[S.GLOBAL_MODEL], self.run_id, tags)
+            try:
+                register_model(self.tracking_uri, register_as, ids[S.GLOBAL_MODEL], self.run_id, tags)
+            except Exception as exc:  # noqa: BLE001 - the trained, logged run stands; the run says what is missing
+                reason = f"{register_as}: {type(exc).__name__}: {' '.join(str(exc).split())}"
+                self.set_tags({S.TAG_REGISTER_ERROR: reason[: S.MAX_TAG_LEN]})
+                print(f"fedrsu: could not register the global model of run {self.run_id} as {reason}", file=sys.stderr)
         return ids
 
     def has_inputs(self) -> bool:

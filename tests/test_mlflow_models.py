@@ -226,6 +226,11 @@ def test_logged_models_serve_through_pyfunc(store):
         np.testing.assert_allclose(out, backbone_flow(model_uri, pair), rtol=1e-5, atol=1e-6)
         shifted = dict(zip(("pc1", "pc2"), centred(pair["pc1"], pair["pc2"])))
         np.testing.assert_allclose(model.predict(shifted), out, rtol=1e-4, atol=1e-5)
+        import pandas as pd  # the UI's usage snippet: predict(pd.DataFrame(data)), one (x, y, z) row per point
+
+        same_size = {k: v[:40] for k, v in pair.items()}
+        np.testing.assert_allclose(model.predict(pd.DataFrame({k: list(v) for k, v in same_size.items()})),
+                                   model.predict(same_size), rtol=1e-6, atol=1e-7)
         with pytest.raises(MlflowException, match="Shape of input"):  # a batch (B, N, 3) is not the signature's (N, 3)
             model.predict({k: v[None] for k, v in pair.items()})
     assert not np.allclose(mlflow.pyfunc.load_model(run_model_uri(store.uri, ditto_id)).predict(pair), out)
@@ -257,6 +262,24 @@ def test_registered_global_models_load_by_name(store):
     model_id = versions[0].source.removeprefix("models:/")
     assert register_model(store.uri, REGISTERED, model_id, fedavg_id, client.get_run(fedavg_id).data.tags) == 1
     assert len(client.search_model_versions(f"name = '{REGISTERED}'")) == 2
+
+
+def test_a_failed_registration_leaves_the_trained_run_standing(store):
+    """A registry that refuses the version (here: a name with '/') does not fail the trial's finish: its models are
+    logged and the run says why it has no registered version (``fedrsu.register_error``)."""
+    from actors.tracking import TrialRun, prepare_experiment
+    from actors.trial import trial_tags
+
+    _, cfg, models = store.runs["fedavg"]
+    exp_id = prepare_experiment(store.uri, "mm-register-error", store.root / "mlartifacts")  # its own experiment: the
+    # store's run count stays
+    run = TrialRun(store.uri, exp_id, store.parent, "mm-refused", tags=trial_tags(cfg, "mm", "mm-refused"), params={})
+    ids = run.log_final({S.ROUND: 0}, {S.GLOBAL_MODEL: models[S.GLOBAL_MODEL]}, model_config=cfg.model,
+                        register_as="team/flow")
+    run.finish()
+    assert list(ids) == [S.GLOBAL_MODEL]
+    tags = MlflowClient(store.uri).get_run(run.run_id).data.tags
+    assert tags[S.TAG_REGISTER_ERROR].startswith("team/flow: MlflowException") and "team/flow" in tags[S.TAG_REGISTER_ERROR]
 
 
 def test_mlflow_models_predict_cli_on_a_shard_pair(store, tmp_path):

@@ -286,6 +286,7 @@ TAG_MODEL_CLIENT = "fedrsu.client"  # a client's logged model: the client id
 TAG_MODEL = "fedrsu.model"  # a logged model: its fedrsu name (``global``, ``client/<id>``)
 # a registered model version (``python -m fedrsu.sweep --register-model NAME``): the trial that trained it
 TAG_VERSION_RUN_ID = "run_id"
+TAG_REGISTER_ERROR = "fedrsu.register_error"  # trial run: why its global model could not be registered
 VERSION_TAGS = (TAG_ALGORITHM, TAG_SEED)  # copied from the trial run's tags, with TAG_VERSION_RUN_ID
 CLIENT_FAILURES_TABLE = "client_failures.csv"  # per client: rounds asked, failed, late, which, last reason
 DROPPED_TABLE = "dropped_clients.csv"  # one row per (round, client) that did not arrive: cause and reason

@@ -47,11 +47,12 @@ from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ConfigError
 from fedrsu.data.digests import record_digest
 from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_data
-from fedrsu.runs.grid import GridSpec, fingerprint, load_grid
+from fedrsu.runs.grid import GridSpec, fingerprint, grid_name, load_grid
 from fedrsu.fl.plan import plan_clients
 
 from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors, num_clients
 from actors.progress import SweepProgress
+from actors.resume import check_same_grid, edited_grid, recorded_grid
 from actors.startup_checks import Storage, check_storage, check_tracking, claim_sweep_dir, is_uri, open_storage
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
 from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
@@ -96,6 +97,11 @@ class SweepState:
     node_gpus: list[float] | None = None  # aligned with node_cpus (None: a state saved before GPUs were planned)
     node_memory: list[float] | None = None
     points: list[dict[str, Any]] = field(default_factory=list)  # a search: each finished grid point's PointResult
+    # what --resume rebuilds the sweep from (actors.resume), whatever the working directory and wherever the preset
+    # lives: the grid file's text, and the resolved preset's file and text (None: a record written before these)
+    grid_source: str | None = None
+    preset_path: str | None = None
+    preset_source: str | None = None
 
     def save(self, exp_dir: "Path | str | Storage") -> None:
         """Write the state file into ``exp_dir``: a local directory or a :class:`Storage` (``s3://``...)."""
@@ -398,7 +404,7 @@ class ResolvedSweep:
 def _resumed_dir(opts: SweepOptions, storage: Storage) -> Storage:
     """The directory of the sweep ``--resume`` continues: the latest of the grid, or the one named."""
     if opts.resume is True:
-        return find_sweep(storage, load_grid(opts.grid_path, opts.overrides or (), opts.preset).name)
+        return find_sweep(storage, grid_name(opts.grid_path))
     if storage.remote and not is_uri(str(opts.resume)):  # a sweep name under a remote --storage
         return storage.child(str(opts.resume).strip("/"))
     return open_storage(opts.resume)
@@ -417,11 +423,12 @@ def resolve_sweep(opts: SweepOptions) -> ResolvedSweep:
     else:
         exp_dir = _resumed_dir(opts, storage)
         state = SweepState.load(exp_dir)
-        grid = load_grid(opts.grid_path, state.overrides if opts.overrides is None else opts.overrides,
-                         opts.preset or state.preset)
-        if sweep_fingerprint(grid) != state.fingerprint:
-            raise ConfigError("--resume", f"grid {opts.grid_path} (with overrides {list(grid.overrides)}) no longer expands "
-                                          f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
+        check_same_grid(opts.grid_path, state, exp_dir)
+        grid = recorded_grid(opts.grid_path, state, opts.overrides, opts.preset)
+        for g in filter(None, (grid, edited_grid(opts.grid_path, state, opts.overrides, opts.preset))):
+            if sweep_fingerprint(g) != state.fingerprint:
+                raise ConfigError("--resume", f"grid {opts.grid_path} (with overrides {list(g.overrides)}) no longer expands "
+                                              f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
         if opts.tracking_uri and opts.tracking_uri != state.tracking_uri:
             raise ConfigError("--tracking-uri", f"the sweep in {exp_dir} tracks to {state.tracking_uri}, not {opts.tracking_uri}")
         resolved = ResolvedSweep(grid, state.tracking_uri, exp_dir.parent, exp_dir.name, state)
@@ -468,7 +475,9 @@ def open_parent_run(sweep: ResolvedSweep, here: Nodes, opts: SweepOptions) -> Sw
                        preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
                        fingerprint=sweep_fingerprint(grid), trial_names=[t.name for t in trials],
                        tracking_uri=sweep.tracking_uri, experiment_id=exp_id, parent_run_id=parent,
-                       node_cpus=here[0], node_gpus=here[1], node_memory=here[2])
+                       node_cpus=here[0], node_gpus=here[1], node_memory=here[2], grid_source=grid.source,
+                       preset_path=str(Path(grid.preset.path).resolve()) if grid.preset else None,
+                       preset_source=grid.preset.source if grid.preset else None)
     try:
         state.save(sweep.exp_dir)
     except BaseException as exc:

@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = p.add_argument_group("where it runs")
     r.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else a new local Ray)")
     r.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray started when no cluster is given")
+    r.add_argument("--allow-unauthenticated-ray", action="store_true",
+                   help="let the local Ray start with RAY_AUTH_MODE=disabled (default: refused, exit 2: without its token "
+                        "authentication anyone who reaches Ray's ports can run code on this machine)")
     r.add_argument("--max-concurrent", type=int, default=None, metavar="N",
                    help="at most N trials at once (default: as many as the cluster holds; each trial reserves all its actors)")
     r.add_argument("--max-failures", type=int, default=1, metavar="N",
@@ -180,14 +183,15 @@ def _record_on_parent_run(result, table: str) -> None:
 def _run(args) -> int:
     from fedrsu.runs.grid import load_grid
 
-    grid = load_grid(args.grid, args.overrides or (), args.preset)
-    if grid.dropped_note():  # grid points that would repeat another trial exactly
-        print(grid.dropped_note())
     from actors import sweep_driver
 
-    if args.dry_run:
-        print(_dry_run(args, grid))
-        return 0
+    if args.dry_run or not args.resume:  # a resume rebuilds its grid from the sweep's record (actors.resume)
+        grid = load_grid(args.grid, args.overrides or (), args.preset)
+        if grid.dropped_note():  # grid points that would repeat another trial exactly
+            print(grid.dropped_note())
+        if args.dry_run:
+            print(_dry_run(args, grid))
+            return 0
     result = sweep_driver.run_sweep(
         args.grid, overrides=args.overrides, preset=args.preset, address=args.address,
         tracking_uri=args.tracking_uri, storage=args.storage, project_dir=args.project_dir,
@@ -211,7 +215,10 @@ def _run(args) -> int:
     print(f"build the report:    python -m dashboards.report --experiment {result.grid.experiment} --tracking-uri {uri} "
           f"--out reports/{result.grid.name}")
     if result.interrupted:
-        print(f"interrupted: rerun with --resume to continue ({result.path})", file=sys.stderr)
+        from pathlib import Path
+
+        print(f"interrupted: rerun with --resume to continue, from any directory: python -m fedrsu.sweep --grid "
+              f"{Path(args.grid).resolve()} --resume {result.path}", file=sys.stderr)
         return 130
     if result.errors:
         print(f"{len(result.errors)} trial(s) failed:", file=sys.stderr)

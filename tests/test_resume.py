@@ -20,13 +20,20 @@ pytestmark = pytest.mark.slow
 ROUNDS = 5
 
 
-def write_grid(path: Path) -> Path:
+def write_grid(path: Path) -> tuple[Path, Path]:
+    """The grid and its preset (the scale: rounds, points), given by its path: a file in another directory."""
     # two client actors (one per core) host the four clients: what is tested is the sweep's resume, not the actors
-    base = tiny_config_dict(fl={"rounds": ROUNDS}, data={"num_points": 128}, runtime={"clients_per_actor": "auto"})
+    base = tiny_config_dict(runtime={"clients_per_actor": "auto"})
     base["runtime"].pop("torch_threads")
+    del base["fl"], base["data"]["num_points"]  # the preset's
+    scale = {"fl": {"rounds": ROUNDS}, "data": {"num_points": 128}}
+    preset_file = path.parent / "scales" / "tiny.yaml"
+    preset_file.parent.mkdir()
+    preset_file.write_text(yaml.safe_dump({"config": scale}))
     path.write_text(yaml.safe_dump({"name": "resumable", "experiment": "fedrsu-resume", "base": base,
+                                    "preset": str(preset_file),
                                     "grid": {"fl.algorithm": ["fedavg", "local"]}}))
-    return path
+    return path, preset_file
 
 
 def children(client: MlflowClient):
@@ -57,10 +64,13 @@ def wait_for_mid_sweep(client: MlflowClient, proc: subprocess.Popen, timeout_s: 
     raise AssertionError("the sweep never reached the middle of its second trial")
 
 
-def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path):
+def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path, monkeypatch):
+    """The resume runs in another directory after the preset file is gone, by the command the interrupted sweep
+    printed: the sweep's record keeps the grid and the preset by content (every way in, both kinds of preset:
+    tests/test_resume_record.py)."""
     from actors.sweep_driver import STATE_FILE, run_sweep
 
-    grid = write_grid(tmp_path / "grid.yaml")
+    grid, preset_file = write_grid(tmp_path / "grid.yaml")
     uri = f"sqlite:///{tmp_path.resolve()}/mlflow.db"
     cmd = [sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path), "--num-cpus", "2",
            "--max-concurrent", "1", "--progress-interval", "2"]
@@ -74,22 +84,27 @@ def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, out[-3000:]
-    assert "rerun with --resume" in out and "trials: 1 done, 1 running" in out
+    assert "trials: 1 done, 1 running" in out
     parents, kids = children(client)
     assert len(parents) == 1 and len(kids) == 2
     (finished,) = [r for r in kids if r.info.status == "FINISHED"]
     (interrupted,) = [r for r in kids if r.info.run_id != finished.info.run_id]
     assert interrupted.info.status == "KILLED" and "fedrsu.stopped_early" not in interrupted.data.tags  # not a stop
     logged_before = {m.step for m in client.get_metric_history(interrupted.info.run_id, "seen/epe3d")}
-    sweep_dirs = list((tmp_path / "ray_results").glob(f"*/{STATE_FILE}"))
-    assert len(sweep_dirs) == 1
+    (sweep_dir,) = [p.parent for p in (tmp_path / "ray_results").glob(f"*/{STATE_FILE}")]
+    assert f"rerun with --resume to continue, from any directory: python -m fedrsu.sweep --grid {grid.resolve()} " \
+           f"--resume {sweep_dir}" in out
 
+    preset_file.unlink()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
     with pytest.raises(ConfigError, match="no longer expands"):  # a changed grid is not silently resumed
         run_sweep(grid, overrides=["fl.rounds=7"], project_dir=tmp_path, resume=True)
 
-    result = run_sweep(grid, project_dir=tmp_path, resume=True, progress_interval_s=5)
+    result = run_sweep(grid, resume=str(sweep_dir), progress_interval_s=5)
     assert (result.errors, result.interrupted, result.finished, result.num_trials) == ([], False, 2, 2)
-    assert result.parent_run_id == parents[0].info.run_id and result.path == str(sweep_dirs[0].parent)
+    assert result.parent_run_id == parents[0].info.run_id and result.path == str(sweep_dir)
     parents, kids = children(client)
     assert len(parents) == 1 and len(kids) == 2  # no duplicate runs
     assert parents[0].info.status == "FINISHED" and parents[0].data.tags["fedrsu.resumes"] == "1"

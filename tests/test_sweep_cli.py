@@ -27,6 +27,24 @@ def test_cli_rejects_a_bad_grid_with_the_key_named(tmp_path, capsys):
     assert "no sweep of grid 't' to resume" in capsys.readouterr().err
 
 
+
+def test_resume_of_another_grids_sweep_is_refused_naming_both(tmp_path, capsys):
+    from actors.sweep_driver import SweepState
+    from fedrsu.runs.grid import load_grid
+    from fedrsu.sweep import main
+
+    ran = load_grid(write_grid(tmp_path / "a.yaml", {"seed": [0]}, name="a"))
+    sweep_dir = tmp_path / "ray_results" / "a-1"
+    sweep_dir.mkdir(parents=True)
+    SweepState(ran.path, "a", None, [], "fp", ["t0"], f"sqlite:///{tmp_path}/m.db", "1", "run", [2.0],
+               grid_source=ran.source).save(sweep_dir)
+    other = write_grid(tmp_path / "b.yaml", {"seed": [0]}, name="b")
+    assert main(["--grid", str(other), "--resume", str(sweep_dir), "--project-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and f"{sweep_dir} is a sweep of grid 'a' ({ran.path}), not of grid 'b' ({other})" in err
+    assert f"resume it with --grid {ran.path} --resume {sweep_dir}" in err
+
+
 def test_dry_run_plans_gpus_next_to_cpus(tmp_path, capsys):
     import pytest
 

@@ -44,6 +44,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
+import yaml
+
 from fedrsu.config import ConfigError, ExperimentConfig, apply_overrides, config_from_dict, load_yaml, parse_override
 from fedrsu.common.configtools import deep_merge, flatten, from_dict, set_dotted
 from fedrsu.fl.participation import clients_per_round
@@ -86,6 +88,7 @@ class Preset:
     path: str
     config: dict[str, Any]
     description: str = ""
+    source: str = field(default="", repr=False, compare=False)  # the preset file's text (what a sweep's record keeps)
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,7 @@ class GridSpec:
     search: SearchSpec | None = None  # the grid's search: section (fedrsu.runs.search): each point searched
     expanded: tuple[Trial, ...] = field(default=(), repr=False, compare=False)  # set by load_grid
     dropped: tuple[DroppedTrial, ...] = field(default=(), repr=False, compare=False)  # set by load_grid
+    source: str = field(default="", repr=False, compare=False)  # the grid file's text (what a sweep's record keeps)
 
     def trials(self) -> list[Trial]:
         """The validated trials; :func:`load_grid` expands and validates them once."""
@@ -166,6 +170,12 @@ def load_preset(name: str, grid_dir: str | Path) -> Preset:
         known = ", ".join(available_presets(grid_dir)) or "none"
         raise ConfigError("preset", f"unknown preset '{name}' (no file {path}); known presets: {known}")
     data = load_yaml(path)
+    return preset_from_data(data, path, path.read_text())
+
+
+def preset_from_data(data: Mapping[str, Any], path: str | Path, source: str = "") -> Preset:
+    """A preset from its file's parsed YAML (``source``: the file's text); ``path`` names it in errors."""
+    path = Path(path)
     unknown = set(data) - PRESET_KEYS
     if unknown:
         raise ConfigError(sorted(unknown)[0], f"unknown preset key in {path}; known: {', '.join(sorted(PRESET_KEYS))}")
@@ -173,7 +183,8 @@ def load_preset(name: str, grid_dir: str | Path) -> Preset:
     if not isinstance(cfg, Mapping):
         raise ConfigError("config", f"{path}: must be a mapping of config sections")
     check_partial(cfg, f"in preset {path}")
-    return Preset(name=path.stem, path=str(path), config=dict(cfg), description=str(data.get("description") or ""))
+    return Preset(name=path.stem, path=str(path), config=dict(cfg), description=str(data.get("description") or ""),
+                  source=source)
 
 
 def _check_preset_overlap(preset: Preset, base: Mapping[str, Any], path: Path) -> None:
@@ -240,12 +251,24 @@ def _load_exclude(data: Mapping[str, Any], axes: Mapping[str, list[Any]], path: 
     return tuple(out)
 
 
-def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), preset: str | None = None) -> GridSpec:
-    """Read a grid file; ``preset`` replaces the grid's ``preset:``; ``overrides`` (``key=value``)
-    apply to every trial. An override whose key is a grid axis replaces that axis with the single value.
+def grid_name(path: str | Path) -> str:
+    """The name of the grid in ``path`` (its ``name:``, else its file name), read from its header only."""
+    return _load_header(load_yaml(path), Path(path))[0]
+
+
+def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), preset: str | Preset | None = None,
+              source: str | None = None) -> GridSpec:
+    """Read a grid file; ``preset`` (a name, a .yaml path or a loaded :class:`Preset`) replaces the grid's
+    ``preset:``; ``overrides`` (``key=value``) apply to every trial. An override whose key is a grid axis
+    replaces that axis with the single value. ``source``: the grid's text to use instead of the file's
+    (a resumed sweep's record); ``path`` then only names it and locates presets given by name.
     """
     path = Path(path)
-    data = load_yaml(path)
+    if source is None:
+        data = load_yaml(path)
+        source = path.read_text()
+    else:
+        data = yaml.safe_load(source) or {}
     name, experiment, tags = _load_header(data, path)
     axes = _load_axes(data, path)
     exclude = _load_exclude(data, axes, path)
@@ -256,7 +279,7 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
     preset_name = preset or data.get("preset")
     spec_preset = None
     if preset_name:
-        spec_preset = load_preset(str(preset_name), path.parent)
+        spec_preset = preset_name if isinstance(preset_name, Preset) else load_preset(str(preset_name), path.parent)
         _check_preset_overlap(spec_preset, base, path)
         base = deep_merge(spec_preset.config, base)
     base_over = []
@@ -273,7 +296,7 @@ def load_grid(path: str | Path, overrides: list[str] | tuple[str, ...] = (), pre
     search = load_search(data["search"], axes, data.get("then"), str(path)) if data.get("search") is not None else None
     spec = GridSpec(name=name, experiment=experiment, base=base, axes=axes,
                     description=str(data.get("description") or ""), tags=tags, path=str(path), preset=spec_preset,
-                    exclude=exclude, overrides=tuple(overrides), search=search)
+                    exclude=exclude, overrides=tuple(overrides), search=search, source=source)
     dropped: list[DroppedTrial] = []
     trials = expand(spec, dropped)  # validate every trial now, once
     if not trials:

@@ -22,6 +22,7 @@ from fedrsu.fl.plan import plan_clients
 
 from actors.client_actor import ClientHostActor
 from actors.hosting import host_count, preloads
+from actors.local_ray import init_local_ray
 from actors.placement import Placement, current_placement
 from actors.ray_executor import RayExecutor, host_groups, start_hosts
 from actors.resources import ResourceError, TrialResources, derive_resources
@@ -130,7 +131,23 @@ def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
                  executor_class: type[RayExecutor] = RayExecutor) -> Iterator[Experiment]:
     """An :class:`Experiment` in this process whose clients are Ray actors (this process is the
     server): for benches, tests and notebooks. The actors and the placement group go away on exit.
-    ``executor_class``: a :class:`RayExecutor` subclass that starts the actors its own way."""
+    ``executor_class``: a :class:`RayExecutor` subclass that starts the actors its own way. Without a
+    connected Ray, a local one (127.0.0.1, token authentication: :mod:`actors.local_ray`) runs for the block."""
+    if ray.is_initialized():
+        with _server(cfg, res, ready_timeout_s, executor_class) as exp:
+            yield exp
+        return
+    init_local_ray(include_dashboard=False, log_to_driver=False)
+    try:
+        with _server(cfg, res, ready_timeout_s, executor_class) as exp:
+            yield exp
+    finally:
+        ray.shutdown()
+
+
+@contextmanager
+def _server(cfg: ExperimentConfig, res: TrialResources | None, ready_timeout_s: float,
+            executor_class: type[RayExecutor]) -> Iterator[Experiment]:
     res = res or trial_resources(cfg)
     placement = create_placement(res, ready_timeout_s)
     exp = None

@@ -50,6 +50,7 @@ from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_d
 from fedrsu.runs.grid import GridSpec, fingerprint, grid_name, load_grid
 from fedrsu.fl.plan import plan_clients
 
+from actors.local_ray import check_local_auth, init_local_ray
 from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors, num_clients
 from actors.progress import SweepProgress
 from actors.resume import check_same_grid, edited_grid, recorded_grid
@@ -188,8 +189,12 @@ def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int
 
 
 def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: int | None,
-                verbose: bool = False) -> bool:
+                verbose: bool = False, allow_unauthenticated: bool = False) -> bool:
     """Connect to ``address`` / ``RAY_ADDRESS`` or start a small local Ray; True if we started it.
+
+    A local Ray listens on 127.0.0.1 only and keeps token authentication on (``actors.local_ray``;
+    ``allow_unauthenticated``: ``--allow-unauthenticated-ray``); a cluster's nodes have the
+    addresses and the authentication its ``ray start`` gave them.
 
     Without ``verbose`` a local Ray forwards no worker output (trial errors still reach the
     driver through Tune), and Ray's own driver logger shows warnings only; on a cluster the
@@ -206,8 +211,8 @@ def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: 
             kwargs["runtime_env"] = {"env_vars": {VERBOSE_ENV: "1"}}
         ray.init(address=address or None, log_to_driver=True, logging_level=level, **kwargs)
         return False
-    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose, logging_level=level,
-             object_store_memory=object_store_memory or DEFAULT_OBJECT_STORE)
+    init_local_ray(allow_unauthenticated, num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose,
+                   logging_level=level, object_store_memory=object_store_memory or DEFAULT_OBJECT_STORE)
     return True
 
 
@@ -371,9 +376,12 @@ class SweepOptions:
     verbose: int = 0
     console_verbose: bool = False
     then_seeds: tuple[int, ...] | None = None  # a search: rerun each point's best configuration with these seeds
+    allow_unauthenticated_ray: bool = False  # a local Ray may start with RAY_AUTH_MODE=disabled
 
     def check(self) -> None:
         """Options that are wrong on their own (before anything is read or started)."""
+        if not (self.address or os.environ.get("RAY_ADDRESS") or ray.is_initialized()):  # a local Ray will start
+            check_local_auth(self.allow_unauthenticated_ray)
         if self.max_concurrent is not None and self.max_concurrent < 1:
             raise ConfigError("--max-concurrent", f"must be at least 1, got {self.max_concurrent} (leave it out to run "
                                                   "as many trials at once as the cluster holds)")
@@ -540,7 +548,7 @@ def _run_sweep(opts: SweepOptions) -> SweepResult:
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
     started = connect_ray(opts.address, opts.num_cpus, opts.object_store_memory or object_store_bytes(sweep.grid),
-                          opts.console_verbose)
+                          opts.console_verbose, opts.allow_unauthenticated_ray)
     state: SweepState | None = None  # once set, the parent run is RUNNING until sweep_result closes it
     try:
         here = (node_cpus(), node_gpus(), node_memory())

@@ -198,6 +198,7 @@ def _run(args) -> int:
         max_concurrent=args.max_concurrent, max_failures=args.max_failures, num_cpus=args.num_cpus,
         resume=args.resume, progress_interval_s=args.progress_interval, verbose=args.tune_verbose,
         console_verbose=args.verbose, tune_loggers=args.tune_loggers, then_seeds=args.then_seeds,
+        allow_unauthenticated_ray=args.allow_unauthenticated_ray,
     )
     from dashboards.tables import comparison_table
 

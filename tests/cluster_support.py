@@ -16,6 +16,8 @@ import urllib.request
 from contextlib import contextmanager
 from pathlib import Path
 
+from actors.local_ray import loopback_env
+
 REPO = Path(__file__).resolve().parents[1]
 STOP_GRACE_S = 5.0
 
@@ -47,8 +49,9 @@ def head_cluster():
     tmp = Path(tempfile.mkdtemp(prefix="rj", dir="/tmp"))  # short: Ray's socket paths have a length limit
     token = tmp / "token"
     token.write_text(secrets.token_hex(32))
+    # --node-ip-address=127.0.0.1 alone is rewritten to the LAN address by Ray: loopback_env keeps it (actors.local_ray)
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "RAY_AUTH_MODE": "token",
-           "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0"}
+           "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0", **loopback_env()}
     env.pop("RAY_ADDRESS", None)
     gcs, dash = free_port(), free_port()
     # Every agent port explicit and free: the defaults (dashboard agent 52365, ...) may be held by

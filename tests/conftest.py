@@ -64,11 +64,13 @@ def write_grid(path: Path, axes: dict, name: str = "t", experiment: str = "fedrs
 
 @pytest.fixture(scope="session")
 def ray_local():
-    """One small local Ray for the whole session (2 CPUs, capped object store)."""
+    """One small local Ray for the whole session (2 CPUs, capped object store), as a local sweep starts it:
+    on 127.0.0.1, with token authentication (``actors.local_ray``)."""
     ray = pytest.importorskip("ray")
     if not ray.is_initialized():
-        ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=200 * 1024**2,
-                 log_to_driver=False)
+        from actors.local_ray import init_local_ray
+
+        init_local_ray(num_cpus=2, include_dashboard=False, object_store_memory=200 * 1024**2, log_to_driver=False)
     yield ray
     ray.shutdown()
 

@@ -71,6 +71,22 @@ def _sweep(head: dict, project: Path, *extra: str) -> str:
     return out
 
 
+def test_the_head_is_on_loopback_and_refuses_a_job_client_without_its_token(head_node):
+    """`ray start --head --node-ip-address=127.0.0.1` with fedrsu's loopback environment advertises 127.0.0.1 (Ray
+    alone rewrites it to the LAN address); its Jobs API answers only a client with the head's token."""
+    import urllib.error
+    import urllib.request
+
+    assert _gcs_address(head_node).startswith("127.0.0.1:")
+    with pytest.raises(urllib.error.HTTPError) as refused:  # no token at all
+        urllib.request.urlopen(f"{head_node['address']}/api/jobs/", timeout=60)
+    assert refused.value.code == 401
+    wrong = {**head_node["env"], "RAY_AUTH_TOKEN": "0" * 64}  # RAY_AUTH_TOKEN wins over RAY_AUTH_TOKEN_PATH
+    cmd = [sys.executable, "-m", "ray.scripts.scripts", "job", "submit", "--address", head_node["address"], "--", "true"]
+    out = subprocess.run(cmd, env=wrong, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert out.returncode != 0 and "token" in (out.stdout + out.stderr).lower(), (out.stdout + out.stderr)[-2000:]
+
+
 def test_a_sweep_on_a_running_cluster_shows_no_forwarded_actor_lines(head_node):
     _assert_quiet(_sweep(head_node, head_node["tmp"] / "p1"))
     # the same sweep as a Ray job: the job's driver output, as `ray job submit` streams it back

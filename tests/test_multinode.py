@@ -63,7 +63,9 @@ def run_on_cluster(out: Path) -> None:
 
 def test_clients_spread_over_nodes_and_the_run_survives_a_removed_node(tmp_path):
     out = tmp_path / "report.json"
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    from actors.local_ray import loopback_env
+
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", **loopback_env()}  # every node on 127.0.0.1
     env.pop("RAY_ADDRESS", None)
     proc = subprocess.run([sys.executable, __file__, str(out)], capture_output=True, text=True, timeout=1200, env=env,
                           cwd=Path(__file__).parent)

@@ -132,16 +132,16 @@ def ray_gpus():
     """A local Ray with 2 CPUs and 2 declared GPUs for this module; a Ray already running (the
     session's ``ray_local``) is shut down first and started again as it was afterwards."""
     ray = pytest.importorskip("ray")
+    from actors.local_ray import init_local_ray
+
     was_running = ray.is_initialized()
     if was_running:
         ray.shutdown()
-    ray.init(address="local", num_cpus=2, num_gpus=2, include_dashboard=False, object_store_memory=NODE_STORE,
-             log_to_driver=False)
+    init_local_ray(num_cpus=2, num_gpus=2, include_dashboard=False, object_store_memory=NODE_STORE, log_to_driver=False)
     yield ray
     ray.shutdown()
     if was_running:  # as tests/conftest.py's ray_local started it
-        ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=NODE_STORE,
-                 log_to_driver=False)
+        init_local_ray(num_cpus=2, include_dashboard=False, object_store_memory=NODE_STORE, log_to_driver=False)
 
 
 def _smoke(**runtime):

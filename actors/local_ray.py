@@ -1,0 +1,83 @@
+"""A local Ray that stays on this machine, with Ray's token authentication on.
+
+Ray 2.60 rewrites a node address of ``127.0.0.1`` (``ray.init(_node_ip_address=...)``,
+``ray start --node-ip-address``) to the machine's LAN address (``services.resolve_ip_for_localhost``),
+and its servers then listen on every interface. Only with Ray's cluster switch off
+(``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``: ``ray_constants.ENABLE_RAY_CLUSTER``) is the node address
+loopback, and then the GCS, the raylet, the agents and the workers listen on 127.0.0.1 only
+(docs/ARCHITECTURE.md, "Local means local"). :func:`init_local_ray` starts a local Ray that way.
+
+Token authentication is what guards a Ray whose ports others can reach (an unauthenticated Ray
+runs anyone's code: CVE-2023-48022). A new local Ray turns it on unless ``RAY_AUTH_MODE`` says
+otherwise; fedrsu never turns it off, and refuses to start a local Ray without it unless asked to
+(``--allow-unauthenticated-ray``).
+"""
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+import ray
+import ray._private.ray_constants as ray_constants
+
+from fedrsu.config import ConfigError
+
+LOOPBACK = "127.0.0.1"
+CLUSTER_SWITCH_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # "0": Ray's node address is loopback (ENABLE_RAY_CLUSTER)
+AUTH_MODE_ENV = "RAY_AUTH_MODE"
+ALLOW_OPTION = "--allow-unauthenticated-ray"
+
+
+def loopback_env() -> dict[str, str]:
+    """The environment that keeps a ``ray start`` (or a process that starts Ray) on loopback."""
+    return {CLUSTER_SWITCH_ENV: "0"}
+
+
+def check_local_auth(allow_unauthenticated: bool = False) -> None:
+    """Refuse (before anything starts) a local Ray that ``RAY_AUTH_MODE`` would start without token authentication."""
+    mode = os.environ.get(AUTH_MODE_ENV)
+    if mode is None or mode.strip().lower() == "token" or allow_unauthenticated:
+        return
+    raise ConfigError(ALLOW_OPTION, f"{AUTH_MODE_ENV}={mode} would start the local Ray without token authentication: "
+                                    "anyone who reaches its ports could run code here (CVE-2023-48022); unset "
+                                    f"{AUTH_MODE_ENV} (or set it to token), or pass {ALLOW_OPTION} to run anyway")
+
+
+def token_auth_on() -> bool:
+    """Whether this process's Ray uses token authentication (the mode in effect, as Ray resolved it)."""
+    from ray._private.authentication.authentication_utils import is_token_auth_enabled
+
+    return is_token_auth_enabled()
+
+
+@contextmanager
+def _loopback_node() -> Iterator[None]:
+    """Ray's cluster switch off while a local Ray starts: its node address and its servers are loopback (the
+    processes it starts inherit the environment; this process has read the constant already, so it is set too)."""
+    saved_env, saved_flag = os.environ.get(CLUSTER_SWITCH_ENV), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[CLUSTER_SWITCH_ENV] = "0"
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved_flag
+        if saved_env is None:
+            os.environ.pop(CLUSTER_SWITCH_ENV, None)
+        else:
+            os.environ[CLUSTER_SWITCH_ENV] = saved_env
+
+
+def init_local_ray(allow_unauthenticated: bool = False, **kwargs: Any) -> None:
+    """``ray.init`` of a new local Ray (``kwargs``: num_cpus, object_store_memory, ...) on 127.0.0.1, with token
+    authentication on (else :class:`ConfigError`, exit 2, unless ``allow_unauthenticated``)."""
+    check_local_auth(allow_unauthenticated)
+    with _loopback_node():
+        ray.init(address="local", _node_ip_address=LOOPBACK, **kwargs)
+    if not token_auth_on() and not allow_unauthenticated:  # not what RAY_AUTH_MODE promised: stop it at once
+        ray.shutdown()
+        raise ConfigError(ALLOW_OPTION, "the local Ray started without token authentication; unset "
+                                        f"{AUTH_MODE_ENV}, or pass {ALLOW_OPTION} to run anyway")
+
+
+__all__ = ["init_local_ray", "check_local_auth", "token_auth_on", "loopback_env", "LOOPBACK", "ALLOW_OPTION"]

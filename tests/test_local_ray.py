@@ -1,0 +1,75 @@
+"""Local means local: the Ray a local sweep starts (``actors.local_ray``; the ``ray_local`` fixture starts it the
+same way) advertises and listens on 127.0.0.1 only, keeps Ray's token authentication on and refuses a client
+without the token; the sweep refuses to start a local Ray with RAY_AUTH_MODE=disabled unless told to."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import psutil
+
+from conftest import write_grid
+
+REPO = Path(__file__).resolve().parents[1]
+LOOPBACK = {"127.0.0.1", "::ffff:127.0.0.1"}
+
+
+def ray_processes() -> list[psutil.Process]:
+    """This process (the driver) and every process its local Ray started (the GCS, the raylet, agents, workers)."""
+    me = psutil.Process()
+    return [me] + [p for p in me.children(recursive=True) if p.name() in ("gcs_server", "raylet") or
+                   p.name().startswith("ray::") or any(a.name() in ("gcs_server", "raylet") for a in _parents(p))]
+
+
+def _parents(p: psutil.Process) -> list[psutil.Process]:
+    try:
+        return p.parents()
+    except psutil.Error:
+        return []
+
+
+def test_a_local_ray_advertises_and_listens_on_loopback_only(ray_local):
+    assert {n["NodeManagerAddress"] for n in ray_local.nodes()} == {"127.0.0.1"}
+    listening = []
+    for p in ray_processes():
+        try:
+            listening += [(p.name(), c.laddr.ip, c.laddr.port) for c in p.net_connections(kind="inet")
+                          if c.status == psutil.CONN_LISTEN]
+        except psutil.Error:  # a worker that exited meanwhile
+            continue
+    names = {name for name, _, _ in listening}
+    assert {"gcs_server", "raylet"} <= names, listening
+    assert [s for s in listening if s[1] not in LOOPBACK] == [], listening
+
+
+def test_a_local_ray_refuses_a_client_without_its_token(ray_local):
+    from actors.local_ray import token_auth_on
+
+    assert token_auth_on() and os.environ["RAY_AUTH_MODE"] == "token"  # the mode in effect, as Ray resolved it
+    gcs = ray_local.get_runtime_context().gcs_address
+    ask = f"from ray._raylet import GcsClient; GcsClient(address='{gcs}').internal_kv_get(b'k', b'ns', timeout=30)"
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}  # a client that sends no token
+    out = subprocess.run([sys.executable, "-c", ask], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0 and "InvalidAuthToken" in out.stderr, out.stderr[-2000:]
+    assert ray_local.nodes()  # this driver, with the token, is answered
+
+
+def test_the_sweep_refuses_a_local_ray_without_token_authentication(tmp_path, monkeypatch):
+    import pytest
+
+    from actors.local_ray import check_local_auth
+    from fedrsu.config import ConfigError
+
+    grid = write_grid(tmp_path / "g.yaml", {"seed": [0]})
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(REPO)}
+    env.pop("RAY_ADDRESS", None)
+    out = subprocess.run([sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path)],
+                         env=env, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert out.stderr.startswith("error: ") and "RAY_AUTH_MODE=disabled" in out.stderr
+    assert "--allow-unauthenticated-ray" in out.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.yaml"]  # refused before anything was written
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
+    with pytest.raises(ConfigError, match="--allow-unauthenticated-ray"):
+        check_local_auth()
+    check_local_auth(allow_unauthenticated=True)  # the explicit option lets it start

@@ -1,5 +1,13 @@
 """Real faults on the Ray runtime: a client actor process dies mid-round, every client dies, a
-client misses the wall-clock round deadline and its work is cancelled."""
+client misses the wall-clock round deadline and its work is cancelled.
+
+The deadline tests never depend on the machine's speed: the late client waits (interruptibly) far longer
+than any deadline, so only the cancel ends its work, and the deadline is derived from a round of the same
+clients timed on this machine just before (:func:`deadline_for`), so the punctual client meets it however
+loaded the machine is."""
+import math
+import time
+
 import numpy as np
 import pytest
 
@@ -22,6 +30,26 @@ def small(**sections):
 
 def personal(states, cid):
     return states[cid]["state"]["personal"]
+
+
+NEVER_S = 3600.0  # the late client's wait before each mini-batch: past any deadline; a cancel ends it at once
+DEADLINE_MARGIN, DEADLINE_FLOOR_S = 4.0, 6.0
+
+
+def deadline_for(runtime: dict) -> float:
+    """A round deadline the punctual client meets on this machine now: ``DEADLINE_MARGIN`` times the wall time of
+    a first round of the same clients and actors (no delay, no deadline), whole seconds, at least ``DEADLINE_FLOOR_S``."""
+    from actors.launch import local_server
+
+    with local_server(small(fl={"algorithm": "ditto", "rounds": 1}, runtime=runtime)) as exp:
+        t0 = time.monotonic()
+        exp.step()
+        took = time.monotonic() - t0
+    return float(max(DEADLINE_FLOOR_S, math.ceil(DEADLINE_MARGIN * took)))
+
+
+def late(deadline_s: float) -> str:
+    return f"late: no update within the {deadline_s:g} s round deadline (cancelled)"
 
 
 def test_actor_death_mid_round_costs_that_update_only_and_the_actor_is_restored(ray_local):
@@ -100,15 +128,15 @@ def test_a_round_where_every_client_dies_stops_the_run_and_keeps_the_checkpoint(
 def test_late_client_is_cancelled_at_the_round_deadline_and_rolled_back(ray_local):
     from actors.launch import local_server
 
-    # the slow RSU sleeps 4 s before each of its 2 mini-batches: always past the 6 s deadline
+    deadline = deadline_for({})
     cfg = small(fl={"algorithm": "ditto", "rounds": 2},
-                runtime={"round_timeout_s": 6.0, "inject": {"delay_s": {SLOW: 4.0}}})
+                runtime={"round_timeout_s": deadline, "inject": {"delay_s": {SLOW: NEVER_S}}})
     with local_server(cfg) as exp:
         before = exp.executor.get_client_states()
         exp.step()
         rec = exp.last_record
         assert rec.arrived == [FAST]
-        assert rec.dropped == {SLOW: "late: no update within the 6 s round deadline (cancelled)"}
+        assert rec.dropped == {SLOW: late(deadline)}
         exp.executor.wait_idle()
         states = exp.executor.get_client_states()
         assert "personal" not in states[SLOW]["state"] and "personal" in states[FAST]["state"]
@@ -135,12 +163,13 @@ def test_hosted_clients_miss_the_deadline_and_resume_from_a_checkpoint_in_fresh_
     from actors.launch import local_server
 
     hosted = {"clients_per_actor": 2, "live_clients_per_actor": 1}
+    deadline = deadline_for(hosted)
     cfg = small(fl={"algorithm": "ditto", "rounds": 3},
-                runtime={**hosted, "round_timeout_s": 6.0, "inject": {"delay_s": {SLOW: 4.0}}})
+                runtime={**hosted, "round_timeout_s": deadline, "inject": {"delay_s": {SLOW: NEVER_S}}})
     with local_server(cfg) as exp:
         assert len(exp.executor.hosts) == 1 and not exp.executor.preload
         exp.step()
-        assert exp.last_record.arrived == [FAST] and exp.last_record.dropped[SLOW].startswith("late")
+        assert exp.last_record.arrived == [FAST] and exp.last_record.dropped == {SLOW: late(deadline)}
         exp.executor.wait_idle()
         ckpt = exp.checkpoint()
         assert "personal" in ckpt["clients"][FAST]["state"] and "personal" not in ckpt["clients"][SLOW]["state"]

@@ -67,7 +67,7 @@ def head_cluster():
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         wait_http(f"http://127.0.0.1:{dash}/api/version", timeout=120)
-        yield {"address": f"http://127.0.0.1:{dash}", "env": env, "tmp": tmp}
+        yield {"address": f"http://127.0.0.1:{dash}", "gcs": f"127.0.0.1:{gcs}", "env": env, "tmp": tmp}
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:

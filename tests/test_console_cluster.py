@@ -41,17 +41,22 @@ def _grid(tmp: Path) -> Path:
     return path
 
 
-def _gcs_address(head: dict, wait_s: float = 120) -> str:
-    """The head's GCS address, as ``ray start --head`` prints it into its log once the head is up
-    ("ray start --address='...'"; the dashboard may answer a little earlier)."""
+def _head_log(head: dict, wait_s: float = 120) -> str:
+    """The head's log once ``ray start --head`` says the head is up (the dashboard may answer a little earlier)."""
     deadline = time.monotonic() + wait_s
     while True:
         log = (head["tmp"] / "head.log").read_text()
-        found = re.search(r"--address='([0-9.]+:[0-9]+)'", log)
-        if found:
-            return found.group(1)
-        assert time.monotonic() < deadline, f"no GCS address in the head's log after {wait_s} s:\n{log[-2000:]}"
+        if "Ray runtime started" in log:
+            return log
+        assert time.monotonic() < deadline, f"the head did not say it started after {wait_s} s:\n{log[-2000:]}"
         time.sleep(1)
+
+
+def _gcs_address(head: dict) -> str:
+    """The head's GCS address (its port is the one the head was given; on loopback, ``ray start`` prints no
+    ``--address`` line for other nodes)."""
+    _head_log(head)
+    return head["gcs"]
 
 
 def _assert_quiet(out: str) -> None:
@@ -77,7 +82,8 @@ def test_the_head_is_on_loopback_and_refuses_a_job_client_without_its_token(head
     import urllib.error
     import urllib.request
 
-    assert _gcs_address(head_node).startswith("127.0.0.1:")
+    log = re.sub(r"\x1b\[[0-9;]*m", "", _head_log(head_node))  # the node address the head resolved and prints
+    assert "init(_node_ip_address='127.0.0.1')" in log, log[-2000:]
     with pytest.raises(urllib.error.HTTPError) as refused:  # no token at all
         urllib.request.urlopen(f"{head_node['address']}/api/jobs/", timeout=60)
     assert refused.value.code == 401

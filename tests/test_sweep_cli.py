@@ -73,7 +73,8 @@ def test_help_names_every_option():
 
     text = build_parser().format_help()
     for flag in ("--grid", "--preset", "--set", "--dry-run", "--cluster-cpus", "--cluster-gpus", "--address", "--num-cpus", "--max-concurrent",
-                 "--max-failures", "--resume", "--tracking-uri", "--storage", "--project-dir", "--progress-interval"):
+                 "--max-failures", "--resume", "--tracking-uri", "--storage", "--project-dir", "--progress-interval",
+                 "--allow-unauthenticated-ray"):
         assert flag in text
     assert "Ctrl+C" in text and "exit status" in text
 

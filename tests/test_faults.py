@@ -1,10 +1,10 @@
 """Real faults on the Ray runtime: a client actor process dies mid-round, every client dies, a
 client misses the wall-clock round deadline and its work is cancelled.
 
-The deadline tests never depend on the machine's speed: the late client waits (interruptibly) far longer
-than any deadline, so only the cancel ends its work, and the deadline is derived from a round of the same
-clients timed on this machine just before (:func:`deadline_for`), so the punctual client meets it however
-loaded the machine is."""
+The deadline tests never depend on the machine's speed: the late client waits (interruptibly) a whole deadline
+before each of its mini-batches, so it is late however fast the machine is (and done by itself soon after, were a
+cancel missed), and the deadline is derived from a round of the same clients timed on this machine just before
+(:func:`deadline_for`), so the punctual client meets it however loaded the machine is."""
 import math
 import time
 
@@ -32,7 +32,6 @@ def personal(states, cid):
     return states[cid]["state"]["personal"]
 
 
-NEVER_S = 3600.0  # the late client's wait before each mini-batch: past any deadline; a cancel ends it at once
 DEADLINE_MARGIN, DEADLINE_FLOOR_S = 4.0, 6.0
 
 
@@ -130,7 +129,7 @@ def test_late_client_is_cancelled_at_the_round_deadline_and_rolled_back(ray_loca
 
     deadline = deadline_for({})
     cfg = small(fl={"algorithm": "ditto", "rounds": 2},
-                runtime={"round_timeout_s": deadline, "inject": {"delay_s": {SLOW: NEVER_S}}})
+                runtime={"round_timeout_s": deadline, "inject": {"delay_s": {SLOW: deadline}}})
     with local_server(cfg) as exp:
         before = exp.executor.get_client_states()
         exp.step()
@@ -165,7 +164,7 @@ def test_hosted_clients_miss_the_deadline_and_resume_from_a_checkpoint_in_fresh_
     hosted = {"clients_per_actor": 2, "live_clients_per_actor": 1}
     deadline = deadline_for(hosted)
     cfg = small(fl={"algorithm": "ditto", "rounds": 3},
-                runtime={**hosted, "round_timeout_s": deadline, "inject": {"delay_s": {SLOW: NEVER_S}}})
+                runtime={**hosted, "round_timeout_s": deadline, "inject": {"delay_s": {SLOW: deadline}}})
     with local_server(cfg) as exp:
         assert len(exp.executor.hosts) == 1 and not exp.executor.preload
         exp.step()

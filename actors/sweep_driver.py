@@ -47,11 +47,13 @@ from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.config import ConfigError
 from fedrsu.data.digests import record_digest
 from fedrsu.data.preflight import ClientNeed, needs_from_specs, require_client_data
-from fedrsu.runs.grid import DEFAULT_MAX_TRIALS, GridSpec, fingerprint, load_grid
+from fedrsu.runs.grid import DEFAULT_MAX_TRIALS, GridSpec, fingerprint, grid_name, load_grid
 from fedrsu.fl.plan import plan_clients
 
+from actors.local_ray import check_local_auth, init_local_ray
 from actors.launch import node_cpus, node_gpus, node_memory, num_client_actors, num_clients
 from actors.progress import SweepProgress
+from actors.resume import check_same_grid, edited_grid, recorded_grid
 from actors.startup_checks import Storage, check_storage, check_tracking, claim_sweep_dir, is_uri, open_storage
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
 from actors.runs_view import save_runs_view
@@ -99,6 +101,11 @@ class SweepState:
     node_memory: list[float] | None = None
     points: list[dict[str, Any]] = field(default_factory=list)  # a search: each finished grid point's PointResult
     register_model: str | None = None  # --register-model: the registered model each trial's global model joins
+    # what --resume rebuilds the sweep from (actors.resume), whatever the working directory and wherever the preset
+    # lives: the grid file's text, and the resolved preset's file and text (None: a record written before these)
+    grid_source: str | None = None
+    preset_path: str | None = None
+    preset_source: str | None = None
 
     def save(self, exp_dir: "Path | str | Storage") -> None:
         """Write the state file into ``exp_dir``: a local directory or a :class:`Storage` (``s3://``...)."""
@@ -202,8 +209,12 @@ def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int
 
 
 def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: int | None,
-                verbose: bool = False) -> bool:
+                verbose: bool = False, allow_unauthenticated: bool = False) -> bool:
     """Connect to ``address`` / ``RAY_ADDRESS`` or start a small local Ray; True if we started it.
+
+    A local Ray listens on 127.0.0.1 only and keeps token authentication on (``actors.local_ray``;
+    ``allow_unauthenticated``: ``--allow-unauthenticated-ray``); a cluster's nodes have the
+    addresses and the authentication its ``ray start`` gave them.
 
     Without ``verbose`` a local Ray forwards no worker output (trial errors still reach the
     driver through Tune), and Ray's own driver logger shows warnings only; on a cluster the
@@ -220,8 +231,8 @@ def connect_ray(address: str | None, num_cpus: int | None, object_store_memory: 
             kwargs["runtime_env"] = {"env_vars": {VERBOSE_ENV: "1"}}
         ray.init(address=address or None, log_to_driver=True, logging_level=level, **kwargs)
         return False
-    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose, logging_level=level,
-             object_store_memory=object_store_memory or DEFAULT_OBJECT_STORE)
+    init_local_ray(allow_unauthenticated, num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose,
+                   logging_level=level, object_store_memory=object_store_memory or DEFAULT_OBJECT_STORE)
     return True
 
 
@@ -387,9 +398,12 @@ class SweepOptions:
     then_seeds: tuple[int, ...] | None = None  # a search: rerun each point's best configuration with these seeds
     max_trials: int | None = DEFAULT_MAX_TRIALS  # a grid that expands to more trials is refused unexpanded
     register_model: str | None = None  # each trial's final global model registered under this name
+    allow_unauthenticated_ray: bool = False  # a local Ray may start with RAY_AUTH_MODE=disabled
 
     def check(self) -> None:
         """Options that are wrong on their own (before anything is read or started)."""
+        if not (self.address or os.environ.get("RAY_ADDRESS") or ray.is_initialized()):  # a local Ray will start
+            check_local_auth(self.allow_unauthenticated_ray)
         if self.max_concurrent is not None and self.max_concurrent < 1:
             raise ConfigError("--max-concurrent", f"must be at least 1, got {self.max_concurrent} (leave it out to run "
                                                   "as many trials at once as the cluster holds)")
@@ -422,7 +436,7 @@ class ResolvedSweep:
 def _resumed_dir(opts: SweepOptions, storage: Storage) -> Storage:
     """The directory of the sweep ``--resume`` continues: the latest of the grid, or the one named."""
     if opts.resume is True:
-        return find_sweep(storage, load_grid(opts.grid_path, opts.overrides or (), opts.preset, opts.max_trials).name)
+        return find_sweep(storage, grid_name(opts.grid_path))
     if storage.remote and not is_uri(str(opts.resume)):  # a sweep name under a remote --storage
         return storage.child(str(opts.resume).strip("/"))
     return open_storage(opts.resume)
@@ -441,11 +455,13 @@ def resolve_sweep(opts: SweepOptions) -> ResolvedSweep:
     else:
         exp_dir = _resumed_dir(opts, storage)
         state = SweepState.load(exp_dir)
-        grid = load_grid(opts.grid_path, state.overrides if opts.overrides is None else opts.overrides,
-                         opts.preset or state.preset, opts.max_trials)
-        if sweep_fingerprint(grid) != state.fingerprint:
-            raise ConfigError("--resume", f"grid {opts.grid_path} (with overrides {list(grid.overrides)}) no longer expands "
-                                          f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
+        check_same_grid(opts.grid_path, state, exp_dir)
+        grid = recorded_grid(opts.grid_path, state, opts.overrides, opts.preset, opts.max_trials)
+        for g in filter(None, (grid, edited_grid(opts.grid_path, state, opts.overrides, opts.preset,
+                                                      opts.max_trials))):
+            if sweep_fingerprint(g) != state.fingerprint:
+                raise ConfigError("--resume", f"grid {opts.grid_path} (with overrides {list(g.overrides)}) no longer expands "
+                                              f"to the trials of the sweep in {exp_dir}; rerun without --resume to start a new sweep")
         if opts.tracking_uri and opts.tracking_uri != state.tracking_uri:
             raise ConfigError("--tracking-uri", f"the sweep in {exp_dir} tracks to {state.tracking_uri}, not {opts.tracking_uri}")
         if opts.register_model and opts.register_model != state.register_model:
@@ -498,7 +514,9 @@ def open_parent_run(sweep: ResolvedSweep, here: Nodes, opts: SweepOptions) -> Sw
                        preset=grid.preset.name if grid.preset else None, overrides=list(grid.overrides),
                        fingerprint=sweep_fingerprint(grid), trial_names=[t.name for t in trials],
                        tracking_uri=sweep.tracking_uri, experiment_id=exp_id, parent_run_id=parent,
-                       node_cpus=here[0], node_gpus=here[1], node_memory=here[2], register_model=opts.register_model)
+                       node_cpus=here[0], node_gpus=here[1], node_memory=here[2], register_model=opts.register_model,
+                       grid_source=grid.source, preset_path=str(Path(grid.preset.path).resolve()) if grid.preset else None,
+                       preset_source=grid.preset.source if grid.preset else None)
     try:
         state.save(sweep.exp_dir)
     except BaseException as exc:
@@ -567,7 +585,7 @@ def _run_sweep(opts: SweepOptions) -> SweepResult:
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "4")
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # a checkpoint per round is intended
     started = connect_ray(opts.address, opts.num_cpus, opts.object_store_memory or object_store_bytes(sweep.grid),
-                          opts.console_verbose)
+                          opts.console_verbose, opts.allow_unauthenticated_ray)
     state: SweepState | None = None  # once set, the parent run is RUNNING until sweep_result closes it
     try:
         here = (node_cpus(), node_gpus(), node_memory())

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import re
 import secrets
 import shutil
 import signal
@@ -16,6 +15,8 @@ import urllib.error
 import urllib.request
 from contextlib import contextmanager
 from pathlib import Path
+
+from actors.local_ray import loopback_env
 
 REPO = Path(__file__).resolve().parents[1]
 STOP_GRACE_S = 5.0
@@ -48,8 +49,9 @@ def head_cluster():
     tmp = Path(tempfile.mkdtemp(prefix="rj", dir="/tmp"))  # short: Ray's socket paths have a length limit
     token = tmp / "token"
     token.write_text(secrets.token_hex(32))
+    # --node-ip-address=127.0.0.1 alone is rewritten to the LAN address by Ray: loopback_env keeps it (actors.local_ray)
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "RAY_AUTH_MODE": "token",
-           "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0"}
+           "RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0", **loopback_env()}
     env.pop("RAY_ADDRESS", None)
     gcs, dash = free_port(), free_port()
     # Every agent port explicit and free: the defaults (dashboard agent 52365, ...) may be held by
@@ -65,7 +67,7 @@ def head_cluster():
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         wait_http(f"http://127.0.0.1:{dash}/api/version", timeout=120)
-        yield {"address": f"http://127.0.0.1:{dash}", "env": env, "tmp": tmp}
+        yield {"address": f"http://127.0.0.1:{dash}", "gcs": f"127.0.0.1:{gcs}", "env": env, "tmp": tmp}
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
@@ -83,15 +85,14 @@ def head_cluster():
 
 
 def gcs_address(head: dict, wait_s: float = 120) -> str:
-    """The GCS address of a :func:`head_cluster`, as ``ray start --head`` prints it into its log once the
-    head is up ("ray start --address='...'"; the dashboard may answer a little earlier)."""
+    """The GCS address of a :func:`head_cluster` once ``ray start --head`` says the head is up (the dashboard may
+    answer a little earlier): the port the head was given (on loopback, ``ray start`` prints no ``--address`` line)."""
     deadline = time.monotonic() + wait_s
     while True:
         log = (head["tmp"] / "head.log").read_text()
-        found = re.search(r"--address='([0-9.]+:[0-9]+)'", log)
-        if found:
-            return found.group(1)
-        assert time.monotonic() < deadline, f"no GCS address in the head's log after {wait_s} s:\n{log[-2000:]}"
+        if "Ray runtime started" in log:
+            return head["gcs"]
+        assert time.monotonic() < deadline, f"the head did not say it started after {wait_s} s:\n{log[-2000:]}"
         time.sleep(1)
 
 

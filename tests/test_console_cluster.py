@@ -40,6 +40,12 @@ def _grid(tmp: Path) -> Path:
     return path
 
 
+def _head_log(head: dict) -> str:
+    """The head's log once ``ray start --head`` says the head is up."""
+    gcs_address(head)
+    return (head["tmp"] / "head.log").read_text()
+
+
 def _assert_quiet(out: str) -> None:
     assert not FORWARDED.search(out), [ln for ln in out.splitlines() if FORWARDED.search(ln)][:5]
     assert "round 0: sampled" not in out and "Checkpoint successfully created" not in out
@@ -55,6 +61,23 @@ def _sweep(head: dict, project: Path, *extra: str) -> str:
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-4000:]
     return out
+
+
+def test_the_head_is_on_loopback_and_refuses_a_job_client_without_its_token(head_node):
+    """`ray start --head --node-ip-address=127.0.0.1` with fedrsu's loopback environment advertises 127.0.0.1 (Ray
+    alone rewrites it to the LAN address); its Jobs API answers only a client with the head's token."""
+    import urllib.error
+    import urllib.request
+
+    log = re.sub(r"\x1b\[[0-9;]*m", "", _head_log(head_node))  # the node address the head resolved and prints
+    assert "init(_node_ip_address='127.0.0.1')" in log, log[-2000:]
+    with pytest.raises(urllib.error.HTTPError) as refused:  # no token at all
+        urllib.request.urlopen(f"{head_node['address']}/api/jobs/", timeout=60)
+    assert refused.value.code == 401
+    wrong = {**head_node["env"], "RAY_AUTH_TOKEN": "0" * 64}  # RAY_AUTH_TOKEN wins over RAY_AUTH_TOKEN_PATH
+    cmd = [sys.executable, "-m", "ray.scripts.scripts", "job", "submit", "--address", head_node["address"], "--", "true"]
+    out = subprocess.run(cmd, env=wrong, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert out.returncode != 0 and "token" in (out.stdout + out.stderr).lower(), (out.stdout + out.stderr)[-2000:]
 
 
 def test_a_sweep_on_a_running_cluster_shows_no_forwarded_actor_lines(head_node):

@@ -14,7 +14,6 @@ from fedrsu.fl.checkpoint_weights import WeightRef, expand_weights, pool_weights
 from fedrsu.config import ConfigError, TrainConfig
 from fedrsu.common.device import DeviceError, resolve_device
 from fedrsu.runs.in_process import in_process_experiment
-from fedrsu.fl.local import train_local
 from fedrsu.common.precision import LossScaler, autocast
 from fedrsu.rsu.client import RSUClient
 from fedrsu.fl.plan import ClientSpec

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import sys
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Iterator
 
 import ray
 import ray.cloudpickle

@@ -20,7 +20,7 @@ from fedrsu.common.seeding import stable_seed
 PREFIX = "pop/"
 SEEN_DIGITS, UNSEEN_DIGITS = 5, 4
 MAX_COUNT, MAX_UNSEEN = 10 ** SEEN_DIGITS, 10 ** UNSEEN_DIGITS
-_ID = re.compile(rf"pop/(u?)(\d+)")
+_ID = re.compile(r"pop/(u?)(\d+)")
 
 
 class PopulationLike(Protocol):

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from actors.startup_checks import check_storage, check_tracking, claim_sweep_dir
+from mlflow_server_support import running_mlflow_server
 from fedrsu.config import ConfigError
 from fedrsu.sweep import main
 
@@ -79,26 +80,8 @@ def test_an_unreachable_tracking_server_fails_fast_naming_the_uri(tmp_path, caps
 
 @pytest.mark.slow
 def test_a_stopped_mlflow_server_is_refused_and_a_running_one_accepted(tmp_path):
-    port = _free_port()
-    uri = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--workers", "1", "--host", "127.0.0.1", "--port", str(port),
-         "--backend-store-uri", f"sqlite:///{tmp_path / 'srv.db'}", "--artifacts-destination", str(tmp_path / "art")],
-        env={**__import__("os").environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                check_tracking(uri, timeout_s=2)
-                break
-            except ConfigError:
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise
-                time.sleep(0.5)
-    finally:
-        server.terminate()
-        server.wait(30)
+    with running_mlflow_server(tmp_path, wait_s=90) as uri:
+        pass
     with pytest.raises(ConfigError, match=f"--tracking-uri.*{uri}"):
         check_tracking(uri, timeout_s=2)
 

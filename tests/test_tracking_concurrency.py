@@ -9,20 +9,18 @@ from __future__ import annotations
 import hashlib
 import os
 import random
-import socket
 import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from mlflow.entities import Param
 from mlflow.tracking import MlflowClient
 
-from actors.startup_checks import check_tracking
 from cluster_support import gcs_address, head_cluster
 from conftest import write_grid
+from mlflow_server_support import running_mlflow_server
 from fedrsu.common.configtools import ConfigError
 from fedrsu.common.tracking_store import check_tracking_store
 from fedrsu.sweep import main
@@ -137,35 +135,11 @@ def test_two_sweeps_started_together_on_a_new_sqlite_store_both_work(tmp_path, r
     _assert_two_sweeps_tracked(f"sqlite:///{tmp_path / 'mlflow.db'}", results)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def mlflow_server(tmp_path):
     """A real ``mlflow server`` (one worker, no job execution) on a free port; its URI."""
-    uri = f"http://127.0.0.1:{_free_port()}"
-    server = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--workers", "1", "--host", "127.0.0.1", "--port", uri.rsplit(":", 1)[1],
-         "--backend-store-uri", f"sqlite:///{tmp_path / 'srv.db'}", "--artifacts-destination", str(tmp_path / "art")],
-        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                check_tracking(uri, timeout_s=2)
-                break
-            except ConfigError:
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise
-                time.sleep(0.5)
+    with running_mlflow_server(tmp_path) as uri:
         yield uri
-    finally:
-        server.terminate()
-        server.wait(30)
 
 
 @pytest.mark.slow

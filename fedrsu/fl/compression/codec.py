@@ -1,0 +1,90 @@
+"""The codec contract of ``fl.compression``: one tensor in, the arrays that really cross the wire out.
+
+A :class:`Codec` is a small frozen value with ``encode(x, rng) -> Encoded`` and ``decode(Encoded) -> x'``.
+An :class:`Encoded` holds only compact numpy arrays (int8 values, packed sign bits, int32 indices, one
+float32 scale, ...) and nested :class:`Encoded` parts, so what Ray moves for it *is* the compressed
+payload; :attr:`Encoded.nbytes` is the exact count of the bytes those arrays hold (the logged
+``comm/bytes_up``, the simulated clock's upload size). A :class:`Chain` composes codecs: each later codec
+encodes the ``values`` part of the one before (``topk`` then ``int8``: the indices stay int32, the kept
+values become int8 with a scale). Error feedback is not a codec: it is client state kept around one
+(:mod:`fedrsu.fl.compression` integration), because a codec has no memory between rounds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Protocol, Union
+
+import numpy as np
+
+Part = Union[np.ndarray, "Encoded"]
+VALUES = "values"  # the part a later codec of a chain encodes
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """One tensor as it crosses the wire: the codec that made it, the original shape and dtype, its parts."""
+
+    codec: str
+    shape: tuple[int, ...]
+    dtype: str
+    parts: Mapping[str, Part]
+
+    @property
+    def nbytes(self) -> int:
+        """The bytes of every array in it (nested parts included); names, shape and dtype are not counted."""
+        return sum(p.nbytes for p in self.parts.values())
+
+
+class Codec(Protocol):
+    """One step of a chain; ``name`` is its config spelling (``bf16``, ``int8``, ``topk``, ...)."""
+
+    name: str
+
+    def encode(self, x: np.ndarray, rng: np.random.Generator) -> Encoded:
+        """``x`` (any float array) as compact arrays; ``rng`` drives stochastic rounding (seeded by the caller)."""
+        ...
+
+    def decode(self, enc: Encoded) -> np.ndarray:
+        """The float32 array of ``enc.shape`` that ``enc`` stands for."""
+        ...
+
+
+@dataclass(frozen=True)
+class Chain:
+    """Codecs applied in order; the empty chain sends float32 as it is."""
+
+    codecs: tuple[Codec, ...] = ()
+
+    @property
+    def name(self) -> str:
+        return "+".join(c.name for c in self.codecs) or "none"
+
+    def encode(self, x: np.ndarray, rng: np.random.Generator) -> Encoded:
+        x = np.asarray(x)
+        if not self.codecs:
+            return Encoded("none", tuple(x.shape), str(x.dtype), {VALUES: np.ascontiguousarray(x, dtype=np.float32)})
+        enc = self.codecs[0].encode(x, rng)
+        return _encode_values(enc, self.codecs[1:], rng)
+
+    def decode(self, enc: Encoded) -> np.ndarray:
+        if not self.codecs:
+            return np.asarray(enc.parts[VALUES], dtype=np.float32).reshape(enc.shape)
+        return _decode_values(enc, self.codecs)
+
+
+def _encode_values(enc: Encoded, rest: tuple[Codec, ...], rng: np.random.Generator) -> Encoded:
+    if not rest:
+        return enc
+    values = enc.parts.get(VALUES)
+    if not isinstance(values, np.ndarray) or values.dtype != np.float32:
+        raise ValueError(f"fl.compression: codec '{enc.codec}' leaves no float32 values for '{rest[0].name}' to encode")
+    inner = _encode_values(rest[0].encode(enc.parts[VALUES], rng), rest[1:], rng)
+    return Encoded(enc.codec, enc.shape, enc.dtype, {**enc.parts, VALUES: inner})
+
+
+def _decode_values(enc: Encoded, codecs: tuple[Codec, ...]) -> np.ndarray:
+    head, rest = codecs[0], codecs[1:]
+    if rest:
+        values = _decode_values(enc.parts[VALUES], rest)  # type: ignore[arg-type]
+        enc = Encoded(enc.codec, enc.shape, enc.dtype, {**enc.parts, VALUES: values})
+    return head.decode(enc)

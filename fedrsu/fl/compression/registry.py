@@ -1,0 +1,41 @@
+"""Codec names as the config spells them, and :func:`parse_chain` from a spec string to a :class:`Chain`.
+
+A spec is codecs joined by ``+``, each ``name`` or ``name:argument`` (``bf16``, ``topk:0.1+int8``,
+``qsgd:16``); ``none`` (or an empty spec) is the empty chain. A factory gets the argument (``None`` when
+absent) and the option's name for its errors.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+from fedrsu.fl.compression.codec import Chain, Codec
+from fedrsu.fl.compression.floats import Bf16, Fp16
+
+
+def _no_argument(make: Callable[[], Codec], name: str) -> Callable[[str | None, str], Codec]:
+    def factory(arg: str | None, option: str) -> Codec:
+        if arg is not None:
+            raise ValueError(f"{option}: codec '{name}' takes no argument (got '{name}:{arg}')")
+        return make()
+    return factory
+
+
+CODECS: dict[str, Callable[[str | None, str], Codec]] = {
+    "fp16": _no_argument(Fp16, "fp16"),
+    "bf16": _no_argument(Bf16, "bf16"),
+}
+
+
+def parse_chain(spec: str | None, option: str) -> Chain:
+    """The chain ``spec`` names; a ``ValueError`` naming ``option`` and the known codecs otherwise."""
+    if spec is None or str(spec).strip() in ("", "none"):
+        return Chain()
+    if not isinstance(spec, str):
+        raise ValueError(f"{option}: expected a codec spec string such as 'topk:0.1+int8', got {spec!r}")
+    codecs = []
+    for step in spec.split("+"):
+        name, _, arg = step.strip().partition(":")
+        if name not in CODECS:
+            raise ValueError(f"{option}: unknown codec '{name}' in '{spec}' (known: {', '.join(sorted(CODECS))}, none)")
+        codecs.append(CODECS[name](arg if arg else None, option))
+    return Chain(tuple(codecs))

@@ -48,6 +48,14 @@ class Codec(Protocol):
         """The float32 array of ``enc.shape`` that ``enc`` stands for."""
         ...
 
+    def nbytes_for(self, shape: tuple[int, ...]) -> int:
+        """``encode(x).nbytes`` for every ``x`` of ``shape``, known before training (the straggler plan's upload size)."""
+        ...
+
+    def values_shape(self, shape: tuple[int, ...]) -> tuple[int, ...] | None:
+        """The shape of the float32 ``values`` part a later codec of a chain encodes; None: it leaves none."""
+        ...
+
 
 @dataclass(frozen=True)
 class Chain:
@@ -65,6 +73,23 @@ class Chain:
             return Encoded("none", tuple(x.shape), str(x.dtype), {VALUES: np.ascontiguousarray(x, dtype=np.float32)})
         enc = self.codecs[0].encode(x, rng)
         return _encode_values(enc, self.codecs[1:], rng)
+
+    def nbytes_for(self, shape: tuple[int, ...]) -> int:
+        if not self.codecs:
+            return 4 * int(np.prod(shape, dtype=np.int64))
+        total, shape_ = 0, tuple(shape)
+        for i, codec in enumerate(self.codecs):
+            values = codec.values_shape(shape_)
+            last = i == len(self.codecs) - 1
+            own = codec.nbytes_for(shape_)
+            if last:
+                return total + own
+            if values is None:
+                raise ValueError(f"fl.compression: codec '{codec.name}' leaves no float32 values for "
+                                 f"'{self.codecs[i + 1].name}' to encode")
+            total += own - 4 * int(np.prod(values, dtype=np.int64))  # its values are re-encoded by the next codec
+            shape_ = values
+        return total
 
     def decode(self, enc: Encoded) -> np.ndarray:
         if not self.codecs:

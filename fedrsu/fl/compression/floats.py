@@ -32,6 +32,12 @@ class Fp16:
     def decode(self, enc: Encoded) -> np.ndarray:
         return np.asarray(enc.parts[VALUES]).astype(np.float32).reshape(enc.shape)
 
+    def nbytes_for(self, shape: tuple[int, ...]) -> int:
+        return 2 * int(np.prod(shape, dtype=np.int64))
+
+    def values_shape(self, shape: tuple[int, ...]) -> None:
+        return None
+
 
 @dataclass(frozen=True)
 class Bf16:
@@ -48,3 +54,9 @@ class Bf16:
     def decode(self, enc: Encoded) -> np.ndarray:
         hi = np.asarray(enc.parts[VALUES]).astype(np.uint32) << 16
         return hi.view(np.float32).reshape(enc.shape)
+
+    def nbytes_for(self, shape: tuple[int, ...]) -> int:
+        return 2 * int(np.prod(shape, dtype=np.int64))
+
+    def values_shape(self, shape: tuple[int, ...]) -> None:
+        return None

@@ -38,4 +38,8 @@ def parse_chain(spec: str | None, option: str) -> Chain:
         if name not in CODECS:
             raise ValueError(f"{option}: unknown codec '{name}' in '{spec}' (known: {', '.join(sorted(CODECS))}, none)")
         codecs.append(CODECS[name](arg if arg else None, option))
+    for before, after in zip(codecs, codecs[1:]):
+        if before.values_shape((8,)) is None:
+            raise ValueError(f"{option}: in '{spec}', '{before.name}' leaves no float32 values for '{after.name}' to "
+                             "encode (only a codec that keeps float values, such as topk, can be followed)")
     return Chain(tuple(codecs))

@@ -2,7 +2,8 @@
 crosses the wire and what the simulated clock charges.
 
 - :mod:`.codec`: the contract (:class:`Codec`, :class:`Encoded` with its exact ``nbytes``, :class:`Chain`);
-- :mod:`.floats`: ``fp16``, ``bf16``; further codecs (``int8``, ``topk``, ``qsgd``) each in their own module;
+- :mod:`.floats` (``fp16``, ``bf16``), :mod:`.int8`, :mod:`.topk`, :mod:`.qsgd`: the codecs, one module each
+  (:mod:`.rounding`: their stochastic rounding; :mod:`.arguments`: parsing a codec's argument);
 - :mod:`.registry`: the config's codec names and :func:`parse_chain`.
 """
 from fedrsu.fl.compression.codec import Chain, Codec, Encoded

@@ -20,6 +20,23 @@ Part = Union[np.ndarray, "Encoded"]
 VALUES = "values"  # the part a later codec of a chain encodes
 
 
+def finite_float32(x: np.ndarray, codec: str) -> np.ndarray:
+    """``x`` as a float32 array of its own shape (a scalar stays shape ``()``); a ``ValueError`` naming ``codec``
+    when it holds NaN or inf (or a float64 beyond float32's range): no codec can send those faithfully."""
+    with np.errstate(over="ignore"):
+        x = np.asarray(x, dtype=np.float32)
+    if x.size and not np.isfinite(x).all():
+        bad = int(x.size - np.count_nonzero(np.isfinite(x)))
+        raise ValueError(f"fl.compression: codec '{codec}' got {bad} non-finite value(s) (NaN or inf) in a tensor of "
+                         f"shape {tuple(x.shape)}; a diverged update cannot be compressed")
+    return x
+
+
+def size_of(shape: tuple[int, ...]) -> int:
+    """The number of coordinates of ``shape`` (1 for a scalar's ``()``)."""
+    return int(np.prod(shape, dtype=np.int64))
+
+
 @dataclass(frozen=True)
 class Encoded:
     """One tensor as it crosses the wire: the codec that made it, the original shape and dtype, its parts."""

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fedrsu.fl.compression.codec import VALUES, Encoded
+from fedrsu.fl.compression.codec import VALUES, Encoded, finite_float32, size_of
 
 FP16_MAX = float(np.finfo(np.float16).max)
 
@@ -23,7 +23,7 @@ class Fp16:
     name: str = "fp16"
 
     def encode(self, x: np.ndarray, rng: np.random.Generator) -> Encoded:
-        x = np.asarray(x, dtype=np.float32)
+        x = finite_float32(x, self.name)
         if x.size and float(np.max(np.abs(x))) > FP16_MAX:
             raise ValueError(f"fl.compression: fp16 would overflow (|x| up to {float(np.max(np.abs(x))):.3g} > "
                              f"{FP16_MAX:g}); use bf16")
@@ -33,7 +33,7 @@ class Fp16:
         return np.asarray(enc.parts[VALUES]).astype(np.float32).reshape(enc.shape)
 
     def nbytes_for(self, shape: tuple[int, ...]) -> int:
-        return 2 * int(np.prod(shape, dtype=np.int64))
+        return 2 * size_of(shape)
 
     def values_shape(self, shape: tuple[int, ...]) -> None:
         return None
@@ -46,17 +46,17 @@ class Bf16:
     name: str = "bf16"
 
     def encode(self, x: np.ndarray, rng: np.random.Generator) -> Encoded:
-        x = np.ascontiguousarray(x, dtype=np.float32)
-        bits = x.view(np.uint32).astype(np.uint64)
-        rounded = (bits + 0x7FFF + ((bits >> 16) & 1)) >> 16
-        return Encoded(self.name, tuple(x.shape), str(x.dtype), {VALUES: rounded.astype(np.uint16)})
+        x = finite_float32(x, self.name)
+        bits = np.ascontiguousarray(x).reshape(-1).view(np.uint32)
+        rounded = (bits + np.uint32(0x7FFF) + ((bits >> 16) & np.uint32(1))) >> 16  # finite: no uint32 overflow
+        return Encoded(self.name, tuple(x.shape), str(x.dtype), {VALUES: rounded.astype(np.uint16).reshape(x.shape)})
 
     def decode(self, enc: Encoded) -> np.ndarray:
         hi = np.asarray(enc.parts[VALUES]).astype(np.uint32) << 16
         return hi.view(np.float32).reshape(enc.shape)
 
     def nbytes_for(self, shape: tuple[int, ...]) -> int:
-        return 2 * int(np.prod(shape, dtype=np.int64))
+        return 2 * size_of(shape)
 
     def values_shape(self, shape: tuple[int, ...]) -> None:
         return None

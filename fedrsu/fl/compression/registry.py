@@ -1,8 +1,8 @@
 """Codec names as the config spells them, and :func:`parse_chain` from a spec string to a :class:`Chain`.
 
 A spec is codecs joined by ``+``, each ``name`` or ``name:argument`` (``bf16``, ``topk:0.1+int8``,
-``qsgd:16``); ``none`` (or an empty spec) is the empty chain. A factory gets the argument (``None`` when
-absent) and the option's name for its errors.
+``qsgd:16``, ``int8:channel``); ``none`` (or an empty spec) is the empty chain. A factory gets the argument
+(``None`` when absent) and the option's name for its errors.
 """
 from __future__ import annotations
 
@@ -10,6 +10,9 @@ from typing import Callable
 
 from fedrsu.fl.compression.codec import Chain, Codec
 from fedrsu.fl.compression.floats import Bf16, Fp16
+from fedrsu.fl.compression.int8 import int8_from_spec
+from fedrsu.fl.compression.qsgd import qsgd_from_spec
+from fedrsu.fl.compression.topk import topk_from_spec
 
 
 def _no_argument(make: Callable[[], Codec], name: str) -> Callable[[str | None, str], Codec]:
@@ -23,6 +26,9 @@ def _no_argument(make: Callable[[], Codec], name: str) -> Callable[[str | None, 
 CODECS: dict[str, Callable[[str | None, str], Codec]] = {
     "fp16": _no_argument(Fp16, "fp16"),
     "bf16": _no_argument(Bf16, "bf16"),
+    "int8": int8_from_spec,  # int8, int8:tensor, int8:channel
+    "topk": topk_from_spec,  # topk:0.1 (a fraction), topk:1000 (a count)
+    "qsgd": qsgd_from_spec,  # qsgd (16 levels), qsgd:16, qsgd:16:512 (buckets of 512)
 }
 
 

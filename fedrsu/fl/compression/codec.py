@@ -23,8 +23,10 @@ VALUES = "values"  # the part a later codec of a chain encodes
 def finite_float32(x: np.ndarray, codec: str) -> np.ndarray:
     """``x`` as a float32 array of its own shape (a scalar stays shape ``()``); a ``ValueError`` naming ``codec``
     when it holds NaN or inf (or a float64 beyond float32's range): no codec can send those faithfully."""
-    with np.errstate(over="ignore"):
-        x = np.asarray(x, dtype=np.float32)
+    x = np.asarray(x)
+    if x.dtype != np.float32:
+        with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf, refused below
+            x = x.astype(np.float32)
     if x.size and not np.isfinite(x).all():
         bad = int(x.size - np.count_nonzero(np.isfinite(x)))
         raise ValueError(f"fl.compression: codec '{codec}' got {bad} non-finite value(s) (NaN or inf) in a tensor of "

@@ -47,7 +47,11 @@ class Qsgd:
     def _as_buckets(self, flat: np.ndarray) -> np.ndarray:
         n = self.buckets(flat.size)
         width = self.bucket if self.bucket else flat.size
-        return np.pad(flat, (0, n * width - flat.size)).reshape(n, width)
+        if n * width == flat.size:
+            return flat.reshape(n, width)
+        padded = np.zeros(n * width, flat.dtype)  # the last bucket's tail: zeros (no norm, level 0)
+        padded[: flat.size] = flat
+        return padded.reshape(n, width)
 
     def encode(self, x: np.ndarray, rng: np.random.Generator) -> Encoded:
         x = finite_float32(x, self.name)

@@ -48,23 +48,17 @@ class TopK:
     def encode(self, x: np.ndarray, rng: np.random.Generator) -> Encoded:
         x = finite_float32(x, self.name)
         flat, size = x.reshape(-1), x.size
-        k = self.kept(size)
-        if k == size:
-            where = np.arange(size)
-        else:  # argpartition: linear time; sorted so that a bitmap and the indices give the same order
-            where = np.sort(np.argpartition(np.abs(flat), size - k)[size - k:])
+        mask = _largest(np.abs(flat), self.kept(size))
         if self._uses_bitmap(size):
-            mask = np.zeros(size, bool)
-            mask[where] = True
             positions = {BITMAP: np.packbits(mask)}
         else:
-            positions = {INDICES: where.astype(_index_dtype(size))}
-        return Encoded(self.name, tuple(x.shape), "float32", {**positions, VALUES: flat[where]})
+            positions = {INDICES: np.flatnonzero(mask).astype(_index_dtype(size))}
+        return Encoded(self.name, tuple(x.shape), "float32", {**positions, VALUES: flat[mask]})
 
     def decode(self, enc: Encoded) -> np.ndarray:
         size = size_of(enc.shape)
         if BITMAP in enc.parts:
-            where = np.flatnonzero(np.unpackbits(np.asarray(enc.parts[BITMAP]), count=size))
+            where = np.unpackbits(np.asarray(enc.parts[BITMAP]), count=size).view(bool)
         else:
             where = np.asarray(enc.parts[INDICES]).astype(np.intp)
         out = np.zeros(size, np.float32)
@@ -79,6 +73,21 @@ class TopK:
 
     def values_shape(self, shape: tuple[int, ...]) -> tuple[int, ...]:
         return (self.kept(size_of(shape)),)
+
+
+def _largest(magnitude: np.ndarray, k: int) -> np.ndarray:
+    """The mask of ``k`` largest entries of ``magnitude``: above the k-th largest value (a linear-time partition);
+    ties at that value, when there are more than fit, resolved by ``argpartition``."""
+    size = magnitude.size
+    if k >= size:
+        return np.ones(size, bool)
+    if k == 0:
+        return np.zeros(size, bool)
+    mask = magnitude >= np.partition(magnitude, size - k)[size - k]
+    if np.count_nonzero(mask) != k:
+        mask = np.zeros(size, bool)
+        mask[np.argpartition(magnitude, size - k)[size - k:]] = True
+    return mask
 
 
 def _index_dtype(size: int) -> np.dtype:

@@ -90,6 +90,16 @@ def test_topk_then_int8_cuts_bytes_at_least_8x():
     assert all(a.dtype.itemsize == 1 for a in arrays(enc) if a is not inner.parts["scale"])
 
 
+def test_topk_then_int8_quantises_only_the_kept_values():
+    x = normal(5000)
+    c = chain("topk:0.1+int8")
+    enc = c.encode(x, np.random.default_rng(0))
+    out, alone = c.decode(enc), TopK(fraction=0.1).decode(TopK(fraction=0.1).encode(x, np.random.default_rng(0)))
+    kept = alone != 0
+    assert np.all(out[~kept] == 0)  # nothing outside the kept positions (a kept value may round to 0)
+    assert np.all(np.abs(out[kept] - x[kept]) < enc.parts[VALUES].parts["scale"][0])  # int8's bound on them
+
+
 # --- error bounds ----------------------------------------------------------------------------------------
 
 def test_half_floats_relative_error():

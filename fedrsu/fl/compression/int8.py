@@ -67,5 +67,6 @@ def int8_from_spec(arg: str | None, option: str) -> Int8:
     if arg is None:
         return Int8()
     if arg not in GRANULARITIES:
-        raise spec_error(option, f"int8 scale must be one of {', '.join(GRANULARITIES)} (int8:tensor, int8:channel)", arg)
+        raise spec_error(option, f"int8 scale must be one of {', '.join(GRANULARITIES)} (int8:tensor, int8:channel)",
+                         arg)
     return Int8(arg)

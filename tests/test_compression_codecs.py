@@ -5,6 +5,7 @@ own variance bound (6 standard deviations of a mean over the seeds), so no test 
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -88,6 +89,16 @@ def test_topk_then_int8_cuts_bytes_at_least_8x():
     inner = enc.parts[VALUES]
     assert isinstance(inner, Encoded) and inner.parts[VALUES].dtype == np.int8  # the kept values really are int8
     assert all(a.dtype.itemsize == 1 for a in arrays(enc) if a is not inner.parts["scale"])
+
+
+@pytest.mark.parametrize("spec", ["int8", "topk:0.1+int8", "qsgd:16", "bf16"])
+def test_a_pickled_encoding_is_its_compact_payload(spec):
+    """What Ray (pickle protocol 5) moves for an encoding is its arrays plus a little framing, not float32."""
+    x = normal(100_000)
+    enc = chain(spec).encode(x, np.random.default_rng(0))
+    size = len(pickle.dumps(enc, protocol=5))
+    assert enc.nbytes <= size < enc.nbytes + 2048
+    assert np.array_equal(chain(spec).decode(pickle.loads(pickle.dumps(enc, protocol=5))), chain(spec).decode(enc))
 
 
 def test_topk_then_int8_quantises_only_the_kept_values():

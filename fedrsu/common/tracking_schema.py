@@ -146,6 +146,9 @@ PRIVACY_NOISE_MULTIPLIER = metric(PRIVACY, "noise_multiplier")
 PRIVACY_NOISE_STD = metric(PRIVACY, "noise_std")
 PRIVACY_UNCLIPPED_SHARE = metric(PRIVACY, "unclipped_share")
 COMM_PRIVACY_BYTES_UP, COMM_PRIVACY_BYTES_DOWN = metric(COMM, "privacy_bytes_up"), metric(COMM, "privacy_bytes_down")
+# fl.compression: float32 bytes / encoded bytes of the round's uploads, and the mean over its arrived clients of
+# the L2 norm of what encoding lost (with error feedback: of the residual each client keeps)
+COMM_COMPRESSION_RATIO, COMM_ERROR_NORM = metric(COMM, "compression_ratio"), metric(COMM, "error_norm")
 TIME_PRIVACY_S = metric(TIME, "privacy_s")
 
 # fault/*: the round a restored trial continued from; the flag a trial reports just before a deterministic failure

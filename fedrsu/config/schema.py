@@ -21,6 +21,7 @@ from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_id
 from fedrsu.catalog import population as catalog_population
 from fedrsu.config.stragglers import StragglerConfig
 from fedrsu.config.privacy import PrivacyConfig
+from fedrsu.config.compression import CompressionConfig
 from fedrsu.config.async_fl import AsyncConfig
 
 __all__ = [
@@ -198,9 +199,19 @@ class FLConfig:
     # being one server step of fl.async.buffer_size updates (fedrsu.fl.asynchronous)
     mode: Literal["sync", "async"] = "sync"
     async_: AsyncConfig = field(default_factory=AsyncConfig, metadata={"key": "async"})
+    # codec chains of the upload (and download), error feedback (fedrsu.fl.compression)
+    compression: CompressionConfig = field(default_factory=CompressionConfig)
 
     def __post_init__(self) -> None:
         check_fields(self, "fl")
+        if self.compression.enabled and self.privacy.secagg.enabled:
+            raise ConfigError("fl.compression.upload", "secure aggregation sends each update as fixed-point integers "
+                              "mod 2^fl.privacy.secagg.bits, masked so that only the sum is readable: that quantisation "
+                              "is its compression (lower fl.privacy.secagg.bits to send fewer bytes), and a codec's "
+                              "output cannot be masked and summed; set fl.compression to none or turn secagg off")
+        if self.compression.enabled and self.mode == "async":
+            raise ConfigError("fl.compression.upload", "fl.mode 'async' times and counts its uploads as float32 "
+                              "weights; compressed updates are supported in fl.mode 'sync' only")
         if self.mode != "async":
             return
         if self.privacy.enabled:

@@ -20,6 +20,8 @@ import torch
 from fedrsu.common import params as P
 from fedrsu.fl.algorithm import Algorithm, ClientContext, ClientPhase
 from fedrsu.config import TrainConfig
+from fedrsu.config.compression import CompressionConfig
+from fedrsu.fl.compression.transport import UploadEncoder, check_compression
 from fedrsu.fl.execution import CLIENT_CALLS
 from fedrsu.fl.local import LocalTask, planned_steps, train_local
 from fedrsu.fl.protocol import ClientSession, ProtocolRequest
@@ -39,7 +41,7 @@ class FLClient:
     """One client of an FL algorithm: a model, a local task and persistent personal state."""
 
     def __init__(self, client_id: str, model: torch.nn.Module, task: LocalTask | None, algorithm: Algorithm,
-                 train_cfg: TrainConfig, seed: int = 0):
+                 train_cfg: TrainConfig, seed: int = 0, compression: CompressionConfig | None = None):
         self.client_id = client_id
         self.model = model
         self.task = task
@@ -50,6 +52,8 @@ class FLClient:
         self.state: dict[str, Any] = {}
         self.last_global: P.Params | None = None
         self._session: ClientSession | None = None  # this round's protocol session (fl.privacy; never checkpointed)
+        codecs = None if compression is None else check_compression(compression, algorithm)
+        self.encoder = None if codecs is None else UploadEncoder(codecs, seed, client_id)  # fl.compression
 
     # ------------------------------------------------------------------ training
     @property
@@ -91,6 +95,8 @@ class FLClient:
         ``max_steps`` caps the mini-batches of the whole round (a straggler's partial work).
         """
         t0 = time.perf_counter()
+        if self.encoder is not None:
+            params = self.encoder.received(params)
         if params is None and "personal" not in self.state:
             raise RuntimeError(f"client {self.client_id}: round {round_idx} sent no weights (the server counts it as "
                                "holding its own model), but it holds none: its state was lost")
@@ -124,17 +130,20 @@ class FLClient:
             ctx.model = self.model if phase.model == "global" else self._personal()
             for hook in phase.hooks:
                 hook.on_round_end(ctx)
-        upload = None
+        upload, extras = None, dict(ctx.extras)
         if self.algorithm.upload == "global":
             source = ctx.upload if ctx.upload is not None else P.get_params(self.model)
             upload = {k: v for k, v in source.items() if k not in ctx.exclude_keys}
+            received = params or self.last_global or {}
             if self._session is not None:  # the round protocol's upload (e.g. fl.privacy's) replaces the weights
-                upload = self._session.transform_upload(round_idx, params or self.last_global or {}, upload, ctx.extras)
+                upload = self._session.transform_upload(round_idx, received, upload, ctx.extras)
+            if self.encoder is not None:  # fl.compression: the delta from ``received``, encoded, crosses instead
+                upload, extras = self.encoder.encode(round_idx, received, upload, extras, self.state)
         mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
         return ClientUpdate(
             client_id=self.client_id, params=upload, num_samples=self.num_train, steps=ctx.steps,
             loss=mean(losses), loss_parts={k: mean(v) for k, v in parts.items()},
-            extras=dict(ctx.extras), train_time_s=time.perf_counter() - t0,
+            extras=extras, train_time_s=time.perf_counter() - t0,
         )
 
     # ------------------------------------------------------------------ evaluation model

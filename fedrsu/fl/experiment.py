@@ -24,6 +24,7 @@ from fedrsu.fl.algorithm import Algorithm
 from fedrsu.fl.algorithms import build_algorithm
 from fedrsu.fl.asynchronous import AsyncServer, check_async
 from fedrsu.fl.checkpoint_weights import expand_weights, pool_weights
+from fedrsu.fl.compression.transport import CompressingExecutor, check_compression
 from fedrsu.config import ExperimentConfig
 from fedrsu.fl.evaluate import evaluate_models
 from fedrsu.fl.execution import ClientExecutor
@@ -83,9 +84,14 @@ class Experiment:
         self.failures = ClientFailures(cfg.fl.max_client_failure_share, cfg.fl.rounds)
         params, trainable = initial_model(cfg)
         self.state = ServerState(params=params, optimizer=ServerOptimizer(self.algorithm.server_opt, params, trainable))
+        codecs = check_compression(cfg.fl.compression, self.algorithm)  # None: nothing is compressed
         t0 = time.perf_counter()
         self.executor = executor_factory(self.plan, cfg)
         self.startup_s = time.perf_counter() - t0
+        # fl.compression is the transport's: the executor's fits cross encoded and arrive decoded
+        self.wire = None if codecs is None else CompressingExecutor(self.executor, codecs, cfg.seed)
+        if self.wire is not None:
+            self.executor = self.wire
         self.async_server = (AsyncServer(cfg.fl.async_, cfg.fl.stragglers, self.plan.population, cfg.seed, self.algorithm,
                                          self.executor, self.state, self.trace) if cfg.fl.mode == "async" else None)
         self.history: list[dict[str, Any]] = []
@@ -107,7 +113,7 @@ class Experiment:
             record = run_round(self.state, self.algorithm, self.executor, self.plan.population,
                                seed=self.cfg.seed, participation=self.cfg.fl.participation,
                                stragglers=self.cfg.fl.stragglers, failures=self.failures, protocol=self.protocol,
-                               trace=self.trace)
+                               trace=self.trace, wire=self.wire)
         self.last_record = record
         metrics: dict[str, Any] = {S.ROUND: record.round, **record.metrics(), S.PARTICIPANTS: record.participants()}
         if self.state.round % self.cfg.fl.eval_every == 0 or self.done:

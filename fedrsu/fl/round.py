@@ -25,7 +25,7 @@ from fedrsu.fl.server_opt import ServerOptimizer
 from fedrsu.config.stragglers import StragglerConfig
 from fedrsu.fl.stragglers import RoundPlan, plan_round
 from fedrsu.fl.traces import TraceBook
-from fedrsu.fl.wire import ClientFailure, ClientUpdate
+from fedrsu.fl.wire import ClientFailure, ClientUpdate, PlainWire, WireSizes
 
 
 class AllClientsFailed(RuntimeError):
@@ -296,11 +296,13 @@ def run_round(
     failures: ClientFailures | None = None,
     protocol: RoundProtocol | None = None,
     trace: TraceBook | None = None,
+    wire: WireSizes | None = None,
 ) -> RoundRecord:
     """Run round ``state.round``. ``failures``: the run's tally; this round is added to it and a client that
     fails the run by its rule raises :class:`ClientFailuresError` before the round changes ``state``.
     ``protocol``: the run's round protocol (:mod:`fedrsu.fl.protocol`; ``fl.privacy``), plain when None.
-    ``trace``: availability and bandwidth over the simulated clock (``fl.stragglers.trace``), read at the round's start."""
+    ``trace``: availability and bandwidth over the simulated clock (``fl.stragglers.trace``), read at the round's start.
+    ``wire``: what a payload costs on the wire (``fl.compression``'s encoded sizes), float32 weights when None."""
     t0 = time.perf_counter()
     r = state.round
     strag = stragglers or StragglerConfig()
@@ -309,8 +311,10 @@ def run_round(
     if missing:
         state.planned_steps.update(executor.planned_steps(missing))
     dist = algorithm.distribute(state.params, sampled, state.hook_state, state.broadcast)
-    down = {c: P.nbytes(dist.params_for(c)) + sum(P.nbytes(v) for v in dist.extras.values()) for c in sampled}
-    plan = plan_round(strag, seed, r, sampled, state.planned_steps, down, down,
+    wire = wire or PlainWire()
+    down = {c: wire.down_nbytes(dist.params_for(c)) + sum(P.nbytes(v) for v in dist.extras.values()) for c in sampled}
+    up = {c: wire.up_nbytes(dist.params_for(c)) + sum(wire.up_nbytes(v) for v in dist.extras.values()) for c in sampled}
+    plan = plan_round(strag, seed, r, sampled, state.planned_steps, down, up,
                       keep=clients_per_round(len(population), participation), clock_s=state.sim_clock_s, trace=trace)
     training = [c for c in sampled if c in plan.train]
     proto, results = _work(executor, protocol or PlainProtocol(), r, training, dist, plan, state)
@@ -334,7 +338,7 @@ def run_round(
         arrival_s={c: t for c, t in plan.arrival_s.items() if c in arrived},
         sim_duration_s=plan.duration_s, sim_clock_s=state.sim_clock_s,
         client_bytes_down={c: down[c] for c in training}, client_bytes_up={u.client_id: u.nbytes for u in updates},
-        protocol=proto.metrics(),
+        protocol={**proto.metrics(), **wire.round_metrics(updates)},
     )
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Mapping
+from typing import Mapping, Protocol
 
 from fedrsu.common import params as P
 from fedrsu.common import tracking_schema as S
@@ -45,10 +45,41 @@ class ClientUpdate:
     loss_parts: dict[str, float] = field(default_factory=dict)
     extras: dict[str, P.Params] = field(default_factory=dict)
     train_time_s: float = 0.0
+    wire_nbytes: int | None = None  # the bytes it crossed as, once the transport decoded it (fl.compression)
 
     @property
     def nbytes(self) -> int:
+        """The bytes of its upload as it crossed: encoded when compressed (a ``CompressedParams`` counts its
+        encoded arrays), the weights' otherwise."""
+        if self.wire_nbytes is not None:
+            return self.wire_nbytes
         return P.nbytes(self.params) + sum(P.nbytes(v) for v in self.extras.values())
+
+
+class WireSizes(Protocol):
+    """What a payload costs on the wire, before it is sent (the straggler plan's sizes), and the round's
+    transport metrics; :class:`PlainWire` is float32 as it is, ``fl.compression``'s transport the encoded size."""
+
+    def down_nbytes(self, params: P.Params | None) -> int: ...
+
+    def up_nbytes(self, params: P.Params | None) -> int:
+        """The bytes of an upload of weights shaped like ``params``."""
+        ...
+
+    def round_metrics(self, updates: list["ClientUpdate"]) -> dict[str, float]: ...
+
+
+class PlainWire:
+    """Weights cross as they are."""
+
+    def down_nbytes(self, params: P.Params | None) -> int:
+        return P.nbytes(params)
+
+    def up_nbytes(self, params: P.Params | None) -> int:
+        return P.nbytes(params)
+
+    def round_metrics(self, updates: list["ClientUpdate"]) -> dict[str, float]:
+        return {}
 
 
 class FailureCause(str, Enum):

@@ -69,7 +69,8 @@ class RSUClient(FLClient):
         self.device = resolve_device(cfg.runtime.device)
         task = SceneFlowTask(train_pairs, cfg.data.num_points, cfg.loss, self.device) if train_pairs else None
         super().__init__(spec.client_id, model if model is not None else build_model(cfg).to(self.device), task,
-                         algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams), cfg.train, cfg.seed)
+                         algorithm or build_algorithm(cfg.fl.algorithm, cfg.fl.hparams), cfg.train, cfg.seed,
+                         cfg.fl.compression)
 
     def _training_pairs(self, source: str, keep_static: bool) -> Sequence[ScenePair]:
         """``source``'s training pairs (its static probability dropped unless it trains multi-modally)."""

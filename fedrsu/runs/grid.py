@@ -363,15 +363,17 @@ def _check_trace(path: str) -> None:
 
 
 def check_names(cfg: ExperimentConfig) -> Algorithm:
-    """Registry lookups a config implies: algorithm and its hyperparameters, backbone and preset; returns
+    """Registry lookups a config implies: algorithm and its hyperparameters, codec chains, backbone and preset; returns
     the algorithm."""
     from fedrsu.fl.algorithms import build_algorithm
     from fedrsu.fl.asynchronous import check_async
+    from fedrsu.fl.compression.transport import check_compression
     from fedrsu.sceneflow.backbones import backbone_spec
 
     algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
     check_algorithm(cfg.fl.privacy, cfg.fl.algorithm, algorithm.averages_uploads)
     check_async(cfg.fl.mode, cfg.fl.algorithm, algorithm)
+    check_compression(cfg.fl.compression, algorithm)
     if cfg.fl.stragglers.trace not in (None, "rsu"):
         _check_trace(cfg.fl.stragglers.trace)
     spec = backbone_spec(cfg.model.backbone)

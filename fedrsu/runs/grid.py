@@ -404,7 +404,7 @@ def _short(v: Any) -> str:
         return ",".join(f"{k}={_short(x)}" for k, x in v.items()) or "none"
     if isinstance(v, (list, tuple)):
         return "+".join(_short(x) for x in v) or "none"
-    return str(v).replace("/", "-")
+    return str(v).replace("/", "-").replace(":", "-")  # codec specs: topk:0.1 -> topk-0.1
 
 
 def _excluded(axes: Mapping[str, Any], exclude: tuple[dict[str, Any], ...]) -> bool:

@@ -6,8 +6,8 @@ transport between the server and its clients, in process or on Ray), so the roun
 (``fl.privacy``) and every algorithm see plain float32 :class:`~fedrsu.fl.wire.ClientUpdate` objects. The
 wrapper encodes the round's download (``fl.compression.download``), hands the clients the encoded
 :class:`~fedrsu.fl.compression.params.CompressedParams` (what Ray puts and moves), takes back their encoded
-uploads and decodes them (``received + decoded delta``) before anything aggregates them, keeping each
-update's encoded size as its ``wire_nbytes``. As a :class:`~fedrsu.fl.wire.WireSizes` it gives the round loop
+uploads and decodes them (``sent + decoded delta``, the delta being from what the client decoded) before
+anything aggregates them, keeping each update's encoded size as its ``wire_nbytes``. As a :class:`~fedrsu.fl.wire.WireSizes` it gives the round loop
 the encoded sizes before training (``Chain.nbytes_for``: the straggler plan's upload and download times) and
 the round's ``comm/compression_ratio`` and ``comm/error_norm``.
 """
@@ -98,31 +98,30 @@ class CompressingExecutor:
 
     def __init__(self, inner: Any, codecs: Codecs, seed: int):
         self._inner, self.codecs, self.seed = inner, codecs, seed
-        self._sent: dict[int, Mapping[str, np.ndarray] | None] = {}  # submit_fit key -> the weights its client got
+        self._sent: dict[int, Mapping[str, np.ndarray] | None] = {}  # submit_fit key -> the weights sent to its client
         self._arrived: dict[str, tuple[int, int, float]] = {}  # client -> (float32 bytes, encoded bytes, error norm)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
 
     # ------------------------------------------------------------------ down
-    def _encode_down(self, round_idx: int, params: P.Params | None, who: str) -> tuple[Any, P.Params | None]:
+    def _down(self, round_idx: int, dist: Distribution) -> Distribution:
+        """The distribution as sent (its weights encoded with the download chain; the extras as they are)."""
         chain = self.codecs.download
-        if params is None or not chain.codecs:
-            return params, params
-        sent, _ = encode_params(params, chain, _rng("download", self.seed, round_idx, who))
-        return sent, decode_any(sent, chain)
+        if not chain.codecs:
+            return dist
 
-    def _down(self, round_idx: int, dist: Distribution) -> tuple[Distribution, Distribution]:
-        """The distribution as sent (encoded) and as the clients will decode it (the bases of their deltas)."""
-        shared, shared_got = self._encode_down(round_idx, dist.shared, "shared")
-        per, per_got = {}, {}
-        for c, p in dist.per_client.items():
-            per[c], per_got[c] = self._encode_down(round_idx, p, c)
-        return (Distribution(shared, per, dist.extras), Distribution(shared_got, per_got, dist.extras))
+        def encoded(params: P.Params | None, who: str) -> Any:
+            return None if params is None else encode_params(params, chain, _rng("download", self.seed, round_idx, who))[0]
+
+        return Distribution(encoded(dist.shared, "shared"), {c: encoded(p, c) for c, p in dist.per_client.items()},
+                            dist.extras)
 
     # ------------------------------------------------------------------ up
     def _arrive(self, got: ClientUpdate | ClientFailure, base: Mapping[str, np.ndarray] | None):
-        """A client's result with its upload decoded (its encoded size kept as ``wire_nbytes``)."""
+        """A client's result with its upload decoded onto ``base``, the server's own weights it sent (a compressed
+        download's client trained from their decoded copy and sent its change from it: the server's model stays
+        float32), its encoded size kept as ``wire_nbytes``."""
         if not isinstance(got, ClientUpdate) or not isinstance(got.params, CompressedParams):
             return got
         chain, sent = self.codecs.upload, got.params
@@ -134,14 +133,12 @@ class CompressingExecutor:
         return replace(got, params=decode_any(sent, chain, base), extras=extras, wire_nbytes=wire)
 
     def fit(self, round_idx: int, client_ids: list[str], distribution: Distribution, max_steps):
-        sent, got_by_clients = self._down(round_idx, distribution)
-        results = self._inner.fit(round_idx, client_ids, sent, max_steps)
-        return {c: self._arrive(r, got_by_clients.params_for(c)) for c, r in results.items()}
+        results = self._inner.fit(round_idx, client_ids, self._down(round_idx, distribution), max_steps)
+        return {c: self._arrive(r, distribution.params_for(c)) for c, r in results.items()}
 
     def submit_fit(self, key: int, client_id: str, round_idx: int, distribution: Distribution, max_steps) -> None:
-        sent, got_by_clients = self._down(round_idx, distribution)
-        self._sent[key] = got_by_clients.params_for(client_id)
-        self._inner.submit_fit(key, client_id, round_idx, sent, max_steps)
+        self._sent[key] = distribution.params_for(client_id)
+        self._inner.submit_fit(key, client_id, round_idx, self._down(round_idx, distribution), max_steps)
 
     def fit_result(self, key: int):
         return self._arrive(self._inner.fit_result(key), self._sent.pop(key, None))

@@ -24,11 +24,12 @@ CLIENTS = ["dair_v2x/yizhuang02", "ips300/PC1"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def small(upload: str = "none", rounds: int = 2, algorithm: str = "fedavg", **fl):
+def small(upload: str = "none", rounds: int = 2, algorithm: str = "fedavg", runtime: dict | None = None, **fl):
     compression = {"upload": upload, **fl.pop("compression", {})}
     return tiny_config(data={"clients": CLIENTS, "unseen_clients": [], "num_points": 64},
                        train={"max_local_steps": 1, "batch_size": 2}, eval={"max_pairs": 1, "batch_size": 1},
-                       fl={"algorithm": algorithm, "rounds": rounds, "compression": compression, **fl})
+                       fl={"algorithm": algorithm, "rounds": rounds, "compression": compression, **fl},
+                       runtime=runtime or {})
 
 
 class RecordingExecutor:

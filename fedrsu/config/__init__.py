@@ -4,6 +4,7 @@ the catalogue and ``fedrsu.common``.
 
 - :mod:`~fedrsu.config.schema`      the sections, :class:`ExperimentConfig`, loading and overrides
 - :mod:`~fedrsu.config.privacy`     ``fl.privacy`` (``dp``, ``secagg``)
+- :mod:`~fedrsu.config.compression` ``fl.compression`` (``upload``, ``download``, ``error_feedback``)
 - :mod:`~fedrsu.config.stragglers`  ``fl.stragglers`` (latency profiles, the straggler policy)
 
 ``python -m fedrsu.config`` prints every numeric key with its range.

@@ -25,6 +25,8 @@ from fedrsu.fl.execution import InProcessExecutor
 from fedrsu.fl.round import RoundRecord, ServerState, run_round
 from fedrsu.fl.server_opt import ServerOptimizer
 from fedrsu.config.stragglers import StragglerConfig
+from fedrsu.config.compression import CompressionConfig
+from fedrsu.fl.compression.transport import CompressingExecutor, check_compression
 
 
 class QuadraticModel(nn.Module):
@@ -86,7 +88,8 @@ class QuadraticFederation:
     """A server and in-process clients on quadratic objectives, run through ``run_round``."""
 
     def __init__(self, tasks: Mapping[str, QuadraticTask], algorithm: Algorithm, train_cfg: TrainConfig,
-                 head_dim: int = 0, seed: int = 0, init: np.ndarray | None = None):
+                 head_dim: int = 0, seed: int = 0, init: np.ndarray | None = None,
+                 compression: CompressionConfig | None = None):
         dims = {len(t.optimum) for t in tasks.values()}
         if len(dims) != 1:
             raise ValueError(f"all client optima must have one dimension, got {sorted(dims)}")
@@ -98,14 +101,17 @@ class QuadraticFederation:
                 model.body.w.copy_(torch.as_tensor(init[:dim]))
                 model.head.w.copy_(torch.as_tensor(init[dim:]))
         params = P.get_params(model)
-        self.clients = {c: FLClient(c, QuadraticModel(dim, head_dim), t, algorithm, train_cfg, seed) for c, t in self.tasks.items()}
+        self.clients = {c: FLClient(c, QuadraticModel(dim, head_dim), t, algorithm, train_cfg, seed, compression)
+                        for c, t in self.tasks.items()}
+        codecs = None if compression is None else check_compression(compression, algorithm)
         self.executor = InProcessExecutor(self.clients)
+        self.wire = None if codecs is None else CompressingExecutor(self.executor, codecs, seed)  # fl.compression
         trainable = {k for k, _ in model.named_parameters()}
         self.state = ServerState(params=params, optimizer=ServerOptimizer(algorithm.server_opt, params, trainable))
 
     def run(self, rounds: int, participation: float = 1.0, stragglers: StragglerConfig | None = None) -> list[RoundRecord]:
-        return [run_round(self.state, self.algorithm, self.executor, list(self.tasks), seed=self.seed,
-                          participation=participation, stragglers=stragglers) for _ in range(rounds)]
+        return [run_round(self.state, self.algorithm, self.wire or self.executor, list(self.tasks), seed=self.seed,
+                          participation=participation, stragglers=stragglers, wire=self.wire) for _ in range(rounds)]
 
     @property
     def x(self) -> np.ndarray:

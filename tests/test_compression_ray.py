@@ -80,3 +80,23 @@ def test_hosting_actors_park_the_residual_with_the_client(actors):
         exp.run()
         assert len(exp.executor.hosts) == 1 and not exp.executor.preload
         assert_same_params(params, exp.state.params)
+
+
+def test_a_compressed_download_is_what_the_actors_receive(actors):
+    """``comm/bytes_down`` is the encoded broadcast, and it is what the client actors count as received."""
+    import ray
+
+    from bench.tools.actor_reuse import reusing_local_server
+
+    cfg = small("none", rounds=1, compression={"download": "bf16"})
+    with reusing_local_server(cfg, actors) as exp:
+        before = {}
+        for got in ray.get([a.received_bytes.remote() for a in exp.executor.hosts]):
+            before.update(got)
+        (m,) = exp.run()
+        received = {}
+        for got in ray.get([a.received_bytes.remote() for a in exp.executor.hosts]):
+            received.update(got)
+    float32 = P.nbytes(exp.state.params)
+    assert sum(received.values()) - sum(before.values()) == m[S.COMM_BYTES_DOWN]
+    assert 0.49 * len(CLIENTS) * float32 < m[S.COMM_BYTES_DOWN] < 0.51 * len(CLIENTS) * float32

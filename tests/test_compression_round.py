@@ -114,6 +114,7 @@ def test_download_compression_sends_the_encoded_broadcast_and_clients_train_from
 AVERAGING = ["fedavg", "fedavgm", "fedprox", "fedadam", "fednova", "feddyn", "scaffold", "fedper", "ditto", "pfedgraph"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", AVERAGING)
 def test_weight_averaging_algorithms_aggregate_decoded_updates(algorithm):
     """One round with bf16 uploads: half the bytes (SCAFFOLD's control-variate change included, FedPer's shared

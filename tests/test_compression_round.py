@@ -151,8 +151,8 @@ def test_central_and_local_send_nothing_to_compress(algorithm):
         assert m[S.COMM_BYTES_UP] == 0
 
 
-def test_central_dp_compresses_the_clipped_noised_update():
-    dp = {"mode": "central", "noise_multiplier": 0.5, "clip_norm": 1.0, "seeded_noise": True}
+def test_local_dp_compresses_the_clipped_noised_update():
+    dp = {"mode": "local", "noise_multiplier": 0.01, "clip_norm": 1.0, "seeded_noise": True}
     (m,), params, _ = run(small("bf16", privacy={"dp": dp}), 1)
     (ref,), reference, _ = run(small("none", privacy={"dp": dp}), 1)
     assert 1.99 < ref[S.COMM_BYTES_UP] / m[S.COMM_BYTES_UP] < 2.01
@@ -247,6 +247,8 @@ def test_a_compressed_upload_makes_the_deadline_a_float32_one_misses():
     ({"compression": {"upload": "bf16"}, "privacy": {"secagg": {"enabled": True}}}, "fl.compression.upload",
      "secure aggregation"),
     ({"compression": {"upload": "bf16"}, "mode": "async"}, "fl.compression.upload", "'sync' only"),
+    ({"compression": {"upload": "bf16"}, "privacy": {"dp": {"mode": "central", "noise_multiplier": 1.0}}},
+     "fl.compression.upload", "central DP's noise is calibrated"),
 ])
 def test_config_refuses_what_compression_cannot_do(fl, key, words):
     with pytest.raises(ConfigError, match=words) as exc:

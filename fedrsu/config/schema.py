@@ -21,7 +21,7 @@ from fedrsu.catalog import SEEN_RSU_CLIENTS, UNSEEN_RSU_CLIENTS, check_client_id
 from fedrsu.catalog import population as catalog_population
 from fedrsu.config.stragglers import StragglerConfig
 from fedrsu.config.privacy import PrivacyConfig
-from fedrsu.config.compression import CompressionConfig
+from fedrsu.config.compression import CompressionConfig, is_none
 from fedrsu.config.async_fl import AsyncConfig
 
 __all__ = [
@@ -209,6 +209,11 @@ class FLConfig:
                               "mod 2^fl.privacy.secagg.bits, masked so that only the sum is readable: that quantisation "
                               "is its compression (lower fl.privacy.secagg.bits to send fewer bytes), and a codec's "
                               "output cannot be masked and summed; set fl.compression to none or turn secagg off")
+        if not is_none(self.compression.upload) and self.privacy.dp.mode == "central":
+            raise ConfigError("fl.compression.upload", "central DP's noise is calibrated to the clip norm of what the "
+                              "server sums, and a decoded update can exceed it (rounding up, stochastic rounding, the "
+                              "error-feedback residual added to it); use fl.privacy.dp.mode 'local', whose clipped "
+                              "and noised update compression only post-processes, or no upload compression")
         if self.compression.enabled and self.mode == "async":
             raise ConfigError("fl.compression.upload", "fl.mode 'async' times and counts its uploads as float32 "
                               "weights; compressed updates are supported in fl.mode 'sync' only")

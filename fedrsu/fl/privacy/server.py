@@ -215,6 +215,8 @@ class PrivateRound:
             denominator = float(run.expected)
             metrics.update({S.PRIVACY_NOISE_STD: run.noise_multiplier * self.clip})
         else:
+            if not self.spec.weighted:  # local DP: every client weighs 1, so the mean is over the arrived clients
+                weight = float(len(updates))  # (the uploaded 1s may have crossed a lossy fl.compression codec)
             if weight <= 0:
                 raise SecAggError(f"round {self.round}: the aggregated weight is {weight}")
             denominator = weight

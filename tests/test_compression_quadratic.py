@@ -1,13 +1,12 @@
 """fl.compression on the quadratic task with known answers (fedrsu.fl.quadratic): a compressed FedAvg reaches
-the uncompressed one's optimum, and top-k needs error feedback to (the top-k test runs once the codec is
-registered: tests/test_compression_codecs.py tests the codec itself)."""
+the uncompressed one's optimum, and top-k needs error feedback to (tests/test_compression_codecs.py tests
+the codecs themselves)."""
 import numpy as np
 import pytest
 
 from fedrsu.config import TrainConfig
 from fedrsu.config.compression import CompressionConfig
 from fedrsu.fl.algorithms import build_algorithm
-from fedrsu.fl.compression import CODECS
 from fedrsu.fl.compression.params import RESIDUAL_KEY
 from fedrsu.fl.quadratic import QuadraticFederation, QuadraticTask, global_optimum
 
@@ -37,7 +36,6 @@ def test_fp16_uploads_with_error_feedback_reach_the_global_optimum():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif("topk" not in CODECS, reason="the topk codec is not registered on this branch")
 def test_topk_needs_error_feedback_to_reach_the_optimum():
     """Top-k of 1 in 10 coordinates: without feedback each client sends only its largest coordinate and FedAvg
     settles at a biased point; with error feedback the rest is sent later and it ends where float32 FedAvg does."""

@@ -1,5 +1,5 @@
 """fl.compression on the quadratic task with known answers (fedrsu.fl.quadratic): a compressed FedAvg reaches
-the uncompressed one's optimum, and top-k needs error feedback to (tests/test_compression_codecs.py tests
+the uncompressed one's optimum, and top-k needs error feedback to reach it (tests/test_compression_codecs.py tests
 the codecs themselves)."""
 import numpy as np
 import pytest

@@ -9,6 +9,10 @@
    share of the local epoch it follows, in wall-clock and in CPU seconds (the latter barely moves when other
    processes load the machine; the issue's goal: under 5 %). The epoch is the client's second fit (the
    first one warms the data and the model); both start from the initial weights.
+2. End to end (``--runs``): each trial of ``sweeps/compression.yaml`` (FedAvg uploading float32, bf16, int8,
+   top-k 10 % + int8 with error feedback, bucketed QSGD; urban and rural RSUs, a 10 s deadline on the simulated
+   clock) run in this process with the grid's preset (``--preset``, default ``smoke``): the final seen epe3d,
+   the clients that made the deadline, the uploaded megabytes and the simulated run time, next to float32.
 
 The last line is one JSON object of headline figures.
 
@@ -23,6 +27,8 @@ import os
 import statistics
 import time
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -33,6 +39,7 @@ CHAINS = ["none", "fp16", "bf16", "int8", "int8:channel", "topk:0.1", "topk:0.1+
 BACKBONES = ["flowstep3d", "pointpwc"]
 GOAL_SHARE = 0.05  # the issue's goal: encode+decode under 5 % of a local epoch
 MB = 1e6
+REPO = Path(__file__).resolve().parents[1]
 
 
 def smoke_config(backbone: str):
@@ -146,6 +153,42 @@ def codec_section(backbones: list[str], chains: list[Chain], repeats: int, epoch
     return headline
 
 
+def runs_section(preset: str) -> dict:
+    """Section 2: the compression sweep's trials in this process; the figures of each beside float32's."""
+    from fedrsu.common import tracking_schema as S
+    from fedrsu.runs.grid import load_grid
+    from fedrsu.runs.in_process import in_process_experiment
+
+    grid = load_grid(REPO / "sweeps" / "compression.yaml", preset=preset)
+    print(f"\n2. sweeps/compression.yaml end to end in process (preset {preset}, "
+          f"{grid.base['fl']['stragglers']['deadline_s']} s deadline)")
+    print(f"{'upload':<28} {'seen epe3d (m)':>14} {'arrived/round':>13} {'uploaded MB':>11} {'sim time (s)':>12} "
+          f"{'MB vs none':>10}")
+    rows = {}
+    for trial in grid.trials():
+        history = in_process_experiment(trial.config).run()
+        evaluated = [m for m in history if S.SEEN_EPE3D in m]
+        spec = trial.config.fl.compression.upload + ("+EF" if trial.config.fl.compression.error_feedback else "")
+        rows[spec] = {"epe3d": evaluated[-1][S.SEEN_EPE3D],
+                      "arrived": statistics.mean(m[S.PARTICIPATION_ARRIVED] for m in history),
+                      "mb": sum(m[S.COMM_BYTES_UP] for m in history) / MB,
+                      "sim_s": history[-1][S.TIME_SIM_CLOCK_S]}
+        base = rows[next(iter(rows))]
+        r = rows[spec]
+        print(f"{spec:<28} {r['epe3d']:>14.4f} {r['arrived']:>13.1f} {r['mb']:>11.3f} {r['sim_s']:>12.1f} "
+              f"{base['mb'] / r['mb']:>9.1f}x", flush=True)
+    none = rows.get("none")
+    out = {}
+    for spec, r in rows.items():
+        key = spec.replace(":", "_").replace("+", "_")
+        out[f"run_{key}_epe3d"] = round(r["epe3d"], 4)
+        if none is not None and spec != "none":
+            out[f"run_{key}_epe3d_vs_none"] = round(r["epe3d"] / none["epe3d"], 3)
+            out[f"run_{key}_upload_ratio"] = round(none["mb"] / r["mb"], 2)
+            out[f"run_{key}_arrived_vs_none"] = round(r["arrived"] / max(none["arrived"], 1e-9), 2)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5, help="encode+decode repeats per chain (the median is reported)")
@@ -153,6 +196,9 @@ def main() -> None:
                     help="timed local epochs per backbone (the fastest is the reference)")
     ap.add_argument("--backbones", nargs="+", choices=BACKBONES, default=BACKBONES)
     ap.add_argument("--chains", nargs="+", default=CHAINS, help="codec chains as fl.compression spells them")
+    ap.add_argument("--runs", action=argparse.BooleanOptionalAction, default=True,
+                    help="section 2: the compression sweep's trials end to end in this process")
+    ap.add_argument("--preset", default="smoke", help="section 2: the preset its trials run with")
     args = ap.parse_args()
     try:  # a bad spec fails here, named by parse_chain, before any training
         chains = [parse_chain(spec, "--chains") for spec in args.chains]
@@ -160,7 +206,8 @@ def main() -> None:
         ap.error(str(exc))
     headline: dict = {"bench": "compression"}
     headline.update(codec_section(args.backbones, chains, args.repeats, args.epochs))
-    # Further sections append their headline here (the smoke task end to end per codec).
+    if args.runs:
+        headline.update(runs_section(args.preset))
     print(json.dumps(headline))
 
 

@@ -18,9 +18,7 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,45 +28,15 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench" / "flower"))
 sys.path.insert(0, str(REPO / "bench"))
 
-from tools.proctree import wait_sampling_memory  # noqa: E402
+from tools.harness import FEDRSU_RUNTIME, ensure_venv, evaluate_seen as evaluate, harness_env, run_timed  # noqa: E402
 
 VENV = REPO / "build" / "flower-venv"
 WORK = REPO / "build" / "vs_flower"
 
 
 def ensure_flower_venv() -> Path:
-    python = VENV / "bin" / "python"
-    if python.exists():
-        return python
-    print(f"building {VENV} (torch 2.13.0 CPU first, then flwr[simulation]==1.42.0) ...", flush=True)
-    subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
-    pip = [str(VENV / "bin" / "pip"), "install", "-q"]
-    subprocess.run(pip + ["torch==2.13.0"], check=True)
-    subprocess.run(pip + ["flwr[simulation]==1.42.0"], check=True)
-    subprocess.run(pip + ["numpy", "pyarrow", "open3d", "pyyaml", "opencv-python-headless"], check=True)
-    return python
-
-
-def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float]:
-    """(wall seconds from launch to exit, peak resident memory of the process tree in MiB)."""
-    t0 = time.perf_counter()
-    with open(log, "w") as fh:
-        proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO)
-        _, peak = wait_sampling_memory(proc)
-        rc = proc.returncode
-    if rc != 0:
-        raise RuntimeError(f"{cmd[1]} failed (exit {rc}); see {log}")
-    return time.perf_counter() - t0, peak["rss"]
-
-
-def evaluate(params: dict[str, np.ndarray]) -> dict[str, float]:
-    from fedrsu.fl.evaluate import evaluate_models
-    from fedrsu.runs.in_process import in_process_experiment
-    from workload import workload_config
-
-    exp = in_process_experiment(workload_config())
-    out = evaluate_models(exp.executor, exp.algorithm, exp.plan, params)
-    return {k: v for k, v in out.items() if k.startswith("seen/")}
+    return ensure_venv(VENV, [["torch==2.13.0"], ["flwr[simulation]==1.42.0"], FEDRSU_RUNTIME],
+                       "torch 2.13.0 CPU first, then flwr[simulation]==1.42.0")
 
 
 def summary(runs: list[dict]) -> dict[str, float]:
@@ -88,11 +56,7 @@ def main() -> None:
 
     flower_python = ensure_flower_venv()
     WORK.mkdir(parents=True, exist_ok=True)
-    cache = os.environ.get("FEDRSU_CACHE", str(REPO / "build" / "fedrsu-cache"))
-    env = {**os.environ, "FEDRSU_CACHE": cache, "PYTHONPATH": str(REPO), "RAY_USAGE_STATS_ENABLED": "0",
-           "FLWR_TELEMETRY_ENABLED": "0", "FLWR_DISABLE_UPDATE_CHECK": "1"}
-    env.pop("RAY_ADDRESS", None)
-    os.environ["FEDRSU_CACHE"] = cache
+    env = harness_env()
     cfg = workload_config()
     ensure_synthetic_dataset(cfg.data, list(cfg.data.clients))  # data exists before either harness starts
     harnesses = {
@@ -104,9 +68,10 @@ def main() -> None:
     for rep in range(args.repeats):
         for name, cmd in harnesses.items():
             out = WORK / f"{name}_{rep}"
-            wall, peak = run(cmd(out), env, out.with_suffix(".log"))
+            timed = run_timed(cmd(out), env, out.with_suffix(".log"))
+            wall = timed["wall_s"]
             report = json.loads(out.with_suffix(".json").read_text())
-            results[name].append({**report, "wall_s": wall, "peak_mib": peak, "out": str(out)})
+            results[name].append({**report, **timed, "out": str(out)})
             print(f"  {name:<7} run {rep + 1}: {wall:6.1f} s launch to exit, rounds {[round(x, 2) for x in report['rounds_s']]}",
                   flush=True)
     finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}

@@ -1,0 +1,141 @@
+"""fedrsu against Apple's pfl-research (pfl 0.6.0, single-process ``SimulatedBackend``) on the same FedAvg workload.
+
+The workload is ``bench/flower/workload.py``'s (17 synthetic RSU clients, FlowNet3D tiny, 512 points, 3 local
+steps of Adam per round, 5 rounds, every client every round, one torch thread). pfl's harness
+(``bench/pfl/run_pfl.py``) runs in its own venv, built here on first use under ``build/pfl-venv`` (torch 2.13.0
+CPU first, then ``pfl==0.6.0``); it trains fedrsu's model on fedrsu's batches with fedrsu's loss and Adam, so
+the per-step work is the same. Against it, fedrsu in three modes (``bench/flower/run_fedrsu.py``): hosted
+(``runtime.clients_per_actor: auto``, one actor per core), the default (one actor per client) and in process
+(no Ray). The four alternate within every repeat, one process at a time, each timed from launch to exit with
+its process tree's peak RSS and PSS sampled; the machine's load average is read before each.
+
+Start-up is launch to ready for round 1 (pfl: its training loop begins; fedrsu: the experiment and its client
+actors are built); rounds 2-4 are the steady rounds (round 1 pays first-call costs, round 5 none of note).
+
+    python bench/vs_pfl.py [--repeats 2] [--skip-micro]
+
+The table, then the per-call weight handling micro-bench of a hosted client (``bench/tools/weight_io.py``),
+then as the last line one JSON object with the ratios against pfl and the weight differences.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench" / "flower"))
+sys.path.insert(0, str(REPO / "bench"))
+
+from tools.harness import (FEDRSU_RUNTIME, ensure_venv, evaluate_seen, harness_env, load_average,  # noqa: E402
+                           max_abs_diff, median_of, run_timed)
+
+VENV = REPO / "build" / "pfl-venv"
+WORK = REPO / "build" / "vs_pfl"
+MODES = ("hosted", "default", "inprocess")
+LABELS = {"pfl": "pfl 0.6.0", "hosted": "hosted auto", "default": "1 actor/client", "inprocess": "in process"}
+
+
+def ensure_pfl_venv() -> Path:
+    return ensure_venv(VENV, [["torch==2.13.0"], ["pfl==0.6.0"], FEDRSU_RUNTIME],
+                       "torch 2.13.0 CPU first, then pfl==0.6.0")
+
+
+def summary(runs: list[dict]) -> dict[str, float]:
+    """Medians over a contender's runs."""
+    return {"wall_s": median_of(runs, "wall_s"), "startup_s": median_of(runs, lambda r: r["t_ready"] - r["t_launch"]),
+            "round1_s": median_of(runs, lambda r: r["rounds_s"][0]),
+            "steady_round_s": median_of(runs, lambda r: statistics.mean(r["rounds_s"][1:4])),
+            "rounds_s": median_of(runs, lambda r: sum(r["rounds_s"])),
+            "peak_rss_mib": median_of(runs, "peak_mib"), "peak_pss_mib": median_of(runs, "peak_pss_mib"),
+            "load": median_of(runs, "load")}
+
+
+ROWS = (("wall_s", "launch to exit, s"), ("startup_s", "start-up (launch to round 1), s"), ("round1_s", "round 1, s"),
+        ("steady_round_s", "rounds 2-4, mean, s"), ("rounds_s", "rounds 1-5, s"),
+        ("peak_rss_mib", "peak RSS of process tree, MiB"), ("peak_pss_mib", "peak PSS of process tree, MiB"),
+        ("load", "load average before, median"))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=2, help="runs of each contender, alternated (default 2)")
+    ap.add_argument("--skip-micro", action="store_true", help="leave out the per-call weight handling micro-bench")
+    args = ap.parse_args()
+    if args.repeats < 1:
+        ap.error("--repeats must be at least 1")
+    from fedrsu.data.training.sources import ensure_synthetic_dataset
+    from workload import workload_config
+
+    pfl_python = ensure_pfl_venv()
+    WORK.mkdir(parents=True, exist_ok=True)
+    env = harness_env()
+    cfg = workload_config()
+    ensure_synthetic_dataset(cfg.data, list(cfg.data.clients))  # data exists before any harness starts
+    fedrsu = lambda mode: lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), mode]  # noqa: E731
+    harnesses = {"pfl": lambda out: [str(pfl_python), "bench/pfl/run_pfl.py", str(out)],
+                 "hosted": fedrsu("auto"), "default": fedrsu("1"), "inprocess": fedrsu("inprocess")}
+    results: dict[str, list[dict]] = {name: [] for name in harnesses}
+    for rep in range(args.repeats):
+        for name, cmd in harnesses.items():
+            out = WORK / f"{name}_{rep}"
+            timed = run_timed(cmd(out), env, out.with_suffix(".log"))
+            report = json.loads(out.with_suffix(".json").read_text())
+            results[name].append({**report, **timed, "out": str(out)})
+            print(f"  {name:<9} run {rep + 1}: {timed['wall_s']:6.1f} s launch to exit, start-up "
+                  f"{report['t_ready'] - timed['t_launch']:5.2f} s, rounds {[round(x, 2) for x in report['rounds_s']]}, "
+                  f"peak RSS {timed['peak_mib']:.0f} MiB, load {timed['load']:.2f}", flush=True)
+    finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
+    federated = results["pfl"][-1]["federated_keys"]  # float weights and buffers pfl averages
+    diff_pfl = {m: max_abs_diff(finals["pfl"], finals[m], federated) for m in MODES}
+    diff_inprocess = {m: max_abs_diff(finals["inprocess"], finals[m]) for m in ("hosted", "default")}
+    metrics = {n: evaluate_seen(p) for n, p in finals.items()}
+    s = {n: summary(r) for n, r in results.items()}
+    print(f"\nFedAvg, {len(cfg.data.clients)} clients, {cfg.fl.rounds} rounds, FlowNet3D {cfg.model.preset}, "
+          f"{cfg.data.num_points} points, {os.cpu_count()} cores; medians of {args.repeats} alternated runs each")
+    print(f"  {'':<33}" + "".join(f"{LABELS[n]:>15}" for n in harnesses) + "".join(f"{m + '/pfl':>15}" for m in MODES))
+    for key, label in ROWS:
+        cells = "".join(f"{s[n][key]:15.2f}" for n in harnesses)
+        ratios = "".join(f"{s[m][key] / s['pfl'][key]:15.3f}" for m in MODES) if key != "load" else ""
+        print(f"  {label:<33}{cells}{ratios}")
+    for n in harnesses:
+        print(f"  final seen metrics {n:<10} {metrics[n]}")
+    print("  max |weight difference| to pfl (its federated keys): "
+          + ", ".join(f"{m} {diff_pfl[m]:.3g}" for m in MODES)
+          + "; to fedrsu in process (all keys): " + ", ".join(f"{m} {d:.3g}" for m, d in diff_inprocess.items()))
+    micro = {} if args.skip_micro else micro_bench()
+    ratio = lambda m, key: round(s[m][key] / s["pfl"][key], 3)  # noqa: E731
+    print(json.dumps({
+        "bench": "vs_pfl", "repeats": args.repeats,
+        **{f"{m}_{what}_ratio": ratio(m, key) for m in MODES for what, key in
+           (("wall", "wall_s"), ("startup", "startup_s"), ("steady_round", "steady_round_s"),
+            ("rounds", "rounds_s"), ("peak_rss", "peak_rss_mib"), ("peak_pss", "peak_pss_mib"))},
+        **{f"{n}_{what}": round(s[n][key], 2) for n in harnesses for what, key in
+           (("wall_s", "wall_s"), ("startup_s", "startup_s"), ("steady_round_s", "steady_round_s"),
+            ("peak_rss_mib", "peak_rss_mib"))},
+        **{f"{m}_max_weight_diff_to_pfl": diff_pfl[m] for m in MODES},
+        **{f"{m}_max_weight_diff_to_inprocess": d for m, d in diff_inprocess.items()},
+        **{f"seen_epe3d_{n}": metrics[n].get("seen/epe3d") for n in harnesses},
+        "load_median": round(statistics.median(r["load"] for rs in results.values() for r in rs), 2),
+        "load_end": load_average(), **micro,
+    }))
+
+
+def micro_bench() -> dict[str, float]:
+    """The weight handling of one hosted client's ``fit`` (load the received weights, export the update), timed."""
+    from tools.weight_io import weight_io_bench
+
+    out = weight_io_bench()
+    print(f"  weight handling per fit call (load + export, {out['weight_io_tensors']} tensors, "
+          f"{out['weight_io_bytes'] / 1024:.0f} KiB): {out['weight_io_us']:.0f} us (median of {out['weight_io_calls']})")
+    return out
+
+
+if __name__ == "__main__":
+    main()

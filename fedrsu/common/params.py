@@ -5,6 +5,8 @@ function here treats its inputs as immutable and returns new arrays.
 """
 from __future__ import annotations
 
+import warnings
+import weakref
 from typing import Iterable, Mapping
 
 import numpy as np
@@ -15,20 +17,79 @@ Params = dict[str, np.ndarray]
 
 
 def get_params(module: nn.Module, keys: Iterable[str] | None = None) -> Params:
-    state = module.state_dict()
-    names = state.keys() if keys is None else keys
-    return {k: state[k].detach().cpu().numpy().copy() for k in names}
+    """The module's weights (all of its state dict, or ``keys``) as new host arrays (never views of the module)."""
+    state = _state_tensors(module)
+    names = list(state) if keys is None else list(keys)
+    with torch.no_grad():
+        return {k: (t.numpy().copy() if t.device.type == "cpu" else t.cpu().numpy())
+                for k, t in zip(names, [state[k] for k in names])}
 
 
 def set_params(module: nn.Module, params: Mapping[str, np.ndarray]) -> None:
-    """Load ``params`` (all or a subset of the state dict) into ``module`` in place."""
-    state = module.state_dict()
+    """Load ``params`` (all or a subset of the state dict) into ``module`` in place.
+
+    The arrays are read, never kept or written (they may be read-only views, as Ray hands them to an actor):
+    each is copied once, straight into its tensor (cast to the tensor's dtype where the two differ)."""
+    state = _state_tensors(module)
     unknown = set(params) - set(state)
     if unknown:
+        state = _state_tensors(module, rebuild=True)  # the module gained entries since it was last read
+        unknown = set(params) - set(state)
+    if unknown:
         raise KeyError(f"parameters not in the model: {sorted(unknown)[:5]}")
-    with torch.no_grad():
+    same, cast = ([], []), []
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")  # only read here
         for k, v in params.items():
-            state[k].copy_(torch.from_numpy(np.array(v, copy=True)).to(state[k].dtype))
+            a = np.asarray(v)
+            if any(st < 0 for st in a.strides):  # torch views no negative strides
+                a = np.ascontiguousarray(a)
+            dst, src = state[k], torch.from_numpy(a)  # a view of the array
+            if src.dtype == dst.dtype and dst.device.type == "cpu" and src.shape == dst.shape:
+                same[0].append(dst)
+                same[1].append(src)
+            else:
+                cast.append((dst, src))
+        if same[0]:
+            torch._foreach_copy_(*same)  # one call for the common case: host arrays into host tensors of their dtype
+        for dst, src in cast:
+            dst.copy_(src)  # casts, broadcasts and copies to the device
+
+
+# module -> (name -> tensor of its state dict, the (owner, slot, name, tensor) entries that check it is current)
+_STATE_CACHE: "weakref.WeakKeyDictionary[nn.Module, tuple[dict[str, torch.Tensor], list[tuple]]]" = \
+    weakref.WeakKeyDictionary()
+
+
+def _cacheable(module: nn.Module) -> bool:
+    """Whether the module's state dict is its parameters and persistent buffers as they are (no hooks, no extra
+    state, no module writing its own entries): then the tensors can be kept between calls."""
+    for m in module.modules():
+        if (m._state_dict_hooks or m._state_dict_pre_hooks or type(m)._save_to_state_dict is not nn.Module._save_to_state_dict
+                or type(m).get_extra_state is not nn.Module.get_extra_state):
+            return False
+    return True
+
+
+def _state_tensors(module: nn.Module, rebuild: bool = False) -> dict[str, torch.Tensor]:
+    """``module.state_dict(keep_vars=True)``, read once per module: a cached map is used while every tensor in it
+    is still the one its module holds (``module.to(...)`` replaces buffers; parameters may be reassigned)."""
+    cached = None if rebuild else _STATE_CACHE.get(module)
+    if cached is not None and all(getattr(owner, slot).get(name) is t for owner, slot, name, t in cached[1]):
+        return cached[0]
+    state = module.state_dict(keep_vars=True)
+    if not _cacheable(module):
+        return state
+    owners = {}
+    for prefix, m in module.named_modules():
+        for slot in ("_parameters", "_buffers"):
+            for name in getattr(m, slot):
+                owners[f"{prefix}.{name}" if prefix else name] = (m, slot, name)
+    checks = [(*owners[k], t) for k, t in state.items() if k in owners]
+    if len(checks) != len(state):
+        return state  # an entry not held by a module slot: read it afresh each time
+    _STATE_CACHE[module] = (state, checks)
+    return state
 
 
 def trainable_keys(module: nn.Module) -> list[str]:

@@ -132,12 +132,13 @@ def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
     """An :class:`Experiment` in this process whose clients are Ray actors (this process is the
     server): for benches, tests and notebooks. The actors and the placement group go away on exit.
     ``executor_class``: a :class:`RayExecutor` subclass that starts the actors its own way. Without a
-    connected Ray, a local one (127.0.0.1, token authentication: :mod:`actors.local_ray`) runs for the block."""
+    connected Ray, a local one (127.0.0.1, token authentication: :mod:`actors.local_ray`; lean: no autoscaler or
+    log monitor) runs for the block."""
     if ray.is_initialized():
         with _server(cfg, res, ready_timeout_s, executor_class) as exp:
             yield exp
         return
-    init_local_ray(include_dashboard=False, log_to_driver=False)
+    init_local_ray(lean=True, include_dashboard=False, log_to_driver=False)
     try:
         with _server(cfg, res, ready_timeout_s, executor_class) as exp:
             yield exp

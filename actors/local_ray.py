@@ -15,10 +15,11 @@ otherwise; fedrsu never turns it off, and refuses to start a local Ray without i
 from __future__ import annotations
 
 import os
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Any, Iterator
 
 import ray
+import ray._private.parameter
 import ray._private.ray_constants as ray_constants
 
 from fedrsu.config import ConfigError
@@ -68,11 +69,42 @@ def _loopback_node() -> Iterator[None]:
             os.environ[CLUSTER_SWITCH_ENV] = saved_env
 
 
-def init_local_ray(allow_unauthenticated: bool = False, **kwargs: Any) -> None:
+@contextmanager
+def _without_monitors(log_monitor: bool) -> Iterator[None]:
+    """The head node ``ray.init`` starts runs no autoscaler monitor (nothing autoscales a one-machine Ray) and,
+    unless ``log_monitor``, no log monitor (with ``log_to_driver=False`` nobody reads what it forwards). Each is
+    a Python process that imports Ray while the workers start: about 1 CPU second apiece (``bench/startup.py``).
+    ``ray.init`` takes neither option, so its ``RayParams`` get them here."""
+    params_cls = ray._private.parameter.RayParams
+    original = params_cls.__init__
+
+    def init(self, *args: Any, **kw: Any) -> None:
+        original(self, *args, **kw)
+        self.no_monitor = True
+        if not log_monitor:
+            self.include_log_monitor = False
+
+    params_cls.__init__ = init
+    try:
+        yield
+    finally:
+        params_cls.__init__ = original
+
+
+def init_local_ray(allow_unauthenticated: bool = False, lean: bool = False,
+                   preload_modules: tuple[str, ...] = (), **kwargs: Any) -> None:
     """``ray.init`` of a new local Ray (``kwargs``: num_cpus, object_store_memory, ...) on 127.0.0.1, with token
-    authentication on (else :class:`ConfigError`, exit 2, unless ``allow_unauthenticated``)."""
+    authentication on (else :class:`ConfigError`, exit 2, unless ``allow_unauthenticated``).
+
+    ``lean``: no autoscaler monitor, and no log monitor when ``log_to_driver`` is False (a Ray for one run in
+    this process: ``actors.launch.local_server``; a sweep's Ray keeps both). ``preload_modules``: modules every
+    worker imports when Ray starts it, before it is given work (the raylet's ``preload_python_modules``; the
+    workers Ray prestarts import them while this process waits for Ray)."""
     check_local_auth(allow_unauthenticated)
-    with _loopback_node():
+    if preload_modules:
+        kwargs["_system_config"] = {**kwargs.get("_system_config", {}), "preload_python_modules": list(preload_modules)}
+    with _loopback_node(), (_without_monitors(kwargs.get("log_to_driver", True) is not False) if lean
+                            else nullcontext()):
         ray.init(address="local", _node_ip_address=LOOPBACK, **kwargs)
     if not token_auth_on() and not allow_unauthenticated:  # not what RAY_AUTH_MODE promised: stop it at once
         ray.shutdown()

@@ -12,7 +12,11 @@ its process tree's peak RSS and PSS sampled; the machine's load average is read 
 Start-up is launch to ready for round 1 (pfl: its training loop begins; fedrsu: the experiment and its client
 actors are built); rounds 2-4 are the steady rounds (round 1 pays first-call costs, round 5 none of note).
 
-    python bench/vs_pfl.py [--repeats 2] [--skip-micro]
+    python bench/vs_pfl.py [--repeats 2] [--skip-micro] [--baseline TREE]
+
+``--baseline TREE``: a checkout of an earlier commit (``git worktree add`` or ``git archive`` into a folder):
+its hosted and in-process runs join the alternation (``hosted@base``, ``inprocess@base``), so a change is
+measured before and after under the same machine load.
 
 The table, then the per-call weight handling micro-bench of a hosted client (``bench/tools/weight_io.py``),
 then as the last line one JSON object with the ratios against pfl and the weight differences.
@@ -67,9 +71,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=2, help="runs of each contender, alternated (default 2)")
     ap.add_argument("--skip-micro", action="store_true", help="leave out the per-call weight handling micro-bench")
+    ap.add_argument("--baseline", type=Path, help="an earlier checkout whose hosted and in-process runs join in")
     args = ap.parse_args()
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
+    if args.baseline is not None and not (args.baseline / "bench" / "flower" / "run_fedrsu.py").is_file():
+        ap.error(f"--baseline {args.baseline}: no bench/flower/run_fedrsu.py there")
     from fedrsu.data.training.sources import ensure_synthetic_dataset
     from workload import workload_config
 
@@ -78,14 +85,23 @@ def main() -> None:
     env = harness_env()
     cfg = workload_config()
     ensure_synthetic_dataset(cfg.data, list(cfg.data.clients))  # data exists before any harness starts
-    fedrsu = lambda mode: lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), mode]  # noqa: E731
+    def fedrsu(mode: str, tree: Path = REPO):
+        return lambda out: [sys.executable, str(tree / "bench" / "flower" / "run_fedrsu.py"), str(out), mode]
+
     harnesses = {"pfl": lambda out: [str(pfl_python), "bench/pfl/run_pfl.py", str(out)],
                  "hosted": fedrsu("auto"), "default": fedrsu("1"), "inprocess": fedrsu("inprocess")}
+    envs = {name: env for name in harnesses}
+    if args.baseline is not None:
+        base = args.baseline.resolve()
+        for mode, arg in (("hosted", "auto"), ("inprocess", "inprocess")):
+            harnesses[f"{mode}@base"] = fedrsu(arg, base)
+            envs[f"{mode}@base"] = {**env, "PYTHONPATH": str(base)}
+            LABELS[f"{mode}@base"] = f"{LABELS[mode]} (base)"
     results: dict[str, list[dict]] = {name: [] for name in harnesses}
     for rep in range(args.repeats):
         for name, cmd in harnesses.items():
-            out = WORK / f"{name}_{rep}"
-            timed = run_timed(cmd(out), env, out.with_suffix(".log"))
+            out = WORK / f"{name.replace('@', '_')}_{rep}"
+            timed = run_timed(cmd(out), envs[name], out.with_suffix(".log"))
             report = json.loads(out.with_suffix(".json").read_text())
             results[name].append({**report, **timed, "out": str(out)})
             print(f"  {name:<9} run {rep + 1}: {timed['wall_s']:6.1f} s launch to exit, start-up "
@@ -94,18 +110,21 @@ def main() -> None:
     finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
     federated = results["pfl"][-1]["federated_keys"]  # float weights and buffers pfl averages
     diff_pfl = {m: max_abs_diff(finals["pfl"], finals[m], federated) for m in MODES}
-    diff_inprocess = {m: max_abs_diff(finals["inprocess"], finals[m]) for m in ("hosted", "default")}
+    diff_inprocess = {m: max_abs_diff(finals["inprocess"], finals[m]) for m in harnesses if m not in ("pfl", "inprocess")}
     metrics = {n: evaluate_seen(p) for n, p in finals.items()}
     s = {n: summary(r) for n, r in results.items()}
     print(f"\nFedAvg, {len(cfg.data.clients)} clients, {cfg.fl.rounds} rounds, FlowNet3D {cfg.model.preset}, "
           f"{cfg.data.num_points} points, {os.cpu_count()} cores; medians of {args.repeats} alternated runs each")
-    print(f"  {'':<33}" + "".join(f"{LABELS[n]:>15}" for n in harnesses) + "".join(f"{m + '/pfl':>15}" for m in MODES))
+    print(f"  {'':<33}" + "".join(f"{LABELS[n]:>19}" for n in harnesses) + "".join(f"{m + '/pfl':>15}" for m in MODES))
     for key, label in ROWS:
-        cells = "".join(f"{s[n][key]:15.2f}" for n in harnesses)
+        cells = "".join(f"{s[n][key]:19.2f}" for n in harnesses)
         ratios = "".join(f"{s[m][key] / s['pfl'][key]:15.3f}" for m in MODES) if key != "load" else ""
         print(f"  {label:<33}{cells}{ratios}")
+    for m in [m for m in MODES if f"{m}@base" in harnesses]:
+        print(f"  {m} now / base: " + ", ".join(f"{label.split(',')[0]} {s[m][key] / s[m + '@base'][key]:.3f}"
+                                                for key, label in ROWS if key != "load"))
     for n in harnesses:
-        print(f"  final seen metrics {n:<10} {metrics[n]}")
+        print(f"  final seen metrics {n:<14} {metrics[n]}")
     print("  max |weight difference| to pfl (its federated keys): "
           + ", ".join(f"{m} {diff_pfl[m]:.3g}" for m in MODES)
           + "; to fedrsu in process (all keys): " + ", ".join(f"{m} {d:.3g}" for m, d in diff_inprocess.items()))
@@ -116,12 +135,15 @@ def main() -> None:
         **{f"{m}_{what}_ratio": ratio(m, key) for m in MODES for what, key in
            (("wall", "wall_s"), ("startup", "startup_s"), ("steady_round", "steady_round_s"),
             ("rounds", "rounds_s"), ("peak_rss", "peak_rss_mib"), ("peak_pss", "peak_pss_mib"))},
-        **{f"{n}_{what}": round(s[n][key], 2) for n in harnesses for what, key in
+        **{f"{n.replace('@', '_')}_{what}": round(s[n][key], 2) for n in harnesses for what, key in
            (("wall_s", "wall_s"), ("startup_s", "startup_s"), ("steady_round_s", "steady_round_s"),
             ("peak_rss_mib", "peak_rss_mib"))},
         **{f"{m}_max_weight_diff_to_pfl": diff_pfl[m] for m in MODES},
-        **{f"{m}_max_weight_diff_to_inprocess": d for m, d in diff_inprocess.items()},
-        **{f"seen_epe3d_{n}": metrics[n].get("seen/epe3d") for n in harnesses},
+        **{f"{m.replace('@', '_')}_max_weight_diff_to_inprocess": d for m, d in diff_inprocess.items()},
+        **{f"seen_epe3d_{n.replace('@', '_')}": metrics[n].get("seen/epe3d") for n in harnesses},
+        **{f"{m}_{what}_vs_base": round(s[m][key] / s[f"{m}@base"][key], 3) for m in MODES if f"{m}@base" in harnesses
+           for what, key in (("wall", "wall_s"), ("startup", "startup_s"), ("steady_round", "steady_round_s"),
+                             ("peak_rss", "peak_rss_mib"))},
         "load_median": round(statistics.median(r["load"] for rs in results.values() for r in rs), 2),
         "load_end": load_average(), **micro,
     }))
@@ -133,7 +155,8 @@ def micro_bench() -> dict[str, float]:
 
     out = weight_io_bench()
     print(f"  weight handling per fit call (load + export, {out['weight_io_tensors']} tensors, "
-          f"{out['weight_io_bytes'] / 1024:.0f} KiB): {out['weight_io_us']:.0f} us (median of {out['weight_io_calls']})")
+          f"{out['weight_io_bytes'] / 1024:.0f} KiB): {out['weight_io_us']:.0f} us, before issue 33 "
+          f"{out['weight_io_us_before']:.0f} us (medians of {out['weight_io_calls']} alternated calls)")
     return out
 
 

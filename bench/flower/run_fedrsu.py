@@ -2,7 +2,8 @@
 actors, or with ``auto`` as the second argument one actor per core hosting its share of the 17 clients, or with
 ``inprocess`` every client in this process (``fedrsu.runs.in_process``, no Ray).
 
-Ray starts as fedrsu starts a local one (``actors.local_ray.init_local_ray``: loopback, token authentication)."""
+Ray starts as ``actors.launch.local_server`` starts a local one (``actors.local_ray.init_local_ray``: loopback,
+token authentication, lean)."""
 from __future__ import annotations
 
 import sys
@@ -59,8 +60,8 @@ def main(out: str, clients_per_actor: int | str = 1) -> None:
     t_imports = now()
     cfg = workload_config(clients_per_actor)
     t0 = now()
-    init_local_ray(num_cpus=os.cpu_count(), include_dashboard=False, object_store_memory=200 * 1024**2,
-                   log_to_driver=False)
+    init_local_ray(lean=True, num_cpus=os.cpu_count(), include_dashboard=False, object_store_memory=200 * 1024**2,
+                   log_to_driver=False)  # as actors.launch.local_server starts one
     t_ray = now()
     with local_server(cfg) as exp:
         t_ready = now()

@@ -73,3 +73,41 @@ def test_the_sweep_refuses_a_local_ray_without_token_authentication(tmp_path, mo
     with pytest.raises(ConfigError, match="--allow-unauthenticated-ray"):
         check_local_auth()
     check_local_auth(allow_unauthenticated=True)  # the explicit option lets it start
+
+
+LEAN_PROBE = """
+import json, psutil
+from actors.local_ray import init_local_ray, token_auth_on
+import ray
+init_local_ray(lean=True, num_cpus=1, include_dashboard=False, object_store_memory=100 * 1024**2, log_to_driver=False)
+me = psutil.Process()
+procs = me.children(recursive=True)
+cmds = [" ".join(p.cmdline()) for p in procs if p.is_running()]
+listening = []
+for p in procs:
+    try:
+        listening += [c.laddr.ip for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+    except psutil.Error:
+        pass
+print(json.dumps({"auth": token_auth_on(), "nodes": [n["NodeManagerAddress"] for n in ray.nodes()], "cmds": cmds,
+                  "listening": listening, "ok": ray.get(ray.remote(lambda: 7).remote())}))
+ray.shutdown()
+"""
+
+
+def test_a_lean_local_ray_keeps_token_auth_and_loopback_and_starts_no_monitors():
+    """``init_local_ray(lean=True)`` (what ``actors.launch.local_server`` starts): no autoscaler monitor, no log
+    monitor (``log_to_driver=False``), and still 127.0.0.1 only with token authentication; tasks run."""
+    import json
+
+    env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_MODE")}
+    env["PYTHONPATH"] = str(REPO)
+    out = subprocess.run([sys.executable, "-c", LEAN_PROBE], env=env, capture_output=True, text=True, timeout=600,
+                         cwd=REPO)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["auth"] is True and got["ok"] == 7
+    assert set(got["nodes"]) == {"127.0.0.1"}
+    assert any("gcs_server" in c for c in got["cmds"]) and any("raylet" in c for c in got["cmds"]), got["cmds"]
+    assert not [c for c in got["cmds"] if "autoscaler/_private/monitor.py" in c or "log_monitor.py" in c], got["cmds"]
+    assert got["listening"] and not [ip for ip in got["listening"] if ip not in LOOPBACK], got["listening"]

@@ -58,12 +58,14 @@ def summary(runs: list[dict]) -> dict[str, float]:
             "steady_round_s": median_of(runs, lambda r: statistics.mean(r["rounds_s"][1:4])),
             "rounds_s": median_of(runs, lambda r: sum(r["rounds_s"])),
             "peak_rss_mib": median_of(runs, "peak_mib"), "peak_pss_mib": median_of(runs, "peak_pss_mib"),
+            "cpu_s": median_of(runs, "cpu_s"),
             "load": median_of(runs, "load")}
 
 
 ROWS = (("wall_s", "launch to exit, s"), ("startup_s", "start-up (launch to round 1), s"), ("round1_s", "round 1, s"),
         ("steady_round_s", "rounds 2-4, mean, s"), ("rounds_s", "rounds 1-5, s"),
         ("peak_rss_mib", "peak RSS of process tree, MiB"), ("peak_pss_mib", "peak PSS of process tree, MiB"),
+        ("cpu_s", "CPU s of process tree (whole run)"),
         ("load", "load average before, median"))
 
 
@@ -106,7 +108,7 @@ def main() -> None:
             results[name].append({**report, **timed, "out": str(out)})
             print(f"  {name:<9} run {rep + 1}: {timed['wall_s']:6.1f} s launch to exit, start-up "
                   f"{report['t_ready'] - timed['t_launch']:5.2f} s, rounds {[round(x, 2) for x in report['rounds_s']]}, "
-                  f"peak RSS {timed['peak_mib']:.0f} MiB, load {timed['load']:.2f}", flush=True)
+                  f"peak RSS {timed['peak_mib']:.0f} MiB, CPU {timed['cpu_s']:.1f} s, load {timed['load']:.2f}", flush=True)
     finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
     federated = results["pfl"][-1]["federated_keys"]  # float weights and buffers pfl averages
     diff_pfl = {m: max_abs_diff(finals["pfl"], finals[m], federated) for m in MODES}
@@ -134,7 +136,7 @@ def main() -> None:
         "bench": "vs_pfl", "repeats": args.repeats,
         **{f"{m}_{what}_ratio": ratio(m, key) for m in MODES for what, key in
            (("wall", "wall_s"), ("startup", "startup_s"), ("steady_round", "steady_round_s"),
-            ("rounds", "rounds_s"), ("peak_rss", "peak_rss_mib"), ("peak_pss", "peak_pss_mib"))},
+            ("rounds", "rounds_s"), ("peak_rss", "peak_rss_mib"), ("peak_pss", "peak_pss_mib"), ("cpu", "cpu_s"))},
         **{f"{n.replace('@', '_')}_{what}": round(s[n][key], 2) for n in harnesses for what, key in
            (("wall_s", "wall_s"), ("startup_s", "startup_s"), ("steady_round_s", "steady_round_s"),
             ("peak_rss_mib", "peak_rss_mib"))},
@@ -143,7 +145,7 @@ def main() -> None:
         **{f"seen_epe3d_{n.replace('@', '_')}": metrics[n].get("seen/epe3d") for n in harnesses},
         **{f"{m}_{what}_vs_base": round(s[m][key] / s[f"{m}@base"][key], 3) for m in MODES if f"{m}@base" in harnesses
            for what, key in (("wall", "wall_s"), ("startup", "startup_s"), ("steady_round", "steady_round_s"),
-                             ("peak_rss", "peak_rss_mib"))},
+                             ("peak_rss", "peak_rss_mib"), ("cpu", "cpu_s"))},
         "load_median": round(statistics.median(r["load"] for rs in results.values() for r in rs), 2),
         "load_end": load_average(), **micro,
     }))

@@ -52,7 +52,7 @@ def load_average() -> float:
 
 def run_timed(cmd: list[str], env: dict[str, str], log: Path) -> dict[str, float]:
     """Run ``cmd`` (output to ``log``): launch time (epoch s), wall seconds from launch to exit, the peak RSS and
-    PSS of its process tree in MiB, and the load average before it started."""
+    PSS of its process tree in MiB, the CPU seconds the tree used, and the load average before it started."""
     load = load_average()
     t_launch = time.time()
     t0 = time.perf_counter()
@@ -62,7 +62,7 @@ def run_timed(cmd: list[str], env: dict[str, str], log: Path) -> dict[str, float
     if proc.returncode != 0:
         raise RuntimeError(f"{cmd[1]} failed (exit {proc.returncode}); see {log}")
     return {"t_launch": t_launch, "wall_s": time.perf_counter() - t0, "peak_mib": peak["rss"],
-            "peak_pss_mib": peak["pss"], "load": load}
+            "peak_pss_mib": peak["pss"], "cpu_s": peak["cpu_s"], "load": load}
 
 
 def median_of(runs: list[dict], key) -> float:

@@ -44,19 +44,37 @@ def tree_memory_mib(root: int) -> dict[str, float]:
     return {"rss": rss / 1024, "pss": pss / 1024}
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds process ``pid`` has used so far (0 if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
 def wait_sampling_memory(proc: subprocess.Popen, interval_s: float = 0.5) -> tuple[str | None, dict[str, float]]:
     """Wait for ``proc`` (``proc.communicate()``: its captured stderr, if piped) while sampling
-    :func:`tree_memory_mib` of its process tree every ``interval_s``; (stderr, peak RSS and PSS in MiB)."""
+    :func:`tree_memory_mib` of its process tree every ``interval_s``; (stderr, peak RSS and PSS in MiB, and
+    ``cpu_s``: the CPU seconds of every process of the tree, as last sampled, so a process's last interval may
+    be missing: a measure of the work done that depends little on how loaded the machine is)."""
     peak = {"rss": 0.0, "pss": 0.0}
+    cpu: dict[int, float] = {}
 
     def sample() -> None:
         while proc.poll() is None:
             m = tree_memory_mib(proc.pid)
             peak.update({k: max(peak[k], m[k]) for k in peak})
+            for pid in [proc.pid, *descendants(proc.pid)]:
+                cpu[pid] = max(cpu.get(pid, 0.0), cpu_seconds(pid))
             time.sleep(interval_s)
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
     _, err = proc.communicate()
     sampler.join()
-    return err, peak
+    return err, {**peak, "cpu_s": sum(cpu.values())}

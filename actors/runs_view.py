@@ -24,19 +24,37 @@ METRIC_COLUMNS = ("seen/epe3d", "unseen/epe3d", "seen/accs", "seen/accr", "seen/
                   "pfl/epe3d_mean", "zero_flow/seen/epe3d")
 
 
+# the chart view's sections (a metric's section: its MLflow name without the last part), in reading order: the
+# results, the zero-flow reference, training, the whole-run summary, then the run's workings (``zz/...``). Only
+# sections every trial logs: the UI draws a listed section even when no run has its metrics; the others (each
+# client's, val/seen, privacy, async, checkpoints, faults) come after these, in the order the UI meets them
+CHART_SECTIONS = (S.SEEN, S.UNSEEN, S.PFL, f"{S.ZERO_FLOW}/{S.SEEN}", f"{S.ZERO_FLOW}/{S.UNSEEN}", S.TRAIN, S.SUMMARY,
+                  *(f"{S.MLFLOW_DETAIL}/{family}" for family in (S.COMM, S.PARTICIPATION, S.TIME)))
+
+
+def chart_sections() -> list[dict]:
+    """The view's ``compareRunSections``: :data:`CHART_SECTIONS` in order (the UI keeps a shared view's order
+    when ``isAccordionReordered`` is set; else it sorts sections by name)."""
+    return [{"uuid": f"fedrsu-section-{i}", "name": name, "display": True, "isReordered": False}
+            for i, name in enumerate(CHART_SECTIONS)]
+
+
 def _column(kind: str, name: str) -> str:
     return f"{kind}.`{name}`"  # the UI's column id (and sort key) of a param, metric or tag
 
 
 def runs_view(grid_name: str, axes: list[str], metric: str = "seen/epe3d", mode: str = "min") -> dict:
     """The view's JSON: the grid's trial runs (the parent sweep run filtered out, so no trial hides under a
-    collapsed row), sorted by ``metric`` (best first), with the setting, the grid's own axes and the metrics."""
+    collapsed row), sorted by ``metric`` (best first), with the setting, the grid's own axes and the metrics; its
+    chart view (``compareRunsMode=CHART``) opens on the results' sections (:data:`CHART_SECTIONS`)."""
     params = [a for a in axes if a not in ("fl.algorithm", "fl.participation", "model.backbone", "seed")]
+    metric = S.mlflow_metric_name(metric)
     metrics = [metric] + [m for m in METRIC_COLUMNS if m != metric]
     columns = ([_column("tags", t) for t in SETTING_COLUMNS] + [_column("params", p) for p in params]
                + [_column("metrics", m) for m in metrics])
     return {"searchFilter": f"tags.`{S.TAG_KIND}` = '{S.KIND_TRIAL}' AND tags.`{S.TAG_GRID}` = '{grid_name}'",
-            "orderByKey": _column("metrics", metric), "orderByAsc": mode == "min", "selectedColumns": columns}
+            "orderByKey": _column("metrics", metric), "orderByAsc": mode == "min", "selectedColumns": columns,
+            "compareRunSections": chart_sections(), "compareRunCharts": [], "isAccordionReordered": True}
 
 
 def save_runs_view(tracking_uri: str, experiment_id: str, grid_name: str, axes: list[str],

@@ -164,8 +164,13 @@ def numeric_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
 
 
 def metric_history(client: MlflowClient, run_id: str, key: str) -> list[tuple[int, float]]:
-    """``[(step, value)]`` sorted by step, one value per step (the latest logged one)."""
-    return S.latest_per_step((m.step, m.timestamp, m.value) for m in client.get_metric_history(run_id, key))
+    """``[(step, value)]`` of fedrsu metric ``key`` sorted by step, one value per step (the latest logged one),
+    under its MLflow name (:func:`~fedrsu.common.tracking_schema.mlflow_metric_names`)."""
+    for name in S.mlflow_metric_names(key):
+        points = client.get_metric_history(run_id, name)
+        if points:
+            return S.latest_per_step((m.step, m.timestamp, m.value) for m in points)
+    return []
 
 
 class TrialRun:
@@ -193,7 +198,7 @@ class TrialRun:
 
     def log_metrics(self, metrics: Mapping[str, Any], step: int) -> None:
         ts = int(time.time() * 1000)
-        items = [Metric(k, v, ts, step) for k, v in numeric_metrics(metrics).items()]
+        items = [Metric(S.mlflow_metric_name(k), v, ts, step) for k, v in numeric_metrics(metrics).items()]
         for i in range(0, len(items), 1000):
             self.client.log_batch(self.run_id, metrics=items[i: i + 1000], synchronous=True)
 

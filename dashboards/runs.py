@@ -152,7 +152,7 @@ class Sweep:
 def _record(run, experiment: str) -> TrialRecord:
     return TrialRecord(run.info.run_id, run.info.run_name or run.info.run_id, run.info.status, experiment,
                        run.data.tags.get(S.TAG_PARENT_RUN, ""), dict(run.data.tags), dict(run.data.params),
-                       dict(run.data.metrics), run.info.start_time or 0, run.info.experiment_id)
+                       S.metric_keys(run.data.metrics), run.info.start_time or 0, run.info.experiment_id)
 
 
 def trial_records(client: MlflowClient, exp_id: str, experiment: str, parent_run_id: str) -> list[TrialRecord]:

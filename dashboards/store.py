@@ -32,8 +32,13 @@ def child_runs(client: MlflowClient, exp_id: str, parent_run_id: str, order_by: 
 
 
 def metric_history(client: MlflowClient, run_id: str, key: str) -> list[tuple[int, float]]:
-    """``[(step, value)]`` sorted by step, one value per step (the latest logged one)."""
-    return S.latest_per_step((m.step, m.timestamp, m.value) for m in client.get_metric_history(run_id, key))
+    """``[(step, value)]`` of fedrsu metric ``key`` sorted by step, one value per step (the latest logged one),
+    under its MLflow name (:func:`~fedrsu.common.tracking_schema.mlflow_metric_names`)."""
+    for name in S.mlflow_metric_names(key):
+        points = client.get_metric_history(run_id, name)
+        if points:
+            return S.latest_per_step((m.step, m.timestamp, m.value) for m in points)
+    return []
 
 
 def read_text_artifact(client: MlflowClient, run_id: str, path: str) -> str:

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from fedrsu.common import tracking_schema as S
 from fedrsu.runs.in_process import in_process_experiment
 from fedrsu.runs.grid import trial_config
 
@@ -71,7 +72,7 @@ def test_killed_trial_resumes_from_its_checkpoint_into_the_same_mlflow_run(ray_l
     runs = client.search_runs([exp_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent}'")
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"  # the restarted trial reused its run
     run_id = runs[0].info.run_id
-    resumed = [m.value for m in client.get_metric_history(run_id, "fault/resumed_from_round")]
+    resumed = [m.value for m in client.get_metric_history(run_id, S.mlflow_metric_name(S.FAULT_RESUMED_FROM_ROUND))]
     assert resumed == [0, 1]  # two attempts, the second from the checkpoint after round 0
     assert sorted({m.step for m in client.get_metric_history(run_id, "seen/epe3d")}) == [0, 1]
     assert [a.path for a in client.list_artifacts(run_id, "rounds")] == ["rounds/round_0000.json", "rounds/round_0001.json"]

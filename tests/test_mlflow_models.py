@@ -326,7 +326,7 @@ def test_personalised_client_models_score_as_the_clients_did(store):
         run_id, cfg, models = store.runs[alg]
         plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams))
         assert sorted(models) == sorted([S.GLOBAL_MODEL, *(S.client_model(c) for c in plan.population)]), alg
-        logged = MlflowClient(store.uri).get_run(run_id).data.metrics  # the last round's values
+        logged = S.metric_keys(MlflowClient(store.uri).get_run(run_id).data.metrics)  # the last round's values
         global_weights = models[S.GLOBAL_MODEL]
         for cid in plan.population:
             module = mlflow.pytorch.load_model(run_model_uri(store.uri, run_id, S.client_model(cid)), map_location="cpu")
@@ -537,10 +537,10 @@ def mlflow_ui(store):
             os.killpg(proc.pid, signal.SIGKILL)
 
 
-def _page_text(browser: str, url: str, tmp_path: Path) -> str:
+def _page_text(browser: str, url: str, tmp_path: Path, window: str = "3000,1400") -> str:
     """The text headless Chromium renders at ``url`` (a wide window: the runs table draws only visible columns)."""
     out = subprocess.run([browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=30000",
-                          "--window-size=3000,1400", "--dump-dom", url], capture_output=True, text=True, timeout=180)
+                          f"--window-size={window}", "--dump-dom", url], capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr[-2000:]
     return re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", re.sub(r"<(script|style).*?</\1>", "", out.stdout, flags=re.S)))
 
@@ -596,3 +596,55 @@ def test_resume_keeps_the_registered_model_of_the_sweep(tmp_path, capsys):
                  "--register-model", "mm-other"]) == 2
     err = capsys.readouterr().err
     assert "error: option '--register-model': the sweep in" in err and "registers its models as 'mm-first'" in err
+
+
+def _chart_sections(page: str) -> list[str]:
+    """The chart sections a rendered chart view shows, in order (each heading reads ``<name> (<charts>) Add chart``)."""
+    return re.findall(r" (\S+|Model metrics) \(\d+\) Add chart", page)
+
+
+RESULT_SECTIONS = {S.SEEN, S.UNSEEN, S.PFL, S.TRAIN, S.SUMMARY, f"{S.ZERO_FLOW}/{S.SEEN}", f"{S.ZERO_FLOW}/{S.UNSEEN}"}
+
+
+def _assert_results_first(sections: list[str]) -> None:
+    """Every section of the run's workings (per-client series, bytes, participation, time) is a ``zz/`` one, after
+    every result section."""
+    detail = [i for i, name in enumerate(sections) if name.startswith(f"{S.MLFLOW_DETAIL}/")]
+    assert detail and not any(n.split("/")[0] in S.DETAIL_FAMILIES for n in sections), sections  # no old names
+    assert {f"{S.MLFLOW_DETAIL}/{S.COMM}", f"{S.MLFLOW_DETAIL}/{S.CLIENT}/{TINY_FIRST_CLIENT}"} <= set(sections)
+    assert max(i for i, n in enumerate(sections) if n in RESULT_SECTIONS) < min(detail), sections
+
+
+TINY_FIRST_CLIENT = "dair_v2x/yizhuang02"  # a client of conftest's tiny config
+
+
+def test_a_trials_chart_view_opens_on_its_results(store, mlflow_ui, tmp_path):
+    """A trial run's chart view (its *Model metrics* tab, which MLflow 3.18 sorts by section name, case-sensitively,
+    and no shared view reaches): the personalised and seen results come first, then the other results; each
+    client's series and the bytes (``zz/client/...``, ``zz/comm...``) after all of them."""
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install -y chromium; .ci/run installs it)")
+    run_id = store.runs["fedavg"][0]
+    page = _page_text(browser, f"{mlflow_ui}/{S.ui_run_charts_path(store.exp_id, run_id)}", tmp_path,
+                      window="1600,20000")
+    sections = _chart_sections(page)
+    assert sections[:2] == [S.PFL, S.SEEN] and sections.index(S.SEEN) < sections.index(S.UNSEEN), sections
+    _assert_results_first(sections)
+
+
+def test_the_sweeps_chart_view_opens_on_seen_and_unseen(store, mlflow_ui, tmp_path):
+    """The sweep's view (``actors.runs_view``) in the experiment's chart view: its sections in the view's order,
+    seen, unseen, then the personalised results, the zero-flow reference, ...; the run's workings after them."""
+    from actors.runs_view import CHART_SECTIONS, save_runs_view
+
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install -y chromium; .ci/run installs it)")
+    key = save_runs_view(store.uri, store.exp_id, "mm", ["fl.algorithm"])
+    page = _page_text(browser, f"{mlflow_ui}/{S.ui_runs_path(store.exp_id, key, charts=True)}", tmp_path,
+                      window="1600,20000")
+    sections = _chart_sections(page)
+    assert "Error loading shared view state" not in page
+    assert sections[:3] == [S.SEEN, S.UNSEEN, S.PFL] and sections[:len(CHART_SECTIONS)] == list(CHART_SECTIONS), sections
+    _assert_results_first(sections)

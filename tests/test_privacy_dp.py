@@ -6,6 +6,7 @@ import dp_accounting as dpa
 import numpy as np
 import pytest
 
+from fedrsu.common import tracking_schema as S
 from fedrsu.common.configtools import ConfigError
 from fedrsu.fl.privacy import accountant
 from fedrsu.fl.privacy.upload import VECTOR_KEY, buffer_mask
@@ -288,7 +289,7 @@ def test_a_tune_sweep_stops_at_the_budget_where_the_in_process_run_does(ray_loca
     hist = exp.run()
     exp.close()
     (child,) = child_runs(result.tracking_uri, result.parent_run_id)
-    logged = MlflowClient(result.tracking_uri).get_metric_history(child.info.run_id, "privacy/epsilon")
+    logged = MlflowClient(result.tracking_uri).get_metric_history(child.info.run_id, S.mlflow_metric_name(S.PRIVACY_EPSILON))
     assert [m.step for m in logged] == [h["round"] for h in hist] == [0, 1]  # 6 rounds asked, stopped before the 3rd
     assert [m.value for m in logged] == pytest.approx([h["privacy/epsilon"] for h in hist]) and logged[-1].value <= 3.4
     assert child.data.metrics["summary/rounds"] == 2.0 and child.info.status == "FINISHED"

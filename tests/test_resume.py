@@ -12,6 +12,7 @@ import pytest
 import yaml
 from mlflow.tracking import MlflowClient
 
+from fedrsu.common import tracking_schema as S
 from fedrsu.config import ConfigError
 
 from conftest import tiny_config_dict
@@ -116,6 +117,6 @@ def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path, monkeypatc
     assert len(client.get_metric_history(finished.info.run_id, "seen/epe3d")) == ROUNDS
     history = client.get_metric_history(interrupted.info.run_id, "seen/epe3d")
     assert sorted({m.step for m in history}) == list(range(ROUNDS))
-    resumed_from = client.get_metric_history(interrupted.info.run_id, "fault/resumed_from_round")
+    resumed_from = client.get_metric_history(interrupted.info.run_id, S.mlflow_metric_name(S.FAULT_RESUMED_FROM_ROUND))
     assert max(m.value for m in resumed_from) >= 1  # continued from a round checkpoint, not from round 0
     assert sum(1 for m in history if m.step == 0) == 1 and 0 in logged_before  # round 0 was not trained again

@@ -232,8 +232,8 @@ def test_a_pbt_clone_continues_from_its_donors_round_checkpoint(ray_local, tmp_p
     for clone in clones:
         donor = by_trial[clone.data.tags[S.TAG_PBT_DONOR]]
         at = int(clone.data.tags[S.TAG_PBT_ROUND])
-        restored = dict((m.step, m.value) for m in client.get_metric_history(clone.info.run_id, S.RESTORED_WEIGHTS_SUM))
-        written = dict((m.step, m.value) for m in client.get_metric_history(donor.info.run_id, S.CHECKPOINT_WEIGHTS_SUM))
+        restored = dict((m.step, m.value) for m in client.get_metric_history(clone.info.run_id, S.mlflow_metric_name(S.RESTORED_WEIGHTS_SUM)))
+        written = dict((m.step, m.value) for m in client.get_metric_history(donor.info.run_id, S.mlflow_metric_name(S.CHECKPOINT_WEIGHTS_SUM)))
         assert restored[at] == written[at - 1]  # the weights of the donor's checkpoint after round at-1, exactly
 
 

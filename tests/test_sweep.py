@@ -4,6 +4,8 @@ from pathlib import Path
 
 import pytest
 
+from fedrsu.common import tracking_schema as S
+
 from conftest import write_grid
 
 pytestmark = pytest.mark.slow
@@ -41,7 +43,7 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
         assert params["fl.algorithm"] == tags["algorithm"] and params["fl.rounds"] == "2"
         steps = [m.step for m in client.get_metric_history(child.info.run_id, "seen/epe3d")]
         assert steps == [0, 1]
-        assert [m.value for m in client.get_metric_history(child.info.run_id, "participation/sampled")] == [2.0, 2.0]
+        assert [m.value for m in client.get_metric_history(child.info.run_id, S.mlflow_metric_name(S.PARTICIPATION_SAMPLED))] == [2.0, 2.0]
         top = [a.path for a in client.list_artifacts(child.info.run_id)]
         assert {"config.yaml", "client_metrics.csv", "client_metrics.json"} <= set(top)
         # the npz weights (the MLflow PyTorch model logged as "model" lists its own files here too)

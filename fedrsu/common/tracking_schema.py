@@ -155,7 +155,8 @@ RUN_DONE = "run_done"  # 1 in a trial's last report to Tune: its run is over (ev
 ROUNDS_DONE = "rounds_done"  # every report to Tune: the rounds the run has done (the schedulers' time_attr)
 # the float64 sum of a checkpoint's global weights, at the step of the round it follows (a checkpoint's fingerprint),
 # and, on a run restored from one (a restart, a population-based-training clone), of the weights it restored
-CHECKPOINT_WEIGHTS_SUM, RESTORED_WEIGHTS_SUM = "checkpoint/weights_sum", "checkpoint/restored_weights_sum"
+CHECKPOINT = "checkpoint"
+CHECKPOINT_WEIGHTS_SUM, RESTORED_WEIGHTS_SUM = metric(CHECKPOINT, "weights_sum"), metric(CHECKPOINT, "restored_weights_sum")
 # a grid's search: (fedrsu.runs.search), on the parent run: trials, rounds run against the full grid's, stopped trials
 SEARCH = "search"
 SEARCH_TRIALS, SEARCH_STOPPED = metric(SEARCH, "trials"), metric(SEARCH, "stopped")
@@ -173,6 +174,38 @@ SUMMARY_TRAIN_TIME_S, SUMMARY_EVAL_TIME_S = metric(SUMMARY, "train_time_s"), met
 SUMMARY_TOTALS = ((COMM_BYTES_UP, SUMMARY_BYTES_UP), (COMM_BYTES_DOWN, SUMMARY_BYTES_DOWN),
                   (TIME_ROUND_S, SUMMARY_TRAIN_TIME_S), (TIME_EVAL_S, SUMMARY_EVAL_TIME_S))  # (per-round key, its sum)
 ROUND_COUNTERS = (TRAIN_LOSS, PARTICIPATION_SAMPLED)  # the first one logged counts the rounds
+
+
+# --------------------------------------------------------------------------- the metrics' names in MLflow
+# MLflow 3.18's UI draws a run's charts in sections named by each key's path without its last part, sorted by
+# that name (case-sensitive, ``client/<id>`` before ``seen``). So in MLflow, and only there, the run's workings
+# (per-client series, bytes, participation, time, checkpoints, faults, async and privacy bookkeeping) sit under
+# MLFLOW_DETAIL, after the results (pfl, seen, summary, train, unseen, val, zero_flow): ``comm/bytes_up`` is
+# ``zz/comm/bytes_up`` in MLflow. Everywhere else (the core's round metrics, Tune, the console) a key is itself.
+MLFLOW_DETAIL = "zz"  # sorts after every result family, "zero_flow" included (MLflow allows only [A-Za-z0-9_.: /-])
+DETAIL_FAMILIES = (CLIENT, COMM, PARTICIPATION, TIME, CHECKPOINT, FAULT, ASYNC, PRIVACY)
+
+
+def mlflow_metric_name(key: str) -> str:
+    """The name MLflow stores metric ``key`` under: ``zz/<key>`` for a key of :data:`DETAIL_FAMILIES`, else ``key``."""
+    return f"{MLFLOW_DETAIL}/{key}" if "/" in key and key.split("/", 1)[0] in DETAIL_FAMILIES else key
+
+
+def metric_key(mlflow_name: str) -> str:
+    """The fedrsu key of a metric MLflow holds: the inverse of :func:`mlflow_metric_name`; a run of an older
+    fedrsu (which logged every key as itself) reads the same."""
+    prefix = f"{MLFLOW_DETAIL}/"
+    return mlflow_name[len(prefix):] if mlflow_name.startswith(prefix) else mlflow_name
+
+
+def mlflow_metric_names(key: str) -> tuple[str, ...]:
+    """The names a run may hold ``key`` under, this fedrsu's first (a run of an older fedrsu: the key itself)."""
+    return tuple(dict.fromkeys((mlflow_metric_name(key), key)))
+
+
+def metric_keys(mlflow_metrics: Mapping[str, float]) -> dict[str, float]:
+    """A run's MLflow metrics ``{name: value}`` -> ``{fedrsu key: value}`` (:func:`metric_key`)."""
+    return {metric_key(k): v for k, v in mlflow_metrics.items()}
 
 
 def latest_per_step(points: Iterable[tuple[int, int, float]]) -> list[tuple[int, float]]:
@@ -236,10 +269,17 @@ def ui_view_key(grid_name: str) -> str:
     return "fedrsu-" + re.sub(r"[^A-Za-z0-9_-]+", "-", grid_name).strip("-")
 
 
-def ui_runs_path(experiment_id: str, view: str | None = None) -> str:
-    """The ``mlflow ui`` path (after ``http://HOST:PORT/``) of an experiment's runs table; ``view``: the share key
-    of a saved view of it (``actors.runs_view``: a sweep's trials, its columns and sort)."""
-    return f"#/experiments/{experiment_id}/runs?{UI_WORKFLOW_PARAM}" + (f"&viewStateShareKey={view}" if view else "")
+def ui_runs_path(experiment_id: str, view: str | None = None, charts: bool = False) -> str:
+    """The ``mlflow ui`` path (after ``http://HOST:PORT/``) of an experiment's runs table (``charts``: its chart
+    view); ``view``: the share key of a saved view of it (``actors.runs_view``: a sweep's trials, its columns and
+    sort, its chart sections)."""
+    return (f"#/experiments/{experiment_id}/runs?{UI_WORKFLOW_PARAM}" + (f"&viewStateShareKey={view}" if view else "")
+            + ("&compareRunsMode=CHART" if charts else ""))
+
+
+def ui_run_charts_path(experiment_id: str, run_id: str) -> str:
+    """The ``mlflow ui`` path of a run's chart view (its *Model metrics* tab)."""
+    return f"#/experiments/{experiment_id}/runs/{run_id}/model-metrics"
 
 # a run's dataset inputs (``mlflow.log_input``): one per client shard file, its context the split
 TAG_DATASET_CONTEXT = "mlflow.data.context"  # MLflow's input tag: "train" or "test"
@@ -276,6 +316,7 @@ TAG_PARAMS = {TAG_ALGORITHM: "fl.algorithm", TAG_BACKBONE: "model.backbone", TAG
               TAG_PARTICIPATION_FRACTION: "fl.participation", TAG_M: "loss.multimodal_clients",
               TAG_V: "data.vehicle_clients", TAG_SEED: "seed"}
 PARAM_CLIENTS, PARAM_UNSEEN_CLIENTS = "data.clients", "data.unseen_clients"
+PARAM_COMPRESSION_UPLOAD = "fl.compression.upload"  # the upload codec's spec (none, bf16, topk:0.1+int8, ...)
 
 # --------------------------------------------------------------------------- artifacts
 CONFIG_ARTIFACT = "config.yaml"  # the trial's exact config

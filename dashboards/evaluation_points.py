@@ -16,7 +16,7 @@ from fedrsu.config import ExperimentConfig
 from fedrsu.data.pairs import ScenePair
 from fedrsu.data.training.batching import sample_pair
 from fedrsu.data.training.sources import load_client_data
-from fedrsu.fl.metric_sums import MetricSums
+from fedrsu.fl.metric_sums import MetricSums, personalized_summary
 from fedrsu.sceneflow.metrics import pair_metrics
 from fedrsu.common.seeding import stable_seed
 
@@ -49,3 +49,10 @@ def zero_flow_reference(cfg: ExperimentConfig) -> dict[str, float]:
     if cfg.data.unseen_clients:
         out.update({S.eval_metric(S.UNSEEN, k): v for k, v in zero_flow_metrics(cfg, cfg.data.unseen_clients).items()})
     return out
+
+
+def zero_flow_client_summary(cfg: ExperimentConfig, client_ids: list[str] | tuple[str, ...]) -> dict[str, float]:
+    """f = 0 as the per-client tables summarise a method: ``<metric>_mean`` / ``_std`` over ``client_ids`` (those
+    with ground truth) of each client's own zero-flow metric on its test points."""
+    per_client = {cid: zero_flow_metrics(cfg, [cid]) for cid in client_ids if client_info(cid).has_gt}
+    return personalized_summary({cid: m for cid, m in per_client.items() if m})

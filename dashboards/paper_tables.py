@@ -7,6 +7,14 @@
   same seed and setting).
 - :func:`multimodal_table` / :func:`vehicle_table` / :func:`backbone_table`: Tables 5, 8, 7,
   the per-client mean (the paper's numbers there equal its Table 6 means).
+- :func:`compression_table` (not in the paper): seen epe3d, uploaded MB and simulated run time per value of a
+  grid's ``fl.compression.upload`` axis (:func:`axis_table` does it for any axis param). The generalization
+  table has an "uploaded (MB)" column too, where the runs logged ``summary/bytes_up``.
+
+Each table ends with the zero-flow row (f = 0, predicting no motion, on the same test points): the union reference
+in the generalization table, the per-client one (mean and std over the same clients of each client's own f = 0
+metric, ``client_reference``) in the others. Bold marks a column's best method only where it beats that row; a
+table in which no method does says so above it (:class:`~dashboards.table_model.Table`).
 
 Every cell is mean ± sample std over the seeds of the runs it summarises; epe3d is in cm and
 accs, accr and ratios in %, as in the paper. A row is a method; the setting dimensions that
@@ -20,7 +28,7 @@ import json
 
 from collections import defaultdict
 from functools import lru_cache
-from typing import Callable
+from typing import Callable, Mapping, Optional
 
 from fedrsu.common import tracking_schema as S
 from fedrsu.fl.evaluate import improved_ratio
@@ -155,6 +163,36 @@ def _part_name(frac: float, partials: list[float]) -> str:
 
 
 REFERENCE_ROW = "Zero flow (f = 0, reference)"
+CLIENT_REFERENCE_ROW = "Zero flow (f = 0, per-client reference)"
+UPLOAD_GROUP, UPLOAD_LABEL, SIM_TIME_LABEL = "Communication", "uploaded (MB)", "simulated run time (s)"
+UPLOAD_NOTE = "uploaded (MB): what the clients sent the server over the whole run (summary/bytes_up, 10^6 bytes)."
+NOT_SET = "(not set)"  # an axis param a run did not log (a run of a fedrsu without the option)
+# the per-client tables' reference: a run -> zero flow's ``<metric>_mean`` / ``_std`` over the clients of that run's
+# per-client metrics (dashboards.evaluation_points.zero_flow_client_summary), or None where it cannot be scored
+ClientReference = Callable[[TrialRecord], Optional[Mapping[str, float]]]
+BOLD_NOTE = ("Bold: the best value per column (lowest epe3d, highest accs, accr and Imp.), Central Learning excluded "
+             "(as in the paper)")
+
+
+def _agreed(runs: list[TrialRecord], reference: ClientReference | None) -> Mapping[str, float] | None:
+    """The one reference of ``runs`` (None when there is none, or when runs over other clients disagree)."""
+    if reference is None or not runs:
+        return None
+    found = {tuple(sorted((k, round(v, 9)) for k, v in ref.items())) for r in runs if (ref := reference(r))}
+    return dict(next(iter(found))) if len(found) == 1 else None
+
+
+def _reference_cell(ref: Mapping[str, float] | None, key: str) -> Cell | None:
+    return _cell([SCALE * ref[key]] if ref and key in ref else [])
+
+
+def add_reference_row(table: Table, cells: list[Cell | None]) -> None:
+    """The per-client zero-flow row (when any of its cells has a value), the one bold must beat."""
+    if any(c is not None for c in cells):
+        table.rows.append((CLIENT_REFERENCE_ROW, cells))
+        table.reference = CLIENT_REFERENCE_ROW
+    table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")}
+    table.notes.append(BOLD_NOTE + (", and only where it beats the zero-flow row." if table.reference else "."))
 
 
 def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None) -> Table | None:
@@ -171,6 +209,9 @@ def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None
     fracs = sorted({r.participation for r in runs}, reverse=True)
     partials = [f for f in fracs if f < 1]
     columns = [(title, _part_name(f, partials), label) for _, title in evals for f in fracs for _, label in METRICS]
+    uploads = any(S.SUMMARY_BYTES_UP in r.metrics for r in runs)
+    if uploads:
+        columns += [(UPLOAD_GROUP, _part_name(f, partials), UPLOAD_LABEL) for f in fracs]
     label = Labeller(runs, hidden=("participation",))
     table = Table("generalization", "Generalization", f"{sweep.title}: final global model on the union of the seen clients' "
                   "test data and of the unseen (held-out) clients' test data, full and partial participation "
@@ -188,19 +229,68 @@ def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None
                     at, note = by_frac[max(by_frac)], "†"
                     repeated = True
                 cells += [_metric(at, S.eval_metric(ev, m), note) for m, _ in METRICS]
+        if uploads:
+            cells += [uploaded_mb(by_frac.get(f, [])) for f in fracs]
         add_row(table, name, cells, group)
     if reference:
         table.rows.append((REFERENCE_ROW, [_cell([SCALE * reference[k]] if (k := S.eval_metric(ev, m)) in reference else [])
-                                           for ev, _ in evals for _ in fracs for m, _ in METRICS]))
+                                           for ev, _ in evals for _ in fracs for m, _ in METRICS]
+                           + [None] * (len(fracs) if uploads else 0)))
         table.reference = REFERENCE_ROW
     table.bold_min = [j for j, c in enumerate(columns) if c[2].startswith("epe3d")]
-    table.bold_max = [j for j, c in enumerate(columns) if not c[2].startswith("epe3d")]
+    table.bold_max = [j for j, c in enumerate(columns) if c[2].startswith(("accs", "accr"))]
     table.bold_skip = {n for n in table.labels() if n.startswith("Central Learning")}
     if repeated:
         table.notes.append(REPEAT_NOTE)
-    table.notes.append("Bold: the best value per column (lowest epe3d, highest accs and accr), Central Learning excluded "
-                       "(as in the paper)" + (", and only where it beats the zero-flow row." if reference else "."))
+    if uploads:
+        table.notes.append(UPLOAD_NOTE)
+    table.notes.append(BOLD_NOTE.replace(", accr and Imp.", " and accr")
+                       + (", and only where it beats the zero-flow row." if reference else "."))
     return table
+
+
+def uploaded_mb(runs: list[TrialRecord]) -> Cell | None:
+    """Megabytes the run's clients uploaded in all (``summary/bytes_up``, 10^6 bytes), mean ± std over seeds."""
+    return _cell([r.metrics[S.SUMMARY_BYTES_UP] / 1e6 for r in runs if S.SUMMARY_BYTES_UP in r.metrics])
+
+
+def axis_table(sweep: Sweep, param: str, key: str, title: str,
+               reference: dict[str, float] | None = None) -> Table | None:
+    """A compact table over one grid axis (``param``: its config key as MLflow logs the param, e.g.
+    ``fl.compression.upload``): per value and method, the final seen epe3d, the megabytes uploaded and, where the
+    runs logged it, the simulated run time. None unless the runs hold two values of it. ``reference``: the
+    zero-flow row (seen epe3d) that bold must beat."""
+    runs = [r for r in sweep.runs if S.SEEN_EPE3D in r.metrics]
+    values = list(dict.fromkeys(r.params.get(param, NOT_SET) for r in sorted(runs, key=lambda r: r.start_time)))
+    if len(values) < 2:
+        return None
+    columns = [(METRICS[0][1].replace("epe3d", "seen epe3d"),), (UPLOAD_LABEL,)]
+    timed = any(S.SUMMARY_SIM_TIME_S in r.metrics for r in runs)
+    if timed:
+        columns.append((SIM_TIME_LABEL,))
+    table = Table(key, title, f"{sweep.title}: final global model on the seen clients' test data, the megabytes "
+                  f"uploaded over the run{' and the simulated run time' if timed else ''}, per value of {param}.",
+                  columns, row_header=f"{param} · method", notes=[SEEDS_NOTE, UPLOAD_NOTE])
+    label = Labeller(runs, hidden=("participation",) if len({r.participation for r in runs}) < 2 else ())
+    for value in values:
+        at = [r for r in runs if r.params.get(param, NOT_SET) == value]
+        for name, group in group_runs(at, label).items():
+            cells = [_metric(group, S.SEEN_EPE3D), uploaded_mb(group)]
+            if timed:
+                cells.append(_cell([r.metrics[S.SUMMARY_SIM_TIME_S] for r in group if S.SUMMARY_SIM_TIME_S in r.metrics]))
+            add_row(table, f"{value} · {name}", cells, group)
+    if reference and S.SEEN_EPE3D in reference:
+        table.rows.append((REFERENCE_ROW, [_cell([SCALE * reference[S.SEEN_EPE3D]]), *([None] * (len(columns) - 1))]))
+        table.reference = REFERENCE_ROW
+    table.bold_min = [0]
+    table.bold_skip = {n for n in table.labels() if " · Central Learning" in n}
+    return table
+
+
+def compression_table(sweep: Sweep, reference: dict[str, float] | None = None) -> Table | None:
+    """Accuracy against upload: the grid's ``fl.compression.upload`` axis (codec specs such as ``none``, ``bf16``,
+    ``topk:0.1+int8``), :func:`axis_table`."""
+    return axis_table(sweep, S.PARAM_COMPRESSION_UPLOAD, "compression", "Upload compression", reference)
 
 
 def local_baseline(run: TrialRecord, runs: list[TrialRecord]) -> TrialRecord | None:
@@ -211,8 +301,9 @@ def local_baseline(run: TrialRecord, runs: list[TrialRecord]) -> TrialRecord | N
     return next((r for r in same if r.M == 0), None) or next((r for r in same if r.M == run.M), None)
 
 
-def personalization_table(sweep: Sweep) -> Table | None:
-    """Paper Tables 4/6: each client's own (personalised, where the method has one) model on its test split."""
+def personalization_table(sweep: Sweep, client_reference: ClientReference | None = None) -> Table | None:
+    """Paper Tables 4/6: each client's own (personalised, where the method has one) model on its test split; the
+    zero-flow row (``client_reference``) has a mean and a std, no Imp."""
     runs = [r for r in sweep.runs if r.clients()]
     if not runs:
         return None
@@ -236,6 +327,11 @@ def personalization_table(sweep: Sweep) -> Table | None:
             cells.append(_cell([SCALE * s[f"{m}_std"] for s in summaries if f"{m}_std" in s]))
             cells.append(_cell([SCALE * s[f"{m}_improved_ratio"] for s in ratios if f"{m}_improved_ratio" in s]))
         add_row(table, name, cells, group)
+    ref = _agreed(runs, client_reference)
+    add_reference_row(table, [c for m, _ in METRICS for c in (_reference_cell(ref, f"{m}_mean"),
+                                                              _reference_cell(ref, f"{m}_std"), None)])
+    table.bold_min = [j for j, c in enumerate(columns) if c == (METRICS[0][1], "Mean")]
+    table.bold_max = [j for j, c in enumerate(columns) if (c[1] == "Mean" and j not in table.bold_min) or c[1].startswith("Imp.")]
     return table
 
 
@@ -247,7 +343,7 @@ def _client_mean(r: TrialRecord, metric: str) -> float | None:
 
 
 def _pivot(sweep: Sweep, dim: str, values_of: Callable[[TrialRecord], int], key: str, title: str, caption: str,
-           head: str, descending: bool) -> Table | None:
+           head: str, descending: bool, client_reference: ClientReference | None = None) -> Table | None:
     runs = [r for r in sweep.runs if r.clients()]
     values = sorted({values_of(r) for r in runs}, reverse=descending)
     if len(values) < 2:
@@ -261,25 +357,28 @@ def _pivot(sweep: Sweep, dim: str, values_of: Callable[[TrialRecord], int], key:
             at = [_client_mean(r, "epe3d") for r in group if values_of(r) == v]
             cells.append(_cell([SCALE * x for x in at if x is not None]))
         add_row(table, name, cells, group)
+    add_reference_row(table, [_reference_cell(_agreed([r for r in runs if values_of(r) == v], client_reference),
+                                              "epe3d_mean") for v in values])  # its own clients per column (V)
     table.bold_min = list(range(len(columns)))
     return table
 
 
-def multimodal_table(sweep: Sweep) -> Table | None:
+def multimodal_table(sweep: Sweep, client_reference: ClientReference | None = None) -> Table | None:
     """Paper Table 5: epe3d (cm, mean over clients) against the number M of multi-modal clients."""
     return _pivot(sweep, "M", lambda r: r.M, "multimodal", "Multi-modal clients (M)",
                   "epe3d (cm, mean over clients of each client's final epe3d) against the number M of clients whose "
-                  "Chamfer term is weighted by the static probability from optical flow (paper Table 5).", "M", True)
+                  "Chamfer term is weighted by the static probability from optical flow (paper Table 5).", "M", True,
+                  client_reference)
 
 
-def vehicle_table(sweep: Sweep) -> Table | None:
+def vehicle_table(sweep: Sweep, client_reference: ClientReference | None = None) -> Table | None:
     """Paper Table 8: epe3d (cm, mean over RSU clients) against the number V of vehicle clients."""
     return _pivot(sweep, "V", lambda r: r.V, "vehicles", "Vehicle clients (V)",
                   "epe3d (cm, mean over the RSU clients of each client's final epe3d) against the number V of vehicle "
-                  "clients joining training (paper Table 8).", "V", False)
+                  "clients joining training (paper Table 8).", "V", False, client_reference)
 
 
-def backbone_table(sweep: Sweep) -> Table | None:
+def backbone_table(sweep: Sweep, client_reference: ClientReference | None = None) -> Table | None:
     """Paper Table 7: the self-supervised backbones, per-client means of epe3d, accs, accr."""
     runs = [r for r in sweep.runs if r.clients()]
     if len({r.backbone for r in runs}) < 2:
@@ -292,6 +391,8 @@ def backbone_table(sweep: Sweep) -> Table | None:
     for name, group in group_runs(runs, lambda r: f"{label(r)} + {BACKBONES.get(r.backbone, r.backbone)}").items():
         add_row(table, name, [_cell([SCALE * v for r in group if (v := _client_mean(r, m)) is not None])
                               for m, _ in METRICS], group)
+    ref = _agreed(runs, client_reference)
+    add_reference_row(table, [_reference_cell(ref, f"{m}_mean") for m, _ in METRICS])
     table.bold_min, table.bold_max = [0], [1, 2]
     return table
 
@@ -299,8 +400,10 @@ def backbone_table(sweep: Sweep) -> Table | None:
 TABLE_BUILDERS = (generalization_table, personalization_table, multimodal_table, backbone_table, vehicle_table)
 
 
-def paper_tables(sweep: Sweep, reference: dict[str, float] | None = None) -> list[Table]:
+def paper_tables(sweep: Sweep, reference: dict[str, float] | None = None,
+                 client_reference: ClientReference | None = None) -> list[Table]:
     """Every paper table this sweep's runs can fill, in the paper's order (``reference``: see
-    :func:`generalization_table`)."""
-    tables = [generalization_table(sweep, reference)] + [build(sweep) for build in TABLE_BUILDERS[1:]]
+    :func:`generalization_table`; ``client_reference``: the per-client tables' zero-flow row)."""
+    tables = ([generalization_table(sweep, reference), compression_table(sweep, reference)]
+              + [build(sweep, client_reference) for build in TABLE_BUILDERS[1:]])
     return [t for t in tables if t is not None]

@@ -98,6 +98,27 @@ def _reference(tracking_uri: str, sweep: Sweep, notes: list[str]) -> dict[str, f
         return None
 
 
+def _client_reference(tracking_uri: str, notes: list[str]):
+    """The per-client tables' zero-flow row: a run -> f = 0's mean and std over the clients of its per-client
+    metrics, on its own test points (one scoring per data setting and client set; None where it cannot be scored)."""
+    from dashboards.evaluation_points import zero_flow_client_summary
+
+    client, scored = MlflowClient(tracking_uri), {}
+
+    def reference(run):
+        try:
+            cfg = run_config(client, run)
+            key = (repr(cfg.data), cfg.eval.max_pairs, tuple(sorted(run.clients())))
+            if key not in scored:
+                scored[key] = zero_flow_client_summary(cfg, key[2])
+            return scored[key]
+        except (OSError, LookupError, ValueError) as exc:
+            if not any(n.startswith("Per-client zero-flow reference skipped") for n in notes):
+                notes.append(f"Per-client zero-flow reference skipped: {exc}")
+            return None
+    return reference
+
+
 def _section(tracking_uri: str, sweep: Sweep, fig_dir: Path, flow: bool, data_stats: bool, report: Report,
              ui: str) -> Section:
     from dashboards.data_stats import no_test_clients, sweep_clients, unseen_clients
@@ -106,7 +127,8 @@ def _section(tracking_uri: str, sweep: Sweep, fig_dir: Path, flow: bool, data_st
     notes: list[str] = []
     reference = _reference(tracking_uri, sweep, notes) if data_stats else None
     tabled = table_runs(sweep)
-    sec = Section(sweep.title, slug, _meta(sweep), paper_tables(tabled, reference), notes=notes)
+    client_reference = _client_reference(tracking_uri, notes) if data_stats else None
+    sec = Section(sweep.title, slug, _meta(sweep), paper_tables(tabled, reference, client_reference), notes=notes)
     records = {r.run_id: r for r in [*sweep.runs, *tabled.runs]}
     for table in sec.tables:
         link_rows(table, records, ui)

@@ -3,6 +3,7 @@ them (``TrialRun``: tags, params, per-round metrics, ``log_final``), then every 
 against numbers read back from MLflow independently, the figures, and a headless-Chromium render."""
 from __future__ import annotations
 
+import html
 import re
 import shutil
 import subprocess
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
 
+from fedrsu.common import tracking_schema as S
 from conftest import tiny_config
 
 pytestmark = pytest.mark.slow
@@ -77,7 +79,7 @@ def report(store):
 
 
 def final(uri: str, run_id: str) -> dict[str, float]:
-    return MlflowClient(uri).get_run(run_id).data.metrics
+    return S.metric_keys(MlflowClient(uri).get_run(run_id).data.metrics)
 
 
 def mean_std(values):
@@ -109,7 +111,11 @@ def test_generalization_table_matches_the_runs(store, report):
     uri, ids, _ = store
     gen = next(t for t in report.tables["rep-gfl"] if t.key == "generalization")
     assert gen.labels() == ["Central Learning", "Local Learning", "FedRSU (FedAvg)", "Zero flow (f = 0, reference)"]
-    assert ("On Unseen Clients", "Partial", "accr (%) ↑") in gen.columns and len(gen.columns) == 12
+    assert ("On Unseen Clients", "Partial", "accr (%) ↑") in gen.columns and len(gen.columns) == 12 + 2
+    uploaded = gen.cell("FedRSU (FedAvg)", ("Communication", "Full", "uploaded (MB)"))  # summary/bytes_up in MB
+    want = [final(uri, ids[("fedavg", 1.0, s)])["summary/bytes_up"] / 1e6 for s in (0, 1)]
+    assert uploaded.values == pytest.approx(tuple(want)) and min(want) > 0
+    assert gen.cell("Local Learning", ("Communication", "Full", "uploaded (MB)")).values == (0.0, 0.0)  # it sends nothing
     for ev in ("seen", "unseen"):
         title = "On Seen Clients" if ev == "seen" else "On Unseen Clients"
         for metric, label in (("epe3d", "epe3d (cm) ↓"), ("accs", "accs (%) ↑"), ("accr", "accr (%) ↑")):
@@ -146,9 +152,12 @@ def test_zero_flow_reference_is_scored_on_the_evaluation_points():
 
 
 def test_personalization_table_improved_ratio_against_local_of_the_same_seed(store, report):
+    from dashboards.paper_tables import CLIENT_REFERENCE_ROW
+
     uri, ids, _ = store
     pfl = next(t for t in report.tables["rep-gfl"] if t.key == "personalization")
-    assert pfl.labels() == ["Central Learning", "Local Learning", "FedRSU (FedAvg) [full]", "FedRSU (FedAvg) [partial 0.5]"]
+    assert pfl.labels() == ["Central Learning", "Local Learning", "FedRSU (FedAvg) [full]", "FedRSU (FedAvg) [partial 0.5]",
+                            CLIENT_REFERENCE_ROW]
     assert pfl.cell("Local Learning", ("epe3d (cm) ↓", "Imp. (%) ↑")) is None
     ratios, means = [], []
     for seed in (0, 1):
@@ -308,6 +317,79 @@ def test_bold_only_where_a_method_beats_zero_flow(store):
     warning = gen.warning()
     assert warning.startswith("Every method is worse than predicting zero flow on ") and "On Unseen Clients / Full" in warning
     assert "On Seen Clients / Full: epe3d" not in warning
+
+
+def _backbones(store, client_reference):
+    from dashboards.paper_tables import backbone_table
+    from dashboards.runs import load_sweeps
+
+    uri, _, _ = store
+    return backbone_table(load_sweeps(uri, ["rep-dims"])[0], client_reference)
+
+
+UNBEATABLE_PER_CLIENT = {"epe3d_mean": 0.0, "epe3d_std": 0.0, "accs_mean": 1.0, "accs_std": 0.0, "accr_mean": 1.0,
+                         "accr_std": 0.0}
+
+
+def test_per_client_tables_have_a_zero_flow_row_scored_on_each_clients_test_points(store, report):
+    """The personalization, M, V and backbone tables end with the per-client zero-flow row: mean (and, in the
+    personalization table, std) over the row's clients of each client's own f = 0 metric, scored on the points the
+    runs were evaluated on; per column in the V table, whose columns have other clients."""
+    from dashboards.evaluation_points import zero_flow_metrics
+    from dashboards.paper_tables import CLIENT_REFERENCE_ROW
+    from dashboards.runs import load_sweeps, run_config
+
+    uri, ids, _ = store
+    tables = {t.key: t for t in report.tables["rep-dims"]}
+    (sweep,) = load_sweeps(uri, ["rep-dims"])
+    runs = {r.run_id: r for r in sweep.runs}
+    for key in ("personalization", "multimodal", "vehicles", "backbones"):
+        assert tables[key].labels()[-1] == CLIENT_REFERENCE_ROW == tables[key].reference, key
+    client = MlflowClient(uri)
+    for v in (0, 1):
+        run = runs[ids[("flownet3d", 0, v)]]
+        cfg = run_config(client, run)
+        per_client = [zero_flow_metrics(cfg, [cid]) for cid in sorted(run.clients())]
+        want = [100 * m["epe3d"] for m in per_client if m]
+        assert len(want) >= 2
+        assert tables["vehicles"].cell(CLIENT_REFERENCE_ROW, (f"V={v}",)).values == pytest.approx((np.mean(want),))
+        if v == 0:
+            pers = tables["personalization"]
+            assert pers.cell(CLIENT_REFERENCE_ROW, ("epe3d (cm) ↓", "Mean")).values == pytest.approx((np.mean(want),))
+            assert pers.cell(CLIENT_REFERENCE_ROW, ("epe3d (cm) ↓", "Std.")).values == pytest.approx((np.std(want),))
+            assert pers.cell(CLIENT_REFERENCE_ROW, ("epe3d (cm) ↓", "Imp. (%) ↑")) is None
+            assert tables["backbones"].cell(CLIENT_REFERENCE_ROW, ("epe3d (cm) ↓",)).values == pytest.approx((np.mean(want),))
+    assert CLIENT_REFERENCE_ROW in report.html.read_text()
+
+
+def test_per_client_table_no_bold_and_a_warning_when_every_method_loses_to_zero_flow(store):
+    from dashboards.paper_tables import CLIENT_REFERENCE_ROW
+    from dashboards.table_model import to_html, to_markdown
+
+    table = _backbones(store, lambda run: UNBEATABLE_PER_CLIENT)
+    assert table.reference == CLIENT_REFERENCE_ROW and table.labels()[-1] == CLIENT_REFERENCE_ROW
+    assert not any(_bold(table).values())
+    line = f"Every method is worse than predicting zero flow on every column of this table (row '{CLIENT_REFERENCE_ROW}')."
+    assert table.warning() == line
+    page = to_html(table)
+    assert page.index(html.escape(line)) < page.index("<table>") and "<b>" not in page.split("<tbody>")[1]
+    md = to_markdown(table)
+    assert md.index(line) < md.index("| Base method") and md.count(line) == 1
+    assert "only where it beats the zero-flow row" in md
+
+
+def test_per_client_table_bold_only_where_a_method_beats_zero_flow(store):
+    probe = _backbones(store, None)
+    assert probe.reference is None and any(_bold(probe).values())  # no reference: the best is bold
+    means = sorted((cells[0].mean, label) for label, cells in probe.rows if not label.startswith("Central"))
+    (best, winner), (second, _) = means[0], means[1]
+    assert best < second
+    reference = {**UNBEATABLE_PER_CLIENT, "epe3d_mean": (best + second) / 2 / 100}  # metres: only `winner` beats it
+    table = _backbones(store, lambda run: reference)
+    bold = _bold(table)
+    assert bold[winner] == {0} and not any(cols for label, cols in bold.items() if label != winner)
+    warning = table.warning()
+    assert warning == f"Every method is worse than predicting zero flow on accs, accr (row '{table.reference}')."
 
 
 def test_convergence_has_the_zero_flow_line_and_a_band_only_with_several_seeds(store):

@@ -109,3 +109,26 @@ def test_mlflow_names():
     assert (S.SWEEP_TRIALS, S.SWEEP_FINISHED, S.SWEEP_FAILED, S.SWEEP_WALL_S, S.SWEEP_BEST_SEEN_EPE3D) == (
         "sweep/trials", "sweep/finished", "sweep/failed", "sweep/wall_s", "sweep/best_seen_epe3d")
     assert (S.COMPARISON_TABLE, S.SWEEP_SUMMARY, S.REPORT_DIR) == ("comparison_table.txt", "sweep_summary.json", "report")
+
+
+def test_mlflow_names_put_the_runs_workings_after_the_results():
+    """In MLflow (only) the per-client, communication, participation, time, checkpoint, fault, async and privacy
+    metrics carry the ``zz/`` prefix, so that MLflow's name-sorted chart sections open on the results; reading back
+    gives the fedrsu key, for runs written before the prefix too."""
+    cid = "dair_v2x/yizhuang02"
+    workings = [S.client_metric(cid, "epe3d"), S.comm_client_bytes(cid, "up"), S.COMM_BYTES_UP, S.metric(S.COMM, "new"),
+                S.PARTICIPATION_SAMPLED, S.TIME_ROUND_S, S.CHECKPOINT_WEIGHTS_SUM, S.FAULT_RESUMED_FROM_ROUND,
+                S.ASYNC_STALENESS_MEAN, S.PRIVACY_EPSILON, S.COMM_PRIVACY_BYTES_UP]
+    results = [S.SEEN_EPE3D, S.UNSEEN_EPE3D, S.pfl_mean("epe3d"), S.zero_flow_metric(S.SEEN, "epe3d"), S.VAL_EPE3D,
+               S.TRAIN_LOSS, S.SUMMARY_BYTES_UP, S.SWEEP_TRIALS, S.ROUND]
+    for key in workings:
+        name = S.mlflow_metric_name(key)
+        assert name == f"zz/{key}" and S.metric_key(name) == key and S.mlflow_metric_names(key) == (name, key)
+    for key in results:
+        assert S.mlflow_metric_name(key) == key == S.metric_key(key) and S.mlflow_metric_names(key) == (key,)
+    sections = sorted({n.rsplit("/", 1)[0] for n in map(S.mlflow_metric_name, workings + results) if "/" in n})
+    first_working = min(i for i, s in enumerate(sections) if s.startswith("zz/"))
+    assert all(not s.startswith("zz/") for s in sections[:first_working]) and sections[first_working - 1] == "zero_flow/seen"
+    assert S.metric_keys({"zz/comm/bytes_up": 1.0, "comm/bytes_down": 2.0, "seen/epe3d": 3.0}) == {
+        "comm/bytes_up": 1.0, "comm/bytes_down": 2.0, "seen/epe3d": 3.0}  # an older run's names read as they are
+    assert S.client_metrics(S.metric_keys({f"zz/client/{cid}/epe3d": 0.5})) == {cid: {"epe3d": 0.5}}

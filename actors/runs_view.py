@@ -5,7 +5,9 @@ its UI's *Share* button: an experiment tag ``mlflow.sharedViewState.<key>`` that
 (filter, sort) and table state (columns) as JSON, opened by the URL parameter ``viewStateShareKey=<key>``
 (read from the UI's bundle, ``mlflow/server/js/build``: the key prefix, the JSON fallback and the field names;
 pinned by ``tests/test_mlflow_models.py::test_the_sweeps_link_opens_its_trials_with_the_compared_columns``).
-The sweep writes one such view per grid and prints the link that opens it. An MLflow that ignores the tag shows
+The same JSON carries the chart view's section order (``compareRunSections``; pinned by
+``test_the_sweeps_chart_view_opens_on_seen_and_unseen``). The sweep writes one such view per grid and prints the link
+that opens it. An MLflow that ignores the tag shows
 its plain runs table, so nothing breaks; the tag is small and harmless to other clients.
 """
 from __future__ import annotations

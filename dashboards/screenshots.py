@@ -110,12 +110,12 @@ def latest_sweep(client: MlflowClient, experiment: str):
     """The experiment's latest sweep parent run that has a report."""
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
-        raise UsageError(f"no experiment {experiment!r} in the store", "--experiment",
-                         "run the sweep first (--run-smoke runs sweeps/smoke.yaml)")
+        raise UsageError(f"no experiment {experiment!r} in the store", f"--experiment {experiment}",
+                         "run its sweep first; --run-smoke runs sweeps/smoke.yaml")
     parents = client.search_runs([exp.experiment_id], S.tag_filter(S.TAG_KIND, S.KIND_SWEEP),
                                  order_by=["attributes.start_time DESC"])
     if not parents:
-        raise UsageError(f"experiment {experiment!r} has no sweep run", "--experiment", "run the sweep first")
+        raise UsageError(f"experiment {experiment!r} has no sweep run", f"--experiment {experiment}", "run its sweep first")
     return exp, parents[0]
 
 
@@ -123,7 +123,7 @@ def best_trial(client: MlflowClient, exp_id: str, parent_run_id: str):
     runs = client.search_runs([exp_id], S.tag_filter(S.TAG_PARENT_RUN, parent_run_id),
                               order_by=[f"metrics.`{S.SEEN_EPE3D}` ASC"])
     if not runs:
-        raise UsageError(f"sweep run {parent_run_id} has no trial runs", "--experiment", "run the sweep first")
+        raise UsageError(f"sweep run {parent_run_id} has no trial runs", "--experiment", "run its sweep first")
     return runs[0]
 
 

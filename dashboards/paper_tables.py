@@ -94,11 +94,22 @@ def _sort_key(r: TrialRecord) -> tuple:
     return (method_order(a), a, r.M, r.backbone, r.V, r.hparams(), r.preset, -r.participation)
 
 
+def compression_value(r: TrialRecord) -> str:
+    """A run's ``fl.compression`` in a few characters: ``none``, ``bf16``, ``topk:0.1+int8 + EF`` (error
+    feedback), ``bf16, download fp16``."""
+    up = r.params.get(S.PARAM_COMPRESSION_UPLOAD, "none")
+    ef = " + EF" if r.params.get(S.PARAM_COMPRESSION_ERROR_FEEDBACK) == "True" else ""
+    down = r.params.get(S.PARAM_COMPRESSION_DOWNLOAD, "none")
+    return f"{up}{ef}" + ("" if down == "none" else f", download {down}")
+
+
 class Labeller:
     """Row labels showing exactly the setting dimensions that vary among the runs."""
 
     DIMS: dict[str, Callable[[TrialRecord], object]] = {
-        "M": lambda r: r.M, "backbone": lambda r: r.backbone, "V": lambda r: r.V, "preset": lambda r: r.preset}
+        "M": lambda r: r.M, "backbone": lambda r: r.backbone, "V": lambda r: r.V, "preset": lambda r: r.preset,
+        "compression": lambda r: compression_value(r)}
+    DIM_PARAMS = {"compression": S.PARAM_COMPRESSION_UPLOAD}  # a dimension an axis table has as its rows
 
     def __init__(self, runs: list[TrialRecord], hidden: tuple[str, ...] = ()):
         self.show = {d for d, f in self.DIMS.items() if d not in hidden and len({f(r) for r in runs}) > 1}
@@ -126,6 +137,8 @@ class Labeller:
             extra.append(f"V={r.V}")
         if "preset" in self.show:
             extra.append(f"preset {r.preset}")
+        if "compression" in self.show:
+            extra.append(f"upload {compression_value(r)}")
         if r.algorithm in self.part_vary:
             extra.append("full" if r.participation >= 1 else f"partial {r.participation:g}")
         tuned = r.tags.get(S.TAG_TUNED)
@@ -254,14 +267,16 @@ def uploaded_mb(runs: list[TrialRecord]) -> Cell | None:
     return _cell([r.metrics[S.SUMMARY_BYTES_UP] / 1e6 for r in runs if S.SUMMARY_BYTES_UP in r.metrics])
 
 
-def axis_table(sweep: Sweep, param: str, key: str, title: str,
-               reference: dict[str, float] | None = None) -> Table | None:
+def axis_table(sweep: Sweep, param: str, key: str, title: str, reference: dict[str, float] | None = None,
+               value_of: Callable[[TrialRecord], str] | None = None) -> Table | None:
     """A compact table over one grid axis (``param``: its config key as MLflow logs the param, e.g.
     ``fl.compression.upload``): per value and method, the final seen epe3d, the megabytes uploaded and, where the
     runs logged it, the simulated run time. None unless the runs hold two values of it. ``reference``: the
-    zero-flow row (seen epe3d) that bold must beat."""
+    zero-flow row (seen epe3d) that bold must beat. ``value_of``: a run's row value when more than the one param
+    sets it (default: the param's value)."""
     runs = [r for r in sweep.runs if S.SEEN_EPE3D in r.metrics]
-    values = list(dict.fromkeys(r.params.get(param, NOT_SET) for r in sorted(runs, key=lambda r: r.start_time)))
+    value_of = value_of or (lambda r: r.params.get(param, NOT_SET))
+    values = list(dict.fromkeys(value_of(r) for r in sorted(runs, key=lambda r: r.start_time)))
     if len(values) < 2:
         return None
     columns = [(METRICS[0][1].replace("epe3d", "seen epe3d"),), (UPLOAD_LABEL,)]
@@ -271,9 +286,10 @@ def axis_table(sweep: Sweep, param: str, key: str, title: str,
     table = Table(key, title, f"{sweep.title}: final global model on the seen clients' test data, the megabytes "
                   f"uploaded over the run{' and the simulated run time' if timed else ''}, per value of {param}.",
                   columns, row_header=f"{param} · method", notes=[SEEDS_NOTE, UPLOAD_NOTE])
-    label = Labeller(runs, hidden=("participation",) if len({r.participation for r in runs}) < 2 else ())
+    hidden = tuple(d for d, p in Labeller.DIM_PARAMS.items() if p == param)
+    label = Labeller(runs, hidden=hidden + (("participation",) if len({r.participation for r in runs}) < 2 else ()))
     for value in values:
-        at = [r for r in runs if r.params.get(param, NOT_SET) == value]
+        at = [r for r in runs if value_of(r) == value]
         for name, group in group_runs(at, label).items():
             cells = [_metric(group, S.SEEN_EPE3D), uploaded_mb(group)]
             if timed:
@@ -290,7 +306,8 @@ def axis_table(sweep: Sweep, param: str, key: str, title: str,
 def compression_table(sweep: Sweep, reference: dict[str, float] | None = None) -> Table | None:
     """Accuracy against upload: the grid's ``fl.compression.upload`` axis (codec specs such as ``none``, ``bf16``,
     ``topk:0.1+int8``), :func:`axis_table`."""
-    return axis_table(sweep, S.PARAM_COMPRESSION_UPLOAD, "compression", "Upload compression", reference)
+    return axis_table(sweep, S.PARAM_COMPRESSION_UPLOAD, "compression", "Upload compression", reference,
+                      value_of=compression_value)
 
 
 def local_baseline(run: TrialRecord, runs: list[TrialRecord]) -> TrialRecord | None:

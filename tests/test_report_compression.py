@@ -99,10 +99,24 @@ def test_the_axis_table_is_generic_and_needs_two_values(store):
 
     uri, _ = store
     assert compression_table(_sweep(uri, "one-codec")) is None and compression_table(_sweep(uri, "no-axis")) is None
-    by_seed = axis_table(_sweep(uri, "cmp"), "seed", "seeds", "Seeds")  # any param: here the seed
+    by_seed = axis_table(_sweep(uri, "one-codec"), "seed", "seeds", "Seeds")  # any param: here the seed
     assert by_seed.labels() == ["0 · FedRSU (FedAvg)", "1 · FedRSU (FedAvg)"]
     assert by_seed.cell("1 · FedRSU (FedAvg)", ("uploaded (MB)",)).values == pytest.approx((12.0,))
-    assert len(by_seed.cell("0 · FedRSU (FedAvg)", ("seen epe3d (cm) ↓",)).values) == 3
+    assert by_seed.cell("0 · FedRSU (FedAvg)", ("seen epe3d (cm) ↓",)).values == pytest.approx((30.0,))
+    mixed = axis_table(_sweep(uri, "cmp"), "seed", "seeds", "Seeds")  # seeds of different codecs never pool
+    assert "0 · FedRSU (FedAvg) [upload bf16]" in mixed.labels() and len(mixed.labels()) == 4
+
+
+def test_runs_of_different_codecs_are_rows_of_their_own_never_pooled_as_seeds(store):
+    from dashboards.paper_tables import generalization_table
+
+    uri, _ = store
+    table = generalization_table(_sweep(uri, "cmp"))
+    assert table.labels() == ["FedRSU (FedAvg) [upload none]", "FedRSU (FedAvg) [upload bf16]",
+                              "FedRSU (FedAvg) [upload topk:0.1+int8]"]
+    column = next(c for c in table.columns if "epe3d" in c[-1])
+    assert table.cell("FedRSU (FedAvg) [upload none]", column).values == pytest.approx((30.0, 32.0))
+    assert table.cell("FedRSU (FedAvg) [upload bf16]", column).values == pytest.approx((31.0,))
 
 
 def test_the_report_shows_the_compression_table(store):
@@ -115,3 +129,26 @@ def test_the_report_shows_the_compression_table(store):
     html, md = report.html.read_text(), report.markdown.read_text()
     for text in ("Upload compression", "uploaded (MB)", "topk:0.1+int8 · FedRSU (FedAvg)"):
         assert text in html and text in md
+
+
+def _parent_run_id(uri: str, experiment: str) -> str:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    (parent,) = [r for r in client.search_runs([exp.experiment_id]) if "mlflow.parentRunId" not in r.data.tags]
+    return parent.info.run_id
+
+
+def test_the_console_table_shows_the_setting_that_differs_between_trials(store):
+    """The sweep's console table adds a column only for a setting its trials differ in: the codec of a compression
+    grid (with '+ EF' where error feedback is on), the seed of a grid over seeds; never a constant one."""
+    from dashboards.tables import comparison_table
+
+    uri, _ = store
+    header, _, *rows = comparison_table(uri, _parent_run_id(uri, "cmp")).splitlines()
+    assert header.split()[:5] == ["algorithm", "backbone", "participation", "seed", "upload"]
+    assert sorted(r.split()[4] for r in rows) == ["bf16", "none", "none", "topk:0.1+int8"]
+    header, _, *rows = comparison_table(uri, _parent_run_id(uri, "one-codec")).splitlines()
+    assert "upload" not in header.split() and header.split()[3] == "seed"
+    assert sorted(r.split()[3] for r in rows) == ["0", "1"]

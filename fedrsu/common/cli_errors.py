@@ -74,7 +74,10 @@ def _one_line(text: str, limit: int | None = None) -> str:
 def run_cli(body: Callable[[], int], *, verbose: bool = False,
             explain: Callable[[BaseException], str | None] | None = None) -> int:
     """Run ``body`` (a CLI's work, returning its exit status) and report what it raises as one
-    ``error:`` line. ``explain(exc)`` may name further bad-input errors (a CLI's own libraries)."""
+    ``error:`` line. ``explain(exc)`` may name further bad-input errors (a CLI's own libraries).
+    MLflow's artifact progress bars are off (unless the user set them): one bar per small artifact a
+    table reads would bury the CLI's own output."""
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     try:
         return body()
     except KeyboardInterrupt:

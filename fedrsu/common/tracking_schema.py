@@ -320,6 +320,8 @@ TAG_PARAMS = {TAG_ALGORITHM: "fl.algorithm", TAG_BACKBONE: "model.backbone", TAG
               TAG_V: "data.vehicle_clients", TAG_SEED: "seed"}
 PARAM_CLIENTS, PARAM_UNSEEN_CLIENTS = "data.clients", "data.unseen_clients"
 PARAM_COMPRESSION_UPLOAD = "fl.compression.upload"  # the upload codec's spec (none, bf16, topk:0.1+int8, ...)
+PARAM_COMPRESSION_DOWNLOAD = "fl.compression.download"  # the download codec's spec
+PARAM_COMPRESSION_ERROR_FEEDBACK = "fl.compression.error_feedback"  # True: the upload keeps an error-feedback residual
 
 # --------------------------------------------------------------------------- artifacts
 CONFIG_ARTIFACT = "config.yaml"  # the trial's exact config

@@ -178,7 +178,8 @@ def _part_name(frac: float, partials: list[float]) -> str:
 REFERENCE_ROW = "Zero flow (f = 0, reference)"
 CLIENT_REFERENCE_ROW = "Zero flow (f = 0, per-client reference)"
 UPLOAD_GROUP, UPLOAD_LABEL, SIM_TIME_LABEL = "Communication", "uploaded (MB)", "simulated run time (s)"
-UPLOAD_NOTE = "uploaded (MB): what the clients sent the server over the whole run (summary/bytes_up, 10^6 bytes)."
+UPLOAD_NOTE = ("uploaded (MB): what the clients sent the server over the whole run (summary/bytes_up, 10^6 bytes); "
+               "none for Central Learning, which pools the clients' raw points in one place instead.")
 NOT_SET = "(not set)"  # an axis param a run did not log (a run of a fedrsu without the option)
 # the per-client tables' reference: a run -> zero flow's ``<metric>_mean`` / ``_std`` over the clients of that run's
 # per-client metrics (dashboards.evaluation_points.zero_flow_client_summary), or None where it cannot be scored
@@ -263,8 +264,10 @@ def generalization_table(sweep: Sweep, reference: dict[str, float] | None = None
 
 
 def uploaded_mb(runs: list[TrialRecord]) -> Cell | None:
-    """Megabytes the run's clients uploaded in all (``summary/bytes_up``, 10^6 bytes), mean ± std over seeds."""
-    return _cell([r.metrics[S.SUMMARY_BYTES_UP] / 1e6 for r in runs if S.SUMMARY_BYTES_UP in r.metrics])
+    """Megabytes the run's clients uploaded in all (``summary/bytes_up``, 10^6 bytes), mean ± std over seeds; none
+    for Central Learning, whose one pooled client is not an RSU's link (the raw points it pools are not counted)."""
+    return _cell([r.metrics[S.SUMMARY_BYTES_UP] / 1e6 for r in runs
+                  if S.SUMMARY_BYTES_UP in r.metrics and r.algorithm != "central"])
 
 
 def axis_table(sweep: Sweep, param: str, key: str, title: str, reference: dict[str, float] | None = None,

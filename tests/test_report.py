@@ -116,6 +116,7 @@ def test_generalization_table_matches_the_runs(store, report):
     want = [final(uri, ids[("fedavg", 1.0, s)])["summary/bytes_up"] / 1e6 for s in (0, 1)]
     assert uploaded.values == pytest.approx(tuple(want)) and min(want) > 0
     assert gen.cell("Local Learning", ("Communication", "Full", "uploaded (MB)")).values == (0.0, 0.0)  # it sends nothing
+    assert gen.cell("Central Learning", ("Communication", "Full", "uploaded (MB)")) is None  # pools raw points, not FL
     for ev in ("seen", "unseen"):
         title = "On Seen Clients" if ev == "seen" else "On Unseen Clients"
         for metric, label in (("epe3d", "epe3d (cm) ↓"), ("accs", "accs (%) ↑"), ("accr", "accr (%) ↑")):

@@ -22,6 +22,7 @@ from fedrsu.runs.search import PointResult
 
 from actors.progress import SweepProgress
 from actors.search import StoppedTrials, make_scheduler, make_searcher, point_result, points_table, search_space, summary_metrics
+from actors.tracking import close_parent_run
 from actors.trial_failures import failure_lines
 from actors.sweep_driver import (INDEX_KEY, ResolvedSweep, SweepOptions, SweepResult, SweepState, _new_tuner, _run_config,
                                  _trainable, shared_settings)
@@ -148,8 +149,7 @@ def search_sweep(sweep: ResolvedSweep, state: SweepState, resources, opts: Sweep
         client.log_metric(parent, key, value)
     client.log_dict(parent, {"metric": sweep.grid.search.metric, "mode": sweep.grid.search.mode,
                              "points": points_table(found, sweep.grid.search.metric)}, S.SEARCH_SUMMARY)
-    status = "KILLED" if interrupted else ("FAILED" if errors else "FINISHED")
-    client.set_terminated(parent, status=status)
+    close_parent_run(sweep.tracking_uri, parent, "KILLED" if interrupted else ("FAILED" if errors else "FINISHED"))
     searched = sum(p.trials for p in found)
     return SweepResult(sweep.grid, sweep.tracking_uri, state.experiment_id, parent, searched + then_trials, errors,
                        time.perf_counter() - t0, sweep.exp_dir.uri, interrupted, searched + then_finished)

@@ -57,7 +57,7 @@ from actors.resume import check_same_grid, edited_grid, recorded_grid
 from actors.startup_checks import Storage, check_storage, check_tracking, claim_sweep_dir, is_uri, open_storage
 from actors.resources import GiB, MiB, ResourceError, TrialResources, derive_resources, make_nodes, model_bytes, trial_copies
 from actors.runs_view import save_runs_view
-from actors.tracking import prepare_experiment, reopen_parent_run, start_parent_run
+from actors.tracking import close_parent_run, prepare_experiment, reopen_parent_run, start_parent_run
 from actors.trial import SWEEP_KEY, TRIAL_KEY, NoRetryOnDeterministicErrors, PlannedTrial, fedrsu_trial
 from actors.trial_failures import failure_lines
 
@@ -554,10 +554,7 @@ def sweep_result(results, sweep: ResolvedSweep, state: SweepState, wall_s: float
     errors = failure_lines(results, sweep.tracking_uri, state.experiment_id, state.parent_run_id)
     finished = sum(1 for r in results if r.error is None and _completed(r, trials))
     interrupted = finished + len(errors) < len(trials)  # Ctrl+C: Tune stops (and counts as terminated) running trials
-    from mlflow.tracking import MlflowClient
-
-    status = "KILLED" if interrupted else ("FAILED" if errors else "FINISHED")
-    MlflowClient(sweep.tracking_uri).set_terminated(state.parent_run_id, status=status)
+    close_parent_run(sweep.tracking_uri, state.parent_run_id, "KILLED" if interrupted else ("FAILED" if errors else "FINISHED"))
     return SweepResult(sweep.grid, sweep.tracking_uri, state.experiment_id, state.parent_run_id, len(trials), errors,
                        wall_s, sweep.exp_dir.uri, interrupted, finished)
 
@@ -617,7 +614,7 @@ def _close_parent(tracking_uri: str, run_id: str, status: str, exc: BaseExceptio
     try:
         client = MlflowClient(tracking_uri)
         client.set_tag(run_id, S.TAG_ERROR, f"{type(exc).__name__}: {str(exc).strip().splitlines()[0][:400] if str(exc).strip() else ''}")
-        client.set_terminated(run_id, status=status)
+        close_parent_run(tracking_uri, run_id, status)
     except Exception:  # noqa: BLE001 - the original error is what the user must see
         pass
 

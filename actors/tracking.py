@@ -147,6 +147,38 @@ def reopen_parent_run(tracking_uri: str, run_id: str) -> int:
     return resumes
 
 
+def close_parent_run(tracking_uri: str, run_id: str, status: str) -> list[str]:
+    """End a sweep's parent run with ``status``; an interrupted one (``KILLED``) first ends every child run still
+    RUNNING: Tune may end a trial's process before its teardown closed the run (a loaded machine). Those end KILLED
+    (end time now; a resume reopens them), or FINISHED when a scheduler had stopped them (tagged
+    ``fedrsu.stopped_early``, as :meth:`TrialRun.finish` does); FINISHED and FAILED children are left as they are.
+    Returns the ids of the children it ended."""
+    client = MlflowClient(tracking_uri)
+    ended: list[str] = []
+    try:
+        if status == "KILLED":
+            for child in running_children(client, run_id):
+                client.set_terminated(child.info.run_id,
+                                      status="FINISHED" if S.TAG_STOPPED_EARLY in child.data.tags else "KILLED")
+                ended.append(child.info.run_id)
+    finally:
+        client.set_terminated(run_id, status=status)
+    return ended
+
+
+def running_children(client: MlflowClient, parent_run_id: str) -> list:
+    """The child runs of ``parent_run_id`` whose status is RUNNING (every page of the search)."""
+    experiment_id = client.get_run(parent_run_id).info.experiment_id
+    query = f"{S.tag_filter(S.TAG_PARENT_RUN, parent_run_id)} and attributes.status = 'RUNNING'"
+    runs, token = [], None
+    while True:
+        page = client.search_runs([experiment_id], query, max_results=1000, page_token=token)
+        runs += list(page)
+        token = page.token
+        if not token:
+            return runs
+
+
 def log_params(client: MlflowClient, run_id: str, params: Mapping[str, Any]) -> None:
     items = [Param(k, str(v)[:MAX_PARAM_LEN]) for k, v in flatten(dict(params)).items()]
     for i in range(0, len(items), 100):

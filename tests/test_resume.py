@@ -89,9 +89,10 @@ def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path, monkeypatc
     assert len(parents) == 1 and len(kids) == 2
     (finished,) = [r for r in kids if r.info.status == "FINISHED"]
     (interrupted,) = [r for r in kids if r.info.run_id != finished.info.run_id]
-    # not a scheduler's stop: KILLED by the trial's own teardown, or still RUNNING when Tune ended its process
-    # first (a loaded machine); never FINISHED, never tagged stopped_early (the resume reopens it either way)
-    assert interrupted.info.status in ("KILLED", "RUNNING") and "fedrsu.stopped_early" not in interrupted.data.tags
+    # not a scheduler's stop: KILLED by the trial's own teardown or, when Tune ended its process first (a loaded
+    # machine), by the driver closing the interrupted parent (actors.tracking.close_parent_run); never tagged stopped_early
+    assert interrupted.info.status == "KILLED" and interrupted.info.end_time is not None
+    assert "fedrsu.stopped_early" not in interrupted.data.tags and parents[0].info.status == "KILLED"
     logged_before = {m.step for m in client.get_metric_history(interrupted.info.run_id, "seen/epe3d")}
     (sweep_dir,) = [p.parent for p in (tmp_path / "ray_results").glob(f"*/{STATE_FILE}")]
     assert f"rerun with --resume to continue, from any directory: python -m fedrsu.sweep --grid {grid.resolve()} " \

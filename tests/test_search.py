@@ -268,6 +268,7 @@ def test_a_search_killed_midway_resumes_without_repeating_a_trial(ray_local, tmp
     _, before = children(uri, "fedrsu-kill")
     finished = {r.info.run_id: r.info.end_time for r in before if r.info.status == "FINISHED"}
     assert len(finished) == 1
+    assert all(r.info.status == "KILLED" for r in before if r.info.run_id not in finished)  # none left RUNNING
     result = run_sweep(grid, project_dir=tmp_path, resume=True, progress_interval_s=5)
     assert result.errors == [] and not result.interrupted
     _, after = children(uri, "fedrsu-kill")

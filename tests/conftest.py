@@ -74,3 +74,15 @@ def ray_local():
     yield ray
     ray.shutdown()
 
+
+
+def pytest_collection_modifyitems(config, items):
+    """The modules with slow tests first (the most slow tests first; each module's own order, and the order of
+    modules with as many, kept): pytest-xdist hands tests out in this order, so the long Ray, Tune and subprocess
+    tests start early on both workers and the short ones fill the end, instead of one worker finishing a long test
+    alone while the other idles. Whole modules move, so a module-scoped fixture is still set up once per worker."""
+    slow: dict[str, int] = {}
+    for item in items:
+        module = item.nodeid.split("::", 1)[0]
+        slow[module] = slow.get(module, 0) + (item.get_closest_marker("slow") is not None)
+    items.sort(key=lambda item: -slow[item.nodeid.split("::", 1)[0]])

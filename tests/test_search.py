@@ -26,8 +26,12 @@ SEARCH = {"metric": "val/seen/loss", "mode": "min", "num_samples": 2, "space": {
 
 
 def grid_file(path: Path, search: dict | None = None, axes: dict | None = None, then=None, **sections) -> Path:
+    """A grid of the tiny config; a ``runtime`` section replaces the tiny one (which is left out otherwise)."""
+    runtime = sections.pop("runtime", None)
     base = tiny_config_dict(**{"data": {"val_share": 0.3}, **sections})
     base.pop("runtime")
+    if runtime:
+        base["runtime"] = runtime
     data = {"name": path.stem, "experiment": f"fedrsu-{path.stem}", "base": base,
             "grid": axes or {"fl.algorithm": ["fedavg", "fedprox"]}}
     if search is not None:
@@ -186,7 +190,7 @@ def test_a_search_then_its_reruns_are_child_runs_with_their_values(ray_local, tm
 
     search = {**SEARCH, "scheduler": {"type": "asha", "grace_period": 1, "reduction_factor": 2}}
     grid = grid_file(tmp_path / "tune.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
-                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"client_cpus": 0.3})
+                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"client_cpus": 0.2})
     result = run_sweep(grid, project_dir=tmp_path, then_seeds=(1,))
     assert result.errors == [] and not result.interrupted and result.num_trials == 3
     client, runs = children(result.tracking_uri, "fedrsu-tune")
@@ -221,7 +225,10 @@ def test_a_pbt_clone_continues_from_its_donors_round_checkpoint(ray_local, tmp_p
     search = {**SEARCH, "num_samples": 2, "space": {"train.lr": {"loguniform": [1e-5, 3e-2]}}, "seed": 1,
               "scheduler": {"type": "pbt", "perturbation_interval": 1, "quantile_fraction": 0.5}}
     grid = grid_file(tmp_path / "pbt.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
-                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"client_cpus": 0.3})  # both at once
+                     train={"max_local_steps": 1}, eval={"max_pairs": 1})
+    # one trial at a time (each reserves the 2 CPUs), on purpose: PBT pauses a trial at its perturbation while the
+    # other waits, which gives the donor the checkpoint a clone exploits (two at once rank each other before either
+    # has one: nothing is cloned)
     result = run_sweep(grid, project_dir=tmp_path)
     assert result.errors == [] and not result.interrupted
     client, runs = children(result.tracking_uri, "fedrsu-pbt")

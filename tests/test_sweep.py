@@ -18,7 +18,8 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
     from dashboards.tables import child_runs, comparison_table
 
     grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg", "local"]},
-                      fl={"rounds": 2, "participation": 0.67}, runtime={"client_cpus": 0.2})
+                      fl={"rounds": 2, "participation": 0.67}, data={"num_points": 128}, train={"max_local_steps": 1},
+                      eval={"max_pairs": 1}, runtime={"client_cpus": 0.2})
     result = run_sweep(grid, project_dir=tmp_path, max_concurrent=2, progress_interval_s=1)
     assert result.errors == [] and result.num_trials == 2 and result.finished == 2 and not result.interrupted
     assert result.tracking_uri == f"sqlite:///{tmp_path.resolve()}/mlflow.db"

@@ -91,22 +91,26 @@ def point_result(label: str, results, spec: SearchSpec, rounds: int, stopped_ids
 
 class StoppedTrials(tune.Callback):
     """Closes the MLflow run of a trial a scheduler stopped (its process is torn down mid-run): FINISHED, with the
-    tag ``fedrsu.stopped_early`` = the rounds it ran."""
+    tag ``fedrsu.stopped_early`` = the rounds it ran; a trial that ran every round and whose run is still RUNNING
+    (stopped at its last report before its teardown) FINISHED, untagged."""
 
     def __init__(self, tracking_uri: str, experiment_id: str, parent_run_id: str):
         self.uri, self.experiment_id, self.parent = tracking_uri, experiment_id, parent_run_id
 
     def on_trial_complete(self, iteration, trials, trial, **info):
-        result = trial.last_result or {}
-        if result.get(S.RUN_DONE):
-            return
         from actors.trial import existing_run_id
         from mlflow.tracking import MlflowClient
 
+        result = trial.last_result or {}
         run_id = existing_run_id(self.uri, self.experiment_id, self.parent, trial.trial_id)
         if run_id is None:
             return
         client = MlflowClient(self.uri)
+        if result.get(S.RUN_DONE):  # it ran (and logged) every round; a scheduler's stop at that last report may end
+            # its process before its teardown closed the run (ASHA at max_t): FINISHED, not left RUNNING
+            if client.get_run(run_id).info.status == "RUNNING":
+                client.set_terminated(run_id, status="FINISHED")
+            return
         client.set_tag(run_id, S.TAG_STOPPED_EARLY, str(int(result.get(S.ROUNDS_DONE, 0))))
         for key in client.get_run(run_id).data.tags.keys() & {S.TAG_ERROR, S.TAG_ERROR_DETERMINISTIC}:
             client.delete_tag(run_id, key)  # what its process met while Tune tore it down is no failure

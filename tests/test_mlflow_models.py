@@ -417,8 +417,7 @@ def test_sweep_cli_logs_models_inputs_and_parent_results(ray_local, tmp_path, ca
     from fedrsu.sweep import main
 
     grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg", "local"]}, name="mm", experiment="fedrsu-mm",
-                      fl={"rounds": 1, "participation": 0.67}, data={"num_points": 128}, train={"max_local_steps": 1},
-                      eval={"max_pairs": 1}, runtime={"client_cpus": 0.2})
+                      fl={"rounds": 1, "participation": 0.67}, data={"num_points": 128}, runtime={"client_cpus": 0.2})
     assert main(["--grid", str(grid), "--project-dir", str(tmp_path), "--max-concurrent", "2",
                  "--progress-interval", "5", "--register-model", "mm-sweep"]) == 0
     out = capsys.readouterr().out

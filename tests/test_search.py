@@ -190,7 +190,7 @@ def test_a_search_then_its_reruns_are_child_runs_with_their_values(ray_local, tm
 
     search = {**SEARCH, "scheduler": {"type": "asha", "grace_period": 1, "reduction_factor": 2}}
     grid = grid_file(tmp_path / "tune.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
-                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"client_cpus": 0.2})
+                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"client_cpus": 0.3})
     result = run_sweep(grid, project_dir=tmp_path, then_seeds=(1,))
     assert result.errors == [] and not result.interrupted and result.num_trials == 3
     client, runs = children(result.tracking_uri, "fedrsu-tune")

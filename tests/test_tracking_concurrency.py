@@ -123,11 +123,8 @@ def _assert_two_sweeps_tracked(uri: str, results: list[tuple[int, str]]) -> None
 
 
 def _tiny_grid(tmp_path: Path) -> Path:
-    # two hosts of 0.4 CPU: each trial reserves 0.85 CPU, so both sweeps' trials run at once on the 2-CPU head
-    # (and write to the store at once) instead of one waiting for the other's
     return write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg"]}, name="pair", fl={"rounds": 1},
-                      data={"num_points": 64}, train={"max_local_steps": 1}, eval={"max_pairs": 1},
-                      runtime={"clients_per_actor": "auto", "client_cpus": 0.4, "torch_threads": 1})
+                      runtime={"clients_per_actor": "auto", "torch_threads": 1})
 
 
 @pytest.mark.slow

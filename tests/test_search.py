@@ -26,8 +26,12 @@ SEARCH = {"metric": "val/seen/loss", "mode": "min", "num_samples": 2, "space": {
 
 
 def grid_file(path: Path, search: dict | None = None, axes: dict | None = None, then=None, **sections) -> Path:
+    """A grid of the tiny config; a ``runtime`` section replaces the tiny one (which is left out otherwise)."""
+    runtime = sections.pop("runtime", None)
     base = tiny_config_dict(**{"data": {"val_share": 0.3}, **sections})
     base.pop("runtime")
+    if runtime:
+        base["runtime"] = runtime
     data = {"name": path.stem, "experiment": f"fedrsu-{path.stem}", "base": base,
             "grid": axes or {"fl.algorithm": ["fedavg", "fedprox"]}}
     if search is not None:
@@ -221,7 +225,10 @@ def test_a_pbt_clone_continues_from_its_donors_round_checkpoint(ray_local, tmp_p
     search = {**SEARCH, "num_samples": 2, "space": {"train.lr": {"loguniform": [1e-5, 3e-2]}}, "seed": 1,
               "scheduler": {"type": "pbt", "perturbation_interval": 1, "quantile_fraction": 0.5}}
     grid = grid_file(tmp_path / "pbt.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
-                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"client_cpus": 0.3})  # both at once
+                     train={"max_local_steps": 1}, eval={"max_pairs": 1})
+    # one trial at a time (each reserves the 2 CPUs), on purpose: PBT pauses a trial at its perturbation while the
+    # other waits, which gives the donor the checkpoint a clone exploits (two at once rank each other before either
+    # has one: nothing is cloned)
     result = run_sweep(grid, project_dir=tmp_path)
     assert result.errors == [] and not result.interrupted
     client, runs = children(result.tracking_uri, "fedrsu-pbt")
@@ -268,6 +275,7 @@ def test_a_search_killed_midway_resumes_without_repeating_a_trial(ray_local, tmp
     _, before = children(uri, "fedrsu-kill")
     finished = {r.info.run_id: r.info.end_time for r in before if r.info.status == "FINISHED"}
     assert len(finished) == 1
+    assert all(r.info.status == "KILLED" for r in before if r.info.run_id not in finished)  # none left RUNNING
     result = run_sweep(grid, project_dir=tmp_path, resume=True, progress_interval_s=5)
     assert result.errors == [] and not result.interrupted
     _, after = children(uri, "fedrsu-kill")

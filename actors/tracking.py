@@ -41,6 +41,7 @@ from mlflow.tracking import MlflowClient
 from fedrsu.common import tracking_schema as S
 from fedrsu.common.configtools import flatten
 from fedrsu.common.tracking_schema import client_metrics, client_table_csv, model_artifact
+from dashboards.store import metric_history
 from fedrsu.common.tracking_store import sqlite_path, store_lock
 
 from actors.flow_model import INPUTS, OUTPUT
@@ -193,16 +194,6 @@ def numeric_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
         if math.isfinite(v):
             out[k] = float(v)
     return out
-
-
-def metric_history(client: MlflowClient, run_id: str, key: str) -> list[tuple[int, float]]:
-    """``[(step, value)]`` of fedrsu metric ``key`` sorted by step, one value per step (the latest logged one),
-    under its MLflow name (:func:`~fedrsu.common.tracking_schema.mlflow_metric_names`)."""
-    for name in S.mlflow_metric_names(key):
-        points = client.get_metric_history(run_id, name)
-        if points:
-            return S.latest_per_step((m.step, m.timestamp, m.value) for m in points)
-    return []
 
 
 class TrialRun:

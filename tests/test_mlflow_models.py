@@ -22,12 +22,8 @@ import json
 import os
 import re
 import shutil
-import signal
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -494,12 +490,6 @@ def test_sweep_refuses_a_registered_model_name_mlflow_refuses(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- mlflow ui in a real browser
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _chromium() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
@@ -510,31 +500,10 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-back
 
 @pytest.fixture(scope="module")
 def mlflow_ui(store):
-    port = _free_port()
-    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    mlflow_bin = str(Path(sys.executable).with_name("mlflow"))
-    proc = subprocess.Popen([mlflow_bin, "ui", "--backend-store-uri", store.uri, "--host", "127.0.0.1", "--port",
-                             str(port), "--workers", "1"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                if urllib.request.urlopen(f"{base}/health", timeout=2).read().strip() == b"OK":
-                    break
-            except OSError:
-                pass
-            if proc.poll() is not None or time.time() > deadline:
-                raise RuntimeError(f"mlflow ui did not start: {proc.stderr.read().decode()[-2000:] if proc.poll() is not None else 'timeout'}")
-            time.sleep(1)
+    from dashboards.screenshots import mlflow_ui as running_mlflow_ui
+
+    with running_mlflow_ui(store.uri) as base:  # the same real `mlflow ui` the screenshots script starts
         yield base
-    finally:  # the server and its workers: the process group this fixture started
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
 
 
 def _page_text(browser: str, url: str, tmp_path: Path, window: str = "3000,1400") -> str:

@@ -41,7 +41,7 @@ from mlflow.tracking import MlflowClient
 from fedrsu.common import tracking_schema as S
 from fedrsu.common.configtools import flatten
 from fedrsu.common.tracking_schema import client_metrics, client_table_csv, model_artifact
-from dashboards.store import metric_history
+from dashboards.store import metric_history, search_all
 from fedrsu.common.tracking_store import sqlite_path, store_lock
 
 from actors.flow_model import INPUTS, OUTPUT
@@ -171,13 +171,7 @@ def running_children(client: MlflowClient, parent_run_id: str) -> list:
     """The child runs of ``parent_run_id`` whose status is RUNNING (every page of the search)."""
     experiment_id = client.get_run(parent_run_id).info.experiment_id
     query = f"{S.tag_filter(S.TAG_PARENT_RUN, parent_run_id)} and attributes.status = 'RUNNING'"
-    runs, token = [], None
-    while True:
-        page = client.search_runs([experiment_id], query, max_results=1000, page_token=token)
-        runs += list(page)
-        token = page.token
-        if not token:
-            return runs
+    return list(search_all(client, [experiment_id], query))
 
 
 def log_params(client: MlflowClient, run_id: str, params: Mapping[str, Any]) -> None:

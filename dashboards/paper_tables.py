@@ -95,12 +95,8 @@ def _sort_key(r: TrialRecord) -> tuple:
 
 
 def compression_value(r: TrialRecord) -> str:
-    """A run's ``fl.compression`` in a few characters: ``none``, ``bf16``, ``topk:0.1+int8 + EF`` (error
-    feedback), ``bf16, download fp16``."""
-    up = r.params.get(S.PARAM_COMPRESSION_UPLOAD, "none")
-    ef = " + EF" if r.params.get(S.PARAM_COMPRESSION_ERROR_FEEDBACK) == "True" else ""
-    down = r.params.get(S.PARAM_COMPRESSION_DOWNLOAD, "none")
-    return f"{up}{ef}" + ("" if down == "none" else f", download {down}")
+    """A run's ``fl.compression`` as a row value (:func:`~fedrsu.common.tracking_schema.compression_label`)."""
+    return S.compression_label(r.params)
 
 
 class Labeller:

@@ -14,15 +14,9 @@ COLUMNS = tuple((S.eval_metric(scope, m), f"{scope} {m.replace('epe3d_dyn', 'epe
 LABELS = {label for _, label in COLUMNS}
 
 
-def _compression(run) -> str:
-    p = run.data.params
-    up = p.get(S.PARAM_COMPRESSION_UPLOAD, "none")
-    return up + (" + EF" if p.get(S.PARAM_COMPRESSION_ERROR_FEEDBACK) == "True" else "")
-
-
 # setting columns shown only when they differ among a sweep's trials (a grid axis beyond the three always shown)
 VARYING = (("M", lambda run: run.data.tags.get(S.TAG_M, "?")), ("V", lambda run: run.data.tags.get(S.TAG_V, "?")),
-           ("seed", lambda run: run.data.tags.get(S.TAG_SEED, "?")), ("upload", _compression))
+           ("seed", lambda run: run.data.tags.get(S.TAG_SEED, "?")), ("upload", lambda run: S.compression_label(run.data.params)))
 
 
 def _cell(key: str, v: float | None) -> str:

@@ -323,6 +323,15 @@ PARAM_COMPRESSION_UPLOAD = "fl.compression.upload"  # the upload codec's spec (n
 PARAM_COMPRESSION_DOWNLOAD = "fl.compression.download"  # the download codec's spec
 PARAM_COMPRESSION_ERROR_FEEDBACK = "fl.compression.error_feedback"  # True: the upload keeps an error-feedback residual
 
+
+def compression_label(params: Mapping[str, str]) -> str:
+    """A run's ``fl.compression`` (from its MLflow params) in a few characters: ``none``, ``bf16``,
+    ``topk:0.1+int8 + EF`` (error feedback), ``bf16, download fp16``."""
+    up = params.get(PARAM_COMPRESSION_UPLOAD, "none")
+    ef = " + EF" if params.get(PARAM_COMPRESSION_ERROR_FEEDBACK) == "True" else ""
+    down = params.get(PARAM_COMPRESSION_DOWNLOAD, "none")
+    return f"{up}{ef}" + ("" if down == "none" else f", download {down}")
+
 # --------------------------------------------------------------------------- artifacts
 CONFIG_ARTIFACT = "config.yaml"  # the trial's exact config
 ROUNDS_DIR = "rounds"  # one participation record per round

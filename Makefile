@@ -13,7 +13,7 @@ TEST_WORKERS ?= 2
 TORCH_BUILD := $(if $(filter auto,$(TORCH)),$(shell nvidia-smi -L 2>/dev/null | grep -q GPU && echo cuda || echo cpu),$(TORCH))
 CPU_INDEX := https://download.pytorch.org/whl/cpu
 
-.PHONY: setup smoke test test-fast bench clean
+.PHONY: setup smoke test test-slow test-all bench clean
 
 setup: $(STAMP)
 
@@ -43,11 +43,17 @@ $(STAMP): pyproject.toml
 smoke: setup
 	$(BIN)/python -m fedrsu.sweep --grid sweeps/smoke.yaml
 
+# the test suite: everything not marked `slow` (about 8 minutes on 2 cores)
 test: setup
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
-
-test-fast: setup
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not slow"
+
+# the tests marked `slow` (Tune sweeps, `ray start` clusters, `ray job submit`, killed processes): CI runs them after `make test`
+test-slow: setup
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m slow
+
+# both in one pytest session
+test-all: setup
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: setup
 	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -98,6 +98,16 @@ def create_placement(res: TrialResources, ready_timeout_s: float = 60.0) -> Plac
     return Placement(group, 0, tuple(range(1, res.num_clients + 1)))
 
 
+def start_client_hosts(cfg: ExperimentConfig, res: TrialResources, placement: Placement) -> list[ray.actor.ActorHandle]:
+    """The trial's client actors, created at once in ``placement``'s client bundles (a :class:`RayExecutor` takes
+    them as ``started``): their processes import torch and build their clients while the caller goes on."""
+    plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams))
+    preload = preloads(cfg, len(plan.specs), res.num_clients)
+    return start_hosts(ClientHostActor, host_groups(plan, res.num_clients, preload), cfg, res.client_cpus,
+                       res.torch_threads, placement, client_gpus=res.client_gpus, client_memory=res.client_memory,
+                       preload=preload)
+
+
 def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0,
                  name: str | None = None) -> ServerHandle:
     """The run's server actor (named ``name`` if given) and its client actors, in the caller's placement
@@ -109,12 +119,7 @@ def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
     if placement is None:
         placement = create_placement(res, ready_timeout_s)
         own = placement.group
-    # the client actors start now, next to the server's process instead of after it
-    plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams))
-    preload = preloads(cfg, len(plan.specs), res.num_clients)
-    clients = start_hosts(ClientHostActor, host_groups(plan, res.num_clients, preload), cfg, res.client_cpus,
-                          res.torch_threads, placement, client_gpus=res.client_gpus, client_memory=res.client_memory,
-                          preload=preload)
+    clients = start_client_hosts(cfg, res, placement)  # now, next to the server's process instead of after it
     opts = {"num_cpus": res.server_cpus, "scheduling_strategy": placement.strategy(placement.server_bundle)}
     if res.server_gpus > 0:
         opts["num_gpus"] = res.server_gpus
@@ -128,19 +133,19 @@ def start_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
 
 @contextmanager
 def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready_timeout_s: float = 60.0,
-                 executor_class: type[RayExecutor] = RayExecutor) -> Iterator[Experiment]:
+                 executor_class: type[RayExecutor] = RayExecutor, early_hosts: bool = True) -> Iterator[Experiment]:
     """An :class:`Experiment` in this process whose clients are Ray actors (this process is the
     server): for benches, tests and notebooks. The actors and the placement group go away on exit.
     ``executor_class``: a :class:`RayExecutor` subclass that starts the actors its own way. Without a
     connected Ray, a local one (127.0.0.1, token authentication: :mod:`actors.local_ray`; lean: no autoscaler or
     log monitor) runs for the block."""
     if ray.is_initialized():
-        with _server(cfg, res, ready_timeout_s, executor_class) as exp:
+        with _server(cfg, res, ready_timeout_s, executor_class, early_hosts) as exp:
             yield exp
         return
     init_local_ray(lean=True, include_dashboard=False, log_to_driver=False)
     try:
-        with _server(cfg, res, ready_timeout_s, executor_class) as exp:
+        with _server(cfg, res, ready_timeout_s, executor_class, early_hosts) as exp:
             yield exp
     finally:
         ray.shutdown()
@@ -148,17 +153,24 @@ def local_server(cfg: ExperimentConfig, res: TrialResources | None = None, ready
 
 @contextmanager
 def _server(cfg: ExperimentConfig, res: TrialResources | None, ready_timeout_s: float,
-            executor_class: type[RayExecutor]) -> Iterator[Experiment]:
+            executor_class: type[RayExecutor], early_hosts: bool) -> Iterator[Experiment]:
     res = res or trial_resources(cfg)
     placement = create_placement(res, ready_timeout_s)
     exp = None
+    # RayExecutor's own actors start before the initial model is built here (Experiment builds it before its
+    # executor): their torch imports and data loading overlap this process's model building
+    started = (start_client_hosts(cfg, res, placement) if early_hosts and executor_class._start_actors is RayExecutor._start_actors
+               else None)
     try:
         exp = Experiment(cfg, lambda plan, c: executor_class(plan, c, res.client_cpus, res.torch_threads, placement,
                                                              client_gpus=res.client_gpus, client_memory=res.client_memory,
-                                                             hosts=res.num_clients),
+                                                             hosts=res.num_clients, started=started),
                          initial_model)
         yield exp
     finally:
         if exp is not None:
             exp.close()
+        elif started:  # the experiment failed to build: its actors were never handed over
+            for actor in started:
+                ray.kill(actor, no_restart=True)
         remove_placement_group(placement.group)

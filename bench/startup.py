@@ -8,11 +8,15 @@ minus round 2: the first call's extra cost). On a 2-core machine start-up is CPU
 each kind of process (GCS, raylet, Ray's Python agents, the idle workers Ray prestarts, the client actors) over
 the start say what competes with what.
 
-Variants of the local Ray, run alternately within each repeat: ``plain`` (Ray's defaults), ``lean`` (no
-autoscaler or log monitor: ``init_local_ray(lean=True)``, what ``actors.launch.local_server`` starts),
-``preload`` (lean, and the workers Ray starts import ``actors.client_actor`` before they get work).
+Variants, run alternately within each repeat: ``plain`` (Ray's defaults), ``lean`` (no autoscaler or log
+monitor: ``init_local_ray(lean=True)``; the client actors created after the initial model, as before issue 33's
+last changes), ``preload`` (lean, and the workers Ray starts import ``actors.client_actor`` before they get
+work), ``early`` (lean, the client actors created before this process builds the initial model:
+``local_server(early_hosts=True)``), ``noapi`` (early, and no API server: ``init_local_ray(api_server=False)``),
+``noapi_noprestart`` (noapi, no idle workers prestarted: ``prestart=False``), ``noapi_preload`` (noapi and preload).
+``plain`` also creates the actors early.
 
-    python bench/startup.py [--repeats 2] [--variants plain,lean,preload]   # a line per run, one JSON line of medians
+    python bench/startup.py [--repeats 2] [--variants lean,early,noapi,noapi_noprestart]   # a line per run, one JSON line of medians
 """
 from __future__ import annotations
 
@@ -71,7 +75,13 @@ def cpu_by_role() -> dict[str, float]:
     return out
 
 
-VARIANTS = {"plain": {}, "lean": {"lean": True}, "preload": {"lean": True, "preload_modules": ("actors.client_actor",)}}
+# (init_local_ray's options, local_server's options) of each variant
+VARIANTS = {"plain": ({}, {}), "lean": ({"lean": True}, {"early_hosts": False}),
+            "preload": ({"lean": True, "preload_modules": ("actors.client_actor",)}, {"early_hosts": False}),
+            "early": ({"lean": True}, {}),
+            "noapi": ({"lean": True, "api_server": False}, {}),
+            "noapi_noprestart": ({"lean": True, "api_server": False, "prestart": False}, {}),
+            "noapi_preload": ({"lean": True, "api_server": False, "preload_modules": ("actors.client_actor",)}, {})}
 
 
 def one_start(variant: str) -> dict:
@@ -84,10 +94,10 @@ def one_start(variant: str) -> dict:
     cfg = workload_config("auto")
     t0 = time.time()
     init_local_ray(num_cpus=os.cpu_count(), include_dashboard=False, object_store_memory=200 * 1024**2,
-                   log_to_driver=False, **VARIANTS[variant])
+                   log_to_driver=False, **VARIANTS[variant][0])
     t_ray = time.time()
     cpu_ray = cpu_by_role()
-    with local_server(cfg) as exp:
+    with local_server(cfg, **VARIANTS[variant][1]) as exp:
         t_ready = time.time()
         cpu_ready = cpu_by_role()
         pids = [info["pid"] for info in exp.executor.host_info.values()]
@@ -107,7 +117,7 @@ def one_start(variant: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--variants", default="plain,lean,preload", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    ap.add_argument("--variants", default="lean,early,noapi,noapi_noprestart", help=f"comma-separated, of {', '.join(VARIANTS)}")
     args = ap.parse_args()
     variants = args.variants.split(",")
     bad = [v for v in variants if v not in VARIANTS]

@@ -76,9 +76,15 @@ def test_the_sweep_refuses_a_local_ray_without_token_authentication(tmp_path, mo
 
 
 LEAN_PROBE = """
-import json, psutil
+import json, psutil, socket
 from actors.local_ray import init_local_ray, token_auth_on
 import ray
+held = socket.socket()  # Ray's fixed agent HTTP port taken, as by another Ray on the machine
+try:
+    held.bind(("127.0.0.1", 52365))
+    held.listen()
+except OSError:
+    pass  # another Ray holds it already: the same condition
 init_local_ray(lean=True, num_cpus=1, include_dashboard=False, object_store_memory=100 * 1024**2, log_to_driver=False)
 me = psutil.Process()
 procs = me.children(recursive=True)
@@ -90,6 +96,7 @@ for p in procs:
     except psutil.Error:
         pass
 print(json.dumps({"auth": token_auth_on(), "nodes": [n["NodeManagerAddress"] for n in ray.nodes()], "cmds": cmds,
+                  "agent_http_port": ray._private.worker._global_node.dashboard_agent_listen_port,
                   "listening": listening, "ok": ray.get(ray.remote(lambda: 7).remote())}))
 ray.shutdown()
 """
@@ -97,7 +104,9 @@ ray.shutdown()
 
 def test_a_lean_local_ray_keeps_token_auth_and_loopback_and_starts_no_monitors():
     """``init_local_ray(lean=True)`` (what ``actors.launch.local_server`` starts): no autoscaler monitor, no log
-    monitor (``log_to_driver=False``), and still 127.0.0.1 only with token authentication; tasks run."""
+    monitor (``log_to_driver=False``), no API server (``include_dashboard=False``), and still 127.0.0.1 only with
+    token authentication; tasks run. Its dashboard agent serves HTTP on a free port while Ray's fixed one is taken
+    (Ray's default port would leave it without HTTP, after 3.4 s of retries)."""
     import json
 
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_MODE")}
@@ -110,4 +119,20 @@ def test_a_lean_local_ray_keeps_token_auth_and_loopback_and_starts_no_monitors()
     assert set(got["nodes"]) == {"127.0.0.1"}
     assert any("gcs_server" in c for c in got["cmds"]) and any("raylet" in c for c in got["cmds"]), got["cmds"]
     assert not [c for c in got["cmds"] if "autoscaler/_private/monitor.py" in c or "log_monitor.py" in c], got["cmds"]
+    assert not [c for c in got["cmds"] if "dashboard/dashboard.py" in c], got["cmds"]  # no API server
+    assert any("DashboardAgent" in c or "dashboard/agent.py" in c for c in got["cmds"]), got["cmds"]
+    assert got["agent_http_port"] > 0 and got["agent_http_port"] != 52365, got["agent_http_port"]
     assert got["listening"] and not [ip for ip in got["listening"] if ip not in LOOPBACK], got["listening"]
+
+
+def test_a_local_ray_without_an_api_server_needs_the_dashboard_off():
+    """``init_local_ray(api_server=False)`` refuses (before anything starts) a Ray asked to serve the dashboard."""
+    import pytest
+    import ray
+
+    from actors.local_ray import init_local_ray
+
+    before = ray.is_initialized()
+    with pytest.raises(ValueError, match="include_dashboard=False"):
+        init_local_ray(api_server=False, num_cpus=1)
+    assert ray.is_initialized() == before  # nothing started or stopped

@@ -12,11 +12,13 @@ its process tree's peak RSS and PSS sampled; the machine's load average is read 
 Start-up is launch to ready for round 1 (pfl: its training loop begins; fedrsu: the experiment and its client
 actors are built); rounds 2-4 are the steady rounds (round 1 pays first-call costs, round 5 none of note).
 
-    python bench/vs_pfl.py [--repeats 2] [--skip-micro] [--baseline TREE]
+    python bench/vs_pfl.py [--repeats 2] [--skip-micro] [--baseline TREE] [--modes hosted,default,inprocess]
 
 ``--baseline TREE``: a checkout of an earlier commit (``git worktree add`` or ``git archive`` into a folder):
 its hosted and in-process runs join the alternation (``hosted@base``, ``inprocess@base``), so a change is
-measured before and after under the same machine load.
+measured before and after under the same machine load. ``--modes``: the fedrsu modes that run (``inprocess``
+always does: the weights are compared with it); leaving out ``default`` (about 75 s a run) makes a hosted
+comparison take half the time.
 
 The table, then the per-call weight handling micro-bench of a hosted client (``bench/tools/weight_io.py``),
 then as the last line one JSON object with the ratios against pfl and the weight differences.
@@ -74,7 +76,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2, help="runs of each contender, alternated (default 2)")
     ap.add_argument("--skip-micro", action="store_true", help="leave out the per-call weight handling micro-bench")
     ap.add_argument("--baseline", type=Path, help="an earlier checkout whose hosted and in-process runs join in")
+    ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated fedrsu modes, of {', '.join(MODES)}")
     args = ap.parse_args()
+    modes = tuple(m for m in MODES if m in args.modes.split(",") or m == "inprocess")
+    if bad := sorted(set(args.modes.split(",")) - set(MODES)):
+        ap.error(f"--modes: unknown {bad}; known: {', '.join(MODES)}")
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
     if args.baseline is not None and not (args.baseline / "bench" / "flower" / "run_fedrsu.py").is_file():
@@ -90,12 +96,13 @@ def main() -> None:
     def fedrsu(mode: str, tree: Path = REPO):
         return lambda out: [sys.executable, str(tree / "bench" / "flower" / "run_fedrsu.py"), str(out), mode]
 
+    fedrsu_modes = {"hosted": fedrsu("auto"), "default": fedrsu("1"), "inprocess": fedrsu("inprocess")}
     harnesses = {"pfl": lambda out: [str(pfl_python), "bench/pfl/run_pfl.py", str(out)],
-                 "hosted": fedrsu("auto"), "default": fedrsu("1"), "inprocess": fedrsu("inprocess")}
+                 **{m: fedrsu_modes[m] for m in modes}}
     envs = {name: env for name in harnesses}
     if args.baseline is not None:
         base = args.baseline.resolve()
-        for mode, arg in (("hosted", "auto"), ("inprocess", "inprocess")):
+        for mode, arg in [(m, a) for m, a in (("hosted", "auto"), ("inprocess", "inprocess")) if m in modes]:
             harnesses[f"{mode}@base"] = fedrsu(arg, base)
             envs[f"{mode}@base"] = {**env, "PYTHONPATH": str(base)}
             LABELS[f"{mode}@base"] = f"{LABELS[mode]} (base)"
@@ -111,39 +118,39 @@ def main() -> None:
                   f"peak RSS {timed['peak_mib']:.0f} MiB, CPU {timed['cpu_s']:.1f} s, load {timed['load']:.2f}", flush=True)
     finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
     federated = results["pfl"][-1]["federated_keys"]  # float weights and buffers pfl averages
-    diff_pfl = {m: max_abs_diff(finals["pfl"], finals[m], federated) for m in MODES}
+    diff_pfl = {m: max_abs_diff(finals["pfl"], finals[m], federated) for m in modes}
     diff_inprocess = {m: max_abs_diff(finals["inprocess"], finals[m]) for m in harnesses if m not in ("pfl", "inprocess")}
     metrics = {n: evaluate_seen(p) for n, p in finals.items()}
     s = {n: summary(r) for n, r in results.items()}
     print(f"\nFedAvg, {len(cfg.data.clients)} clients, {cfg.fl.rounds} rounds, FlowNet3D {cfg.model.preset}, "
           f"{cfg.data.num_points} points, {os.cpu_count()} cores; medians of {args.repeats} alternated runs each")
-    print(f"  {'':<33}" + "".join(f"{LABELS[n]:>19}" for n in harnesses) + "".join(f"{m + '/pfl':>15}" for m in MODES))
+    print(f"  {'':<33}" + "".join(f"{LABELS[n]:>19}" for n in harnesses) + "".join(f"{m + '/pfl':>15}" for m in modes))
     for key, label in ROWS:
         cells = "".join(f"{s[n][key]:19.2f}" for n in harnesses)
-        ratios = "".join(f"{s[m][key] / s['pfl'][key]:15.3f}" for m in MODES) if key != "load" else ""
+        ratios = "".join(f"{s[m][key] / s['pfl'][key]:15.3f}" for m in modes) if key != "load" else ""
         print(f"  {label:<33}{cells}{ratios}")
-    for m in [m for m in MODES if f"{m}@base" in harnesses]:
+    for m in [m for m in modes if f"{m}@base" in harnesses]:
         print(f"  {m} now / base: " + ", ".join(f"{label.split(',')[0]} {s[m][key] / s[m + '@base'][key]:.3f}"
                                                 for key, label in ROWS if key != "load"))
     for n in harnesses:
         print(f"  final seen metrics {n:<14} {metrics[n]}")
     print("  max |weight difference| to pfl (its federated keys): "
-          + ", ".join(f"{m} {diff_pfl[m]:.3g}" for m in MODES)
+          + ", ".join(f"{m} {diff_pfl[m]:.3g}" for m in modes)
           + "; to fedrsu in process (all keys): " + ", ".join(f"{m} {d:.3g}" for m, d in diff_inprocess.items()))
     micro = {} if args.skip_micro else micro_bench()
     ratio = lambda m, key: round(s[m][key] / s["pfl"][key], 3)  # noqa: E731
     print(json.dumps({
         "bench": "vs_pfl", "repeats": args.repeats,
-        **{f"{m}_{what}_ratio": ratio(m, key) for m in MODES for what, key in
+        **{f"{m}_{what}_ratio": ratio(m, key) for m in modes for what, key in
            (("wall", "wall_s"), ("startup", "startup_s"), ("steady_round", "steady_round_s"),
             ("rounds", "rounds_s"), ("peak_rss", "peak_rss_mib"), ("peak_pss", "peak_pss_mib"), ("cpu", "cpu_s"))},
         **{f"{n.replace('@', '_')}_{what}": round(s[n][key], 2) for n in harnesses for what, key in
            (("wall_s", "wall_s"), ("startup_s", "startup_s"), ("steady_round_s", "steady_round_s"),
             ("peak_rss_mib", "peak_rss_mib"))},
-        **{f"{m}_max_weight_diff_to_pfl": diff_pfl[m] for m in MODES},
+        **{f"{m}_max_weight_diff_to_pfl": diff_pfl[m] for m in modes},
         **{f"{m.replace('@', '_')}_max_weight_diff_to_inprocess": d for m, d in diff_inprocess.items()},
         **{f"seen_epe3d_{n.replace('@', '_')}": metrics[n].get("seen/epe3d") for n in harnesses},
-        **{f"{m}_{what}_vs_base": round(s[m][key] / s[f"{m}@base"][key], 3) for m in MODES if f"{m}@base" in harnesses
+        **{f"{m}_{what}_vs_base": round(s[m][key] / s[f"{m}@base"][key], 3) for m in modes if f"{m}@base" in harnesses
            for what, key in (("wall", "wall_s"), ("startup", "startup_s"), ("steady_round", "steady_round_s"),
                              ("peak_rss", "peak_rss_mib"), ("cpu", "cpu_s"))},
         "load_median": round(statistics.median(r["load"] for rs in results.values() for r in rs), 2),

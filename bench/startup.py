@@ -12,7 +12,9 @@ Variants, run alternately within each repeat: ``plain`` (Ray's defaults), ``lean
 monitor: ``init_local_ray(lean=True)``; the client actors created after the initial model, as before issue 33's
 last changes), ``preload`` (lean, and the workers Ray starts import ``actors.client_actor`` before they get
 work), ``early`` (lean, the client actors created before this process builds the initial model:
-``local_server(early_hosts=True)``), ``noapi`` (early, and no API server: ``init_local_ray(api_server=False)``),
+``local_server(early_hosts=True)``), ``noapi`` (early, and no API server: what ``init_local_ray(lean=True)`` without
+the dashboard starts now, as ``actors.launch.local_server`` and ``bench/flower/run_fedrsu.py`` do; the other lean
+variants keep the API server with ``api_server=True``),
 ``noapi_noprestart`` (noapi, no idle workers prestarted: ``prestart=False``), ``noapi_preload`` (noapi and preload).
 ``plain`` also creates the actors early.
 
@@ -76,12 +78,13 @@ def cpu_by_role() -> dict[str, float]:
 
 
 # (init_local_ray's options, local_server's options) of each variant
-VARIANTS = {"plain": ({}, {}), "lean": ({"lean": True}, {"early_hosts": False}),
-            "preload": ({"lean": True, "preload_modules": ("actors.client_actor",)}, {"early_hosts": False}),
-            "early": ({"lean": True}, {}),
-            "noapi": ({"lean": True, "api_server": False}, {}),
-            "noapi_noprestart": ({"lean": True, "api_server": False, "prestart": False}, {}),
-            "noapi_preload": ({"lean": True, "api_server": False, "preload_modules": ("actors.client_actor",)}, {})}
+VARIANTS = {"plain": ({"api_server": True}, {}), "lean": ({"lean": True, "api_server": True}, {"early_hosts": False}),
+            "preload": ({"lean": True, "api_server": True, "preload_modules": ("actors.client_actor",)},
+                        {"early_hosts": False}),
+            "early": ({"lean": True, "api_server": True}, {}),
+            "noapi": ({"lean": True}, {}),  # what actors.launch.local_server and bench/flower/run_fedrsu.py start now
+            "noapi_noprestart": ({"lean": True, "prestart": False}, {}),
+            "noapi_preload": ({"lean": True, "preload_modules": ("actors.client_actor",)}, {})}
 
 
 def one_start(variant: str) -> dict:

@@ -39,6 +39,7 @@ from fedrsu.common.device import describe, resolve_device
 from fedrsu.fl.execution import check_client_call
 from fedrsu.common.rng_state import rng_state, set_rng_state
 from fedrsu.common.tuning.o3d import load_open3d
+from fedrsu.sceneflow.ops import cpu_searches_need_open3d
 from fedrsu.common.tuning.memory import release_memory_soon, reuse_freed_memory
 from fedrsu.fl.plan import ClientSpec
 from fedrsu.common import params as P
@@ -144,8 +145,8 @@ class ClientHostProcess:
         self.algorithm = build_algorithm(cfg.fl.algorithm, cfg.fl.hparams)
         self.model: torch.nn.Module | None = None
         self.device = resolve_device(cfg.runtime.device)  # raises here, at start, if it cannot
-        if self.device.type == "cpu":
-            load_open3d()  # the CPU neighbour searches need it: load it now, not inside the first round's deadline
+        if self.device.type == "cpu" and cpu_searches_need_open3d(cfg.data.num_points):
+            load_open3d()  # this run's CPU searches need it: load it now, not inside the first round's deadline
         if preload:
             for cid in self.specs:
                 self._client(cid)

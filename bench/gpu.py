@@ -617,6 +617,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("bench/gpu.py: --device cuda but torch sees no GPU")
     if not gpu_data.open3d_available():
         ops.set_cpu_search("dense")  # no open3d here (the GPU node): CPU tensors are searched densely
+    else:
+        ops.set_cpu_search("open3d")  # the ops check compares open3d's CPU search, at every size, with the device's
     t_start = time.perf_counter()
     deadline = t_start + (args.deadline_s if args.deadline_s is not None else (math.inf if args.quick else 450.0))
     reserve_fl = 60.0 if "fl" in args.sections else 0.0  # what later sections keep for themselves

@@ -53,7 +53,7 @@ def test_models_and_losses_import_without_open3d():
                "from fedrsu.sceneflow.backbones import build_backbone\n"
                "build_backbone('flowstep3d', 'tiny')\n"
                "try:\n"
-               "    import torch; fedrsu.sceneflow.ops.knn(torch.zeros(1, 4, 3), torch.zeros(1, 4, 3), 1)\n"
+               "    import torch; fedrsu.sceneflow.ops.knn(torch.zeros(1, 100, 3), torch.zeros(1, 100, 3), 1)  # above auto's dense kNN\n"
                "except ImportError as exc:\n"
                "    print('search-needs-open3d', 'open3d' in sys.modules)\n")
     assert got == ["search-needs-open3d", "False"]

@@ -7,6 +7,16 @@ from fedrsu.sceneflow import fps, ops
 from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 
 
+@pytest.fixture(autouse=True)
+def open3d_cpu_search():
+    """The CPU searches of these tests are open3d's at every size (``auto`` would answer the small clouds
+    densely): they check open3d's path against the brute-force and dense ones. tests/test_ops_auto_search.py
+    checks ``auto``."""
+    previous = ops.set_cpu_search("open3d")
+    yield
+    ops.set_cpu_search(previous)
+
+
 def _clouds(seed: int, b: int, m: int, n: int, scale: float = 3.0):
     g = torch.Generator().manual_seed(seed)
     return torch.randn(b, m, 3, generator=g) * scale, torch.randn(b, n, 3, generator=g) * scale
@@ -212,10 +222,11 @@ def test_dense_search_chunks_give_the_unchunked_result(monkeypatch):
     assert torch.equal(ops.ball_query_dense(q, r, 1.5, 16), whole_bq)
 
 
-def test_the_dense_cpu_search_is_a_switch_and_open3d_stays_the_default(monkeypatch):
-    q, r = _clouds(15, 2, 50, 80)
+def test_the_dense_cpu_search_is_a_switch_and_auto_stays_the_default(monkeypatch):
+    q, r = _clouds(15, 2, 50, 100)  # 5,000 entries: above auto's dense kNN
+    ops.set_cpu_search(None)
     monkeypatch.delenv("FEDRSU_CPU_SEARCH", raising=False)
-    assert ops.cpu_search_backend() == "open3d"
+    assert ops.cpu_search_backend() == "auto"
     monkeypatch.setenv("FEDRSU_CPU_SEARCH", "dense")
     assert ops.cpu_search_backend() == "dense"
     monkeypatch.setattr(ops, "load_open3d", lambda: pytest.fail("the dense search must not load open3d"))
@@ -231,7 +242,7 @@ def test_the_dense_cpu_search_is_a_switch_and_open3d_stays_the_default(monkeypat
         ops.knn(q, r, 4)
     monkeypatch.setattr(ops._STATE, "cpu_search", None)
     assert ops.set_cpu_search("dense") is None and torch.equal(ops.knn(q, r, 4), ops.knn_dense(q, r, 4))
-    assert ops.set_cpu_search(None) == "dense" and ops.cpu_search_backend() == "open3d"
+    assert ops.set_cpu_search(None) == "dense" and ops.cpu_search_backend() == "auto"
     with pytest.raises(ValueError, match="CPU search"):
         ops.set_cpu_search("kdtree")
 

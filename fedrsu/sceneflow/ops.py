@@ -1,8 +1,11 @@
 """Neighbour search, sampling, grouping and interpolation on batched point clouds.
 
 Indices come from open3d's KD-tree search (``open3d.core.nns``) on CPU tensors, or from
-a dense (chunked) torch search on CUDA tensors (and on CPU tensors with
-``FEDRSU_CPU_SEARCH=dense``, :func:`set_cpu_search`), always without gradient. Distances and features
+a dense (chunked) torch search on CUDA tensors, always without gradient. CPU tensors take the
+dense search too where it is the faster one (the default ``auto``): a kNN of at most
+:data:`KNN_DENSE_MAX_ENTRIES` and a ball query of at most :data:`BALL_DENSE_MAX_ENTRIES` query x
+reference points per cloud, the small searches of the coarse levels; ``FEDRSU_CPU_SEARCH=open3d`` or
+``dense`` (:func:`set_cpu_search`) forces one. open3d stays the search for large clouds. Distances and features
 are then gathered in torch, so gradients are exact: a min / top-k back-propagates only
 through the selected neighbour, exactly as through a dense distance matrix. open3d is
 imported by the first CPU search (:func:`fedrsu.common.tuning.o3d.load_open3d`), not with this
@@ -25,6 +28,8 @@ Ties: the ball query and FPS are defined by index order, so every path returns t
 indices (FPS: argmax ties go to the lowest index, as numpy's argmax). kNN among exactly
 equidistant points (e.g. duplicates) is not: open3d orders them its own way, the dense
 search by index within the selected k; the neighbour *distances* are the same on all paths.
+``auto`` picks the path from the clouds' sizes alone, so every process (an actor, the in-process
+reference, Flower's harness) searches a given cloud the same way and gets the same indices.
 
 Farthest-point sampling on CUDA is one Triton kernel (one program per cloud, the running
 minimum distance kept on chip, the m samples looped inside), else a CUDA-graph replay of the
@@ -52,9 +57,19 @@ SAMPLING_METHODS = ("fps", "random")
 # GPU; B=32 x 8192 x 8192 (2^31 entries) is then 32 chunks of 256 query rows
 _DENSE_CHUNK = 1 << 24
 _DENSE_CHUNK_CUDA = 1 << 26
+# on the CPU, a chunk of 2^16 entries (256 KiB per float32 tensor) stays in a core's L2 cache: a 2 x 512 x 512
+# kNN (k 1) took 2.0 ms instead of 4.5 ms with 2^24-entry chunks (1 thread); chunks do not change results
+_DENSE_CHUNK_CPU_CACHED = 1 << 16
 _log = logging.getLogger(__name__)
-CPU_SEARCHES = ("open3d", "dense")
-_CPU_SEARCH_ENV = "FEDRSU_CPU_SEARCH"  # "dense": CPU searches without open3d (default "open3d")
+CPU_SEARCHES = ("auto", "open3d", "dense")
+_CPU_SEARCH_ENV = "FEDRSU_CPU_SEARCH"  # "open3d" / "dense": force one CPU search (default "auto")
+# ``auto``: the dense search for at most this many query x reference points per cloud, open3d above.
+# Measured on the vs_flower workload's clouds, 1 thread (``python bench/ops.py``: its per-search table; the
+# training-step table checks the choice): the dense kNN wins up to 128 x 32 points (0.59 against 1.59 ms)
+# and loses from 512 x 128 (3.1 against 1.4 ms); the dense ball query wins up to 128 x 512 (2.6 against 9.8 ms:
+# open3d's radius search returns every hit, and a 0.5 m ball of these clouds holds many), and loses at 1,024.
+KNN_DENSE_MAX_ENTRIES = 128 * 32
+BALL_DENSE_MAX_ENTRIES = 128 * 512
 
 
 @dataclass
@@ -69,9 +84,10 @@ _STATE = _SearchState()
 
 
 def set_cpu_search(name: str | None) -> str:
-    """Search CPU tensors with ``"open3d"`` (KD-tree, the default) or ``"dense"`` (the GPU path's
-    torch search: for a machine without open3d, or as a reference); None: back to
-    ``FEDRSU_CPU_SEARCH``'s choice. Returns the previous setting (None: it was unset)."""
+    """Search CPU tensors with ``"auto"`` (the default: dense up to :data:`DENSE_MAX_ENTRIES`, else
+    open3d), ``"open3d"`` (KD-tree, every size) or ``"dense"`` (the GPU path's torch search: for a
+    machine without open3d, or as a reference); None: back to ``FEDRSU_CPU_SEARCH``'s choice.
+    Returns the previous setting (None: it was unset)."""
     if name is not None and name not in CPU_SEARCHES:
         raise ValueError(f"CPU search must be one of {CPU_SEARCHES}, got {name!r}")
     previous, _STATE.cpu_search = _STATE.cpu_search, name
@@ -79,16 +95,31 @@ def set_cpu_search(name: str | None) -> str:
 
 
 def cpu_search_backend() -> str:
-    """How :func:`knn` and :func:`ball_query` search CPU tensors: ``"open3d"`` or ``"dense"``."""
-    name = _STATE.cpu_search or os.environ.get(_CPU_SEARCH_ENV, "open3d")
+    """How :func:`knn` and :func:`ball_query` search CPU tensors: ``"auto"``, ``"open3d"`` or ``"dense"``."""
+    name = _STATE.cpu_search or os.environ.get(_CPU_SEARCH_ENV, "auto")
     if name not in CPU_SEARCHES:
         raise ValueError(f"{_CPU_SEARCH_ENV}={name!r}: must be one of {', '.join(CPU_SEARCHES)}")
     return name
 
 
-def _open3d_core() -> Any | None:
-    """``open3d.core`` for a CPU search, or None when the dense search is chosen."""
-    if cpu_search_backend() == "dense":
+def dense_searches_cpu(op: str, n_query: int, n_ref: int) -> bool:
+    """True when a CPU ``op`` (``"knn"`` or ``"ball_query"``) of ``n_query`` x ``n_ref`` points per cloud
+    takes the dense path."""
+    name = cpu_search_backend()
+    limit = KNN_DENSE_MAX_ENTRIES if op == "knn" else BALL_DENSE_MAX_ENTRIES
+    return name == "dense" or (name == "auto" and n_query * n_ref <= limit)
+
+
+def cpu_searches_need_open3d(num_points: int) -> bool:
+    """Whether work on clouds of ``num_points`` points searches with open3d on the CPU (the losses search a
+    whole cloud against a whole cloud): what a client actor loads up front."""
+    return not dense_searches_cpu("knn", num_points, num_points)
+
+
+def _open3d_core(op: str, query: torch.Tensor, ref: torch.Tensor) -> Any | None:
+    """``open3d.core`` for a CPU search, or None where the dense search answers (CUDA tensors, or
+    :func:`dense_searches_cpu`)."""
+    if query.is_cuda or dense_searches_cpu(op, query.shape[1], ref.shape[1]):
         return None
     try:
         return load_open3d().core
@@ -121,7 +152,7 @@ def _dense_sq_dist(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
 
 
 def _row_chunks(query: torch.Tensor, n_ref: int) -> list[slice]:
-    chunk = _DENSE_CHUNK_CUDA if query.is_cuda else _DENSE_CHUNK
+    chunk = _DENSE_CHUNK_CUDA if query.is_cuda else min(_DENSE_CHUNK, _DENSE_CHUNK_CPU_CACHED)
     step = max(1, chunk // max(1, n_ref * query.shape[0]))
     return [slice(s, s + step) for s in range(0, query.shape[1], step)]
 
@@ -132,6 +163,8 @@ def _nearest_first(d: torch.Tensor, k: int) -> torch.Tensor:
     if k == 1:
         return d.argmin(-1, keepdim=True)
     vals, idx = d.topk(k, dim=-1, largest=False, sorted=True)
+    if not bool((vals[..., 1:] == vals[..., :-1]).any()):
+        return idx  # no equal distances among the selected: topk's order is already the answer
     idx, perm = idx.sort(-1)  # index order, then a stable sort by distance: ties by index
     vals = vals.gather(-1, perm)
     perm = vals.sort(dim=-1, stable=True).indices
@@ -160,7 +193,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     N = ref.shape[1]
     if not 1 <= k <= N:
         raise ValueError(f"knn: k={k} must be in 1..{N} (the number of reference points)")
-    o3c = None if query.is_cuda else _open3d_core()
+    o3c = _open3d_core("knn", query, ref)
     if o3c is None:
         return knn_dense(query, ref, k)
     out = np.empty((B, M, k), dtype=np.int64)
@@ -221,7 +254,7 @@ def ball_query(query: torch.Tensor, ref: torch.Tensor, radius: float, k: int) ->
     _check_clouds("ball_query", query, ref)
     if radius <= 0 or k < 1:
         raise ValueError(f"ball_query: radius must be > 0 and k >= 1, got radius={radius}, k={k}")
-    o3c = None if query.is_cuda else _open3d_core()
+    o3c = _open3d_core("ball_query", query, ref)
     if o3c is None:
         return ball_query_dense(query, ref, radius, k)
     B, M, _ = query.shape

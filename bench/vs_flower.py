@@ -10,7 +10,12 @@ The final global weights of both are scored with fedrsu's evaluation on the seen
 fedrsu runs twice per repeat: one actor per client (the default, the paper's system model) and
 ``runtime.clients_per_actor: auto`` (one actor per core, each hosting its share of the clients).
 
-    python bench/vs_flower.py [--repeats 2]
+    python bench/vs_flower.py [--repeats 2] [--skip-auto] [--baseline TREE]
+
+``--baseline TREE``: a checkout of an earlier commit (``git archive`` into a folder): its default-mode run
+(``fedrsu@base``) joins the alternation, so a change is measured against the same Flower runs. Besides the wall
+times the table gives each process tree's peak PSS (shared pages split between the processes: 17 actors share
+torch's and open3d's library pages), CPU seconds, and the load average before each run.
 """
 from __future__ import annotations
 
@@ -30,6 +35,8 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from tools.harness import FEDRSU_RUNTIME, ensure_venv, evaluate_seen as evaluate, harness_env, run_timed  # noqa: E402
 
+BASE = "fedrsu@base"
+
 VENV = REPO / "build" / "flower-venv"
 WORK = REPO / "build" / "vs_flower"
 
@@ -44,13 +51,19 @@ def summary(runs: list[dict]) -> dict[str, float]:
     return {"wall_s": med([r["wall_s"] for r in runs]), "run_s": med([r["run_s"] for r in runs]),
             "startup_s": med([r["startup_s"] for r in runs]), "round1_s": med([r["rounds_s"][0] for r in runs]),
             "steady_round_s": med([statistics.mean(r["rounds_s"][1:]) for r in runs]),
-            "teardown_s": med([r["teardown_s"] for r in runs]), "peak_tree_rss_mib": med([r["peak_mib"] for r in runs])}
+            "teardown_s": med([r["teardown_s"] for r in runs]), "peak_tree_rss_mib": med([r["peak_mib"] for r in runs]),
+            "peak_tree_pss_mib": med([r["peak_pss_mib"] for r in runs]), "cpu_s": med([r["cpu_s"] for r in runs]),
+            "load": med([r["load"] for r in runs])}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=2, help="runs of each harness, alternated")
+    ap.add_argument("--skip-auto", action="store_true", help="leave out the clients_per_actor: auto runs")
+    ap.add_argument("--baseline", type=Path, help="an earlier checkout whose default-mode run joins in")
     args = ap.parse_args()
+    if args.baseline is not None and not (args.baseline / "bench" / "flower" / "run_fedrsu.py").is_file():
+        ap.error(f"--baseline {args.baseline}: no bench/flower/run_fedrsu.py there")
     from fedrsu.data.training.sources import ensure_synthetic_dataset
     from workload import workload_config
 
@@ -64,11 +77,21 @@ def main() -> None:
         "fedrsu": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), "1"],
         "fedrsu_auto": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), "auto"],
     }
+    envs = {name: env for name in harnesses}
+    if args.skip_auto:
+        del harnesses["fedrsu_auto"]
+    if args.baseline is not None:
+        base = args.baseline.resolve()
+        # run from the base tree's folder: Ray's workers put the driver's working directory on their path, so
+        # from this tree's folder the base driver's actors would import this tree's fedrsu
+        harnesses[BASE] = lambda out: ["/bin/sh", "-c", f'cd "{base}" && exec "{sys.executable}" '
+                                       f'bench/flower/run_fedrsu.py "{out}" 1']
+        envs[BASE] = {**env, "PYTHONPATH": str(base)}
     results: dict[str, list[dict]] = {name: [] for name in harnesses}
     for rep in range(args.repeats):
         for name, cmd in harnesses.items():
-            out = WORK / f"{name}_{rep}"
-            timed = run_timed(cmd(out), env, out.with_suffix(".log"))
+            out = WORK / f"{name.replace('@', '_')}_{rep}"
+            timed = run_timed(cmd(out), envs[name], out.with_suffix(".log"))
             wall = timed["wall_s"]
             report = json.loads(out.with_suffix(".json").read_text())
             results[name].append({**report, **timed, "out": str(out)})
@@ -76,34 +99,43 @@ def main() -> None:
                   flush=True)
     finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
     max_diff = {n: max(float(np.max(np.abs(finals["flower"][k].astype(np.float64) - v))) for k, v in finals[n].items())
-                for n in ("fedrsu", "fedrsu_auto")}
+                for n in results if n != "flower"}
     metrics = {n: evaluate(p) for n, p in finals.items()}
     s = {n: summary(r) for n, r in results.items()}
+    others = [n for n in results if n != "flower"]
     print(f"\nFedAvg, {len(cfg.data.clients)} clients, {cfg.fl.rounds} rounds, FlowNet3D {cfg.model.preset}, "
           f"{cfg.data.num_points} points, {os.cpu_count()} cores; medians of {args.repeats} runs each")
-    print(f"  {'':<32} {'Flower 1.42':>12} {'fedrsu':>12} {'/Flower':>8} {'fedrsu auto':>12} {'/Flower':>8}")
+    print(f"  {'':<32} {'Flower 1.42':>12}" + "".join(f" {n:>12} {'/Flower':>8}" for n in others))
     for key, label in (("wall_s", "launch to exit"), ("run_s", "run call (Ray start to stop)"), ("startup_s", "start-up"),
                        ("round1_s", "round 1"), ("steady_round_s", "rounds 2-5, mean"), ("teardown_s", "teardown"),
-                       ("peak_tree_rss_mib", "peak RSS of process tree, MiB")):
-        a, b, c = s["flower"][key], s["fedrsu"][key], s["fedrsu_auto"][key]
-        print(f"  {label:<32} {a:12.2f} {b:12.2f} {b / a:8.3f} {c:12.2f} {c / a:8.3f}")
+                       ("peak_tree_rss_mib", "peak RSS of process tree, MiB"),
+                       ("peak_tree_pss_mib", "peak PSS of process tree, MiB"), ("cpu_s", "CPU seconds of process tree"),
+                       ("load", "load average before the run")):
+        a = s["flower"][key]
+        print(f"  {label:<32} {a:12.2f}" + "".join(f" {s[n][key]:12.2f} {s[n][key] / a:8.3f}" for n in others))
     for n in results:
         print(f"  final seen metrics {n:<12} {metrics[n]}")
-    print(f"  max |weight difference| to Flower: fedrsu {max_diff['fedrsu']:.3g}, fedrsu auto {max_diff['fedrsu_auto']:.3g}")
-    ratio = lambda n, key: round(s[n][key] / s["flower"][key], 3)  # noqa: E731
+    print("  max |weight difference| to Flower: " + ", ".join(f"{n} {max_diff[n]:.3g}" for n in others))
+    ratio = lambda n, key: round(s[n][key] / s["flower"][key], 3) if n in s else None  # noqa: E731
+    rounded = lambda n, key: round(s[n][key], 1) if n in s else None  # noqa: E731
     print(json.dumps({
         "bench": "vs_flower", "wall_ratio": ratio("fedrsu", "wall_s"), "run_ratio": ratio("fedrsu", "run_s"),
         "steady_round_ratio": ratio("fedrsu", "steady_round_s"), "peak_rss_ratio": ratio("fedrsu", "peak_tree_rss_mib"),
+        "peak_pss_ratio": ratio("fedrsu", "peak_tree_pss_mib"), "cpu_ratio": ratio("fedrsu", "cpu_s"),
+        "base_wall_ratio": ratio(BASE, "wall_s"), "base_peak_rss_ratio": ratio(BASE, "peak_tree_rss_mib"),
+        "base_peak_pss_ratio": ratio(BASE, "peak_tree_pss_mib"), "base_cpu_ratio": ratio(BASE, "cpu_s"),
+        "auto_peak_pss_ratio": ratio("fedrsu_auto", "peak_tree_pss_mib"),
         "auto_wall_ratio": ratio("fedrsu_auto", "wall_s"), "auto_run_ratio": ratio("fedrsu_auto", "run_s"),
         "auto_steady_round_ratio": ratio("fedrsu_auto", "steady_round_s"),
         "auto_peak_rss_ratio": ratio("fedrsu_auto", "peak_tree_rss_mib"),
-        "flower_wall_s": round(s["flower"]["wall_s"], 1), "fedrsu_wall_s": round(s["fedrsu"]["wall_s"], 1),
-        "fedrsu_auto_wall_s": round(s["fedrsu_auto"]["wall_s"], 1),
-        "flower_startup_s": round(s["flower"]["startup_s"], 1), "fedrsu_startup_s": round(s["fedrsu"]["startup_s"], 1),
-        "fedrsu_auto_startup_s": round(s["fedrsu_auto"]["startup_s"], 1),
-        "max_weight_diff": max_diff["fedrsu"], "auto_max_weight_diff": max_diff["fedrsu_auto"],
-        "seen_epe3d_flower": metrics["flower"].get("seen/epe3d"), "seen_epe3d_fedrsu": metrics["fedrsu"].get("seen/epe3d"),
-        "seen_epe3d_fedrsu_auto": metrics["fedrsu_auto"].get("seen/epe3d"), "repeats": args.repeats,
+        "flower_wall_s": rounded("flower", "wall_s"), "fedrsu_wall_s": rounded("fedrsu", "wall_s"),
+        "fedrsu_auto_wall_s": rounded("fedrsu_auto", "wall_s"), "base_wall_s": rounded(BASE, "wall_s"),
+        "flower_startup_s": rounded("flower", "startup_s"), "fedrsu_startup_s": rounded("fedrsu", "startup_s"),
+        "fedrsu_auto_startup_s": rounded("fedrsu_auto", "startup_s"), "base_startup_s": rounded(BASE, "startup_s"),
+        "max_weight_diff": max_diff["fedrsu"], "auto_max_weight_diff": max_diff.get("fedrsu_auto"),
+        "base_max_weight_diff": max_diff.get(BASE),
+        "seen_epe3d": {n: metrics[n].get("seen/epe3d") for n in results},
+        "load": {n: s[n]["load"] for n in results}, "repeats": args.repeats,
     }))
 
 

@@ -19,7 +19,8 @@ works around has disappeared (e.g. after a torch, open3d or glibc upgrade).
     private memory per process (``/proc/<pid>/smaps_rollup``), for a viewer no actor uses.
     Guard: ``tests/test_actor_imports.py`` (a client process loads no web viewer; the viewer
     still works when called; the models and losses import without open3d at all, which
-    :func:`fedrsu.common.tuning.o3d.load_open3d` imports on the first CPU neighbour search).
+    :func:`fedrsu.common.tuning.o3d.load_open3d` imports on the first CPU neighbour search too large
+    for the dense one, :func:`fedrsu.sceneflow.ops.dense_searches_cpu`).
     Can go when ``test_plain_open3d_import_still_loads_the_web_viewer`` fails.
 
 ``o3d`` (thread pool) -- open3d imported with the CPU mask narrowed to ``OMP_NUM_THREADS``.

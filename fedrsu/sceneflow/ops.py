@@ -8,7 +8,7 @@ reference points per cloud, the small searches of the coarse levels; ``FEDRSU_CP
 ``dense`` (:func:`set_cpu_search`) forces one. open3d stays the search for large clouds. Distances and features
 are then gathered in torch, so gradients are exact: a min / top-k back-propagates only
 through the selected neighbour, exactly as through a dense distance matrix. open3d is
-imported by the first CPU search (:func:`fedrsu.common.tuning.o3d.load_open3d`), not with this
+imported by the first CPU search too large for the dense one (:func:`fedrsu.common.tuning.o3d.load_open3d`), not with this
 module, so importing the models and losses loads none of it.
 
 The semantics follow the CUDA ops of the reference code (PointNet++ as used by
@@ -67,7 +67,8 @@ _CPU_SEARCH_ENV = "FEDRSU_CPU_SEARCH"  # "open3d" / "dense": force one CPU searc
 # Measured on the vs_flower workload's clouds, 1 thread (``python bench/ops.py``: its per-search table; the
 # training-step table checks the choice): the dense kNN wins up to 128 x 32 points (0.59 against 1.59 ms)
 # and loses from 512 x 128 (3.1 against 1.4 ms); the dense ball query wins up to 128 x 512 (2.6 against 9.8 ms:
-# open3d's radius search returns every hit, and a 0.5 m ball of these clouds holds many), and loses at 1,024.
+# open3d's radius search returns every hit, and a 0.5 m ball of these clouds holds many), and lost at 256 x 1,024
+# (4.1 against 2.0 ms on compact LiDAR-like clouds).
 KNN_DENSE_MAX_ENTRIES = 128 * 32
 BALL_DENSE_MAX_ENTRIES = 128 * 512
 

@@ -1,8 +1,11 @@
 """Shared fixtures: an isolated synthetic-data cache, tiny configs, one small local Ray."""
 from __future__ import annotations
 
+import io
 import os
 import sys
+from contextlib import redirect_stdout
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +77,60 @@ def ray_local():
     yield ray
     ray.shutdown()
 
+
+@pytest.fixture(scope="session")
+def ray_local_join(ray_local) -> dict[str, Any]:
+    """How a sweep subprocess joins the session's local Ray instead of starting and stopping one of its own (when
+    what it tests is the sweep, not a local Ray's start): ``--address`` of its GCS, and the environment to run it in
+    (Ray's cluster switch off, ``actors.local_ray.loopback_env``: without it Ray rewrites 127.0.0.1 to the LAN
+    address and never reaches a GCS that listens on loopback only; the token is the session Ray's, with
+    ``RAY_AUTH_MODE=token`` inherited)."""
+    from actors.local_ray import loopback_env
+
+    return {"address": ["--address", ray_local.get_runtime_context().gcs_address], "env": {**os.environ, **loopback_env()}}
+
+
+@dataclass(frozen=True)
+class FinishedSweep:
+    """A finished sweep run through the CLI: what its ``run_sweep`` returned, what it printed, its project dir."""
+
+    result: Any  # actors.sweep_driver.SweepResult
+    out: str
+    project: Path
+
+
+CLI_SWEEP_GROUP = "cli_sweep"  # the xdist group of cli_sweep's readers: one worker runs the sweep, once
+
+
+@pytest.fixture(scope="session")
+def cli_sweep(ray_local, tmp_path_factory) -> FinishedSweep:
+    """One real two-trial sweep through ``python -m fedrsu.sweep``'s ``main`` (FedAvg and Local, 2 rounds of
+    partial participation, 128 points, both trials at once, ``--register-model mm-sweep``), for the tests that only
+    read it (tests/test_sweep.py, tests/test_mlflow_models.py); mark them ``xdist_group(CLI_SWEEP_GROUP)``, or each
+    worker runs it again. Its ``SweepResult`` is recorded from the real ``run_sweep`` the CLI calls."""
+    from actors import sweep_driver
+    from fedrsu.sweep import main
+
+    project = tmp_path_factory.mktemp("cli_sweep")
+    grid = write_grid(project / "g.yaml", {"fl.algorithm": ["fedavg", "local"]}, name="mm", experiment="fedrsu-mm",
+                      fl={"rounds": 2, "participation": 0.67}, data={"num_points": 128}, train={"max_local_steps": 1},
+                      eval={"max_pairs": 1}, runtime={"client_cpus": 0.2})
+    real, results = sweep_driver.run_sweep, []
+
+    def recorded(*args: Any, **kwargs: Any):
+        results.append(real(*args, **kwargs))
+        return results[-1]
+
+    out = io.StringIO()
+    sweep_driver.run_sweep = recorded
+    try:
+        with redirect_stdout(out):
+            status = main(["--grid", str(grid), "--project-dir", str(project), "--max-concurrent", "2",
+                           "--progress-interval", "1", "--register-model", "mm-sweep"])
+    finally:
+        sweep_driver.run_sweep = real
+    assert status == 0 and len(results) == 1, out.getvalue()[-4000:]
+    return FinishedSweep(results[0], out.getvalue(), project)
 
 
 def pytest_collection_modifyitems(config, items):

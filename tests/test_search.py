@@ -23,6 +23,9 @@ from conftest import tiny_config, tiny_config_dict
 
 REPO = Path(__file__).resolve().parents[1]
 SEARCH = {"metric": "val/seen/loss", "mode": "min", "num_samples": 2, "space": {"train.lr": {"loguniform": [1e-4, 1e-2]}}}
+# the RSU searches test the search, not the actors: one client actor hosts every client, so a trial's start (and a
+# PBT trial's every restart) is two actor processes (server and host), not one per client
+ONE_HOST = {"clients_per_actor": 8, "torch_threads": 1}
 
 
 def grid_file(path: Path, search: dict | None = None, axes: dict | None = None, then=None, **sections) -> Path:
@@ -190,7 +193,7 @@ def test_a_search_then_its_reruns_are_child_runs_with_their_values(ray_local, tm
 
     search = {**SEARCH, "scheduler": {"type": "asha", "grace_period": 1, "reduction_factor": 2}}
     grid = grid_file(tmp_path / "tune.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
-                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"client_cpus": 0.3})
+                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={**ONE_HOST, "client_cpus": 0.3})
     result = run_sweep(grid, project_dir=tmp_path, then_seeds=(1,))
     assert result.errors == [] and not result.interrupted and result.num_trials == 3
     client, runs = children(result.tracking_uri, "fedrsu-tune")
@@ -222,13 +225,17 @@ def test_a_search_then_its_reruns_are_child_runs_with_their_values(ray_local, tm
 def test_a_pbt_clone_continues_from_its_donors_round_checkpoint(ray_local, tmp_path):
     from actors.sweep_driver import run_sweep
 
-    search = {**SEARCH, "num_samples": 2, "space": {"train.lr": {"loguniform": [1e-5, 3e-2]}}, "seed": 1,
+    # two trials, a learning rate that trains and one too small to change the model, so that either way round one
+    # of them is the worse at a perturbation while the other has a checkpoint (a clone, whichever trial starts
+    # first: with two similar rates, the second trial doing better at both rounds clones nothing)
+    search = {**SEARCH, "num_samples": 1, "searcher": "grid", "space": {"train.lr": {"choice": [1e-3, 1e-9]}},
               "scheduler": {"type": "pbt", "perturbation_interval": 1, "quantile_fraction": 0.5}}
     grid = grid_file(tmp_path / "pbt.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
-                     train={"max_local_steps": 1}, eval={"max_pairs": 1})
-    # one trial at a time (each reserves the 2 CPUs), on purpose: PBT pauses a trial at its perturbation while the
-    # other waits, which gives the donor the checkpoint a clone exploits (two at once rank each other before either
-    # has one: nothing is cloned)
+                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={**ONE_HOST, "client_cpus": 1.5})
+    # one trial at a time (each reserves 1.55 of the 2 CPUs), on purpose: PBT pauses a trial at its perturbation while
+    # the other waits, which gives the donor the checkpoint a clone exploits (two at once rank each other before
+    # either has one: nothing is cloned). By resources, not --max-concurrent: with that Tune would not create the
+    # second trial until the first ends, and a trial with none pending is never paused
     result = run_sweep(grid, project_dir=tmp_path)
     assert result.errors == [] and not result.interrupted
     client, runs = children(result.tracking_uri, "fedrsu-pbt")
@@ -245,16 +252,19 @@ def test_a_pbt_clone_continues_from_its_donors_round_checkpoint(ray_local, tmp_p
 
 
 @pytest.mark.slow
-def test_a_search_killed_midway_resumes_without_repeating_a_trial(ray_local, tmp_path):
+def test_a_search_killed_midway_resumes_without_repeating_a_trial(ray_local, ray_local_join, tmp_path):
     from actors.sweep_driver import run_sweep
 
     search = {**SEARCH, "num_samples": 2, "searcher": "tpe"}
     grid = grid_file(tmp_path / "kill.yaml", search, axes={"fl.algorithm": ["fedavg"]}, fl={"rounds": 2},
-                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime={"clients_per_actor": "auto"})
+                     train={"max_local_steps": 1}, eval={"max_pairs": 1}, runtime=ONE_HOST)
     uri = f"sqlite:///{tmp_path.resolve()}/mlflow.db"
+    # the killed sweep joins the session's Ray (the resume below runs on it too): a Ray of its own would only add its
+    # start and its stop
     proc = subprocess.Popen([sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path),
-                             "--num-cpus", "2", "--max-concurrent", "1", "--progress-interval", "5"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+                             *ray_local_join["address"], "--max-concurrent", "1", "--progress-interval", "5"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                            env=ray_local_join["env"])
     try:
         deadline = time.monotonic() + 400
         while time.monotonic() < deadline:

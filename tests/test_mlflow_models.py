@@ -9,7 +9,8 @@ trial logs them (``TrialRun``), and a real Ray Tune sweep through ``python -m fe
 - they serve: ``mlflow.pyfunc.load_model(uri).predict`` on the logged input example and on a plain ``{pc1, pc2}``
   dict of (N, 3) arrays returns the (N, 3) flow, and so does ``mlflow models predict`` (a real subprocess) on the
   JSON of a real shard pair; a global model registered under a name loads as ``models:/NAME/1``, and the sweep's
-  ``--register-model`` registers each trial's global model with its algorithm, seed and run id;
+  ``--register-model`` registers each trial's global model with its algorithm, seed and run id (the session's one
+  CLI sweep, ``cli_sweep`` in conftest.py);
 - runs carry their source (``mlflow.source.name``, the git commit of this checkout);
 - the client shards are dataset inputs with a digest of the shard file;
 - the parent run's scale preset is ``scale_preset`` (``preset`` is the trial's model preset);
@@ -33,7 +34,7 @@ import torch
 import yaml
 from mlflow.tracking import MlflowClient
 
-from conftest import tiny_config, write_grid
+from conftest import CLI_SWEEP_GROUP, tiny_config, write_grid
 from fedrsu.common import tracking_schema as S
 
 pytestmark = pytest.mark.slow
@@ -408,16 +409,12 @@ def test_readers_take_the_scale_preset_from_its_own_tag(store):
     assert Sweep("e", "t", [], tags={S.TAG_PRESET: "paper"}).scale_preset == "paper"  # a parent of an older fedrsu
 
 
-def test_sweep_cli_logs_models_inputs_and_parent_results(ray_local, tmp_path, capsys):
-    """A real two-trial Tune sweep through the CLI: models, inputs and the parent run's record."""
-    from fedrsu.sweep import main
-
-    grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg", "local"]}, name="mm", experiment="fedrsu-mm",
-                      fl={"rounds": 1, "participation": 0.67}, data={"num_points": 128}, runtime={"client_cpus": 0.2})
-    assert main(["--grid", str(grid), "--project-dir", str(tmp_path), "--max-concurrent", "2",
-                 "--progress-interval", "5", "--register-model", "mm-sweep"]) == 0
-    out = capsys.readouterr().out
-    uri = S.default_tracking_uri(tmp_path)
+@pytest.mark.xdist_group(CLI_SWEEP_GROUP)
+def test_sweep_cli_logs_models_inputs_and_parent_results(cli_sweep):
+    """A real two-trial Tune sweep through the CLI (``--register-model mm-sweep``; the session's one, ``cli_sweep`` in
+    conftest.py, which tests/test_sweep.py reads too): models, inputs and the parent run's record."""
+    out = cli_sweep.out
+    uri = S.default_tracking_uri(cli_sweep.project)
     client = MlflowClient(uri)
     exp = client.get_experiment_by_name("fedrsu-mm")
     assert exp.tags[S.TAG_EXPERIMENT_KIND] == S.EXPERIMENT_KIND_TRAINING

@@ -23,8 +23,8 @@ ROUNDS = 5
 
 def write_grid(path: Path) -> tuple[Path, Path]:
     """The grid and its preset (the scale: rounds, points), given by its path: a file in another directory."""
-    # two client actors (one per core) host the four clients: what is tested is the sweep's resume, not the actors
-    base = tiny_config_dict(runtime={"clients_per_actor": "auto"})
+    # one client actor hosts the four clients: what is tested is the sweep's resume, not the actors
+    base = tiny_config_dict(runtime={"clients_per_actor": 8})
     base["runtime"].pop("torch_threads")
     del base["fl"], base["data"]["num_points"]  # the preset's
     scale = {"fl": {"rounds": ROUNDS}, "data": {"num_points": 128}}
@@ -65,7 +65,7 @@ def wait_for_mid_sweep(client: MlflowClient, proc: subprocess.Popen, timeout_s: 
     raise AssertionError("the sweep never reached the middle of its second trial")
 
 
-def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path, monkeypatch):
+def test_interrupt_and_resume_without_duplicates(ray_local, ray_local_join, tmp_path, monkeypatch):
     """The resume runs in another directory after the preset file is gone, by the command the interrupted sweep
     printed: the sweep's record keeps the grid and the preset by content (every way in, both kinds of preset:
     tests/test_resume_record.py)."""
@@ -73,9 +73,12 @@ def test_interrupt_and_resume_without_duplicates(ray_local, tmp_path, monkeypatc
 
     grid, preset_file = write_grid(tmp_path / "grid.yaml")
     uri = f"sqlite:///{tmp_path.resolve()}/mlflow.db"
-    cmd = [sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path), "--num-cpus", "2",
-           "--max-concurrent", "1", "--progress-interval", "2"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    # the interrupted sweep joins the session's Ray (the resume below runs on it too): a Ray of its own would only add
+    # its start and its stop
+    cmd = [sys.executable, "-m", "fedrsu.sweep", "--grid", str(grid), "--project-dir", str(tmp_path),
+           *ray_local_join["address"], "--max-concurrent", "1", "--progress-interval", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                            env=ray_local_join["env"])
     client = MlflowClient(uri)
     try:
         wait_for_mid_sweep(client, proc)

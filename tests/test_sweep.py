@@ -1,4 +1,5 @@
-"""A real Ray Tune grid tracked in a real MLflow store: one parent run, one child per trial."""
+"""A real Ray Tune grid tracked in a real MLflow store: one parent run, one child per trial (the session's one CLI
+sweep, ``cli_sweep`` in conftest.py, which tests/test_mlflow_models.py reads too)."""
 import re
 from pathlib import Path
 
@@ -6,26 +7,24 @@ import pytest
 
 from fedrsu.common import tracking_schema as S
 
-from conftest import write_grid
+from conftest import CLI_SWEEP_GROUP
 
 pytestmark = pytest.mark.slow
 
 
-def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsys):
+@pytest.mark.xdist_group(CLI_SWEEP_GROUP)
+def test_tune_grid_logs_parent_and_children_to_mlflow(cli_sweep):
     """Two trials that each reserve under half the cluster run at the same time, without deadlock."""
     import mlflow
     from mlflow.tracking import MlflowClient
 
-    from actors.sweep_driver import STATE_FILE, run_sweep
+    from actors.sweep_driver import STATE_FILE
     from dashboards.tables import child_runs, comparison_table
 
-    grid = write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg", "local"]},
-                      fl={"rounds": 2, "participation": 0.67}, data={"num_points": 128}, train={"max_local_steps": 1},
-                      eval={"max_pairs": 1}, runtime={"client_cpus": 0.2})
-    result = run_sweep(grid, project_dir=tmp_path, max_concurrent=2, progress_interval_s=1)
+    result, project = cli_sweep.result, cli_sweep.project
     assert result.errors == [] and result.num_trials == 2 and result.finished == 2 and not result.interrupted
-    assert result.tracking_uri == f"sqlite:///{tmp_path.resolve()}/mlflow.db"
-    assert (Path(result.path) / STATE_FILE).exists() and Path(result.path).parent == tmp_path.resolve() / "ray_results"
+    assert result.tracking_uri == f"sqlite:///{project.resolve()}/mlflow.db"
+    assert (Path(result.path) / STATE_FILE).exists() and Path(result.path).parent == project.resolve() / "ray_results"
     client = MlflowClient(result.tracking_uri)
     mlflow.set_tracking_uri(result.tracking_uri)  # MLflow 3.18 lists a logged model's files through the default store
     parent = client.get_run(result.parent_run_id)
@@ -35,11 +34,11 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
     assert len(exp_runs) == 3  # one parent, two children, nothing else
     children = child_runs(result.tracking_uri, result.parent_run_id)
     assert sorted(c.data.tags["algorithm"] for c in children) == ["fedavg", "local"]
-    assert sorted(c.info.run_name for c in children) == ["t-000-algorithm=fedavg", "t-001-algorithm=local"]
+    assert sorted(c.info.run_name for c in children) == ["mm-000-algorithm=fedavg", "mm-001-algorithm=local"]
     for child in children:
         tags, params = child.data.tags, child.data.params
         assert child.info.status == "FINISHED"
-        assert tags["participation"] == "partial" and tags["backbone"] == "flownet3d" and tags["grid"] == "t"
+        assert tags["participation"] == "partial" and tags["backbone"] == "flownet3d" and tags["grid"] == "mm"
         assert (tags["M"], tags["V"], tags["seed"]) == ("0", "0", "0")
         assert params["fl.algorithm"] == tags["algorithm"] and params["fl.rounds"] == "2"
         steps = [m.step for m in client.get_metric_history(child.info.run_id, "seen/epe3d")]
@@ -61,7 +60,7 @@ def test_tune_grid_logs_parent_and_children_to_mlflow(ray_local, tmp_path, capsy
     assert "seen epe3d moving" in table.splitlines()[0]
     reference = [ln for ln in table.splitlines() if ln.startswith("zero flow")]  # both trials score the same points
     assert len(reference) == 1 and reference[0].rstrip().endswith("reference")
-    out = capsys.readouterr().out
-    assert "[t 00:" in out and "trials: 2 done, 0 running, 0 pending, 0 failed (of 2)" in out
+    out = cli_sweep.out
+    assert "[mm 00:" in out and "trials: 2 done, 0 running, 0 pending, 0 failed (of 2)" in out
     assert "done    [0] algorithm=fedavg: 2 rounds" in out
     assert re.search(r"\[[01]\] algorithm=\w+ +round [-\d]/2", out)  # a running trial's line

@@ -4,7 +4,8 @@ and table only; the actors' lines that Ray forwards to the driver (``(ServerActo
 lines) only with ``--verbose``; no colour codes when the output is not a terminal.
 
 Against one real ``ray start --head`` cluster on loopback for the module (``head_node``: 2 CPUs, a 200 MB object
-store, token authentication; cluster_support.py); the console checks with a one-trial, one-round tiny sweep."""
+store, token authentication; cluster_support.py); the console checks with a one-trial, one-round tiny sweep through
+``--address``, and with the smoke sweep's one job submission (a job costs its driver and its working-dir upload)."""
 from __future__ import annotations
 
 import json
@@ -46,12 +47,12 @@ def _head_log(head: dict) -> str:
     return (head["tmp"] / "head.log").read_text()
 
 
-def _assert_quiet(out: str) -> None:
+def _assert_quiet(out: str, trials: int = 1) -> None:
     assert not FORWARDED.search(out), [ln for ln in out.splitlines() if FORWARDED.search(ln)][:5]
     assert "round 0: sampled" not in out and "Checkpoint successfully created" not in out
     assert ESC not in out, [ln for ln in out.splitlines() if ESC in ln][:5]
     assert "TensorBoard" not in out and "Configuration for experiment" not in out
-    assert "1/1 trials finished" in out and re.search(r"done +\[0\] algorithm=fedavg", out)
+    assert f"{trials}/{trials} trials finished" in out and re.search(r"done +\[0\] algorithm=fedavg", out)
 
 
 def _sweep(head: dict, project: Path, *extra: str) -> str:
@@ -81,20 +82,8 @@ def test_the_head_is_on_loopback_and_refuses_a_job_client_without_its_token(head
 
 
 def test_a_sweep_on_a_running_cluster_shows_no_forwarded_actor_lines(head_node):
+    """``--address``; the same console as a Ray job: test_smoke_sweep_runs_as_a_ray_job."""
     _assert_quiet(_sweep(head_node, head_node["tmp"] / "p1"))
-    # the same sweep as a Ray job: the job's driver output, as `ray job submit` streams it back
-    tmp = head_node["tmp"]
-    runtime_env = {"env_vars": {"FEDRSU_CACHE": str(tmp / "cache")}}
-    # Ray's own CLI colours its lines even when its stdout is no terminal (its --log-color auto): off here, so what
-    # is checked is the job's output
-    cmd = [sys.executable, "-m", "ray.scripts.scripts", "job", "submit", "--log-color", "false", "--address",
-           head_node["address"], "--working-dir", str(REPO), "--runtime-env-json", json.dumps(runtime_env), "--", "python", "-m", "fedrsu.sweep", "--grid",
-           str(_grid(tmp)), "--tracking-uri", f"sqlite:///{tmp / 'job.db'}", "--storage", str(tmp / "job-results"),
-           "--progress-interval", "1"]
-    job = submit_when_agent_ready(cmd, head_node["env"])
-    out = job.stdout + job.stderr
-    assert job.returncode == 0 and "succeeded" in out, out[-4000:]
-    _assert_quiet(out)
 
 
 def test_verbose_forwards_the_actor_lines_without_colour_codes(head_node):
@@ -106,18 +95,25 @@ def test_verbose_forwards_the_actor_lines_without_colour_codes(head_node):
 
 
 def test_smoke_sweep_runs_as_a_ray_job(head_node):
+    """The smoke sweep as a Ray job (one submission for the module: each costs a job driver and its working-dir
+    upload): its runs, and the job's driver output as `ray job submit` streams it back shows no forwarded actor
+    lines (as with ``--address``)."""
     from mlflow.tracking import MlflowClient
 
     tmp = head_node["tmp"]
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
     runtime_env = {"env_vars": {"FEDRSU_CACHE": str(tmp / "cache")}}
-    cmd = [sys.executable, "-m", "ray.scripts.scripts", "job", "submit", "--address", head_node["address"], "--working-dir",
+    # Ray's own CLI colours its lines even when its stdout is no terminal (its --log-color auto): off here, so what
+    # is checked is the job's output
+    cmd = [sys.executable, "-m", "ray.scripts.scripts", "job", "submit", "--log-color", "false", "--address",
+           head_node["address"], "--working-dir",
            str(REPO), "--runtime-env-json", json.dumps(runtime_env), "--", "python", "-m", "fedrsu.sweep", "--grid",
            "sweeps/smoke.yaml", "--tracking-uri", uri, "--storage", str(tmp / "results"), "--set", "fl.rounds=1",
            "--set", "fl.algorithm=fedavg"]
     out = submit_when_agent_ready(cmd, head_node["env"])
     assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
     assert "succeeded" in out.stdout + out.stderr
+    _assert_quiet(out.stdout + out.stderr, trials=2)
     assert "seen epe3d" in out.stdout and "mlflow ui --backend-store-uri" in out.stdout
     client = MlflowClient(uri)
     exp = client.get_experiment_by_name("fedrsu-smoke")

@@ -137,7 +137,8 @@ def test_a_sweep_console_has_no_forwarded_actor_lines(tmp_path):
     import subprocess
 
     repo = Path(__file__).resolve().parents[1]
-    base = tiny_config_dict(fl={"rounds": 1}, runtime={"clients_per_actor": "auto", "torch_threads": 1})
+    # one client actor hosts every client (the trial starts 2 actors: what is tested is the console, not the actors)
+    base = tiny_config_dict(fl={"rounds": 1}, runtime={"clients_per_actor": 8, "torch_threads": 1})
     grid = tmp_path / "g.yaml"
     grid.write_text(yaml.safe_dump({"name": "quiet", "experiment": "fedrsu-test", "base": base,
                                     "grid": {"fl.algorithm": ["fedavg"]}}))

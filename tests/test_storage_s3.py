@@ -84,7 +84,8 @@ def test_sweep_and_resume_with_storage_on_s3(s3, tmp_path):
     from mlflow.tracking import MlflowClient
 
     env, client = s3
-    base = tiny_config_dict(fl={"rounds": 1}, runtime={"clients_per_actor": "auto", "torch_threads": 1})
+    # one client actor hosts every client (a trial starts 2 actors): what is tested is the storage, not the actors
+    base = tiny_config_dict(fl={"rounds": 1}, runtime={"clients_per_actor": 8, "torch_threads": 1})
     grid = tmp_path / "g.yaml"
     grid.write_text(yaml.safe_dump({"name": "s3", "experiment": "fedrsu-test", "base": base,
                                     "grid": {"fl.algorithm": ["fedavg"]}}))

@@ -123,8 +123,9 @@ def _assert_two_sweeps_tracked(uri: str, results: list[tuple[int, str]]) -> None
 
 
 def _tiny_grid(tmp_path: Path) -> Path:
+    """One trial of one round whose one client actor hosts every client (what is tested is the tracking store)."""
     return write_grid(tmp_path / "g.yaml", {"fl.algorithm": ["fedavg"]}, name="pair", fl={"rounds": 1},
-                      runtime={"clients_per_actor": "auto", "torch_threads": 1})
+                      runtime={"clients_per_actor": 8, "torch_threads": 1})
 
 
 @pytest.mark.slow

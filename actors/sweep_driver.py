@@ -165,7 +165,8 @@ def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int
     with ``verbose``. Sets (and afterwards restores) the environment that Ray and Tune read:
     Tune's CSV/TensorBoard loggers off unless ``tune_loggers`` (the sweep keeps the JSON one:
     Tune reads its results back from ``result.json``), Tune's start banner off,
-    no colour codes on forwarded worker lines and on Ray's own driver lines when stdout is not a terminal, and
+    no colour codes on forwarded worker lines (for the rest of the process) and on Ray's own driver lines when
+    stdout is not a terminal, and
     :data:`VERBOSE_ENV` for the actors a local Ray starts."""
     env = {"TUNE_DISABLE_AUTO_CALLBACK_LOGGERS": "0" if tune_loggers else "1"}
     if tune_verbose == 0:
@@ -174,7 +175,9 @@ def console(verbose: bool = False, tune_loggers: bool = False, tune_verbose: int
         env["RAY_COLOR_PREFIX"] = "0"
     if verbose:
         env[VERBOSE_ENV] = "1"
-    saved = {k: os.environ.get(k) for k in env}
+    # RAY_COLOR_PREFIX stays set once the console ends: the process's stdout is still no terminal, and Ray forwards
+    # actor lines until it disconnects (e.g. a killed actor's last traceback, after the sweep returned)
+    saved = {k: os.environ.get(k) for k in env if k != "RAY_COLOR_PREFIX"}
     for k, v in env.items():
         if k == "RAY_COLOR_PREFIX" or k not in os.environ:  # what the user set explicitly wins
             os.environ[k] = v

@@ -67,7 +67,7 @@ def test_startup_counts_of_real_actors(ray_local):
 def test_console_sets_and_restores_the_environment(monkeypatch):
     from actors.sweep_driver import VERBOSE_ENV, console
 
-    for k in ("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "RAY_AIR_NEW_OUTPUT", VERBOSE_ENV):
+    for k in ("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "RAY_AIR_NEW_OUTPUT", "RAY_COLOR_PREFIX", VERBOSE_ENV):
         monkeypatch.delenv(k, raising=False)
     with console():
         assert os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] == "1" and os.environ["RAY_AIR_NEW_OUTPUT"] == "0"
@@ -75,6 +75,8 @@ def test_console_sets_and_restores_the_environment(monkeypatch):
         if not sys.stdout.isatty():
             assert os.environ["RAY_COLOR_PREFIX"] == "0"
     assert "TUNE_DISABLE_AUTO_CALLBACK_LOGGERS" not in os.environ and "RAY_AIR_NEW_OUTPUT" not in os.environ
+    if not sys.stdout.isatty():  # Ray may still forward actor lines after the console ends: they stay plain
+        assert os.environ["RAY_COLOR_PREFIX"] == "0"
     with console(verbose=True, tune_loggers=True, tune_verbose=1):
         assert os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] == "0" and os.environ[VERBOSE_ENV] == "1"
         assert "RAY_AIR_NEW_OUTPUT" not in os.environ

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import Any, Iterator
 
 import ray
 from ray.util.placement_group import PlacementGroup, placement_group, remove_placement_group
@@ -98,12 +98,14 @@ def create_placement(res: TrialResources, ready_timeout_s: float = 60.0) -> Plac
     return Placement(group, 0, tuple(range(1, res.num_clients + 1)))
 
 
-def start_client_hosts(cfg: ExperimentConfig, res: TrialResources, placement: Placement) -> list[ray.actor.ActorHandle]:
-    """The trial's client actors, created at once in ``placement``'s client bundles (a :class:`RayExecutor` takes
-    them as ``started``): their processes import torch and build their clients while the caller goes on."""
+def start_client_hosts(cfg: ExperimentConfig, res: TrialResources, placement: Placement,
+                       actor_class: Any = ClientHostActor) -> list[ray.actor.ActorHandle]:
+    """The trial's client actors (``actor_class``), created at once in ``placement``'s client bundles (a
+    :class:`RayExecutor` takes them as ``started``): their processes import torch and build their clients while
+    the caller goes on."""
     plan = plan_clients(cfg, build_algorithm(cfg.fl.algorithm, cfg.fl.hparams))
     preload = preloads(cfg, len(plan.specs), res.num_clients)
-    return start_hosts(ClientHostActor, host_groups(plan, res.num_clients, preload), cfg, res.client_cpus,
+    return start_hosts(actor_class, host_groups(plan, res.num_clients, preload), cfg, res.client_cpus,
                        res.torch_threads, placement, client_gpus=res.client_gpus, client_memory=res.client_memory,
                        preload=preload)
 
@@ -159,8 +161,8 @@ def _server(cfg: ExperimentConfig, res: TrialResources | None, ready_timeout_s: 
     exp = None
     # RayExecutor's own actors start before the initial model is built here (Experiment builds it before its
     # executor): their torch imports and data loading overlap this process's model building
-    started = (start_client_hosts(cfg, res, placement) if early_hosts and executor_class._start_actors is RayExecutor._start_actors
-               else None)
+    started = (start_client_hosts(cfg, res, placement, executor_class.actor_class)
+               if early_hosts and executor_class._start_actors is RayExecutor._start_actors else None)
     try:
         exp = Experiment(cfg, lambda plan, c: executor_class(plan, c, res.client_cpus, res.torch_threads, placement,
                                                              client_gpus=res.client_gpus, client_memory=res.client_memory,

@@ -43,7 +43,7 @@ $(STAMP): pyproject.toml
 smoke: setup
 	$(BIN)/python -m fedrsu.sweep --grid sweeps/smoke.yaml
 
-# the test suite: everything not marked `slow` (about 8 minutes on 2 cores)
+# the test suite: everything not marked `slow` (under 5 minutes on 2 cores)
 test: setup
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "not slow"
 

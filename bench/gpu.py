@@ -152,11 +152,8 @@ def table(title: str, header: list[str], rows: list[list[Any]]) -> None:
 @contextlib.contextmanager
 def dense_cpu_search():
     """The GPU code path on CPU tensors: ops' dense torch search instead of open3d."""
-    previous = ops.set_cpu_search("dense")
-    try:
+    with ops.cpu_search("dense"):
         yield
-    finally:
-        ops.set_cpu_search(previous)
 
 
 def _sq(pc: torch.Tensor, q: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -111,15 +111,12 @@ def training_step(backbone: str, n: int, batch: int, search: str) -> Callable[[]
     cfg = LossConfig()
 
     def run() -> float:
-        previous = ops.set_cpu_search(search)
-        try:
+        with ops.cpu_search(search):
             torch.manual_seed(1)  # the random sampling draws
             loss, _ = self_supervised_loss(pc1, pc2, model(pc1, pc2), cfg, None)
             loss.backward()
             model.zero_grad(set_to_none=True)
             return float(loss.detach())
-        finally:
-            ops.set_cpu_search(previous)
     return run
 
 
@@ -180,11 +177,8 @@ def search_table(n: int, batch: int, reps: int) -> list[tuple]:
 
 
 def _forced(search: str, fn, *args):
-    previous = ops.set_cpu_search(search)
-    try:
+    with ops.cpu_search(search):
         return fn(*args)
-    finally:
-        ops.set_cpu_search(previous)
 
 
 def print_search_table(rows: list[tuple]) -> None:

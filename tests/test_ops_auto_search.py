@@ -10,9 +10,8 @@ from single_thread import one_torch_thread  # noqa: F401  (autouse fixture)
 @pytest.fixture(autouse=True)
 def auto_search(monkeypatch):
     monkeypatch.delenv("FEDRSU_CPU_SEARCH", raising=False)
-    previous = ops.set_cpu_search(None)
-    yield
-    ops.set_cpu_search(previous)
+    with ops.cpu_search(None):
+        yield
 
 
 def _clouds(seed: int, b: int, m: int, n: int, scale: float = 3.0):
@@ -21,11 +20,8 @@ def _clouds(seed: int, b: int, m: int, n: int, scale: float = 3.0):
 
 
 def _forced(search: str, fn, *args):
-    previous = ops.set_cpu_search(search)
-    try:
+    with ops.cpu_search(search):
         return fn(*args)
-    finally:
-        ops.set_cpu_search(previous)
 
 
 def test_small_searches_are_dense_and_never_load_open3d(monkeypatch):
@@ -79,3 +75,16 @@ def test_cpu_chunks_stay_cache_sized():
     chunks = ops._row_chunks(q, 512)
     assert all((s.stop - s.start) * 2 * 512 <= ops._DENSE_CHUNK_CPU_CACHED for s in chunks)
     assert sum(len(range(*s.indices(512))) for s in chunks) == 512
+
+
+def test_cpu_search_sets_the_search_for_its_block_only_even_when_it_raises():
+    assert ops.cpu_search_backend() == "auto"
+    with ops.cpu_search("dense"):
+        assert ops.cpu_search_backend() == "dense"
+    assert ops.cpu_search_backend() == "auto"
+    with pytest.raises(RuntimeError), ops.cpu_search("open3d"):
+        assert ops.cpu_search_backend() == "open3d"
+        raise RuntimeError("inside")
+    assert ops.cpu_search_backend() == "auto"
+    with pytest.raises(ValueError, match="CPU search must be one of"), ops.cpu_search("kdtree"):
+        pass

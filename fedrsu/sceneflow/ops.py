@@ -42,8 +42,9 @@ from __future__ import annotations
 
 import logging
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -93,6 +94,16 @@ def set_cpu_search(name: str | None) -> str:
         raise ValueError(f"CPU search must be one of {CPU_SEARCHES}, got {name!r}")
     previous, _STATE.cpu_search = _STATE.cpu_search, name
     return previous
+
+
+@contextmanager
+def cpu_search(name: str | None) -> Iterator[None]:
+    """:func:`set_cpu_search` ``name`` for the block, then back to the previous setting."""
+    previous = set_cpu_search(name)
+    try:
+        yield
+    finally:
+        set_cpu_search(previous)
 
 
 def cpu_search_backend() -> str:

@@ -8,8 +8,8 @@ farthest-point sampling (N -> N/2) against a torch loop, at 2048 / 4096 / 8192 p
 plane plus boxes, +-40 m, centred). Times are the minimum over ``--reps`` runs, the two
 implementations alternating so machine noise hits both.
 
-The crossover table is what sets :data:`fedrsu.sceneflow.ops.DENSE_MAX_ENTRIES` (the default CPU search
-``auto``): one training step (forward, the paper's loss, backward; batch 2, one torch thread, as a client actor
+The crossover tables are what set ``fedrsu.sceneflow.ops.KNN_DENSE_MAX_ENTRIES`` and ``BALL_DENSE_MAX_ENTRIES``
+(the default CPU search ``auto``): one training step (forward, the paper's loss, backward; batch 2, one torch thread, as a client actor
 runs it) of FlowNet3D, FlowStep3D and PointPWC-Net ``tiny`` at 512 to 2,048 points of the vs_flower workload's
 synthetic RSU clouds (``bench/flower/workload.py``; the ball query's cost in open3d grows with the hits, so the
 clouds are the workload's, not the LiDAR-like ones above), with every search forced to open3d's KD-tree and then

@@ -26,14 +26,14 @@ import statistics
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench" / "flower"))
 sys.path.insert(0, str(REPO / "bench"))
 
-from tools.harness import FEDRSU_RUNTIME, ensure_venv, evaluate_seen as evaluate, harness_env, run_timed  # noqa: E402
+from tools.harness import (FEDRSU_RUNTIME, Harness, check_baseline, ensure_venv,  # noqa: E402
+                           evaluate_seen as evaluate, fedrsu_harness, final_weights, max_abs_diff,
+                           prepare_workload, run_alternated)
 
 BASE = "fedrsu@base"
 
@@ -62,44 +62,26 @@ def main() -> None:
     ap.add_argument("--skip-auto", action="store_true", help="leave out the clients_per_actor: auto runs")
     ap.add_argument("--baseline", type=Path, help="an earlier checkout whose default-mode run joins in")
     args = ap.parse_args()
-    if args.baseline is not None and not (args.baseline / "bench" / "flower" / "run_fedrsu.py").is_file():
-        ap.error(f"--baseline {args.baseline}: no bench/flower/run_fedrsu.py there")
-    from fedrsu.data.training.sources import ensure_synthetic_dataset
-    from workload import workload_config
-
+    check_baseline(ap, args.baseline)
     flower_python = ensure_flower_venv()
-    WORK.mkdir(parents=True, exist_ok=True)
-    env = harness_env()
-    cfg = workload_config()
-    ensure_synthetic_dataset(cfg.data, list(cfg.data.clients))  # data exists before either harness starts
+    env, cfg = prepare_workload(WORK)
     harnesses = {
-        "flower": lambda out: [str(flower_python), "bench/flower/run_flower.py", str(out), str(WORK / "raytmp")],
-        "fedrsu": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), "1"],
-        "fedrsu_auto": lambda out: [sys.executable, "bench/flower/run_fedrsu.py", str(out), "auto"],
+        "flower": Harness(lambda out: [str(flower_python), "bench/flower/run_flower.py", str(out), str(WORK / "raytmp")],
+                          env),
+        "fedrsu": fedrsu_harness("1", env),
     }
-    envs = {name: env for name in harnesses}
-    if args.skip_auto:
-        del harnesses["fedrsu_auto"]
+    if not args.skip_auto:
+        harnesses["fedrsu_auto"] = fedrsu_harness("auto", env)
     if args.baseline is not None:
-        base = args.baseline.resolve()
-        # run from the base tree's folder: Ray's workers put the driver's working directory on their path, so
-        # from this tree's folder the base driver's actors would import this tree's fedrsu
-        harnesses[BASE] = lambda out: ["/bin/sh", "-c", f'cd "{base}" && exec "{sys.executable}" '
-                                       f'bench/flower/run_fedrsu.py "{out}" 1']
-        envs[BASE] = {**env, "PYTHONPATH": str(base)}
-    results: dict[str, list[dict]] = {name: [] for name in harnesses}
-    for rep in range(args.repeats):
-        for name, cmd in harnesses.items():
-            out = WORK / f"{name.replace('@', '_')}_{rep}"
-            timed = run_timed(cmd(out), envs[name], out.with_suffix(".log"))
-            wall = timed["wall_s"]
-            report = json.loads(out.with_suffix(".json").read_text())
-            results[name].append({**report, **timed, "out": str(out)})
-            print(f"  {name:<7} run {rep + 1}: {wall:6.1f} s launch to exit, rounds {[round(x, 2) for x in report['rounds_s']]}",
-                  flush=True)
-    finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
-    max_diff = {n: max(float(np.max(np.abs(finals["flower"][k].astype(np.float64) - v))) for k, v in finals[n].items())
-                for n in results if n != "flower"}
+        harnesses[BASE] = fedrsu_harness("1", env, args.baseline)
+
+    def line(name: str, rep: int, r: dict) -> str:
+        return (f"  {name:<7} run {rep + 1}: {r['wall_s']:6.1f} s launch to exit, "
+                f"rounds {[round(x, 2) for x in r['rounds_s']]}")
+
+    results = run_alternated(harnesses, args.repeats, WORK, line)
+    finals = final_weights(results)
+    max_diff = {n: max_abs_diff(finals["flower"], finals[n]) for n in results if n != "flower"}
     metrics = {n: evaluate(p) for n, p in finals.items()}
     s = {n: summary(r) for n, r in results.items()}
     others = [n for n in results if n != "flower"]

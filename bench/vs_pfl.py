@@ -32,15 +32,14 @@ import statistics
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench" / "flower"))
 sys.path.insert(0, str(REPO / "bench"))
 
-from tools.harness import (FEDRSU_RUNTIME, ensure_venv, evaluate_seen, harness_env, load_average,  # noqa: E402
-                           max_abs_diff, median_of, run_timed)
+from tools.harness import (FEDRSU_RUNTIME, Harness, check_baseline, ensure_venv, evaluate_seen,  # noqa: E402
+                           fedrsu_harness, final_weights, load_average, max_abs_diff, median_of,
+                           prepare_workload, run_alternated)
 
 VENV = REPO / "build" / "pfl-venv"
 WORK = REPO / "build" / "vs_pfl"
@@ -83,40 +82,24 @@ def main() -> None:
         ap.error(f"--modes: unknown {bad}; known: {', '.join(MODES)}")
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
-    if args.baseline is not None and not (args.baseline / "bench" / "flower" / "run_fedrsu.py").is_file():
-        ap.error(f"--baseline {args.baseline}: no bench/flower/run_fedrsu.py there")
-    from fedrsu.data.training.sources import ensure_synthetic_dataset
-    from workload import workload_config
-
+    check_baseline(ap, args.baseline)
     pfl_python = ensure_pfl_venv()
-    WORK.mkdir(parents=True, exist_ok=True)
-    env = harness_env()
-    cfg = workload_config()
-    ensure_synthetic_dataset(cfg.data, list(cfg.data.clients))  # data exists before any harness starts
-    def fedrsu(mode: str, tree: Path = REPO):
-        return lambda out: [sys.executable, str(tree / "bench" / "flower" / "run_fedrsu.py"), str(out), mode]
-
-    fedrsu_modes = {"hosted": fedrsu("auto"), "default": fedrsu("1"), "inprocess": fedrsu("inprocess")}
-    harnesses = {"pfl": lambda out: [str(pfl_python), "bench/pfl/run_pfl.py", str(out)],
-                 **{m: fedrsu_modes[m] for m in modes}}
-    envs = {name: env for name in harnesses}
+    env, cfg = prepare_workload(WORK)
+    mode_arg = {"hosted": "auto", "default": "1", "inprocess": "inprocess"}
+    harnesses = {"pfl": Harness(lambda out: [str(pfl_python), "bench/pfl/run_pfl.py", str(out)], env),
+                 **{m: fedrsu_harness(mode_arg[m], env) for m in modes}}
     if args.baseline is not None:
-        base = args.baseline.resolve()
-        for mode, arg in [(m, a) for m, a in (("hosted", "auto"), ("inprocess", "inprocess")) if m in modes]:
-            harnesses[f"{mode}@base"] = fedrsu(arg, base)
-            envs[f"{mode}@base"] = {**env, "PYTHONPATH": str(base)}
+        for mode in [m for m in ("hosted", "inprocess") if m in modes]:
+            harnesses[f"{mode}@base"] = fedrsu_harness(mode_arg[mode], env, args.baseline)
             LABELS[f"{mode}@base"] = f"{LABELS[mode]} (base)"
-    results: dict[str, list[dict]] = {name: [] for name in harnesses}
-    for rep in range(args.repeats):
-        for name, cmd in harnesses.items():
-            out = WORK / f"{name.replace('@', '_')}_{rep}"
-            timed = run_timed(cmd(out), envs[name], out.with_suffix(".log"))
-            report = json.loads(out.with_suffix(".json").read_text())
-            results[name].append({**report, **timed, "out": str(out)})
-            print(f"  {name:<9} run {rep + 1}: {timed['wall_s']:6.1f} s launch to exit, start-up "
-                  f"{report['t_ready'] - timed['t_launch']:5.2f} s, rounds {[round(x, 2) for x in report['rounds_s']]}, "
-                  f"peak RSS {timed['peak_mib']:.0f} MiB, CPU {timed['cpu_s']:.1f} s, load {timed['load']:.2f}", flush=True)
-    finals = {n: dict(np.load(Path(r[-1]["out"]).with_suffix(".npz"))) for n, r in results.items()}
+
+    def line(name: str, rep: int, r: dict) -> str:
+        return (f"  {name:<9} run {rep + 1}: {r['wall_s']:6.1f} s launch to exit, start-up "
+                f"{r['t_ready'] - r['t_launch']:5.2f} s, rounds {[round(x, 2) for x in r['rounds_s']]}, "
+                f"peak RSS {r['peak_mib']:.0f} MiB, CPU {r['cpu_s']:.1f} s, load {r['load']:.2f}")
+
+    results = run_alternated(harnesses, args.repeats, WORK, line)
+    finals = final_weights(results)
     federated = results["pfl"][-1]["federated_keys"]  # float weights and buffers pfl averages
     diff_pfl = {m: max_abs_diff(finals["pfl"], finals[m], federated) for m in modes}
     diff_inprocess = {m: max_abs_diff(finals["inprocess"], finals[m]) for m in harnesses if m not in ("pfl", "inprocess")}

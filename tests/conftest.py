@@ -122,13 +122,10 @@ def cli_sweep(ray_local, tmp_path_factory) -> FinishedSweep:
         return results[-1]
 
     out = io.StringIO()
-    sweep_driver.run_sweep = recorded
-    try:
-        with redirect_stdout(out):
-            status = main(["--grid", str(grid), "--project-dir", str(project), "--max-concurrent", "2",
-                           "--progress-interval", "1", "--register-model", "mm-sweep"])
-    finally:
-        sweep_driver.run_sweep = real
+    with pytest.MonkeyPatch.context() as mp, redirect_stdout(out):
+        mp.setattr(sweep_driver, "run_sweep", recorded)
+        status = main(["--grid", str(grid), "--project-dir", str(project), "--max-concurrent", "2",
+                       "--progress-interval", "1", "--register-model", "mm-sweep"])
     assert status == 0 and len(results) == 1, out.getvalue()[-4000:]
     return FinishedSweep(results[0], out.getvalue(), project)
 

@@ -216,7 +216,7 @@ def test_dense_knn_gives_the_cpu_paths_distances_with_ties_and_duplicates():
 def test_dense_search_chunks_give_the_unchunked_result(monkeypatch):
     q, r = _clouds(14, 2, 300, 500)
     whole_knn, whole_bq = ops.knn_dense(q, r, 8), ops.ball_query_dense(q, r, 1.5, 16)
-    monkeypatch.setattr(ops, "_DENSE_CHUNK", 2 * 500 * 7)  # 7 query rows per chunk
+    monkeypatch.setattr(ops, "_DENSE_CHUNK_CPU", 2 * 500 * 7)  # 7 query rows per chunk
     assert len(ops._row_chunks(q, 500)) == 43
     assert torch.equal(ops.knn_dense(q, r, 8), whole_knn)
     assert torch.equal(ops.ball_query_dense(q, r, 1.5, 16), whole_bq)

@@ -73,7 +73,7 @@ def test_the_untied_shortcut_gives_the_sorted_answer(tied):
 def test_cpu_chunks_stay_cache_sized():
     q, _ = _clouds(5, 2, 512, 512)
     chunks = ops._row_chunks(q, 512)
-    assert all((s.stop - s.start) * 2 * 512 <= ops._DENSE_CHUNK_CPU_CACHED for s in chunks)
+    assert all((s.stop - s.start) * 2 * 512 <= ops._DENSE_CHUNK_CPU for s in chunks)
     assert sum(len(range(*s.indices(512))) for s in chunks) == 512
 
 

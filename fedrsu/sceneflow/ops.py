@@ -54,13 +54,12 @@ from fedrsu.sceneflow.fps import as_numpy, farthest_point_order
 
 SAMPLING_METHODS = ("fps", "random")
 # query x reference entries per chunk of the dense search: each chunk holds two float32 (or a
-# float32 and an int32) tensors of that many entries, 2 x 64 MiB on the CPU, 2 x 256 MiB on a
-# GPU; B=32 x 8192 x 8192 (2^31 entries) is then 32 chunks of 256 query rows
-_DENSE_CHUNK = 1 << 24
+# float32 and an int32) tensors of that many entries, 2 x 256 MiB on a GPU (B=32 x 8192 x 8192,
+# 2^31 entries, is then 32 chunks of 256 query rows); on the CPU 2^16 entries (256 KiB per float32
+# tensor) stay in a core's L2 cache: a 2 x 512 x 512 kNN (k 1) took 2.0 ms instead of 4.5 ms with
+# 2^24-entry chunks (1 thread). Chunks do not change results.
 _DENSE_CHUNK_CUDA = 1 << 26
-# on the CPU, a chunk of 2^16 entries (256 KiB per float32 tensor) stays in a core's L2 cache: a 2 x 512 x 512
-# kNN (k 1) took 2.0 ms instead of 4.5 ms with 2^24-entry chunks (1 thread); chunks do not change results
-_DENSE_CHUNK_CPU_CACHED = 1 << 16
+_DENSE_CHUNK_CPU = 1 << 16
 _log = logging.getLogger(__name__)
 CPU_SEARCHES = ("auto", "open3d", "dense")
 _CPU_SEARCH_ENV = "FEDRSU_CPU_SEARCH"  # "open3d" / "dense": force one CPU search (default "auto")
@@ -86,8 +85,8 @@ _STATE = _SearchState()
 
 
 def set_cpu_search(name: str | None) -> str:
-    """Search CPU tensors with ``"auto"`` (the default: dense up to :data:`DENSE_MAX_ENTRIES`, else
-    open3d), ``"open3d"`` (KD-tree, every size) or ``"dense"`` (the GPU path's torch search: for a
+    """Search CPU tensors with ``"auto"`` (the default: dense up to :data:`KNN_DENSE_MAX_ENTRIES` /
+    :data:`BALL_DENSE_MAX_ENTRIES`, else open3d), ``"open3d"`` (KD-tree, every size) or ``"dense"`` (the GPU path's torch search: for a
     machine without open3d, or as a reference); None: back to ``FEDRSU_CPU_SEARCH``'s choice.
     Returns the previous setting (None: it was unset)."""
     if name is not None and name not in CPU_SEARCHES:
@@ -164,7 +163,7 @@ def _dense_sq_dist(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
 
 
 def _row_chunks(query: torch.Tensor, n_ref: int) -> list[slice]:
-    chunk = _DENSE_CHUNK_CUDA if query.is_cuda else min(_DENSE_CHUNK, _DENSE_CHUNK_CPU_CACHED)
+    chunk = _DENSE_CHUNK_CUDA if query.is_cuda else _DENSE_CHUNK_CPU
     step = max(1, chunk // max(1, n_ref * query.shape[0]))
     return [slice(s, s + step) for s in range(0, query.shape[1], step)]
 
